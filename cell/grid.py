@@ -1,0 +1,111 @@
+"""The joint grid: nodes every `step_deg` from each lower limit to each upper limit inclusive.
+
+A *unit* is the box of joint space within half a step of its node, clipped to the
+joint limits (§4.5: a unit is BLOCKED if the robot meets an obstacle anywhere
+inside it).  Because the straight segment between two 26-neighbour nodes lies in
+the union of their two units, a chain of CLEAR neighbouring nodes is a
+collision-free path.  Arrays over the grid have axes (θ1, θ2, θ3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.robot import LOWER_DEG, UPPER_DEG, as_configurations
+
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True, slots=True)
+class JointGrid:
+    """A regular grid over the three joint ranges.
+
+    Args:
+        step_deg: node spacing; must divide every joint range (150+150, 110+30, 180−90).
+        lower_deg: lower joint limits.
+        upper_deg: upper joint limits.
+    """
+
+    step_deg: float = 5.0
+    lower_deg: tuple[float, float, float] = LOWER_DEG
+    upper_deg: tuple[float, float, float] = UPPER_DEG
+
+    def __post_init__(self) -> None:
+        if not self.step_deg > 0:
+            raise ValueError(f"step_deg must be > 0, got {self.step_deg}")
+        for lo, hi in zip(self.lower_deg, self.upper_deg, strict=True):
+            n = (hi - lo) / self.step_deg
+            if hi <= lo or abs(n - round(n)) > 1e-9:
+                raise ValueError(
+                    f"step {self.step_deg}° does not divide the joint range [{lo}, {hi}]"
+                )
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Nodes per joint, e.g. (61, 29, 19) at 5°."""
+        s = tuple(
+            int(round((hi - lo) / self.step_deg)) + 1
+            for lo, hi in zip(self.lower_deg, self.upper_deg, strict=True)
+        )
+        return (s[0], s[1], s[2])
+
+    @property
+    def size(self) -> int:
+        """Total number of nodes (33,611 at 5°)."""
+        a, b, c = self.shape
+        return a * b * c
+
+    def axis_deg(self, axis: int) -> npt.NDArray[np.float64]:
+        """Node angles of one joint, lower limit first."""
+        return self.lower_deg[axis] + self.step_deg * np.arange(self.shape[axis], dtype=np.float64)
+
+    def angles(self, index: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Node indices (n, 3) → angles in degrees (n, 3)."""
+        idx = np.asarray(index, dtype=np.float64).reshape(-1, 3)
+        return np.asarray(self.lower_deg) + self.step_deg * idx
+
+    def nearest(self, q_deg: npt.ArrayLike) -> IntArray:
+        """Configurations (n, 3) in degrees → index of the nearest node, clipped into the grid."""
+        q = as_configurations(q_deg)
+        idx = np.rint((q - np.asarray(self.lower_deg)) / self.step_deg).astype(np.int64)
+        return np.clip(idx, 0, np.asarray(self.shape) - 1)
+
+    def flat(self, index: npt.ArrayLike) -> IntArray:
+        """Node indices (n, 3) → flat C-order indices (n,)."""
+        idx = np.asarray(index, dtype=np.int64).reshape(-1, 3)
+        return np.ravel_multi_index(tuple(idx.T), self.shape).astype(np.int64)
+
+    def unflat(self, flat: npt.ArrayLike) -> IntArray:
+        """Flat indices (n,) → node indices (n, 3)."""
+        return np.stack(np.unravel_index(np.asarray(flat, dtype=np.int64), self.shape), axis=1)
+
+    def unit_bounds(self, index: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """The units of nodes (n, 3): lower and upper corners in degrees, clipped to the limits."""
+        centre = self.angles(index)
+        half = self.step_deg / 2.0
+        lo = np.maximum(centre - half, np.asarray(self.lower_deg))
+        hi = np.minimum(centre + half, np.asarray(self.upper_deg))
+        return lo, hi
+
+    def empty(self) -> BoolArray:
+        """An all-CLEAR boolean array of the grid's shape."""
+        return np.zeros(self.shape, dtype=np.bool_)
+
+    def pack(self, blocked: BoolArray) -> bytes:
+        """The compact wire form: one bit per node, C order, MSB first (numpy.packbits)."""
+        b = np.asarray(blocked, dtype=np.bool_)
+        if b.shape != self.shape:
+            raise ValueError(f"blocked array has shape {b.shape}, grid is {self.shape}")
+        return np.packbits(b.ravel()).tobytes()
+
+    def unpack(self, data: bytes) -> BoolArray:
+        """Inverse of `pack`; raises ValueError when the length does not fit the grid."""
+        expected = (self.size + 7) // 8
+        if len(data) != expected:
+            raise ValueError(f"bitmap has {len(data)} bytes, grid needs {expected}")
+        bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), count=self.size)
+        return bits.astype(np.bool_).reshape(self.shape)

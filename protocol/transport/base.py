@@ -1,0 +1,90 @@
+"""The one transport interface.  A transport moves (key, payload bytes) pairs.
+
+Implementations: `memory` (in-process, for tests), `zenoh` (default), `serial`
+(framed, CRC-checked, resynchronising).  `protocol.transport.open_transport(url, ...)`
+picks one by URL:
+
+    zenoh                      peer mode, multicast scouting on the default config
+    zenoh:?connect=tcp/127.0.0.1:7447&mode=client
+    serial:///dev/ttyUSB0?baud=115200
+    memory://NAME              a named in-process hub
+
+Subscriptions deliver `Sample`s through a bounded asyncio queue; overflow is
+counted (`Transport.stats`) and never blocks the producer.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import AsyncIterator
+from contextlib import AbstractAsyncContextManager
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Self
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One received payload and the concrete key it was published on."""
+
+    key: str
+    payload: bytes
+
+
+@dataclass(slots=True)
+class TransportStats:
+    """Counters a daemon reports: what was sent, received, dropped and rejected."""
+
+    sent: int = 0
+    received: int = 0
+    dropped: int = 0
+    rejected: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected input under `reason`."""
+        self.rejected += 1
+        self.reasons[reason] = self.reasons.get(reason, 0) + 1
+
+
+class Transport(abc.ABC):
+    """Publish/subscribe over key-expressions.  Use as `async with transport:`."""
+
+    stats: TransportStats
+
+    @abc.abstractmethod
+    async def open(self) -> None:
+        """Open the link (session, port).  Raises TransportError."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Close the link; idempotent."""
+
+    @abc.abstractmethod
+    async def publish(self, key: str, payload: bytes) -> None:
+        """Send one payload on a concrete key."""
+
+    @abc.abstractmethod
+    def subscribe(
+        self, keyexpr: str, *, maxsize: int = 1024, latest_only: bool = False
+    ) -> AbstractAsyncContextManager[AsyncIterator[Sample]]:
+        """Receive samples matching `keyexpr` until the context exits.
+
+        Args:
+            keyexpr: zenoh key-expression syntax (`*`, `**`).
+            maxsize: queue bound.
+            latest_only: on overflow drop the oldest (frames, state); otherwise drop the
+                newest and count it (commands).
+        """
+
+    async def __aenter__(self) -> Self:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()

@@ -1,0 +1,56 @@
+"""`workcell COMMAND ...`: one console script; each command lives with the package that owns it.
+
+A command module exposes `main(argv: list[str]) -> int` and builds its own argparse
+parser with `prog="workcell COMMAND"`.  Modules are imported only when their command runs,
+so `workcell --help` is instant and a broken optional part cannot break the rest.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("services.cellup.cli", "run the whole cell: embedded router, sim, vision, planner, controller"),
+    "router": ("protocol.cli", "run an embedded Zenoh router"),
+    "send": ("protocol.cli", "publish one protocol message"),
+    "watch": ("protocol.cli", "print decoded protocol traffic"),
+    "bridge": ("services.cellup.bridge", "join a serial line to the Zenoh network as one party"),
+    "cspace": ("cell.cli", "transform a scene into BLOCKED units of joint space"),
+    "sim": ("sim.cli", "run the simulator daemon"),
+    "render": ("sim.cli", "render one camera frame of a scene"),
+    "vision": ("services.vision.cli", "run the vision daemon (or `vision learn NAME`)"),
+    "detect": ("services.vision.cli", "detect obstacles in one image"),
+    "planner": ("services.planner.cli", "run the planner daemon"),
+    "plan": ("services.planner.cli", "plan a path offline for a scene"),
+    "task": ("services.planner.cli", "send a task to a running planner"),
+    "controller": ("services.controller.cli", "run the controller daemon"),
+    "plot": ("services.cellup.plot", "draw joint-space slices, fore-tip clouds and planned paths"),
+    "bench": ("services.cellup.bench", "print the dissertation's headline figures beside ours"),
+}
+
+
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: workcell COMMAND [ARGS...]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch to the command's module."""
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"workcell: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    code: int = module.main([name, *rest])
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
