@@ -1,0 +1,205 @@
+"""sim.camera: back-lit frames measured with real OpenCV (threshold, median, moments)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from cell.camera import CameraCalibration
+try:
+    from cell.obstacles import Box, Cylinder, Polyhedron, Sphere
+except ImportError:  # stand-in until cell/obstacles.py lands  # TODO remove
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Cylinder:  # type: ignore[no-redef]
+        centre_mm: tuple[float, float]
+        diameter_mm: float
+        height_mm: float
+        name: str = ""
+
+        def footprint_xy(self, n: int = 64) -> np.ndarray:
+            a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+            return np.array(self.centre_mm) + self.diameter_mm / 2 * np.stack([np.cos(a), np.sin(a)], 1)
+
+        def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+            c, r = np.array(self.centre_mm), self.diameter_mm / 2
+            return np.r_[c - r, -225.0], np.r_[c + r, -225 + self.height_mm]
+
+    @dataclass(frozen=True)
+    class Sphere:  # type: ignore[no-redef]
+        centre_mm: tuple[float, float, float]
+        radius_mm: float
+
+        def footprint_xy(self, n: int = 64) -> np.ndarray:
+            return Cylinder(self.centre_mm[:2], 2 * self.radius_mm, 0).footprint_xy(n)
+
+        def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+            c = np.array(self.centre_mm)
+            return c - self.radius_mm, c + self.radius_mm
+
+    @dataclass(frozen=True)
+    class Box:  # type: ignore[no-redef]
+        centre_mm: tuple[float, float]
+        size_mm: tuple[float, float, float]
+        yaw_deg: float = 0.0
+
+        def footprint_xy(self, n: int = 64) -> np.ndarray:
+            dx, dy = self.size_mm[0] / 2, self.size_mm[1] / 2
+            p = np.array([[-dx, -dy], [dx, -dy], [dx, dy], [-dx, dy]])
+            a = np.radians(self.yaw_deg)
+            rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+            return np.array(self.centre_mm) + p @ rot.T
+
+        def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+            p = self.footprint_xy()
+            return np.r_[p.min(0), -225.0], np.r_[p.max(0), -225 + self.size_mm[2]]
+
+    @dataclass(frozen=True)
+    class Polyhedron:  # type: ignore[no-redef]
+        vertices_mm: np.ndarray
+
+        def footprint_xy(self, n: int = 64) -> np.ndarray:
+            hull = cv2.convexHull(self.vertices_mm[:, :2].astype(np.float32))
+            return np.asarray(hull, np.float64).reshape(-1, 2)
+from sim.camera import Camera, CameraNoise
+
+CAL = CameraCalibration()
+
+
+def dark_mask(img: np.ndarray, noise: CameraNoise) -> np.ndarray:
+    """What a vision pipeline would do: median against spots, threshold halfway."""
+    smooth = cv2.medianBlur(img, 3)
+    level = (noise.dark_level + noise.background_level * 0.7) / 2.0
+    _, mask = cv2.threshold(smooth, level, 255, cv2.THRESH_BINARY_INV)
+    return mask
+
+
+def centroid_px(mask: np.ndarray) -> tuple[float, float]:
+    m = cv2.moments(mask, binaryImage=True)
+    assert m["m00"] > 0, "nothing dark in the image"
+    return (m["m10"] / m["m00"], m["m01"] / m["m00"])
+
+
+@pytest.mark.parametrize(
+    "obstacle",
+    [
+        Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="can"),
+        Cylinder(centre_mm=(-101.3, 222.2), diameter_mm=40.0, height_mm=50.0),
+        Box(centre_mm=(150.7, 380.1), size_mm=(60.0, 60.0, 60.0), yaw_deg=20.0),
+        Sphere(centre_mm=(-180.0, 300.0, -150.0), radius_mm=35.0),
+    ],
+)
+def test_centroid_lands_where_the_calibration_puts_it(obstacle: object) -> None:
+    noise = CameraNoise()
+    img = Camera(CAL, noise, seed=3).render([obstacle])
+    assert img.dtype == np.uint8 and img.shape == (160, 256)
+    u, v = centroid_px(dark_mask(img, noise))
+    lo, hi = obstacle.bounds()  # type: ignore[attr-defined]
+    expect = CAL.mm_to_px([(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0])
+    assert math.hypot(u - expect[0], v - expect[1]) < 2.0
+    # Noise-free coverage is far better than the 2-pixel requirement.
+    cov = Camera(CAL, CameraNoise.clean()).coverage([obstacle])
+    m = cv2.moments(cov)
+    assert math.hypot(m["m10"] / m["m00"] - expect[0], m["m01"] / m["m00"] - expect[1]) < 0.1
+
+
+def test_silhouette_area_is_true() -> None:
+    can = Cylinder(centre_mm=(12.3, 300.4), diameter_mm=60.0, height_mm=140.0)
+    cov = Camera(CAL, CameraNoise.clean()).coverage([can])
+    area_mm2 = float(cov.sum()) * CAL.mm_per_px_x * CAL.mm_per_px_y
+    assert area_mm2 == pytest.approx(math.pi * 30.0**2, rel=0.03)
+
+
+def test_back_lit_frame_is_bright_and_uneven_with_dark_silhouettes() -> None:
+    noise = CameraNoise(sensor_sigma=0.0, spot_fraction=0.0)
+    img = Camera(CAL, noise).render([Cylinder(centre_mm=(0.0, 300.0), diameter_mm=60.0, height_mm=140.0)])
+    centre_bg = img[10:20, 120:136].mean()
+    corners = [img[:5, :5].mean(), img[:5, -5:].mean(), img[-5:, :5].mean(), img[-5:, -5:].mean()]
+    assert centre_bg > 150 and max(corners) < centre_bg - 5 and np.ptp(corners) > 3
+    u, v = CAL.mm_to_px([0.0, 300.0])
+    assert abs(float(img[round(v), round(u)]) - noise.dark_level) <= 1
+
+
+def test_sensor_and_spot_noise() -> None:
+    noise = CameraNoise(vignetting=0.0, gradient=0.0, sensor_sigma=4.0, spot_fraction=0.01)
+    img = Camera(CAL, noise, seed=1).render([]).astype(np.float64)
+    spots = (img == 0) | (img == 255)
+    assert 0.5 * 0.01 * img.size < spots.sum() < 1.5 * 0.01 * img.size
+    assert np.std(img[~spots]) == pytest.approx(4.0, rel=0.1)
+    # The median filter removes the spots, as §5.4 found.
+    med = cv2.medianBlur(img.astype(np.uint8), 3)
+    assert ((med < 100) | (med == 255)).sum() < 5
+
+
+def test_seeded_and_reproducible() -> None:
+    obs = [Cylinder(centre_mm=(0.0, 300.0), diameter_mm=60.0, height_mm=140.0)]
+    a = Camera(CAL, CameraNoise(), seed=7)
+    b = Camera(CAL, CameraNoise(), seed=7)
+    first = a.render(obs)
+    assert np.array_equal(first, b.render(obs))
+    assert not np.array_equal(first, a.render(obs))  # the next frame has fresh noise
+    assert not np.array_equal(Camera(CAL, CameraNoise(), seed=8).render(obs), first)
+
+
+def test_arm_under_the_camera_appears_and_away_does_not() -> None:
+    cam = Camera(CAL, CameraNoise.clean())
+    over = (90.0, 30.0, 120.0)
+    assert CAL.work_area_contains(over)[0]
+    dark_px = cam.coverage([], over).sum()
+    assert dark_px > 500  # a forearm 100 mm wide and more in view
+    assert cam.coverage([], (-90.0, 30.0, 120.0)).sum() == 0.0
+    # The arm's silhouette is where the fore-tip is.
+    from cell.robot import elbow_and_foretip
+
+    _, tip = elbow_and_foretip(over)
+    u, v = CAL.mm_to_px(tip[0, :2])
+    img = Camera(CAL, CameraNoise()).render([], over)
+    assert img[round(v), round(u)] < 80
+
+
+def test_overlapping_silhouettes_have_no_hole() -> None:
+    a = Box(centre_mm=(0.0, 300.0), size_mm=(80.0, 80.0, 50.0))
+    b = Box(centre_mm=(20.0, 300.0), size_mm=(80.0, 80.0, 50.0))
+    cov = Camera(CAL, CameraNoise.clean()).coverage([a, b])
+    u, v = CAL.mm_to_px([10.0, 300.0])
+    assert cov[round(v), round(u)] == pytest.approx(1.0)
+    area_mm2 = float(cov.sum()) * CAL.mm_per_px_x * CAL.mm_per_px_y
+    assert area_mm2 == pytest.approx(100.0 * 80.0, rel=0.03)
+
+
+@pytest.mark.parametrize("size", [(64, 40), (256, 160), (640, 480), (1024, 768)])
+def test_any_resolution(size: tuple[int, int]) -> None:
+    cal = CAL.for_resolution(*size)
+    noise = CameraNoise()
+    obstacle = Cylinder(centre_mm=(-50.0, 330.0), diameter_mm=60.0, height_mm=140.0)
+    img = Camera(cal, noise, seed=2).render([obstacle])
+    assert img.shape == (size[1], size[0])
+    u, v = centroid_px(dark_mask(img, noise))
+    expect = cal.mm_to_px([-50.0, 330.0])
+    # Two pixels of the original camera, expressed at this resolution.
+    assert abs(u - expect[0]) < 2.0 * size[0] / 256 and abs(v - expect[1]) < 2.0 * size[1] / 160
+
+
+def test_unknown_shape_polyhedron_renders_its_hull() -> None:
+    prism = Polyhedron(
+        vertices_mm=np.array(
+            [[-40, 260, -225], [40, 260, -225], [0, 330, -225],
+             [-40, 260, -145], [40, 260, -145], [0, 330, -145]], dtype=np.float64
+        )
+    )
+    cov = Camera(CAL, CameraNoise.clean()).coverage([prism])
+    area_mm2 = float(cov.sum()) * CAL.mm_per_px_x * CAL.mm_per_px_y
+    assert area_mm2 == pytest.approx(0.5 * 80 * 70, rel=0.04)
+
+
+def test_bad_input_is_refused() -> None:
+    with pytest.raises(ValueError, match="dark_level"):
+        CameraNoise(dark_level=220.0)
+    with pytest.raises(ValueError, match="spot_fraction"):
+        CameraNoise(spot_fraction=2.0)
+    with pytest.raises(ValueError, match="one arm configuration"):
+        Camera().render([], [[0, 0, 180], [90, 0, 180]])
