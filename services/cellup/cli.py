@@ -1,0 +1,112 @@
+"""`workcell up`: the whole cell on this machine, with one live console.
+
+    workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
+                [--cell NAME] [--port P] [--serial-links] [--g64-serial] [-v]
+
+An embedded router on a free loopback port, then the sim, vision, planner and
+controller as separate processes in client mode; the scenario's [[task]] entries go to
+the planner at their times.  Ctrl-C or SIGTERM (or the end of --duration) stops the
+controller first (it parks and zeroes its DACs), then the rest, then the router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+from pathlib import Path
+
+from protocol.messages import Task
+from protocol.runtime import Shutdown, configure_logging, wait_for_signals
+from services.cellup.runner import Cell, CellOptions, default_scenario
+
+log = logging.getLogger(__name__)
+
+
+def scenario_tasks(path: Path) -> list[tuple[float, Task]]:
+    """The scenario's [[task]] entries as (seconds after start, TASK message)."""
+    from sim.scenario import load_scenario  # the operator reads the scenario file, as the sim does
+
+    scenario = load_scenario(path)
+    return [
+        (
+            float(entry.at_s),
+            Task(
+                task_id=i + 1,
+                goal_deg=tuple(entry.goal_deg),  # type: ignore[arg-type]
+                start_deg=tuple(entry.start_deg) if entry.start_deg is not None else None,  # type: ignore[arg-type]
+                via_deg=tuple(tuple(v) for v in entry.via_deg),  # type: ignore[arg-type]
+                repeat=int(getattr(entry, "repeat", 1)),
+            ),
+        )
+        for i, entry in enumerate(scenario.tasks)
+    ]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `workcell up` options."""
+    parser = argparse.ArgumentParser(prog="workcell up", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: the §6.6 demonstration)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--report", type=Path, default=None, help="write the JSON report here at the end")
+    parser.add_argument("--plot", type=Path, default=None, help="joint angles and motor currents over time (PNG)")
+    parser.add_argument("--cell", default="rm501", help="the <cell> part of every key (default rm501)")
+    parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)")
+    parser.add_argument("--g64-serial", action="store_true", help="controller G64 over a pty cable and the bridge")
+    parser.add_argument("--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (also for the daemons)")
+    return parser
+
+
+async def run(args: argparse.Namespace) -> dict[str, object]:
+    """Run the cell until the duration ends or a signal arrives; return the report."""
+    scenario = args.scenario or default_scenario()
+    if not scenario.exists():
+        raise FileNotFoundError(f"scenario {scenario} does not exist")
+    tasks = scenario_tasks(scenario)
+    options = CellOptions(
+        scenario=scenario, cell=args.cell, port=args.port, serial_links=args.serial_links,
+        g64_serial=args.g64_serial, ready_timeout_s=args.ready_timeout, verbose=args.verbose,
+    )
+    async with Cell(options) as cell:
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(wait_for_signals(), name="up.signals")
+                tg.create_task(cell.run_tasks(tasks), name="up.tasks")
+                if args.duration is not None:
+                    tg.create_task(_stop_after(args.duration), name="up.duration")
+        except* Shutdown:
+            cell.console.line("cell", "shutting down")
+    report = cell.report()
+    if args.report:
+        args.report.write_text(json.dumps(report, indent=2, default=str))
+        log.info("report written to %s", args.report)
+    if args.plot:
+        from services.cellup.plot import plot_trace
+
+        await asyncio.to_thread(plot_trace, cell.recorder.trace, args.plot)
+        log.info("plot written to %s", args.plot)
+    return report
+
+
+async def _stop_after(duration_s: float) -> None:
+    await asyncio.sleep(duration_s)
+    raise Shutdown
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of `workcell up`."""
+    args = build_parser().parse_args(argv[1:])
+    configure_logging(args.verbose)
+    status = 0
+    try:
+        asyncio.run(run(args))
+    except* FileNotFoundError as group:
+        log.error("%s", group.exceptions[0])
+        status = 2
+    except* TimeoutError:
+        log.error("the cell did not come up within %.0f s", args.ready_timeout)
+        status = 1
+    return status

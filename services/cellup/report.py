@@ -1,0 +1,194 @@
+"""What the cell did, reconstructed from its protocol traffic: re-plans, moves, collisions.
+
+The recorder listens like any operator on `workcell/<cell>/**`; it never asks a daemon
+anything.  Definitions (where the issue was silent, these are our decisions):
+
+- a **re-plan** opens at vision's ENVIRONMENT-CHANGED (its `frame_t` is the first camera
+  frame that showed the change) and closes at the first controller STATE whose `path_id`
+  differs from the one the controller was following then: `latency_ms` = STATE.t − frame_t.
+  `eof_latency_ms` is the same change measured to the moment the operator saw the planner's
+  END-OF-FILE to the controller (the locus complete on the wire).
+- a **move** is one trajectory locus (path_id > 0) the controller started: from the
+  NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
+  `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
+  superseded (`superseded_by`) or the run ended first.
+- **collisions** are the sim's ground truth (SIM-EVENT kind "collision"), plus any COLLISION
+  the controller or planner reported, kept apart as `detected_collisions`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from protocol.keys import Key
+from protocol.messages import (
+    Collision,
+    EndOfFile,
+    EnvironmentChanged,
+    Message,
+    MotorCurrents,
+    NewDemand,
+    SimEvent,
+    State,
+    TaskResult,
+    ViaPoint,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(slots=True)
+class Replan:
+    """One obstacle event and how long the cell took to act on it."""
+
+    seq: int
+    reason: str
+    frame_t: float
+    old_path_id: int
+    new_path_id: int | None = None
+    latency_ms: float | None = None
+    eof_latency_ms: float | None = None
+
+
+@dataclass(slots=True)
+class Move:
+    """One trajectory locus as the controller executed it."""
+
+    path_id: int
+    moves: int | None = None
+    goal_deg: tuple[float, float, float] | None = None
+    start_t: float | None = None
+    end_t: float | None = None
+    final_q_deg: tuple[float, float, float] | None = None
+    goal_reached: bool = False
+    superseded_by: int | None = None
+
+    @property
+    def duration_s(self) -> float | None:
+        """Motion time from the first NEW-DEMAND to the final VIA-POINT."""
+        if self.start_t is None or self.end_t is None:
+            return None
+        return self.end_t - self.start_t
+
+
+@dataclass(slots=True)
+class Trace:
+    """Joint angles and motor currents over time, for the report's plot."""
+
+    state_t: list[float] = field(default_factory=list)
+    q_deg: list[tuple[float, float, float]] = field(default_factory=list)
+    currents_t: list[float] = field(default_factory=list)
+    currents_a: list[tuple[float, float, float]] = field(default_factory=list)
+    max_samples: int = 200_000
+
+    def add_state(self, msg: State) -> None:
+        """Keep one controller STATE sample (bounded)."""
+        if len(self.state_t) < self.max_samples:
+            self.state_t.append(msg.t)
+            self.q_deg.append(msg.q_deg)
+
+    def add_currents(self, msg: MotorCurrents) -> None:
+        """Keep a batch of motor-current samples (bounded)."""
+        room = self.max_samples - len(self.currents_t)
+        rows = msg.samples[: max(room, 0)]
+        self.currents_t += [msg.t0 + i / msg.rate_hz for i in range(len(rows))]
+        self.currents_a += list(rows)
+
+
+class Recorder:
+    """Feeds on (key, message) pairs and keeps the report.  Pure logic: no I/O."""
+
+    def __init__(self) -> None:
+        self.replans: list[Replan] = []
+        self.moves: dict[int, Move] = {}
+        self.collisions: list[dict[str, Any]] = []
+        self.detected_collisions: list[dict[str, Any]] = []
+        self.task_results: list[dict[str, Any]] = []
+        self.counts: dict[str, int] = {}
+        self.trace = Trace()
+        self.controller_path_id = 0
+        self.controller_mode = ""
+
+    def locus(self, path_id: int, moves: int, goal_deg: tuple[float, float, float]) -> None:
+        """A complete trajectory locus went to the controller (the console reassembles it)."""
+        move = self.moves.setdefault(path_id, Move(path_id))
+        move.moves, move.goal_deg = moves, goal_deg
+
+    def offer(self, key: Key, msg: Message, rx_t: float) -> None:
+        """Account for one message seen on the bus at wall-clock time `rx_t`."""
+        name = f"{key.sender}>{key.recipient}:{key.code.value}"
+        self.counts[name] = self.counts.get(name, 0) + 1
+        if isinstance(msg, EnvironmentChanged) and key.recipient == "planner":
+            self.replans.append(Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id))
+        elif isinstance(msg, EndOfFile) and key.sender == "planner" and key.recipient == "controller":
+            for replan in self.replans:
+                if replan.eof_latency_ms is None:
+                    replan.eof_latency_ms = (rx_t - replan.frame_t) * 1e3
+        elif isinstance(msg, State):
+            self._on_state(msg)
+        elif isinstance(msg, NewDemand):
+            move = self.moves.setdefault(msg.path_id, Move(msg.path_id))
+            if move.start_t is None and msg.path_id > 0:
+                move.start_t = msg.t
+        elif isinstance(msg, ViaPoint):
+            self._on_via(msg)
+        elif isinstance(msg, SimEvent) and msg.kind == "collision":
+            self.collisions.append({"t": msg.t, **msg.detail})
+        elif isinstance(msg, Collision):
+            self.detected_collisions.append(asdict(msg))
+        elif isinstance(msg, TaskResult):
+            self.task_results.append(
+                {"task_id": msg.task_id, "ok": msg.ok, "reason": msg.reason, "plan_ms": msg.plan_ms,
+                 "motion_time_s": msg.motion_time_s, "via_points": len(msg.path_deg)}
+            )
+        elif isinstance(msg, MotorCurrents):
+            self.trace.add_currents(msg)
+
+    def _on_state(self, msg: State) -> None:
+        self.trace.add_state(msg)
+        self.controller_mode = msg.mode
+        if msg.path_id == self.controller_path_id:
+            return
+        old, self.controller_path_id = self.controller_path_id, msg.path_id
+        if msg.path_id > 0:
+            previous = self.moves.get(old)
+            if previous is not None and not previous.goal_reached:
+                previous.superseded_by = msg.path_id
+            for replan in self.replans:
+                if replan.new_path_id is None and replan.old_path_id == old:
+                    replan.new_path_id = msg.path_id
+                    replan.latency_ms = (msg.t - replan.frame_t) * 1e3
+
+    def _on_via(self, msg: ViaPoint) -> None:
+        move = self.moves.setdefault(msg.path_id, Move(msg.path_id))
+        if move.moves is not None and msg.move == move.moves - 1:
+            move.end_t, move.final_q_deg = msg.t, msg.q_deg
+            move.goal_reached = True
+
+    def report(self) -> dict[str, Any]:
+        """The JSON summary of `workcell up --report`."""
+        moves = []
+        for move in sorted(self.moves.values(), key=lambda m: m.path_id):
+            if move.path_id <= 0 or move.start_t is None:
+                continue  # path 0 is the controller's own simulated task (§6.5)
+            error = None
+            if move.goal_deg is not None and move.final_q_deg is not None:
+                error = max(abs(a - b) for a, b in zip(move.goal_deg, move.final_q_deg, strict=True))
+            moves.append(
+                {"path_id": move.path_id, "moves": move.moves, "goal_deg": move.goal_deg,
+                 "goal_reached": move.goal_reached, "duration_s": move.duration_s,
+                 "goal_error_deg": error, "superseded_by": move.superseded_by}
+            )
+        replans = [asdict(r) for r in self.replans]
+        latencies = [r.latency_ms for r in self.replans if r.latency_ms is not None]
+        return {
+            "replans": replans,
+            "replan_latency_ms_max": max(latencies) if latencies else None,
+            "moves": moves,
+            "collisions": self.collisions,
+            "detected_collisions": self.detected_collisions,
+            "task_results": self.task_results,
+            "message_counts": dict(sorted(self.counts.items())),
+        }

@@ -1,0 +1,320 @@
+"""`workcell up` as a library: router, daemons, console, scenario tasks and the report.
+
+`Cell` owns the processes (a `Supervisor`), the operator's own bus session (the console
+and the recorder listen on `workcell/<cell>/**`; TASK messages go out from it) and, when
+asked, the pty "cables" of fig 3.12.  The e2e tests and `workcell bench` drive a `Cell`
+directly so they can kill and restart one daemon while the rest run on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
+from contextlib import AsyncExitStack
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from protocol.bus import Bus
+from protocol.codes import Code
+from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task
+from protocol.runtime import add_bus_arguments, open_bus
+from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
+from services.cellup.commands import DAEMONS, CellCommand, bus_argv, daemon_argv, router_argv
+from services.cellup.console import Console
+from services.cellup.ptypair import PtyPair
+from services.cellup.report import Recorder
+from services.cellup.supervisor import Supervisor, workcell_argv
+
+log = logging.getLogger(__name__)
+
+LINKS: tuple[tuple[str, str], ...] = (("vision", "planner"), ("planner", "controller"), ("vision", "controller"))
+"""The three RS-232 cables of fig 3.12: every computer wired to the other two."""
+
+_OBSERVED: tuple[Code, ...] = tuple(c for c in Code if c not in (Code.FRAME, Code.G64_REQUEST, Code.G64_REPLY))
+"""What the operator decodes; frames and bus cycles are only counted (see `_count_stream`)."""
+
+
+@dataclass(frozen=True, slots=True)
+class CellOptions:
+    """How to run the cell.
+
+    Args:
+        scenario: the sim's scenario file (its [[task]] entries go to the planner).
+        cell: the `<cell>` part of every key.
+        port: the embedded router's loopback port (0 = pick a free one).
+        serial_links: every inter-daemon link on its own pty cable (fig 3.12).
+        g64_serial: the controller's G64 over a pty cable and `workcell bridge`.
+        ready_timeout_s: how long the daemons may take to announce themselves.
+        verbose: -v flags passed to every daemon.
+        send_tasks: send the scenario's [[task]] entries (tests may send their own).
+    """
+
+    scenario: Path
+    cell: str = "rm501"
+    port: int = 0
+    serial_links: bool = False
+    g64_serial: bool = False
+    ready_timeout_s: float = 30.0
+    verbose: int = 0
+    send_tasks: bool = True
+    extra: dict[str, list[str]] = field(default_factory=dict)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def operator_config(cmd: CellCommand) -> argparse.Namespace:
+    """The operator's bus settings, parsed by the daemons' own parser so they match."""
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    return parser.parse_args(bus_argv(cmd, "operator"))
+
+
+async def wait_for_port(port: int, timeout_s: float) -> None:
+    """Wait until the router accepts TCP connections on 127.0.0.1:`port`."""
+    async with asyncio.timeout(timeout_s):
+        while True:
+            try:
+                _, writer = await asyncio.open_connection("127.0.0.1", port)
+            except OSError:
+                await asyncio.sleep(0.05)
+                continue
+            writer.close()
+            with contextlib.suppress(OSError):
+                await writer.wait_closed()
+            return
+
+
+class Cell:
+    """The running cell.  `async with Cell(options) as cell:` starts everything; exit stops it."""
+
+    def __init__(self, options: CellOptions, console: Console | None = None) -> None:
+        self.options = options
+        self.console = console or Console()
+        self.recorder = Recorder()
+        self.supervisor = Supervisor(self.console.line)
+        self.alive: set[str] = set()
+        self.port = options.port or _free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.command = CellCommand(connect=self.endpoint, cell=options.cell, scenario=str(options.scenario))
+        self.bus: Bus | None = None
+        self.started_t = 0.0
+        self._stack = AsyncExitStack()
+        self._tg: asyncio.TaskGroup | None = None
+        self._alive_changed = asyncio.Condition()
+        self._frames = 0
+        self._bridge_url = ""
+        self._waiters: list[Callable[[Code, Message], None]] = []
+        self._tasks: list[asyncio.Task[None]] = []
+
+    # -- start and stop ---------------------------------------------------------------
+    async def __aenter__(self) -> Cell:
+        try:
+            await self._start()
+        except BaseException:
+            await self._stack.aclose()
+            raise
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self._stack.aclose()
+
+    async def _start(self) -> None:
+        # Unwound in reverse: daemons stop first (the console still watches the controller
+        # park), then the watchers, the operator's session, the cables, and the router last.
+        self._stack.push_async_callback(self.supervisor.stop, "router")
+        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+        await wait_for_port(self.port, self.options.ready_timeout_s)
+        self.command = await self._wire()
+        self.bus = await self._stack.enter_async_context(open_bus(operator_config(self.command), "operator"))
+        self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
+        self._stack.push_async_callback(self._cancel_tasks)
+        self._stack.push_async_callback(self._stop_daemons)
+        self._spawn(self._observe(), "cellup.observe")
+        self._spawn(self._count_stream(), "cellup.frames")
+        for party in (*DAEMONS, *(("bridge",) if self.options.g64_serial else ())):
+            self._spawn(self._watch(party), f"cellup.alive.{party}")
+        self._spawn(self._status(), "cellup.status")
+        self.started_t = time.time()
+        for name in DAEMONS:
+            await self.start_daemon(name)
+        if self.options.g64_serial:
+            await self.supervisor.start("bridge", workcell_argv(self._bridge_argv()))
+        await self.wait_alive(DAEMONS, self.options.ready_timeout_s)
+        self.console.line("cell", f"all daemons up on {self.endpoint} (cell {self.options.cell!r})")
+
+    async def _wire(self) -> CellCommand:
+        """Open the pty cables the options ask for and put their ends on the command lines."""
+        links: dict[str, dict[str, str]] = {}
+        extra = {name: ["-v"] * self.options.verbose + self.options.extra.get(name, []) for name in DAEMONS}
+        cmd = replace(self.command, extra=extra)
+        if self.options.serial_links:
+            for left, right in LINKS:
+                cable = await self._stack.enter_async_context(PtyPair(f"{left}-{right}"))
+                links.setdefault(left, {})[right] = cable.url("a")
+                links.setdefault(right, {})[left] = cable.url("b")
+                self.console.line("cell", f"cable {left} {cable.a_path} <-> {right} {cable.b_path}")
+        g64 = None
+        if self.options.g64_serial:
+            cable = await self._stack.enter_async_context(PtyPair("g64"))
+            g64, self._bridge_url = cable.url("a"), cable.url("b")
+            self.console.line("cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}")
+        return replace(cmd, links=links, g64=g64)
+
+    def _bridge_argv(self) -> list[str]:
+        """`workcell bridge` joining the controller's G64 line to the bus as the controller."""
+        return ["bridge", "--serial", self._bridge_url, "--party", "controller",
+                "--message", Code.G64_REPLY.value, *bus_argv(self.command, "bridge")]
+
+    async def start_daemon(self, name: str) -> None:
+        """Start (or restart) one daemon with its argv from the shared builder."""
+        await self.supervisor.start(name, workcell_argv(daemon_argv(self.command, name)))
+
+    async def _stop_daemons(self) -> None:
+        """Controller first, so it parks and zeroes its DACs while the sim still answers."""
+        order = ["controller", "bridge", "planner", "vision", "sim"]
+        codes = {n: await self.supervisor.stop(n) for n in order if n in self.supervisor.children}
+        self.console.line("cell", "stopped: " + ", ".join(f"{n}={c}" for n, c in codes.items() if n != "router"))
+
+    async def _cancel_tasks(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        assert self._tg is not None
+        self._tasks.append(self._tg.create_task(coro, name=name))
+
+    # -- watching ---------------------------------------------------------------------
+    async def _watch(self, party: str) -> None:
+        assert self.bus is not None
+        async with self.bus.watch_alive(party) as states:
+            async for up in states:
+                async with self._alive_changed:
+                    (self.alive.add if up else self.alive.discard)(party)
+                    self._alive_changed.notify_all()
+                self.console.line("cell", f"{party} is {'UP' if up else 'DOWN'}")
+
+    async def wait_alive(self, parties: Sequence[str], timeout_s: float, up: bool = True) -> None:
+        """Wait until every party in `parties` is (or, with up=False, is no longer) alive."""
+        async with asyncio.timeout(timeout_s), self._alive_changed:
+            await self._alive_changed.wait_for(lambda: all((p in self.alive) == up for p in parties))
+
+    async def _observe(self) -> None:
+        """Decode every message of the cell for the console, the recorder and waiters."""
+        assert self.bus is not None
+        trajectories = TransferReceiver(CONTENT_TRAJECTORY)
+        blocked = TransferReceiver(CONTENT_BLOCKED)
+        async with self.bus.subscribe(*_OBSERVED, sender="*", recipient="*", maxsize=8192) as envelopes:
+            async for envelope in envelopes:
+                key, msg, rx_t = envelope.key, envelope.message, time.time()
+                self.console.event(key, msg)
+                self.recorder.offer(key, msg, rx_t)
+                if key.code in (Code.START_OF_FILE, Code.TRAJECTORY, Code.BLOCKED, Code.END_OF_FILE):
+                    if key.sender == "planner" and key.recipient == "controller":
+                        body = trajectories.offer(msg)
+                        if body is not None:
+                            self._on_locus(body)
+                    elif key.sender == "vision" and key.recipient == "planner":
+                        body = blocked.offer(msg)
+                        if body is not None:
+                            self._on_blocked(body)
+                for waiter in list(self._waiters):
+                    waiter(key.code, msg)
+
+    def _on_locus(self, body: bytes) -> None:
+        if not body:
+            self.console.line("cell", "planner sent an empty trajectory locus")
+            return
+        locus = decode_locus(body)
+        goal = locus.moves[-1].q_deg if locus.moves else None
+        if goal is not None:
+            self.recorder.locus(locus.path_id, len(locus.moves), tuple(goal))  # type: ignore[arg-type]
+        self.console.line(
+            "cell", f"new trajectory locus path {locus.path_id} (task {locus.task_id}): "
+            f"{len(locus.moves)} moves → {goal}"
+        )
+
+    def _on_blocked(self, body: bytes) -> None:
+        if not body:
+            self.console.line("cell", "vision: no obstacles (start-of-file, end-of-file)")
+            return
+        step_deg, units = decode_blocked(body)
+        self.console.line("cell", f"vision: {int(units.sum())} of {units.size} units BLOCKED at {step_deg:g}°")
+
+    async def _count_stream(self) -> None:
+        """Count camera frames by their sequence number (the latest only, so never a backlog)."""
+        assert self.bus is not None
+        async with self.bus.subscribe(Code.FRAME, sender="*", recipient="*", maxsize=2, latest_only=True) as frames:
+            async for envelope in frames:
+                self._frames = envelope.message.seq  # type: ignore[attr-defined]
+
+    async def _status(self) -> None:
+        while True:
+            await asyncio.sleep(self.console.status_period_s)
+            rec = self.recorder
+            self.console.status(
+                self.alive,
+                f"frames seen {self._frames} | controller {rec.controller_mode or '?'} path {rec.controller_path_id}"
+                f" | re-plans {len(rec.replans)} | collisions {len(rec.collisions)}",
+            )
+
+    @contextlib.asynccontextmanager
+    async def messages(self, *codes: Code, maxsize: int = 1024) -> AsyncIterator[asyncio.Queue[Message]]:
+        """A queue of every observed message with one of `codes` while the context is open."""
+        queue: asyncio.Queue[Message] = asyncio.Queue(maxsize)
+
+        def offer(code: Code, msg: Message) -> None:
+            if code in codes and not queue.full():
+                queue.put_nowait(msg)
+
+        self._waiters = [*self._waiters, offer]
+        try:
+            yield queue
+        finally:
+            self._waiters = [w for w in self._waiters if w is not offer]
+
+    # -- tasks --------------------------------------------------------------------------
+    async def send_task(self, task: Task) -> None:
+        """Send one TASK to the planner."""
+        assert self.bus is not None
+        self.console.line("cell", f"task {task.task_id} → planner: goal {task.goal_deg} via {task.via_deg}")
+        await self.bus.send("planner", task)
+
+    async def run_tasks(self, tasks: Sequence[tuple[float, Task]]) -> None:
+        """Send each (at_s, task) at `at_s` seconds after the daemons were started."""
+        for at_s, task in sorted(tasks, key=lambda item: item[0]):
+            await asyncio.sleep(max(0.0, self.started_t + at_s - time.time()))
+            await self.send_task(task)
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Signal one daemon's process group (the planner-kill test)."""
+        self.supervisor.signal(name, sig)
+
+    def report(self) -> dict[str, Any]:
+        """The recorder's report plus the processes' exit statuses."""
+        data = self.recorder.report()
+        data["exits"] = {name: child.exits for name, child in self.supervisor.children.items()}
+        data["endpoint"] = self.endpoint
+        data["cell"] = self.options.cell
+        data["scenario"] = str(self.options.scenario)
+        return data
+
+
+def default_scenario() -> Path:
+    """The §6.6 demonstration shipped in scenarios/ (by sim-camera)."""
+    root = Path(__file__).resolve().parents[2] / "scenarios"
+    for name in ("demonstration.toml", "demo.toml"):
+        if (root / name).exists():
+            return root / name
+    return root / "demonstration.toml"

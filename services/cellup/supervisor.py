@@ -1,0 +1,143 @@
+"""A small process supervisor: each daemon a child in its own process group.
+
+Why process groups: a daemon may start helpers (socat, a thread pool, a pty emulator);
+signalling the group reaches all of them, so Ctrl-C never leaves orphans.  Stopping
+sends SIGTERM to the group, waits `stop_timeout_s`, then SIGKILLs it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+log = logging.getLogger(__name__)
+
+LineSink = Callable[[str, str], None]
+"""Receives (child name, one line of its output)."""
+
+
+def workcell_argv(argv: Sequence[str]) -> list[str]:
+    """The full command line that runs `workcell ARGV...` with this interpreter."""
+    return [sys.executable, "-m", "services.cli", *argv]
+
+
+@dataclass(slots=True)
+class Child:
+    """One supervised process and what became of it."""
+
+    name: str
+    argv: list[str]
+    process: asyncio.subprocess.Process | None = None
+    started_t: float = 0.0
+    exits: list[int] = field(default_factory=list)
+    reader: asyncio.Task[None] | None = None
+
+    @property
+    def running(self) -> bool:
+        """True while the process has not exited."""
+        return self.process is not None and self.process.returncode is None
+
+
+class Supervisor:
+    """Starts, watches and stops named children; use as `async with Supervisor(sink) as sup:`.
+
+    Args:
+        sink: gets every output line of every child (the console prints them).
+        stop_timeout_s: grace period between SIGTERM and SIGKILL.
+        env: extra environment for the children.
+    """
+
+    def __init__(
+        self,
+        sink: LineSink,
+        *,
+        stop_timeout_s: float = 10.0,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self._sink = sink
+        self.stop_timeout_s = stop_timeout_s
+        self._env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.children: dict[str, Child] = {}
+
+    async def __aenter__(self) -> Supervisor:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop_all()
+
+    async def start(self, name: str, argv: Sequence[str]) -> Child:
+        """Start (or restart) child `name` running the full command line `argv`."""
+        child = self.children.get(name)
+        if child is not None and child.running:
+            raise RuntimeError(f"{name} is already running (pid {child.process.pid})")  # type: ignore[union-attr]
+        if child is None:
+            child = self.children[name] = Child(name, list(argv))
+        child.argv = list(argv)
+        child.process = await asyncio.create_subprocess_exec(
+            *child.argv,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            start_new_session=True,
+            env=self._env,
+        )
+        child.started_t = time.time()
+        log.info("started %s (pid %s): %s", name, child.process.pid, " ".join(child.argv))
+        child.reader = asyncio.create_task(self._read(child, child.process), name=f"cellup.read.{name}")
+        return child
+
+    async def _read(self, child: Child, process: asyncio.subprocess.Process) -> None:
+        """Forward the child's output line by line, then record its exit status."""
+        assert process.stdout is not None
+        async for raw in process.stdout:
+            self._sink(child.name, raw.decode(errors="replace").rstrip())
+        code = await process.wait()
+        child.exits.append(code)
+        self._sink(child.name, f"exited with status {code}")
+
+    def signal(self, name: str, sig: int) -> None:
+        """Send `sig` to the process group of child `name` (tests kill the planner this way)."""
+        child = self.children[name]
+        if child.running:
+            assert child.process is not None
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.process.pid, sig)
+
+    async def wait(self, name: str, timeout_s: float) -> int:
+        """Wait for child `name` to exit and its output to drain; its exit status."""
+        child = self.children[name]
+        assert child.process is not None and child.reader is not None
+        async with asyncio.timeout(timeout_s):
+            code = await child.process.wait()
+            await asyncio.shield(child.reader)
+        return code
+
+    async def stop(self, name: str) -> int | None:
+        """SIGTERM the child's group, wait, then SIGKILL; its exit status (None if never started)."""
+        child = self.children.get(name)
+        if child is None or child.process is None:
+            return None
+        if child.running:
+            self.signal(name, signal.SIGTERM)
+            try:
+                return await self.wait(name, self.stop_timeout_s)
+            except TimeoutError:
+                log.warning("%s ignored SIGTERM for %.1f s: killing it", name, self.stop_timeout_s)
+                self.signal(name, signal.SIGKILL)
+        code = await self.wait(name, self.stop_timeout_s)
+        # The leader has gone; make sure nothing it started survives it.
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.process.pid, signal.SIGKILL)
+        return code
+
+    async def stop_all(self, order: Sequence[str] | None = None) -> dict[str, int | None]:
+        """Stop children one by one, `order` first (default: reverse start order)."""
+        names = list(order or ()) + [n for n in reversed(self.children) if n not in (order or ())]
+        return {name: await self.stop(name) for name in names}

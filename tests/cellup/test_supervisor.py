@@ -1,0 +1,102 @@
+"""The supervisor on real child processes: output, SIGTERM, SIGKILL after the grace, no orphans."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import sys
+
+from services.cellup.supervisor import Supervisor
+
+GRANDPARENT = """
+import subprocess, sys, time
+child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+print("grandchild", child.pid, flush=True)
+time.sleep(60)
+"""
+
+STUBBORN = """
+import signal, time
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+POLITE = """
+import signal, sys, time
+def bye(*_): print("parking", flush=True); sys.exit(0)
+signal.signal(signal.SIGTERM, bye)
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie still answers kill(0); it is reaped by init once the group is gone.
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().split()[2] != "Z"
+
+
+class Lines:
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+        self.changed = asyncio.Event()
+
+    def __call__(self, name: str, line: str) -> None:
+        self.lines.append((name, line))
+        self.changed.set()
+
+    async def wait_for(self, text: str) -> str:
+        async with asyncio.timeout(10):
+            while True:
+                for _, line in self.lines:
+                    if text in line:
+                        return line
+                self.changed.clear()
+                await self.changed.wait()
+
+
+async def test_sigterm_then_exit_status_and_output() -> None:
+    lines = Lines()
+    async with Supervisor(lines, stop_timeout_s=5) as sup:
+        await sup.start("polite", [sys.executable, "-c", POLITE])
+        await lines.wait_for("ready")
+        assert await sup.stop("polite") == 0
+    assert ("polite", "parking") in lines.lines
+    assert ("polite", "exited with status 0") in lines.lines
+
+
+async def test_a_child_that_ignores_sigterm_is_killed_after_the_grace() -> None:
+    lines = Lines()
+    async with Supervisor(lines, stop_timeout_s=0.5) as sup:
+        await sup.start("stubborn", [sys.executable, "-c", STUBBORN])
+        await lines.wait_for("ready")
+        assert await sup.stop("stubborn") == -signal.SIGKILL
+
+
+async def test_no_orphans_the_whole_process_group_goes() -> None:
+    lines = Lines()
+    async with Supervisor(lines, stop_timeout_s=2) as sup:
+        await sup.start("parent", [sys.executable, "-c", GRANDPARENT])
+        grandchild = int((await lines.wait_for("grandchild")).split()[1])
+        assert _alive(grandchild)
+    await asyncio.sleep(0.2)
+    assert not _alive(grandchild)
+
+
+async def test_restart_after_a_kill() -> None:
+    lines = Lines()
+    async with Supervisor(lines, stop_timeout_s=2) as sup:
+        await sup.start("p", [sys.executable, "-c", POLITE])
+        await lines.wait_for("ready")
+        sup.signal("p", signal.SIGKILL)
+        assert await sup.wait("p", 5) == -signal.SIGKILL
+        await sup.start("p", [sys.executable, "-c", POLITE.replace("ready", "ready again")])
+        await lines.wait_for("ready again")
+        assert sup.children["p"].running
+    assert sup.children["p"].exits == [-signal.SIGKILL, 0]
