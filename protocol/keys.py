@@ -63,3 +63,18 @@ def parse(keyexpr: str) -> Key:
     except ValueError:
         raise DecodeError(f"unknown message {name!r} in key {keyexpr!r}") from None
     return Key(cell, sender, recipient, code)
+
+
+def alive(cell: str, party: str) -> str:
+    """The liveliness token of one party: `workcell/<cell>/alive/<party>` (`*` allowed)."""
+    for what, value in (("cell", cell), ("party", party)):
+        _check_chunk(what, value)
+    return f"{ROOT}/{cell}/alive/{party}"
+
+
+def parse_alive(keyexpr: str) -> tuple[str, str]:
+    """(cell, party) of a liveliness token key; DecodeError for anything else."""
+    parts = str(keyexpr).split("/")
+    if len(parts) != 4 or parts[0] != ROOT or parts[2] != "alive" or parts[3] not in PARTIES:
+        raise DecodeError(f"not a workcell liveliness key: {keyexpr!r}")
+    return parts[1], parts[3]

@@ -51,6 +51,10 @@ class Transport(abc.ABC):
     """Publish/subscribe over key-expressions.  Use as `async with transport:`."""
 
     stats: TransportStats
+    chunk_bytes: int = 16 * 1024
+    """Default transfer chunk size on this link (`Bus.send_transfer`)."""
+    url: str = ""
+    """How the link was opened, for log lines."""
 
     @abc.abstractmethod
     async def open(self) -> None:
@@ -75,6 +79,19 @@ class Transport(abc.ABC):
             maxsize: queue bound.
             latest_only: on overflow drop the oldest (frames, state); otherwise drop the
                 newest and count it (commands).
+        """
+
+    @abc.abstractmethod
+    def liveliness_token(self, keyexpr: str) -> AbstractAsyncContextManager[None]:
+        """Announce `keyexpr` as alive until the context exits (or the process dies)."""
+
+    @abc.abstractmethod
+    def watch_liveliness(
+        self, keyexpr: str
+    ) -> AbstractAsyncContextManager[AsyncIterator[tuple[str, bool]]]:
+        """Yield (token key, alive) whenever a matching token appears or goes.
+
+        Tokens already alive when the watch starts are reported first.
         """
 
     async def __aenter__(self) -> Self:

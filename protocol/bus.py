@@ -1,0 +1,171 @@
+"""The Bus: one party's view of the cell — typed messages on `workcell/<cell>/<from>/<to>/<message>`.
+
+A Bus wraps a default transport plus optional per-peer links
+(`links={"planner": serial_transport}`): messages to a peer with a link go over
+that link, everything else over the default transport; subscriptions listen on
+all of them, so any inter-daemon link can be a serial cable (issue 8).
+Undecodable input is logged, counted in `bus.stats` and skipped; it never ends a
+subscription.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator, Mapping
+from contextlib import AsyncExitStack, asynccontextmanager
+from dataclasses import dataclass
+
+from protocol.codec import decode, encode
+from protocol.codes import PARTIES, Code
+from protocol.errors import DecodeError
+from protocol.keys import ANY, DEFAULT_CELL, Key, alive, key, parse
+from protocol.messages import Message
+from protocol.transfer import TransferSender
+from protocol.transport.base import Sample, Transport, TransportStats
+from protocol.transport.channel import Channel
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """A received message and the key it came on (who sent it, to whom)."""
+
+    key: Key
+    message: Message
+
+
+class Bus:
+    """Send and receive protocol messages as one party of one cell.
+
+    Args:
+        transport: the default link (opened and closed by the caller).
+        cell: the cell name, the second chunk of every key.
+        party: who this end is (one of `protocol.codes.PARTIES`).
+        links: per-peer transports that override the default for sends to that peer.
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        cell: str = DEFAULT_CELL,
+        party: str,
+        links: Mapping[str, Transport] | None = None,
+    ) -> None:
+        links = dict(links or {})
+        for who in (party, *links):
+            if who not in PARTIES:
+                raise ValueError(f"unknown party {who!r}; parties are {', '.join(PARTIES)}")
+        key(cell, party, party, Code.STATE)  # validates the cell name
+        self.transport = transport
+        self.cell = cell
+        self.party = party
+        self.links: dict[str, Transport] = links
+        self.stats = TransportStats()
+        self._transfers = TransferSender()
+
+    def _transports(self) -> list[Transport]:
+        unique: dict[int, Transport] = {id(self.transport): self.transport}
+        unique.update((id(t), t) for t in self.links.values())
+        return list(unique.values())
+
+    def link(self, recipient: str) -> Transport:
+        """The transport that reaches `recipient`."""
+        return self.links.get(recipient, self.transport)
+
+    async def send(self, recipient: str, msg: Message) -> None:
+        """Publish `msg` to `recipient` on its link."""
+        k = key(self.cell, self.party, recipient, msg.code)
+        await self.link(recipient).publish(k, encode(msg))
+        self.stats.sent += 1
+        log.debug("sent %s", k)
+
+    async def send_transfer(
+        self, recipient: str, content: str, body: bytes, *, chunk_bytes: int | None = None
+    ) -> int:
+        """Send `body` as one transfer (SOF, chunks, EOF); returns the transfer id.
+
+        Args:
+            chunk_bytes: data per chunk; default: the link's `chunk_bytes` (smaller on serial).
+        """
+        link = self.link(recipient)
+        msgs = self._transfers.messages(content, body, chunk_bytes or link.chunk_bytes)
+        for msg in msgs:
+            await self.send(recipient, msg)
+        transfer_id: int = msgs[0].transfer_id  # type: ignore[attr-defined]
+        return transfer_id
+
+    def _accept(self, sample: Sample) -> Envelope | None:
+        try:
+            k = parse(sample.key)
+            return Envelope(k, decode(sample.payload, expected=k.code))
+        except DecodeError as err:
+            self.stats.reject("undecodable")
+            log.warning("%s: rejected %s: %s", self.party, sample.key, err)
+            return None
+
+    async def _forward(self, source: AsyncIterator[Sample], out: Channel[Envelope], done: list[int]) -> None:
+        try:
+            async for sample in source:
+                envelope = self._accept(sample)
+                if envelope is not None:
+                    out.offer(envelope)
+        finally:
+            done[0] -= 1
+            if done[0] == 0:  # every link ended: end the subscriber's iteration too
+                out.close()
+
+    @asynccontextmanager
+    async def subscribe(
+        self,
+        *codes: Code,
+        sender: str = ANY,
+        recipient: str | None = None,
+        maxsize: int = 256,
+        latest_only: bool = False,
+    ) -> AsyncIterator[AsyncIterator[Envelope]]:
+        """Receive `codes` (all, if none) from `sender` to `recipient` (default: this party).
+
+        Yields an async iterator of `Envelope`s; it ends only if every link closes.
+        """
+        to = self.party if recipient is None else recipient
+        keyexprs = [key(self.cell, sender, to, c) for c in codes] or [key(self.cell, sender, to, ANY)]
+        out: Channel[Envelope] = Channel(maxsize, latest_only, self.stats, f"{self.party} {keyexprs}")
+        async with AsyncExitStack() as stack:
+            sources = [
+                (k, await stack.enter_async_context(t.subscribe(k, maxsize=maxsize, latest_only=latest_only)))
+                for t in self._transports()
+                for k in keyexprs
+            ]
+            done = [len(sources)]
+            tasks = [
+                asyncio.create_task(self._forward(src, out, done), name=f"bus.{self.party}.recv[{k}]")
+                for k, src in sources
+            ]
+            try:
+                yield out
+            finally:
+                for task in tasks:
+                    task.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+
+    @asynccontextmanager
+    async def announce(self) -> AsyncIterator[None]:
+        """Hold this party's liveliness token on every link until the context exits."""
+        async with AsyncExitStack() as stack:
+            for t in self._transports():
+                await stack.enter_async_context(t.liveliness_token(alive(self.cell, self.party)))
+            yield
+
+    @asynccontextmanager
+    async def watch_alive(self, party: str) -> AsyncIterator[AsyncIterator[bool]]:
+        """Yield True when `party` is (or comes) alive, False when it goes, on the link that reaches it."""
+        async with self.link(party).watch_liveliness(alive(self.cell, party)) as changes:
+
+            async def states() -> AsyncIterator[bool]:
+                async for _, is_alive in changes:
+                    yield is_alive
+
+            yield states()
