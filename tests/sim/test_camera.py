@@ -9,62 +9,7 @@ import numpy as np
 import pytest
 
 from cell.camera import CameraCalibration
-try:
-    from cell.obstacles import Box, Cylinder, Polyhedron, Sphere
-except ImportError:  # stand-in until cell/obstacles.py lands  # TODO remove
-    from dataclasses import dataclass
-
-    @dataclass(frozen=True)
-    class Cylinder:  # type: ignore[no-redef]
-        centre_mm: tuple[float, float]
-        diameter_mm: float
-        height_mm: float
-        name: str = ""
-
-        def footprint_xy(self, n: int = 64) -> np.ndarray:
-            a = np.linspace(0, 2 * np.pi, n, endpoint=False)
-            return np.array(self.centre_mm) + self.diameter_mm / 2 * np.stack([np.cos(a), np.sin(a)], 1)
-
-        def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-            c, r = np.array(self.centre_mm), self.diameter_mm / 2
-            return np.r_[c - r, -225.0], np.r_[c + r, -225 + self.height_mm]
-
-    @dataclass(frozen=True)
-    class Sphere:  # type: ignore[no-redef]
-        centre_mm: tuple[float, float, float]
-        radius_mm: float
-
-        def footprint_xy(self, n: int = 64) -> np.ndarray:
-            return Cylinder(self.centre_mm[:2], 2 * self.radius_mm, 0).footprint_xy(n)
-
-        def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-            c = np.array(self.centre_mm)
-            return c - self.radius_mm, c + self.radius_mm
-
-    @dataclass(frozen=True)
-    class Box:  # type: ignore[no-redef]
-        centre_mm: tuple[float, float]
-        size_mm: tuple[float, float, float]
-        yaw_deg: float = 0.0
-
-        def footprint_xy(self, n: int = 64) -> np.ndarray:
-            dx, dy = self.size_mm[0] / 2, self.size_mm[1] / 2
-            p = np.array([[-dx, -dy], [dx, -dy], [dx, dy], [-dx, dy]])
-            a = np.radians(self.yaw_deg)
-            rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-            return np.array(self.centre_mm) + p @ rot.T
-
-        def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-            p = self.footprint_xy()
-            return np.r_[p.min(0), -225.0], np.r_[p.max(0), -225 + self.size_mm[2]]
-
-    @dataclass(frozen=True)
-    class Polyhedron:  # type: ignore[no-redef]
-        vertices_mm: np.ndarray
-
-        def footprint_xy(self, n: int = 64) -> np.ndarray:
-            hull = cv2.convexHull(self.vertices_mm[:, :2].astype(np.float32))
-            return np.asarray(hull, np.float64).reshape(-1, 2)
+from cell.obstacles import Box, Cylinder, Polyhedron, Sphere
 from sim.camera import Camera, CameraNoise
 
 CAL = CameraCalibration()
