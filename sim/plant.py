@@ -1,0 +1,356 @@
+"""The simulated RM-501: θ1..θ3 driven by 8-bit DACs through servo amplifiers and DC motors.
+
+Model (sim/PLANT.md has the derivation and the figures it reproduces):
+
+* Rigid body: the Lagrangian of §8.2 with the links as point masses at their centres
+  (fig 8.1) plus the gripper at the fore-tip and the motor tail on the base, and the
+  reflected rotor inertia N²·J on the diagonal.  Positions come from `cell.robot`; the
+  Jacobians follow from them (rotation about the shoulder and the elbow axes), so the
+  Coriolis, centripetal and gravity terms are exact for that mass model.
+* Shoulder balance spring (§8.6a(i)), base friction that grows with the unbalanced
+  load on the base gearbox (§8.6a(ii)), static + Coulomb + viscous friction (§8.4).
+* Motors: V = R·i + L·di/dt + k·N·ω; the current is integrated exactly over a step
+  (stable for any L/R), so the current follows torque and, when a joint is jammed,
+  climbs to V/R as the back-EMF vanishes (§7.4).
+* Semi-implicit Euler at `physics_dt_s` (1 ms).  Static friction is a constraint:
+  stationary joints stay stuck while the force needed to hold them is within their
+  static friction; a moving joint whose velocity would cross zero stops exactly.  Jams,
+  end stops and obstacle contacts are the same constraint with unlimited holding force
+  in one or both directions, so there is no chatter.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.robot import elbow_and_foretip
+from protocol.g64.registers import COUNTER_MODULUS
+from sim.params import GRAVITY_M_S2, PlantParams
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+Q = tuple[float, float, float]
+
+_FOREARM_POINT = np.array([0.0, 1.0, 1.0])
+"""Which mass points ride on the forearm (moved by θ3): upper-arm centre, forearm centre, gripper."""
+
+
+class ContactSensor(Protocol):
+    """What the plant needs from collision truth (sim.truth.CollisionTruth implements it)."""
+
+    def check(self, t_s: float, q_deg: Sequence[float]) -> Sequence[object]:
+        """Check one configuration; return the contacts that began now."""
+        ...
+
+    @property
+    def depth_mm(self) -> float:
+        """Deepest current penetration, 0 when nothing touches."""
+        ...
+
+
+class Plant:
+    """The RM-501's first three joints.  Not thread-safe: step it from one task.
+
+    Args:
+        params: every physical constant (sim.params).
+        seed: seeds the current noise and the power-up encoder values (deterministic per seed).
+        truth: optional collision truth checked after every physics step; contacts jam
+            the joints that were driving into the obstacle (see `set_truth`).
+    """
+
+    def __init__(
+        self,
+        params: PlantParams | None = None,
+        seed: int | None = 0,
+        *,
+        truth: ContactSensor | None = None,
+    ) -> None:
+        self.params = p = params if params is not None else PlantParams()
+        self._rng = np.random.default_rng(seed)
+        m = p.masses
+        self._m_kg = np.array([m.upper_arm_kg, m.forearm_kg, m.gripper_kg])
+        self._tail_moment_kg_m = m.tail_kg * m.tail_behind_mm / 1000.0
+        self._base_inertia = m.base_inertia_kg_m2 + m.tail_kg * (m.tail_behind_mm / 1000.0) ** 2
+        self._gear = np.array([mo.gear_ratio for mo in p.motors])
+        self._kt = np.array([mo.torque_constant_nm_per_a for mo in p.motors])
+        self._r_ohm = np.array([mo.resistance_ohm for mo in p.motors])
+        self._l_h = np.array([mo.inductance_h for mo in p.motors])
+        self._reflected = self._gear**2 * np.array([mo.rotor_inertia_kg_m2 for mo in p.motors])
+        self._fs = np.array([f.static_nm for f in p.friction])
+        self._fc = np.array([f.coulomb_nm for f in p.friction])
+        self._visc = np.array([f.viscous_nm_s_per_rad for f in p.friction])
+        jr = p.joints
+        self._stop_lo = np.radians(np.asarray(jr.lower_deg) - jr.stop_beyond_deg)
+        self._stop_hi = np.radians(np.asarray(jr.upper_deg) + jr.stop_beyond_deg)
+        self._switch_deg = np.asarray(jr.switch_deg, dtype=np.float64)
+        self._cpd = np.asarray(jr.counts_per_deg, dtype=np.float64)
+        self._count_zero = (
+            self._rng.integers(0, COUNTER_MODULUS, 3) if jr.random_zero else np.zeros(3, np.int64)
+        )
+        self._rest_rad_s = math.radians(p.rest_speed_deg_s)
+        self._spring_cutoff_rad = math.radians(p.spring.cutoff_deg)
+
+        self._q = np.radians(np.asarray(p.start_deg, dtype=np.float64))
+        self._qd = np.zeros(3)
+        self._i_a = np.zeros(3)
+        self._i_meas_a = np.zeros(3)
+        self._t_s = 0.0
+        self._dacs: tuple[int, int, int] = (0x80, 0x80, 0x80)
+        self._volts = np.zeros(3)
+        self._jammed = np.zeros(3, dtype=np.bool_)
+        self._block_pos = np.zeros(3, dtype=np.bool_)
+        self._block_neg = np.zeros(3, dtype=np.bool_)
+        self._truth = truth
+        self._last_depth_mm = 0.0
+
+    # ----------------------------------------------------------------- inputs
+    def set_dacs(self, dacs: Sequence[int]) -> None:
+        """Set the three DAC codes (offset binary, 0x80 = zero drive); ValueError on bad codes."""
+        if len(dacs) != 3 or not all(
+            isinstance(d, int | np.integer) and not isinstance(d, bool) and 0 <= d <= 0xFF
+            for d in dacs
+        ):
+            raise ValueError(f"dacs must be three integers 0..255, got {dacs!r}")
+        self._dacs = (int(dacs[0]), int(dacs[1]), int(dacs[2]))
+        self._volts = np.array([self.params.amplifier.motor_volts(d) for d in self._dacs])
+
+    def jam(self, joint: int, jammed: bool = True) -> None:
+        """Jam (or free) one joint's gear train in both directions, as in the §7.4 tests."""
+        if joint not in (0, 1, 2):
+            raise ValueError(f"joint must be 0, 1 or 2, got {joint!r}")
+        self._jammed[joint] = jammed
+        log.info("joint %d %s at t=%.3f s", joint, "jammed" if jammed else "freed", self._t_s)
+
+    def set_truth(self, truth: ContactSensor | None) -> None:
+        """Attach collision truth: checked after every physics step, contacts jam the arm.
+
+        A joint moving when a contact begins, or while it deepens, is blocked in its
+        direction of motion (it can still back away); blocks clear when contact ends.
+        """
+        self._truth = truth
+        self._block_pos[:] = False
+        self._block_neg[:] = False
+        self._last_depth_mm = 0.0
+
+    # ----------------------------------------------------------------- outputs
+    @property
+    def t_s(self) -> float:
+        """Simulated time since power-up."""
+        return self._t_s
+
+    @property
+    def dacs(self) -> tuple[int, int, int]:
+        """The DAC codes in force."""
+        return self._dacs
+
+    @property
+    def q_deg(self) -> Q:
+        """Joint angles in degrees."""
+        q = np.degrees(self._q)
+        return (float(q[0]), float(q[1]), float(q[2]))
+
+    @property
+    def qd_deg_s(self) -> Q:
+        """Joint velocities in degrees per second."""
+        qd = np.degrees(self._qd)
+        return (float(qd[0]), float(qd[1]), float(qd[2]))
+
+    @property
+    def currents_a(self) -> Q:
+        """Measured motor currents (noise of fig 3.8, optional low-pass of fig 3.9)."""
+        i = self._i_meas_a
+        return (float(i[0]), float(i[1]), float(i[2]))
+
+    @property
+    def true_currents_a(self) -> Q:
+        """Motor currents without measurement noise (for tests and ground truth)."""
+        i = self._i_a
+        return (float(i[0]), float(i[1]), float(i[2]))
+
+    @property
+    def encoder_counts(self) -> tuple[int, int, int]:
+        """Raw 16-bit counter values (arbitrary zero at power-up, wrapping)."""
+        counts = np.floor(np.degrees(self._q) * self._cpd + 0.5).astype(np.int64) + self._count_zero
+        c = np.mod(counts, COUNTER_MODULUS)
+        return (int(c[0]), int(c[1]), int(c[2]))
+
+    @property
+    def limit_switches(self) -> tuple[bool, bool, bool]:
+        """Whether each calibration switch is made (joint at or beyond its switch angle)."""
+        made = np.degrees(self._q) >= self._switch_deg - 1e-9
+        return (bool(made[0]), bool(made[1]), bool(made[2]))
+
+    @property
+    def jammed(self) -> tuple[bool, bool, bool]:
+        """Joints held: jammed by `jam` or blocked by an obstacle contact."""
+        held = self._jammed | self._block_pos | self._block_neg
+        return (bool(held[0]), bool(held[1]), bool(held[2]))
+
+    @property
+    def tilt_moment_nm(self) -> float:
+        """Moment of the arm and tail about the base bearing (0 = balanced, §8.6a(ii))."""
+        return self._arm(self._q, self._qd)[3]
+
+    @property
+    def energy_j(self) -> float:
+        """Kinetic + gravitational + spring + magnetic energy (never grows without drive)."""
+        mass, _, _, _, potential = self._arm(self._q, self._qd)
+        kinetic = 0.5 * float(self._qd @ mass @ self._qd)
+        magnetic = 0.5 * float(self._l_h @ self._i_a**2)
+        return kinetic + potential + self._spring_energy(float(self._q[1])) + magnetic
+
+    def mass_points_mm(self) -> FloatArray:
+        """The model's point masses (upper-arm centre, forearm centre, gripper), shape (3, 3), mm."""
+        elbow, foretip = elbow_and_foretip(np.degrees(self._q))
+        return np.stack([elbow[0] / 2.0, (elbow[0] + foretip[0]) / 2.0, foretip[0]])
+
+    # --------------------------------------------------------------- dynamics
+    def _arm(self, q: FloatArray, qd: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, float, float]:
+        """Mass matrix (3, 3), velocity terms (3,), gravity torques (3,), tilt moment, potential energy.
+
+        Each point mass moves in the arm's vertical plane at radius r, height z; the base
+        turns that plane.  ∂(r, z)/∂θ2 = (−z, r) (rotation about the shoulder) and
+        ∂(r, z)/∂θ3 = (−(z − z_e), r − r_e) for points on the forearm.
+        """
+        elbow, foretip = elbow_and_foretip(np.degrees(q))
+        e_mm, f_mm = elbow[0], foretip[0]
+        pts = np.stack([e_mm / 2.0, (e_mm + f_mm) / 2.0, f_mm]) / 1000.0
+        c1, s1 = math.cos(q[0]), math.sin(q[0])
+        r = pts[:, 0] * c1 + pts[:, 1] * s1
+        z = pts[:, 2]
+        r_e = (e_mm[0] * c1 + e_mm[1] * s1) / 1000.0
+        z_e = e_mm[2] / 1000.0
+        w = _FOREARM_POINT
+        jac_r = np.stack([-z, -w * (z - z_e)], axis=1)  # (points, joints 2..3)
+        jac_z = np.stack([r, w * (r - r_e)], axis=1)
+        m = self._m_kg
+        rd = jac_r @ qd[1:]
+        zd = jac_z @ qd[1:]
+        r_e_d, z_e_d = -z_e * qd[1], r_e * qd[1]
+        r_acc = -zd * qd[1] - w * (zd - z_e_d) * qd[2]  # velocity-product accelerations
+        z_acc = rd * qd[1] + w * (rd - r_e_d) * qd[2]
+
+        mass = np.zeros((3, 3))
+        mass[0, 0] = self._base_inertia + float(m @ r**2)
+        mass[1:, 1:] = (jac_r.T * m) @ jac_r + (jac_z.T * m) @ jac_z
+        mass[np.diag_indices(3)] += self._reflected
+        bias = np.empty(3)
+        bias[0] = 2.0 * qd[0] * float(m @ (r * rd))
+        bias[1:] = (jac_r.T * m) @ r_acc + (jac_z.T * m) @ z_acc - (jac_r.T @ (m * r)) * qd[0] ** 2
+        gravity = np.zeros(3)
+        gravity[1:] = GRAVITY_M_S2 * (jac_z.T @ m)
+        tilt = GRAVITY_M_S2 * (float(m @ r) - self._tail_moment_kg_m)
+        potential = GRAVITY_M_S2 * float(m @ z)
+        return mass, bias, gravity, tilt, potential
+
+    def _spring_torque(self, q2_rad: float) -> float:
+        """The balance spring's lifting torque, C·cos(90°·θ2/cutoff) below the cutoff (§8.6a)."""
+        if q2_rad >= self._spring_cutoff_rad:
+            return 0.0
+        k = math.pi / 2.0 / self._spring_cutoff_rad
+        return self.params.spring.peak_nm * max(0.0, math.cos(k * q2_rad))
+
+    def _spring_energy(self, q2_rad: float) -> float:
+        """Potential of `_spring_torque` (its negative integral), continuous at the cutoff."""
+        k = math.pi / 2.0 / self._spring_cutoff_rad
+        x = min(q2_rad, self._spring_cutoff_rad)
+        return -self.params.spring.peak_nm * math.sin(k * x) / k
+
+    # ------------------------------------------------------------ integration
+    def step(self, dt_s: float) -> None:
+        """Advance by `dt_s` in equal sub-steps no longer than `params.physics_dt_s`."""
+        if not (math.isfinite(dt_s) and dt_s >= 0.0):
+            raise ValueError(f"dt_s must be finite and >= 0, got {dt_s!r}")
+        if dt_s == 0.0:
+            return
+        n = max(1, math.ceil(dt_s / self.params.physics_dt_s - 1e-9))
+        h = dt_s / n
+        for _ in range(n):
+            self._substep(h)
+
+    def _substep(self, h: float) -> None:
+        """One semi-implicit Euler step with stick-slip friction as a constraint."""
+        q, qd = self._q, self._qd
+        back_emf = self._kt * self._gear * qd
+        i_ss = (self._volts - back_emf) / self._r_ohm
+        with np.errstate(divide="ignore"):
+            decay = np.exp(-h * self._r_ohm / self._l_h)
+        self._i_a = i_ss + (self._i_a - i_ss) * decay
+        mass, bias, gravity, tilt, _ = self._arm(q, qd)
+        force = self._gear * self._kt * self._i_a - bias - gravity - self._visc * qd
+        force[1] += self._spring_torque(float(q[1]))
+        load = self.params.base_load.per_nm * abs(tilt)
+        static = self._fs.copy()
+        coulomb = self._fc.copy()
+        static[0] += load
+        coulomb[0] += load
+
+        hard_pos = self._jammed | self._block_pos | (q >= self._stop_hi)
+        hard_neg = self._jammed | self._block_neg | (q <= self._stop_lo)
+        qd = qd.copy()
+        qd[(hard_pos & (qd > 0)) | (hard_neg & (qd < 0))] = 0.0  # inelastic: a stop absorbs the impact
+        cap_pos = np.where(hard_pos, np.inf, static)
+        cap_neg = np.where(hard_neg, np.inf, static)
+        moving = np.abs(qd) > self._rest_rad_s
+        stuck = ~moving
+        friction = -coulomb * np.sign(qd) * moving
+        acc = np.zeros(3)
+        while True:
+            free = ~stuck
+            acc[:] = 0.0
+            if free.any():
+                acc[free] = np.linalg.solve(mass[np.ix_(free, free)], (force + friction)[free])
+            push = force - mass @ acc  # force each stuck joint's constraint must resist
+            up = stuck & (push > cap_pos)
+            down = stuck & (push < -cap_neg)
+            if not (up.any() or down.any()):
+                break
+            stuck &= ~(up | down)
+            friction[up] = -coulomb[up]
+            friction[down] = coulomb[down]
+
+        qd_new = np.where(stuck, 0.0, qd + acc * h)
+        qd_new[moving & (np.sign(qd_new) != np.sign(qd))] = 0.0  # friction stops it exactly
+        q_new = q + qd_new * h
+        over = (q_new > self._stop_hi) | (q_new < self._stop_lo)
+        q_new = np.clip(q_new, self._stop_lo, self._stop_hi)
+        qd_new[over] = 0.0
+        self._q, self._qd = q_new, qd_new
+        self._t_s += h
+        self._measure_currents(h)
+        if self._truth is not None:
+            self._check_contacts()
+
+    def _measure_currents(self, h: float) -> None:
+        """Sample the current sensor: noise of fig 3.8, then the optional low-pass of fig 3.9."""
+        sensor = self.params.current
+        raw = self._i_a + sensor.noise_a * self._rng.standard_normal(3)
+        if sensor.lowpass_tau_s > 0.0:
+            alpha = 1.0 - math.exp(-h / sensor.lowpass_tau_s)
+            self._i_meas_a = self._i_meas_a + alpha * (raw - self._i_meas_a)
+        else:
+            self._i_meas_a = raw
+
+    def _check_contacts(self) -> None:
+        """Ask collision truth about this step; jam joints that drive deeper into contact."""
+        assert self._truth is not None
+        onsets = self._truth.check(self._t_s, self.q_deg)
+        depth = self._truth.depth_mm
+        if depth <= 0.0:
+            if (self._block_pos | self._block_neg).any():
+                log.info("contact ended at t=%.3f s: joints free", self._t_s)
+            self._block_pos[:] = False
+            self._block_neg[:] = False
+        elif onsets or depth > self._last_depth_mm + 1e-9:
+            self._block_pos |= self._qd > 0
+            self._block_neg |= self._qd < 0
+            self._qd = np.where(self._block_pos | self._block_neg, 0.0, self._qd)
+        self._last_depth_mm = depth
