@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from protocol.codec import decode, encode
 from protocol.codes import PARTIES, Code
-from protocol.errors import DecodeError
+from protocol.errors import DecodeError, LinkTimeout
 from protocol.keys import ANY, DEFAULT_CELL, Key, alive, key, parse
 from protocol.messages import Message
 from protocol.transfer import TransferSender
@@ -82,6 +82,20 @@ class Bus:
         self.stats.sent += 1
         log.debug("sent %s", k)
 
+    async def wait_matched(self, recipient: str, code: Code, timeout_s: float, poll_s: float = 0.01) -> None:
+        """Wait until `recipient` subscribes to `code` from us (zenoh routing takes a few ms to propagate).
+
+        Raises:
+            LinkTimeout: nobody subscribed within `timeout_s`.
+        """
+        k = key(self.cell, self.party, recipient, code)
+        try:
+            async with asyncio.timeout(timeout_s):
+                while not await self.link(recipient).matched(k):
+                    await asyncio.sleep(poll_s)
+        except TimeoutError:
+            raise LinkTimeout(f"subscriber for {k}", timeout_s) from None
+
     async def send_transfer(
         self, recipient: str, content: str, body: bytes, *, chunk_bytes: int | None = None
     ) -> int:
@@ -131,18 +145,22 @@ class Bus:
         Yields an async iterator of `Envelope`s; it ends only if every link closes.
         """
         to = self.party if recipient is None else recipient
-        keyexprs = [key(self.cell, sender, to, c) for c in codes] or [key(self.cell, sender, to, ANY)]
-        out: Channel[Envelope] = Channel(maxsize, latest_only, self.stats, f"{self.party} {keyexprs}")
+        # One subscription per link for all the codes, so their order is kept (SOF, chunks, EOF).
+        keyexpr = key(self.cell, sender, to, codes[0] if len(codes) == 1 else ANY)
+        names = frozenset(c.value for c in codes)
+        accept = None if len(codes) < 2 else (lambda k: k.rpartition("/")[2] in names)
+        out: Channel[Envelope] = Channel(maxsize, latest_only, self.stats, f"{self.party} {keyexpr}")
         async with AsyncExitStack() as stack:
             sources = [
-                (k, await stack.enter_async_context(t.subscribe(k, maxsize=maxsize, latest_only=latest_only)))
+                (t, await stack.enter_async_context(
+                    t.subscribe(keyexpr, maxsize=maxsize, latest_only=latest_only, accept=accept)
+                ))
                 for t in self._transports()
-                for k in keyexprs
             ]
             done = [len(sources)]
             tasks = [
-                asyncio.create_task(self._forward(src, out, done), name=f"bus.{self.party}.recv[{k}]")
-                for k, src in sources
+                asyncio.create_task(self._forward(src, out, done), name=f"bus.{self.party}.recv[{t.url}]")
+                for t, src in sources
             ]
             try:
                 yield out

@@ -16,11 +16,21 @@ counted (`Transport.stats`) and never blocks the producer.
 from __future__ import annotations
 
 import abc
-from collections.abc import AsyncIterator
+import asyncio
+import logging
+from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Self
+
+from protocol.errors import LinkClosed, TransportError
+
+log = logging.getLogger(__name__)
+
+
+KeyFilter = Callable[[str], bool]
+"""A test on a concrete key; must be cheap and thread-safe (zenoh calls it on its threads)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,7 +80,12 @@ class Transport(abc.ABC):
 
     @abc.abstractmethod
     def subscribe(
-        self, keyexpr: str, *, maxsize: int = 1024, latest_only: bool = False
+        self,
+        keyexpr: str,
+        *,
+        maxsize: int = 1024,
+        latest_only: bool = False,
+        accept: KeyFilter | None = None,
     ) -> AbstractAsyncContextManager[AsyncIterator[Sample]]:
         """Receive samples matching `keyexpr` until the context exits.
 
@@ -79,7 +94,13 @@ class Transport(abc.ABC):
             maxsize: queue bound.
             latest_only: on overflow drop the oldest (frames, state); otherwise drop the
                 newest and count it (commands).
+            accept: a further test on the concrete key, applied before the payload is
+                copied or queued (one subscription for several codes keeps their order).
         """
+
+    async def matched(self, key: str) -> bool:
+        """Does anyone subscribe to `key` right now?  Links that cannot know (serial) say True."""
+        return True
 
     @abc.abstractmethod
     def liveliness_token(self, keyexpr: str) -> AbstractAsyncContextManager[None]:
@@ -105,3 +126,25 @@ class Transport(abc.ABC):
         tb: TracebackType | None,
     ) -> None:
         await self.close()
+
+
+async def open_retrying(transport: Transport, timeout_s: float, retry_s: float = 0.25) -> None:
+    """Open `transport`, retrying while it fails (router down, port not there yet) until `timeout_s`.
+
+    Raises:
+        LinkClosed: still failing at the deadline (chained to the last error).
+    """
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    attempt = 0
+    while True:
+        attempt += 1
+        try:
+            await transport.open()
+            return
+        except TransportError as err:
+            if loop.time() + retry_s > deadline:
+                raise LinkClosed(f"{transport.url} (gave up after {attempt} attempts, {timeout_s:g} s)") from err
+            if attempt == 1:
+                log.warning("%s: %s; retrying for up to %g s", transport.url, err, timeout_s)
+            await asyncio.sleep(retry_s)

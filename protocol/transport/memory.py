@@ -16,7 +16,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
 from protocol.errors import LinkClosed
-from protocol.transport.base import Sample, Transport, TransportStats
+from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
 from protocol.transport.channel import Channel
 from protocol.transport.keyexpr import matches
 
@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 class _Hub:
     """The shared medium of one `memory://NAME`."""
 
-    subscribers: list[tuple[str, Channel[Sample]]] = field(default_factory=list)
+    subscribers: list[tuple[str, Channel[Sample], KeyFilter | None]] = field(default_factory=list)
     tokens: Counter[str] = field(default_factory=Counter)
     watchers: list[tuple[str, Channel[tuple[str, bool]]]] = field(default_factory=list)
 
@@ -75,18 +75,27 @@ class MemoryTransport(Transport):
         self._check_open()
         sample = Sample(key, bytes(payload))
         self.stats.sent += 1
-        for pattern, channel in list(self._hub.subscribers):
-            if matches(pattern, key):
+        for pattern, channel, accept in list(self._hub.subscribers):
+            if matches(pattern, key) and (accept is None or accept(key)):
                 channel.offer(sample)
+
+    async def matched(self, key: str) -> bool:
+        """True if a subscription on the hub matches `key`."""
+        return any(matches(p, key) and (a is None or a(key)) for p, _, a in self._hub.subscribers)
 
     @asynccontextmanager
     async def subscribe(
-        self, keyexpr: str, *, maxsize: int = 1024, latest_only: bool = False
+        self,
+        keyexpr: str,
+        *,
+        maxsize: int = 1024,
+        latest_only: bool = False,
+        accept: KeyFilter | None = None,
     ) -> AsyncIterator[AsyncIterator[Sample]]:
         """Receive samples matching `keyexpr` until the context exits."""
         self._check_open()
         channel: Channel[Sample] = Channel(maxsize, latest_only, self.stats, f"{self.url} {keyexpr}")
-        entry = (keyexpr, channel)
+        entry = (keyexpr, channel, accept)
         self._hub.subscribers.append(entry)
         try:
             yield channel

@@ -1,0 +1,185 @@
+"""The zenoh transport: asyncio over zenoh-python (which has no asyncio API).
+
+Zenoh calls our callbacks on its own threads.  They never block and never call
+zenoh: they copy the payload and hop to the loop with `call_soon_threadsafe`
+into a bounded `Channel` (drop policy counted in `stats`); that keeps order
+(DESIGN.md §7).  Publishers use CongestionControl.BLOCK so commands are not lost
+silently under back-pressure; on loopback the put returns in microseconds.
+Sessions are closed in `close()` — an unclosed session hangs the interpreter.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import AsyncIterator, Mapping, Sequence
+from contextlib import asynccontextmanager
+
+import zenoh
+
+from protocol.errors import LinkClosed, TransportError
+from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
+from protocol.transport.channel import Channel
+
+log = logging.getLogger(__name__)
+
+MODES = ("peer", "client", "router")
+
+
+class ZenohTransport(Transport):
+    """One zenoh session.
+
+    Args:
+        mode: "peer", "client" or "router" (a router-mode session *is* a router).
+        connect: endpoints to connect to, e.g. "tcp/127.0.0.1:7447".
+        listen: endpoints to listen on.
+        lease_s: link lease: how soon a hung peer's liveliness token expires (zenoh default 10 s).
+        options: further zenoh config as {json5 path: value}, e.g. {"transport/auth/usrpwd/user": "vision"}.
+    """
+
+    def __init__(
+        self,
+        mode: str = "peer",
+        connect: Sequence[str] = (),
+        listen: Sequence[str] = (),
+        *,
+        lease_s: float | None = None,
+        options: Mapping[str, object] | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"zenoh mode must be one of {MODES}, got {mode!r}")
+        if mode == "client" and not connect:
+            raise ValueError("a zenoh client needs at least one --connect endpoint")
+        self.mode = mode
+        self.connect = tuple(connect)
+        self.listen = tuple(listen)
+        self.lease_s = lease_s
+        self.options = dict(options or {})
+        query = "&".join([f"mode={mode}", *(f"connect={e}" for e in connect), *(f"listen={e}" for e in listen)])
+        self.url = f"zenoh:?{query}"
+        self.stats = TransportStats()
+        self._session: zenoh.Session | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    def config(self) -> zenoh.Config:
+        """The zenoh config for this transport (a fresh object: zenoh.open consumes it)."""
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect or self.listen:  # explicit wiring: no multicast scouting on the LAN
+            conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.lease_s is not None:
+            conf.insert_json5("transport/link/tx/lease", json.dumps(int(self.lease_s * 1000)))
+        for path, value in self.options.items():
+            conf.insert_json5(path, json.dumps(value))
+        return conf
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The open session; LinkClosed if there is none."""
+        if self._session is None:
+            raise LinkClosed(self.url)
+        return self._session
+
+    async def open(self) -> None:
+        """One attempt to open the session (see `open_retrying` for a deadline)."""
+        if self._session is not None:
+            return
+        try:
+            self._session = await asyncio.to_thread(zenoh.open, self.config())
+        except zenoh.ZError as err:
+            raise TransportError(f"{self.url}: cannot open zenoh session: {err}") from err
+        log.info("zenoh session %s open (%s)", self._session.zid(), self.url)
+
+    async def close(self) -> None:
+        """Undeclare publishers and close the session; idempotent."""
+        session, self._session = self._session, None
+        if session is None:
+            return
+        publishers, self._publishers = self._publishers, {}
+        for publisher in publishers.values():
+            publisher.undeclare()
+        await asyncio.to_thread(session.close)
+        log.info("zenoh session closed (%s)", self.url)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = publisher
+        return publisher
+
+    async def publish(self, key: str, payload: bytes) -> None:
+        """Put one payload; publishers are declared once per key and reused."""
+        try:
+            self._publisher(key).put(payload)
+        except zenoh.ZError as err:
+            raise TransportError(f"{self.url}: put on {key} failed: {err}") from err
+        self.stats.sent += 1
+
+    async def matched(self, key: str) -> bool:
+        """True once a subscriber matching `key` is known to this session (routing has propagated)."""
+        status: zenoh.MatchingStatus = self._publisher(key).matching_status  # typed bool in the stubs
+        return bool(status.matching)
+
+    @asynccontextmanager
+    async def subscribe(
+        self,
+        keyexpr: str,
+        *,
+        maxsize: int = 1024,
+        latest_only: bool = False,
+        accept: KeyFilter | None = None,
+    ) -> AsyncIterator[AsyncIterator[Sample]]:
+        """Receive samples matching `keyexpr` until the context exits."""
+        loop = asyncio.get_running_loop()
+        channel: Channel[Sample] = Channel(maxsize, latest_only, self.stats, f"zenoh {keyexpr}")
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: filter, copy and hop, nothing else
+            key = str(sample.key_expr)
+            if accept is None or accept(key):
+                channel.offer_threadsafe(loop, Sample(key, sample.payload.to_bytes()))
+
+        def on_drop() -> None:  # zenoh thread: the subscriber is gone
+            channel.close_threadsafe(loop)
+
+        subscriber = self.session.declare_subscriber(keyexpr, zenoh.handlers.Callback(on_sample, on_drop))
+        try:
+            yield channel
+        finally:
+            if self._session is not None:
+                subscriber.undeclare()
+            channel.close()
+
+    @asynccontextmanager
+    async def liveliness_token(self, keyexpr: str) -> AsyncIterator[None]:
+        """A zenoh liveliness token: peers see it go on close, crash or lease expiry."""
+        token = self.session.liveliness().declare_token(keyexpr)
+        try:
+            yield
+        finally:
+            if self._session is not None:
+                token.undeclare()
+
+    @asynccontextmanager
+    async def watch_liveliness(self, keyexpr: str) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
+        """(key, alive) for tokens matching `keyexpr`; history=True reports those already alive."""
+        loop = asyncio.get_running_loop()
+        channel: Channel[tuple[str, bool]] = Channel(256, False, self.stats, f"zenoh alive {keyexpr}")
+
+        def on_change(sample: zenoh.Sample) -> None:  # zenoh thread
+            channel.offer_threadsafe(loop, (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        subscriber = self.session.liveliness().declare_subscriber(
+            keyexpr, zenoh.handlers.Callback(on_change), history=True
+        )
+        try:
+            yield channel
+        finally:
+            if self._session is not None:
+                subscriber.undeclare()
+            channel.close()

@@ -1,0 +1,143 @@
+"""The zenoh transport with real sessions on loopback: a router-mode session and clients/peers."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import numpy as np
+import pytest
+
+from protocol.bus import Bus
+from protocol.codes import Code
+from protocol.errors import LinkClosed
+from protocol.messages import CONTENT_BLOCKED, AllClear, Frame, Stop
+from protocol.runtime import Shutdown, add_bus_arguments, open_bus, wait_for_signals
+from protocol.transfer import TransferReceiver, decode_blocked, encode_blocked
+from protocol.transport import open_transport
+from protocol.transport.base import open_retrying
+from protocol.transport.zenoh import ZenohTransport
+
+TIMEOUT_S = 5.0
+
+
+@asynccontextmanager
+async def router(port: int) -> AsyncIterator[ZenohTransport]:
+    async with ZenohTransport("router", listen=[f"tcp/127.0.0.1:{port}"]) as r:
+        yield r
+
+
+def client(port: int) -> ZenohTransport:
+    return ZenohTransport("client", connect=[f"tcp/127.0.0.1:{port}"])
+
+
+async def test_open_transport_builds_the_zenoh_config(tcp_port: int) -> None:
+    t = open_transport(f"zenoh:?mode=client&connect=tcp/127.0.0.1:{tcp_port}")
+    assert isinstance(t, ZenohTransport)
+    conf = t.config()
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{tcp_port}"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(ZenohTransport().config().get_json("scouting/multicast/enabled")) is None
+    with pytest.raises(ValueError, match="needs at least one --connect"):
+        ZenohTransport("client")
+
+
+async def test_messages_and_transfers_through_a_router(tcp_port: int) -> None:
+    blocked = np.random.default_rng(42).random((61, 29, 19)) < 0.2
+    async with router(tcp_port), client(tcp_port) as a, client(tcp_port) as b:
+        vision, planner = Bus(a, party="vision"), Bus(b, party="planner")
+        codes = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE, Code.STOP)
+        async with planner.subscribe(*codes, maxsize=4096) as inbox:
+            for code in codes:
+                await vision.wait_matched("planner", code, TIMEOUT_S)
+            await vision.send("planner", Stop("first"))
+            await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, blocked), chunk_bytes=512)
+            rx = TransferReceiver(CONTENT_BLOCKED)
+            async with asyncio.timeout(TIMEOUT_S):
+                first = await anext(inbox)
+                assert first.message == Stop("first") and first.key.sender == "vision"
+                body = None
+                while body is None:
+                    body = rx.offer((await anext(inbox)).message)
+        assert np.array_equal(decode_blocked(body)[1], blocked)
+        assert rx.stats.dropped == 0
+
+
+async def test_a_one_mib_frame_gets_through(tcp_port: int) -> None:
+    frame = Frame(seq=1, t=0.0, width=1024, height=1024, encoding="gray8", data=os.urandom(1 << 20))
+    async with router(tcp_port), client(tcp_port) as a, client(tcp_port) as b:
+        sim, vision = Bus(a, party="sim"), Bus(b, party="vision")
+        async with vision.subscribe(Code.FRAME, latest_only=True, maxsize=2) as frames:
+            await sim.wait_matched("vision", Code.FRAME, TIMEOUT_S)
+            await sim.send("vision", frame)
+            async with asyncio.timeout(TIMEOUT_S):
+                assert (await anext(frames)).message == frame
+
+
+async def test_garbage_on_the_wire_is_counted_and_skipped(tcp_port: int) -> None:
+    async with router(tcp_port), client(tcp_port) as a, client(tcp_port) as b:
+        controller = Bus(b, party="controller")
+        async with controller.subscribe(Code.STOP) as inbox:
+            planner = Bus(a, party="planner")
+            await planner.wait_matched("controller", Code.STOP, TIMEOUT_S)
+            await a.publish("workcell/rm501/planner/controller/stop", b"\xff\x00garbage")
+            await planner.send("controller", Stop("real"))
+            async with asyncio.timeout(TIMEOUT_S):
+                assert (await anext(inbox)).message == Stop("real")
+        assert controller.stats.rejected == 1
+
+
+async def test_liveliness_across_sessions(tcp_port: int) -> None:
+    async with router(tcp_port), client(tcp_port) as a:
+        controller = Bus(a, party="controller")
+        async with controller.watch_alive("vision") as states:
+            async with client(tcp_port) as b:
+                async with Bus(b, party="vision").announce():
+                    async with asyncio.timeout(TIMEOUT_S):
+                        assert await anext(states) is True
+                async with asyncio.timeout(TIMEOUT_S):
+                    assert await anext(states) is False
+
+
+async def test_open_retrying_waits_for_the_router_and_gives_up_at_the_deadline(tcp_port: int) -> None:
+    with pytest.raises(LinkClosed, match="gave up"):
+        await open_retrying(client(tcp_port), timeout_s=0.5, retry_s=0.1)
+
+    late = client(tcp_port)
+    opening = asyncio.create_task(open_retrying(late, timeout_s=TIMEOUT_S, retry_s=0.1), name="test.open")
+    await asyncio.sleep(0.3)  # let the first attempts fail
+    assert not opening.done()
+    async with router(tcp_port):
+        await opening
+        await late.close()
+
+
+async def test_open_bus_from_arguments(tcp_port: int) -> None:
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    args = parser.parse_args(["--connect", f"tcp/127.0.0.1:{tcp_port}", "--mode", "client", "--cell", "cell2",
+                              "--link", "sim=memory://sim-cable"])
+    async with router(tcp_port), open_bus(args, "controller") as bus:
+        assert bus.cell == "cell2" and bus.party == "controller"
+        assert isinstance(bus.transport, ZenohTransport) and bus.transport.lease_s == 3.0
+        assert bus.link("sim").url == "memory://sim-cable"
+        sent = Bus(bus.links["sim"], party="sim", cell="cell2")
+        async with bus.subscribe(Code.ALL_CLEAR, sender="sim") as inbox:
+            await sent.send("controller", AllClear(5.0))
+            async with asyncio.timeout(TIMEOUT_S):
+                assert (await anext(inbox)).message == AllClear(5.0)
+
+
+async def test_wait_for_signals_raises_shutdown() -> None:
+    waiter = asyncio.create_task(wait_for_signals(), name="test.signals")
+    await asyncio.sleep(0)
+    os.kill(os.getpid(), signal.SIGTERM)
+    with pytest.raises(Shutdown, match="SIGTERM"):
+        async with asyncio.timeout(TIMEOUT_S):
+            await waiter
