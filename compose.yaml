@@ -32,7 +32,7 @@ services:
 
   sim:
     <<: *daemon
-    command: ["sim", "--scenario", "/workcell/scenarios/${WORKCELL_SCENARIO:-demonstration.toml}", "--mode", "client", "--connect", "tcp/router:7447", "--cell", "${WORKCELL_CELL:-rm501}"]
+    command: ["sim", "--scenario", "/workcell/scenarios/${WORKCELL_SCENARIO:-demo_beer_can.toml}", "--mode", "client", "--connect", "tcp/router:7447", "--cell", "${WORKCELL_CELL:-rm501}"]
 
   vision:
     <<: *daemon

@@ -24,24 +24,11 @@ from services.cellup.runner import Cell, CellOptions, default_scenario
 log = logging.getLogger(__name__)
 
 
-def scenario_tasks(path: Path) -> list[tuple[float, Task]]:
-    """The scenario's [[task]] entries as (seconds after start, TASK message)."""
+def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
+    """The scenario's [[task]] entries as (seconds after the sim started, TASK message)."""
     from sim.scenario import load_scenario  # the operator reads the scenario file, as the sim does
 
-    scenario = load_scenario(path)
-    return [
-        (
-            float(entry.at_s),
-            Task(
-                task_id=i + 1,
-                goal_deg=tuple(entry.goal_deg),  # type: ignore[arg-type]
-                start_deg=tuple(entry.start_deg) if entry.start_deg is not None else None,  # type: ignore[arg-type]
-                via_deg=tuple(tuple(v) for v in entry.via_deg),  # type: ignore[arg-type]
-                repeat=int(getattr(entry, "repeat", 1)),
-            ),
-        )
-        for i, entry in enumerate(scenario.tasks)
-    ]
+    return load_scenario(path).task_messages
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -16,7 +16,9 @@ DAEMONS: tuple[str, ...] = ("sim", "vision", "planner", "controller")
 
 ROUTER_PORT = 7447
 COMPOSE_ROUTER = f"tcp/router:{ROUTER_PORT}"
-COMPOSE_SCENARIO = "/workcell/scenarios/${WORKCELL_SCENARIO:-demonstration.toml}"
+DEFAULT_SCENARIO = "demo_beer_can.toml"
+"""The §6.6 demonstration (pick at +30°, place at +150°, a beer can put down meanwhile)."""
+COMPOSE_SCENARIO = f"/workcell/scenarios/${{WORKCELL_SCENARIO:-{DEFAULT_SCENARIO}}}"
 COMPOSE_CELL = "${WORKCELL_CELL:-rm501}"
 """Interpolated by compose, so one file runs any cell: `WORKCELL_CELL=b docker compose up`."""
 

@@ -25,7 +25,7 @@ from protocol.codes import Code
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
-from services.cellup.commands import DAEMONS, CellCommand, bus_argv, daemon_argv, router_argv
+from services.cellup.commands import DAEMONS, DEFAULT_SCENARIO, CellCommand, bus_argv, daemon_argv, router_argv
 from services.cellup.console import Console
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
@@ -52,7 +52,7 @@ class CellOptions:
         g64_serial: the controller's G64 over a pty cable and `workcell bridge`.
         ready_timeout_s: how long the daemons may take to announce themselves.
         verbose: -v flags passed to every daemon.
-        send_tasks: send the scenario's [[task]] entries (tests may send their own).
+        extra: per daemon, further arguments (tests shorten timeouts this way).
     """
 
     scenario: Path
@@ -62,7 +62,6 @@ class CellOptions:
     g64_serial: bool = False
     ready_timeout_s: float = 30.0
     verbose: int = 0
-    send_tasks: bool = True
     extra: dict[str, list[str]] = field(default_factory=dict)
 
 
@@ -109,7 +108,7 @@ class Cell:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.command = CellCommand(connect=self.endpoint, cell=options.cell, scenario=str(options.scenario))
         self.bus: Bus | None = None
-        self.started_t = 0.0
+        self.sim_up_t = 0.0
         self._stack = AsyncExitStack()
         self._tg: asyncio.TaskGroup | None = None
         self._alive_changed = asyncio.Condition()
@@ -146,7 +145,6 @@ class Cell:
         for party in (*DAEMONS, *(("bridge",) if self.options.g64_serial else ())):
             self._spawn(self._watch(party), f"cellup.alive.{party}")
         self._spawn(self._status(), "cellup.status")
-        self.started_t = time.time()
         for name in DAEMONS:
             await self.start_daemon(name)
         if self.options.g64_serial:
@@ -175,7 +173,7 @@ class Cell:
     def _bridge_argv(self) -> list[str]:
         """`workcell bridge` joining the controller's G64 line to the bus as the controller."""
         return ["bridge", "--serial", self._bridge_url, "--party", "controller",
-                "--message", Code.G64_REPLY.value, *bus_argv(self.command, "bridge")]
+                "--message", Code.G64_REPLY.value, "--no-announce", *bus_argv(self.command, "bridge")]
 
     async def start_daemon(self, name: str) -> None:
         """Start (or restart) one daemon with its argv from the shared builder."""
@@ -203,6 +201,8 @@ class Cell:
                 async with self._alive_changed:
                     (self.alive.add if up else self.alive.discard)(party)
                     self._alive_changed.notify_all()
+                if up and party == "sim" and not self.sim_up_t:
+                    self.sim_up_t = time.time()  # the scenario's clock starts with the sim
                 self.console.line("cell", f"{party} is {'UP' if up else 'DOWN'}")
 
     async def wait_alive(self, parties: Sequence[str], timeout_s: float, up: bool = True) -> None:
@@ -292,9 +292,9 @@ class Cell:
         await self.bus.send("planner", task)
 
     async def run_tasks(self, tasks: Sequence[tuple[float, Task]]) -> None:
-        """Send each (at_s, task) at `at_s` seconds after the daemons were started."""
+        """Send each (at_s, task) at `at_s` seconds of the scenario (from the sim's start)."""
         for at_s, task in sorted(tasks, key=lambda item: item[0]):
-            await asyncio.sleep(max(0.0, self.started_t + at_s - time.time()))
+            await asyncio.sleep(max(0.0, self.sim_up_t + at_s - time.time()))
             await self.send_task(task)
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
@@ -313,8 +313,4 @@ class Cell:
 
 def default_scenario() -> Path:
     """The §6.6 demonstration shipped in scenarios/ (by sim-camera)."""
-    root = Path(__file__).resolve().parents[2] / "scenarios"
-    for name in ("demonstration.toml", "demo.toml"):
-        if (root / name).exists():
-            return root / name
-    return root / "demonstration.toml"
+    return Path(__file__).resolve().parents[2] / "scenarios" / DEFAULT_SCENARIO
