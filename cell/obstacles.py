@@ -77,7 +77,7 @@ class Sphere:
 
     Args:
         centre_mm: (x, y, z) of the centre.
-        radius_mm: radius.
+        radius_mm: radius (0: a point object, §6.6).
     """
 
     centre_mm: Vec3
@@ -89,7 +89,8 @@ class Sphere:
         if len(self.centre_mm) != 3:
             raise ValueError(f"sphere centre_mm needs [x, y, z], got {self.centre_mm}")
         _finite("sphere centre_mm", self.centre_mm)
-        _positive("sphere radius_mm", self.radius_mm)
+        if not self.radius_mm >= 0 or math.isinf(self.radius_mm):
+            raise ValueError(f"sphere radius_mm must be >= 0 (0: a point), got {self.radius_mm}")
 
     def signed_distance(self, points: npt.ArrayLike) -> FloatArray:
         """Distance to the surface, negative inside."""
