@@ -1,0 +1,313 @@
+"""The controller's configuration: a frozen dataclass tree, read from TOML, checked on load.
+
+    [servo]         rate, tolerances (§6.5), and one [[servo.joints]] table per joint (fig 3.17)
+    [strategy]      default creep and low gain of the §7.3 tables
+    [safety]        the §7.4b collision rule, the planner watchdog
+    [idle]          the simulated task in the waist range (§6.5)
+    [calibration]   limit-switch calibration and park (§3.6)
+    [telemetry]     STATE rate
+
+Every field has a default tuned against the sim plant, so an empty file is valid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar, get_args, get_origin, get_type_hints
+
+from cell.robot import COUNTS_PER_DEG, LOWER_DEG, PARK_DEG, UPPER_DEG
+from services.controller.luts import LawParams
+
+T = TypeVar("T")
+
+
+def _positive(obj: object, name: str) -> None:
+    value = getattr(obj, name)
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {value!r}")
+
+
+def _check_in_limits(what: str, q_deg: tuple[float, float, float]) -> None:
+    for lo, v, hi in zip(LOWER_DEG, q_deg, UPPER_DEG, strict=True):
+        if not lo <= v <= hi:
+            raise ValueError(f"{what} configuration {q_deg} is outside the joint limits")
+
+
+@dataclass(frozen=True, slots=True)
+class JointConfig:
+    """One joint's servo tuning.
+
+    Args:
+        max_speed_deg_s: joint speed at full drive, used for the creep speed of §7.3.
+        decel_deg_s2: deceleration the switching curve assumes under full reverse.
+        prop_band_counts: K of fig 3.17: proportional control only within ±K counts.
+        kp: drive (fraction of full) per count of error in the proportional region.
+        kd: drive per count-per-period of change of error in the proportional region.
+        switch_band_counts: width of the linear band across the switching curve.
+        min_drive: least drive in the proportional region outside the dead band (friction).
+        ki_per_count_s: integral gain inside the proportional band (gravity, load friction).
+        bias_max: clamp on the integral term (fraction of full drive).
+        dac_sign: +1 if a positive DAC drive moves the joint positive (clockwise / up, §3.6).
+    """
+
+    max_speed_deg_s: float = 60.0
+    decel_deg_s2: float = 300.0
+    prop_band_counts: float = 40.0
+    kp: float = 0.01
+    kd: float = 0.05
+    switch_band_counts: float = 20.0
+    min_drive: float = 0.03
+    ki_per_count_s: float = 0.1
+    bias_max: float = 0.3
+    dac_sign: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed_deg_s", "decel_deg_s2", "prop_band_counts", "switch_band_counts"):
+            _positive(self, name)
+        if self.ki_per_count_s < 0 or not 0 <= self.bias_max < 1:
+            raise ValueError("ki_per_count_s must be >= 0 and bias_max in [0, 1)")
+        if self.dac_sign not in (1, -1):
+            raise ValueError(f"dac_sign must be +1 or -1, got {self.dac_sign}")
+
+    def law(self, counts_per_deg: int, period_s: float, goal_tol_counts: int) -> LawParams:
+        """The optimum law of this joint in counts and periods."""
+        return LawParams(
+            decel_cpp2=self.decel_deg_s2 * counts_per_deg * period_s**2,
+            prop_band_counts=self.prop_band_counts,
+            kp=self.kp,
+            kd=self.kd,
+            switch_band_counts=self.switch_band_counts,
+            min_drive=self.min_drive,
+            dead_band_counts=goal_tol_counts / 2.0,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class ServoConfig:
+    """The joint servo level.
+
+    Args:
+        rate_hz: the fixed control rate.
+        via_tol_counts: a via point is passed within this many counts (§6.5: 80).
+        goal_tol_counts: the goal is reached within this many counts (§6.5: 4).
+        settle_cpp: at the goal the joint must also move less than this per period.
+        joints: base, shoulder, elbow.
+    """
+
+    rate_hz: float = 100.0
+    via_tol_counts: int = 80
+    goal_tol_counts: int = 4
+    settle_cpp: float = 1.0
+    joints: tuple[JointConfig, JointConfig, JointConfig] = (
+        JointConfig(),
+        JointConfig(),
+        JointConfig(),
+    )
+
+    def __post_init__(self) -> None:
+        _positive(self, "rate_hz")
+        if not 0 < self.goal_tol_counts <= self.via_tol_counts:
+            raise ValueError("need 0 < goal_tol_counts <= via_tol_counts")
+        if len(self.joints) != 3:
+            raise ValueError(f"servo.joints needs 3 tables (base, shoulder, elbow), got {len(self.joints)}")
+
+    @property
+    def period_s(self) -> float:
+        """The control period."""
+        return 1.0 / self.rate_hz
+
+    def joint_values(self, name: str) -> tuple[float, float, float]:
+        """One JointConfig field for the three joints."""
+        b, s, e = (float(getattr(j, name)) for j in self.joints)
+        return (b, s, e)
+
+    def laws(self) -> tuple[LawParams, LawParams, LawParams]:
+        """The optimum law of each joint."""
+        b, s, e = (
+            j.law(cpd, self.period_s, self.goal_tol_counts)
+            for j, cpd in zip(self.joints, COUNTS_PER_DEG, strict=True)
+        )
+        return (b, s, e)
+
+
+@dataclass(frozen=True, slots=True)
+class StrategyConfig:
+    """Defaults of the §7.3 tables when a LUT-CHANGE or a locus flag leaves them unset.
+
+    Args:
+        creep: irrelevant stop: preset drive at zero error (fraction of full).
+        low_gain: irregular stop: gain of the low-gain table.
+    """
+
+    creep: float = 0.25
+    low_gain: float = 0.35
+
+    def __post_init__(self) -> None:
+        if not 0 < self.creep < 1 or not 0 < self.low_gain <= 1:
+            raise ValueError("strategy.creep must be in (0, 1) and strategy.low_gain in (0, 1]")
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    """Collision stop (§7.4b) and planner watchdog.
+
+    Args:
+        reading_period_s: velocity readings for the collision rule are this far apart.
+        low_speed_deg_s: a reading is "low velocity" below this speed.
+        large_error_counts: and "large error" above this error.
+        readings: consecutive low-velocity, large-error readings that mean a collision (§7.4: 3).
+        watch_planner: finish the current move and hold when the planner's liveliness goes.
+    """
+
+    reading_period_s: float = 0.05
+    low_speed_deg_s: float = 2.0
+    large_error_counts: int = 400
+    readings: int = 3
+    watch_planner: bool = True
+
+    def __post_init__(self) -> None:
+        _positive(self, "reading_period_s")
+        _positive(self, "low_speed_deg_s")
+        if self.readings < 1 or self.large_error_counts < 1:
+            raise ValueError("safety.readings and safety.large_error_counts must be >= 1")
+
+
+@dataclass(frozen=True, slots=True)
+class IdleConfig:
+    """The simulated task while no path is pending (§6.5): the waist swings between two angles.
+
+    Args:
+        enabled: run the task (off: hold where the last path ended).
+        waist_deg: the two base angles of the swing.
+        pose_deg: shoulder and elbow during the task.
+    """
+
+    enabled: bool = True
+    waist_deg: tuple[float, float] = (-30.0, 30.0)
+    pose_deg: tuple[float, float] = (PARK_DEG[1], PARK_DEG[2])
+
+    def __post_init__(self) -> None:
+        q = (self.waist_deg[0], *self.pose_deg), (self.waist_deg[1], *self.pose_deg)
+        for config in q:
+            _check_in_limits("idle", config)
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationConfig:
+    """Limit-switch calibration and park (§3.6).
+
+    Args:
+        enabled: calibrate at start (off: the encoders' zero is taken as calibrated).
+        order: joints in the safe order: shoulder, then elbow, then base.
+        direction: per joint (base, shoulder, elbow), the sign of the drive towards its switch.
+        switch_deg: per joint, the angle at which its limit switch makes.
+        drive: the slow drive used (fraction of full).
+        timeout_s: give up (fault) if a switch has not made within this time.
+        park: park at `cell.robot.PARK_DEG` afterwards.
+    """
+
+    enabled: bool = True
+    order: tuple[int, int, int] = (1, 2, 0)
+    direction: tuple[int, int, int] = (1, 1, 1)
+    switch_deg: tuple[float, float, float] = UPPER_DEG
+    drive: float = 0.12
+    timeout_s: float = 60.0
+    park: bool = True
+
+    def __post_init__(self) -> None:
+        if sorted(self.order) != [0, 1, 2]:
+            raise ValueError(f"calibration.order must be a permutation of 0, 1, 2, got {self.order}")
+        if any(d not in (1, -1) for d in self.direction):
+            raise ValueError("calibration.direction entries must be +1 or -1")
+        if not 0 < self.drive <= 0.5:
+            raise ValueError(f"calibration.drive must be in (0, 0.5], got {self.drive}")
+        _positive(self, "timeout_s")
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryConfig:
+    """STATE telemetry.
+
+    Args:
+        state_rate_hz: STATE messages per second (≈10–20).
+        outbox_size: bound of the outgoing message queue.
+    """
+
+    state_rate_hz: float = 15.0
+    outbox_size: int = 256
+
+    def __post_init__(self) -> None:
+        _positive(self, "state_rate_hz")
+        if self.outbox_size < 8:
+            raise ValueError("telemetry.outbox_size must be >= 8")
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerConfig:
+    """The whole controller configuration."""
+
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    idle: IdleConfig = field(default_factory=IdleConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+
+    def __post_init__(self) -> None:
+        if self.safety.reading_period_s < self.servo.period_s:
+            raise ValueError("safety.reading_period_s must be at least one servo period")
+
+
+def _build(cls: type[T], data: Any, where: str) -> T:
+    """Build dataclass `cls` from a TOML table, naming the table and field on bad input."""
+    if not isinstance(data, dict):
+        raise ValueError(f"[{where}] must be a table, got {type(data).__name__}")
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"[{where}] unknown field(s): {', '.join(sorted(unknown))}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        kwargs[name] = _convert(hints[name], value, f"{where}.{name}")
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"[{where}] {err}") from err
+
+
+def _convert(hint: Any, value: Any, where: str) -> Any:
+    origin = get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, where)  # type: ignore[arg-type]
+    if origin is tuple:
+        args = get_args(hint)
+        if not isinstance(value, list) or len(value) != len(args):
+            raise ValueError(f"{where} must be a list of {len(args)}, got {value!r}")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if hint in (int, bool, str):
+        if type(value) is not hint:
+            raise ValueError(f"{where} must be {hint.__name__}, got {value!r}")
+        return value
+    raise ValueError(f"{where}: unsupported type {hint}")
+
+
+def parse_config(data: dict[str, Any]) -> ControllerConfig:
+    """Build the configuration from a parsed TOML document; ValueError names the bad field."""
+    return _build(ControllerConfig, data, "controller")
+
+
+def load_config(path: Path | None) -> ControllerConfig:
+    """Read the configuration from a TOML file (None: the defaults)."""
+    if path is None:
+        return ControllerConfig()
+    with path.open("rb") as f:
+        return parse_config(tomllib.load(f))

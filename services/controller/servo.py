@@ -1,0 +1,204 @@
+"""The joint servo level (§3.7): a fixed-rate loop and the per-joint phase-plane controller.
+
+Each cycle reads the three encoders, forms per joint the error e = target − position
+and its change per period δe (from the change of position, so that a new target
+does not look like a velocity), looks the drive up in the joint's table (luts.py)
+and writes the three DACs.  The loop keeps to a fixed rate on `loop.time()`
+deadlines (k·period from the start, so it does not drift), or runs unthrottled in
+simulated time (cycles × period) for lock-step tests against the plant.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.g64.registers import DAC_ZERO
+from services.controller.luts import TableStack
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+DAC_SPAN = 127
+"""Full drive in DAC steps either side of DAC_ZERO."""
+ZERO_DACS: tuple[int, int, int] = (DAC_ZERO, DAC_ZERO, DAC_ZERO)
+LEARN_BANDS = 4.0
+"""The integral term learns within this many proportional bands of the target."""
+STALL_CPP = 1.0
+"""...and only while the joint moves less than this many counts per period (held up)."""
+
+
+def drive_to_dacs(drive: FloatArray, dac_sign: FloatArray) -> tuple[int, int, int]:
+    """Drives in [-1, 1] (shape (3,)) → offset-binary DAC bytes."""
+    raw = np.clip(np.rint(DAC_ZERO + drive * dac_sign * DAC_SPAN), 0, 255).astype(np.int64)
+    return (int(raw[0]), int(raw[1]), int(raw[2]))
+
+
+class CycleClock:
+    """Fixed-rate cycle deadlines, throttled on the event loop or in simulated time.
+
+    Throttled: cycle k is due at start + k·period on `loop.time()`; a late cycle
+    skips the deadlines it missed (counted in `overruns`) instead of bunching up.
+    Unthrottled: `tick()` only yields to the loop and time advances by one period
+    per cycle, which is exactly the lock-step plant's notion of time.
+
+    Args:
+        period_s: the cycle period.
+        throttled: keep to real time.
+        history: how many measured cycle intervals to keep (for the jitter benchmark).
+    """
+
+    def __init__(self, period_s: float, throttled: bool = True, history: int = 4096) -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        self.period_s = period_s
+        self.throttled = throttled
+        self.cycles = 0
+        self.overruns = 0
+        self.intervals_s: deque[float] = deque(maxlen=history)
+        self._epoch_s = time.time()
+        self._start: float | None = None
+        self._last = 0.0
+        self._k = 0
+
+    def now(self) -> float:
+        """Seconds since the Unix epoch, on this clock (simulated when unthrottled)."""
+        if not self.throttled or self._start is None:
+            return self._epoch_s + self.cycles * self.period_s
+        return self._epoch_s + (asyncio.get_running_loop().time() - self._start)
+
+    async def tick(self) -> float:
+        """Wait for the next cycle; return the time since the previous one (the period unthrottled)."""
+        self.cycles += 1
+        if not self.throttled:
+            await asyncio.sleep(0)
+            return self.period_s
+        loop = asyncio.get_running_loop()
+        if self._start is None:
+            self._start = self._last = loop.time()
+            self._epoch_s = time.time()
+            await asyncio.sleep(0)
+            return self.period_s
+        self._k += 1
+        deadline = self._start + self._k * self.period_s
+        now = loop.time()
+        if now > deadline + self.period_s:
+            missed = math.floor((now - deadline) / self.period_s)
+            self.overruns += missed
+            self._k += missed
+            deadline = self._start + self._k * self.period_s
+        await asyncio.sleep(max(0.0, deadline - now))
+        t = loop.time()
+        dt = t - self._last
+        self._last = t
+        self.intervals_s.append(dt)
+        return dt
+
+
+@dataclass(frozen=True, slots=True)
+class ServoOutput:
+    """One cycle of the servo level.
+
+    Args:
+        dacs: the bytes written.
+        drive: per joint drive in [-1, 1]. Shape (3,).
+        error_counts: target − position. Shape (3,).
+        de_cpp: change of error per period. Shape (3,).
+    """
+
+    dacs: tuple[int, int, int]
+    drive: FloatArray
+    error_counts: IntArray
+    de_cpp: FloatArray
+
+
+class JointServo:
+    """Three phase-plane controllers read together from a table stack.
+
+    Beyond the table (where we go further than 1990): a slow integral of the error
+    within LEARN_BANDS proportional bands while the joint is held up
+    (moving under STALL_CPP), clamped to `bias_max`, learns the drive that gravity
+    and the load-dependent base friction need (they vary from 0.05 to 0.16 of full
+    drive over the workspace in the sim, more than any fixed table can hold to the
+    4-count goal tolerance).  It does not integrate in the dead band or far from the
+    target, so it cannot wind up during a move.
+
+    Args:
+        dac_sign: per joint, +1 if positive drive moves the joint positive.
+        period_s: the nominal cycle period the tables were built for.
+        prop_band_counts: per joint, K of the table (the integrator's region).
+        dead_band_counts: per joint, no integration within this error.
+        ki_per_count_s: per joint, integral gain (drive per count-second).
+        bias_max: per joint, clamp on the integral term.
+    """
+
+    def __init__(
+        self,
+        dac_sign: tuple[int, int, int],
+        period_s: float,
+        prop_band_counts: tuple[float, float, float],
+        dead_band_counts: tuple[float, float, float],
+        ki_per_count_s: tuple[float, float, float],
+        bias_max: tuple[float, float, float],
+    ) -> None:
+        self._sign = np.asarray(dac_sign, dtype=np.float64)
+        self._period_s = period_s
+        self._learn_band = LEARN_BANDS * np.asarray(prop_band_counts, dtype=np.float64)
+        self._dead = np.asarray(dead_band_counts, dtype=np.float64)
+        self._ki = np.asarray(ki_per_count_s, dtype=np.float64)
+        self._bias_max = np.asarray(bias_max, dtype=np.float64)
+        self._last_counts: IntArray | None = None
+        self.bias = np.zeros(3)
+
+    def reset(self) -> None:
+        """Forget the previous reading and the integral (after a stop or a gap in the readings)."""
+        self._last_counts = None
+        self.bias[:] = 0.0
+
+    def rate_cpp(self, counts: IntArray, dt_s: float) -> FloatArray:
+        """Change of position per nominal period, from the last reading; zeros on the first."""
+        if self._last_counts is None:
+            return np.zeros(3)
+        scale = self._period_s / min(max(dt_s, 0.5 * self._period_s), 2.0 * self._period_s)
+        rate: FloatArray = (counts - self._last_counts) * scale
+        return rate
+
+    def step(
+        self,
+        counts: IntArray,
+        target_counts: IntArray,
+        direction: FloatArray,
+        stack: TableStack,
+        dt_s: float,
+        drive_limit: float = 1.0,
+    ) -> ServoOutput:
+        """One control cycle.
+
+        Args:
+            counts: calibrated encoder counts. Shape (3,).
+            target_counts: the demand. Shape (3,).
+            direction: per joint ±1, the direction of the current move (tables are indexed in it).
+            stack: the tables in force.
+            dt_s: time since the previous reading.
+            drive_limit: cap on |drive| for this move (slow approach).
+        """
+        de = -self.rate_cpp(counts, dt_s)
+        self._last_counts = counts.copy()
+        error = target_counts - counts
+        ae = np.abs(error)
+        learn = (ae <= self._learn_band) & (ae > self._dead) & (np.abs(de) < STALL_CPP)
+        self.bias = np.clip(
+            self.bias + np.where(learn, self._ki * error * dt_s, 0.0), -self._bias_max, self._bias_max
+        )
+        drive = stack.lookup(error * direction, de * direction) * direction + self.bias
+        drive = np.clip(drive, -drive_limit, drive_limit)
+        return ServoOutput(drive_to_dacs(drive, self._sign), drive, error, de)
