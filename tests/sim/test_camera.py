@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -10,9 +12,14 @@ import pytest
 
 from cell.camera import CameraCalibration
 from cell.obstacles import Box, Cylinder, Polyhedron, Sphere
+from cell.scene import load_scene
 from sim.camera import Camera, CameraNoise
+from sim.scenario import load_scenario
 
 CAL = CameraCalibration()
+ROOT = Path(__file__).resolve().parents[2]
+SCENES = sorted((ROOT / "scenes").rglob("*.toml"))
+SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
 
 
 def dark_mask(img: np.ndarray, noise: CameraNoise) -> np.ndarray:
@@ -148,3 +155,57 @@ def test_bad_input_is_refused() -> None:
         CameraNoise(spot_fraction=2.0)
     with pytest.raises(ValueError, match="one arm configuration"):
         Camera().render([], [[0, 0, 180], [90, 0, 180]])
+
+
+def footprint_centroid_mm(obstacle: Any) -> tuple[tuple[float, float], float]:
+    """Centroid and area of the obstacle's footprint polygon, in bench mm (no rendering)."""
+    m = cv2.moments(np.asarray(obstacle.footprint_xy(), np.float32))
+    if abs(m["m00"]) < 1.0:
+        return (math.nan, math.nan), 0.0
+    return (m["m10"] / m["m00"], m["m01"] / m["m00"]), abs(m["m00"])
+
+
+def check_silhouettes(cam: Camera, obstacles: tuple[Any, ...], q_deg: Any = None) -> None:
+    """Every blob in the noisy frame sits within 2 px of where the calibration puts its obstacles."""
+    cal = cam.calibration
+    img = cam.render(obstacles, q_deg)
+    mask = cv2.threshold(cv2.medianBlur(img, 3), 110, 255, cv2.THRESH_BINARY_INV)[1]
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask)
+    members: dict[int, list[tuple[np.ndarray, float]]] = {}
+    for o in obstacles:
+        c_mm, area = footprint_centroid_mm(o)
+        if area < 1.0:
+            continue  # a point object (§6.6) has no silhouette
+        uv = cal.mm_to_px(c_mm)
+        label = int(labels[round(uv[1]), round(uv[0])])
+        assert label > 0, f"{o.name} is not dark at its centre"
+        members.setdefault(label, []).append((uv, area))
+    for label in range(1, count):
+        if stats[label, cv2.CC_STAT_AREA] <= 20:
+            continue  # a noise speck the median left
+        assert label in members, f"a blob at {centroids[label]} belongs to no obstacle"
+        uvs = np.array([uv for uv, _ in members[label]])
+        weights = np.array([a for _, a in members[label]])
+        expect = (uvs * weights[:, None]).sum(axis=0) / weights.sum()
+        assert math.dist(centroids[label], expect) < 2.0
+
+
+@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+def test_every_scene_renders_its_obstacles_where_they_are(path: Path) -> None:
+    """Every shipped scene file: each silhouette within 2 px of where the calibration puts it."""
+    scene = load_scene(path)
+    assert scene.obstacles
+    check_silhouettes(Camera(CAL, CameraNoise(), seed=11), scene.obstacles)
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_every_scenario_renders_its_obstacles_where_they_are(path: Path) -> None:
+    """At the start and at each event's end the silhouettes are where the obstacles are."""
+    sc = load_scenario(path)
+    cam = Camera(sc.camera.calibration, sc.camera.noise, seed=sc.seed)
+    for t in sorted({0.0, *(ev.end_s for ev in sc.events)}):
+        check_silhouettes(cam, sc.obstacles_at(t))
+
+
+def test_scenes_ship() -> None:
+    assert len(SCENES) >= 5 and len(SCENARIOS) >= 5
