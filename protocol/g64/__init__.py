@@ -1,0 +1,56 @@
+"""The G64 bus (§3.5): the register map, its backends, and the arm façade the controller uses.
+
+    async with open_register_map(args.g64) as regmap:
+        arm = G64Arm(regmap)
+        reading = await arm.cycle((0x80, 0x80, 0x80))
+"""
+
+from __future__ import annotations
+
+from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
+
+from protocol.g64.arm import ArmReading, EncoderUnwrapper, G64Arm, counts_to_deg, counts_to_raw, deg_to_counts
+from protocol.g64.memory import MemoryRegisterMap
+from protocol.g64.registers import RegisterMap
+from protocol.g64.remote import DEFAULT_TIMEOUT_S, RemoteRegisterMap, serve_register_map
+from protocol.keys import DEFAULT_CELL
+from protocol.transport import open_transport
+
+__all__ = [
+    "ArmReading",
+    "EncoderUnwrapper",
+    "G64Arm",
+    "MemoryRegisterMap",
+    "RegisterMap",
+    "RemoteRegisterMap",
+    "counts_to_deg",
+    "counts_to_raw",
+    "deg_to_counts",
+    "open_register_map",
+    "serve_register_map",
+]
+
+
+def open_register_map(
+    url: str,
+    *,
+    cell: str = DEFAULT_CELL,
+    party: str = "controller",
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+) -> RegisterMap:
+    """The register map a `--g64 URL` names (use as `async with open_register_map(url) as regmap`).
+
+    URLs: `memory://` (an in-process MemoryRegisterMap); any transport URL
+    (`zenoh[:?…]`, `serial:///dev/ttyX?baud=…`, `memory://NAME`) for a remote map
+    served over that transport, with `server=PARTY` in the query naming who serves
+    it (default "sim").
+    """
+    if url in ("memory://", "memory:"):
+        return MemoryRegisterMap()
+    parts = urlsplit(url)
+    query = parse_qs(parts.query)
+    server = query.pop("server", ["sim"])[-1]
+    transport_url = urlunsplit(parts._replace(query=urlencode(query, doseq=True, safe="/:,")))
+    return RemoteRegisterMap(
+        open_transport(transport_url), cell, server, timeout_s, party=party, owns_transport=True
+    )

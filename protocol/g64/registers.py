@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Mapping, Sequence
+from typing import Self
 
 from protocol.errors import RegisterError
 
@@ -65,5 +66,15 @@ class RegisterMap(abc.ABC):
         await self.write(values)
         return await self.read(addresses)
 
+    async def open(self) -> None:  # noqa: B027 - optional hook
+        """Connect the backend (remote maps open their transport); the default has nothing to do."""
+
     async def close(self) -> None:  # noqa: B027 - optional hook
         """Release the backend; the default has nothing to release."""
+
+    async def __aenter__(self) -> Self:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()

@@ -141,3 +141,20 @@ async def test_wait_for_signals_raises_shutdown() -> None:
     with pytest.raises(Shutdown, match="SIGTERM"):
         async with asyncio.timeout(TIMEOUT_S):
             await waiter
+
+
+async def test_remote_register_map_over_zenoh(tcp_port: int) -> None:
+    from protocol.g64 import G64Arm, MemoryRegisterMap, open_register_map, serve_register_map
+
+    backend = MemoryRegisterMap()
+    async with router(tcp_port), client(tcp_port) as sim_side:
+        server = asyncio.create_task(serve_register_map(Bus(sim_side, party="sim"), backend), name="test.g64")
+        try:
+            url = f"zenoh:?mode=client&connect=tcp/127.0.0.1:{tcp_port}&server=sim"
+            async with open_register_map(url, timeout_s=1.0) as regmap:
+                reading = await G64Arm(regmap).cycle((0xA0, 0x80, 0x60))
+                assert reading.counts == (0, 0, 0)
+                assert await backend.read([0xAF404, 0xAF504]) == b"\xa0\x60"
+        finally:
+            server.cancel()
+            await asyncio.gather(server, return_exceptions=True)

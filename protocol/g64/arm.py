@@ -1,0 +1,107 @@
+"""The arm as the controller sees it through the G64 bus: three DACs, three encoders, the limit byte.
+
+`G64Arm.cycle` is one servo-period bus cycle (write the DACs, read encoders and
+switches in one trip).  Encoders are 16-bit counters that wrap; `EncoderUnwrapper`
+turns successive raw readings into continuous counts (valid while a joint moves
+less than half the counter range, 32,768 counts ≈ 400°, between two readings).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.errors import RegisterError
+from protocol.g64.registers import (
+    COUNTER_MODULUS,
+    COUNTS_PER_DEG,
+    DAC_ADDRESSES,
+    ENCODER_ADDRESSES,
+    LIMIT_SWITCH_ADDRESS,
+    RegisterMap,
+)
+
+READ_CYCLE: tuple[int, ...] = (*(a for pair in ENCODER_ADDRESSES for a in pair), LIMIT_SWITCH_ADDRESS)
+"""Addresses one cycle reads: base hi, lo, shoulder hi, lo, elbow hi, lo, limits."""
+
+_CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class ArmReading:
+    """What one bus cycle read: raw 16-bit counts and the limit switches (True = made)."""
+
+    counts: tuple[int, int, int]
+    limits: tuple[bool, bool, bool]
+
+
+def parse_reading(data: bytes) -> ArmReading:
+    """The 7 bytes of `READ_CYCLE` → ArmReading."""
+    if len(data) != len(READ_CYCLE):
+        raise RegisterError(f"arm cycle read {len(data)} bytes, expected {len(READ_CYCLE)}")
+    counts = (data[0] << 8 | data[1], data[2] << 8 | data[3], data[4] << 8 | data[5])
+    switches = data[6]
+    return ArmReading(counts, (bool(switches & 1), bool(switches & 2), bool(switches & 4)))
+
+
+class G64Arm:
+    """The controller's handle on the arm: one call per servo period.
+
+    Args:
+        regmap: any backend (memory, the sim's plant, remote over a transport).
+    """
+
+    def __init__(self, regmap: RegisterMap) -> None:
+        self.regmap = regmap
+
+    async def cycle(self, dacs: tuple[int, int, int] | None) -> ArmReading:
+        """Write the three DACs (None: leave them) and read encoders and switches in one bus cycle."""
+        writes = {} if dacs is None else dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True))
+        return parse_reading(await self.regmap.exchange(writes, READ_CYCLE))
+
+
+class EncoderUnwrapper:
+    """Raw 16-bit counts → continuous counts, one reading at a time.
+
+    Args:
+        offset_counts: continuous counts of the first reading's raw value 0 (a calibration offset).
+    """
+
+    def __init__(self, offset_counts: tuple[int, int, int] = (0, 0, 0)) -> None:
+        self._offset = np.asarray(offset_counts, dtype=np.int64)
+        self._last_raw: npt.NDArray[np.int64] | None = None
+        self._total: npt.NDArray[np.int64] = self._offset.copy()
+
+    def update(self, raw: tuple[int, int, int] | npt.ArrayLike) -> tuple[int, int, int]:
+        """Feed one raw reading; returns continuous counts (the shortest way round since the last one)."""
+        now = np.asarray(raw, dtype=np.int64) % COUNTER_MODULUS
+        if self._last_raw is None:
+            # First reading: take the raw value as signed, so a joint just below zero reads negative.
+            self._total = self._offset + np.where(now >= COUNTER_MODULUS // 2, now - COUNTER_MODULUS, now)
+        else:
+            half = COUNTER_MODULUS // 2
+            self._total = self._total + (now - self._last_raw + half) % COUNTER_MODULUS - half
+        self._last_raw = now
+        t = self._total
+        return (int(t[0]), int(t[1]), int(t[2]))
+
+    def reset(self, counts: tuple[int, int, int]) -> None:
+        """Declare the current position to be `counts` (after calibrating against the limit switches)."""
+        self._total = np.asarray(counts, dtype=np.int64)
+
+
+def counts_to_deg(counts: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Continuous counts (..., 3) → degrees, 80 / 83 / 80 counts per degree."""
+    return np.asarray(counts, dtype=np.float64) / _CPD
+
+
+def deg_to_counts(q_deg: npt.ArrayLike) -> npt.NDArray[np.int64]:
+    """Degrees (..., 3) → nearest continuous counts."""
+    return np.rint(np.asarray(q_deg, dtype=np.float64) * _CPD).astype(np.int64)
+
+
+def counts_to_raw(counts: npt.ArrayLike) -> npt.NDArray[np.int64]:
+    """Continuous counts → what the 16-bit counters show."""
+    return np.asarray(counts, dtype=np.int64) % COUNTER_MODULUS
