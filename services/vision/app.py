@@ -1,0 +1,191 @@
+"""The vision daemon: one TaskGroup of frames, arm reports and signals (§3.4, §5).
+
+    vision.frames   camera → VisionCore (worker thread) → events → Data Processor (worker
+                    thread) → ENVIRONMENT-CHANGED, SOF/BLOCKED…/EOF, ALL-CLEAR
+    vision.robot    ROBOT-ENTERING / ROBOT-LEAVING from the controller
+    vision.state    the controller's State telemetry: where the arm is, for its mask
+    vision.signals  SIGINT/SIGTERM → Shutdown
+
+What goes out (DESIGN.md §4):
+
+- a confirmed change → ENVIRONMENT-CHANGED(seq, reason, frame_t) to the planner and
+  the controller, then the BLOCKED transfer to the planner (empty = SOF, EOF);
+- the bench has become empty (dark pixels below the background noise) → the empty
+  transfer (unless the last one already was) and ALL-CLEAR to the controller.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import Counter
+from contextlib import AsyncExitStack
+
+from protocol.bus import Bus
+from protocol.codes import Code
+from protocol.messages import (
+    CONTENT_BLOCKED,
+    AllClear,
+    EnvironmentChanged,
+    RobotEntering,
+    RobotLeaving,
+    State,
+)
+from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from services.vision.config import VisionConfig
+from services.vision.core import FrameResult, VisionCore, build_recogniser, default_calibration
+from services.vision.dataproc import DataProcessor
+from services.vision.pipeline import FrameError, calibration_scan
+from services.vision.sources import CameraImage, Source, open_source, read_image
+
+log = logging.getLogger(__name__)
+
+PLANNER = "planner"
+CONTROLLER = "controller"
+
+
+def build_core(cfg: VisionConfig) -> VisionCore:
+    """The per-frame logic for the configured camera, templates and reference."""
+    calibration = default_calibration(cfg.camera.width_px, cfg.camera.height_px)
+    reference = None
+    if cfg.camera.reference_file is not None:
+        reference = calibration_scan([read_image(cfg.camera.reference_file)], cfg.pipeline)
+    return VisionCore(cfg, calibration, build_recogniser(cfg), reference=reference)
+
+
+class VisionApp:
+    """The daemon's loops around one VisionCore, one Data Processor and one bus.
+
+    Args:
+        cfg: configuration.
+        bus: an open bus, party "vision".
+        source: where frames come from.
+        core: per-frame logic.
+        dataproc: obstacle models → BLOCKED transfer body.
+    """
+
+    def __init__(
+        self, cfg: VisionConfig, bus: Bus, source: Source, core: VisionCore, dataproc: DataProcessor
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.source = source
+        self.core = core
+        self.dataproc = dataproc
+        self.stats: Counter[str] = Counter()
+        self._change_seq = 0
+        self._last_body: bytes | None = None
+
+    def counters(self) -> dict[str, int]:
+        """Everything counted so far: frames, rejects by reason, events sent."""
+        return dict(self.stats + self.core.stats + self.source.stats)
+
+    async def frame_loop(self) -> None:
+        """Process every frame the source gives; bad frames are counted and skipped."""
+        async for shot in self.source.frames():
+            await self.handle(shot)
+        log.warning("camera source ended; the daemon keeps running (counters: %s)", self.counters())
+        await asyncio.Event().wait()
+
+    async def handle(self, shot: CameraImage) -> FrameResult | None:
+        """One frame through the pipeline and out as events."""
+        try:
+            result = await asyncio.to_thread(self.core.process, shot.image, shot.t)
+        except FrameError as err:
+            self.source.reject(err.reason, err)
+            return None
+        except Exception:  # a daemon survives any one bad frame
+            self.source.reject("pipeline-error", f"frame {shot.seq}")
+            log.exception("frame %d could not be processed", shot.seq)
+            return None
+        if result is not None:
+            await self.report(result)
+        return result
+
+    async def report(self, result: FrameResult) -> None:
+        """Send what a frame has shown."""
+        if result.change is not None:
+            change = result.change
+            self._change_seq += 1
+            msg = EnvironmentChanged(
+                seq=self._change_seq, reason=change.reason, frame_t=change.frame_t
+            )
+            log.info(
+                "environment changed (%s): %s",
+                change.reason,
+                ", ".join(
+                    f"{d.name}@({d.centre_mm[0]:.0f},{d.centre_mm[1]:.0f})"
+                    for d in change.detections
+                )
+                or "bench empty",
+            )
+            await self.bus.send(PLANNER, msg)
+            await self.bus.send(CONTROLLER, msg)
+            body = await asyncio.to_thread(self.dataproc.body, [d.model for d in change.detections])
+            await self._transfer(body)
+        if result.all_clear:
+            if self._last_body != b"":
+                await self._transfer(b"")
+            await self.bus.send(CONTROLLER, AllClear(frame_t=result.frame_t))
+            self.stats["all-clear"] += 1
+            log.info(
+                "all clear: %d dark px < noise level %d", result.dark_px, self.core.noise_level_px
+            )
+
+    async def _transfer(self, body: bytes) -> None:
+        transfer_id = await self.bus.send_transfer(PLANNER, CONTENT_BLOCKED, body)
+        self._last_body = body
+        self.stats["transfers"] += 1
+        log.info("transfer %d to the planner: %d bytes", transfer_id, len(body))
+
+    async def robot_loop(self) -> None:
+        """ROBOT-ENTERING / ROBOT-LEAVING from the controller (§3.4c)."""
+        async with self.bus.subscribe(
+            Code.ROBOT_ENTERING, Code.ROBOT_LEAVING, sender=CONTROLLER, maxsize=64
+        ) as envelopes:
+            async for env in envelopes:
+                msg = env.message
+                if isinstance(msg, RobotEntering):
+                    log.info("robot entering at %s", msg.q_deg)
+                    self.core.robot_entering(msg.q_deg, time.monotonic())
+                elif isinstance(msg, RobotLeaving):
+                    log.info("robot leaving at %s", msg.q_deg)
+                    self.core.robot_leaving()
+
+    async def state_loop(self) -> None:
+        """The controller's State telemetry (to whomever): the arm's configuration."""
+        async with self.bus.subscribe(
+            Code.STATE, sender=CONTROLLER, recipient="*", maxsize=4, latest_only=True
+        ) as envelopes:
+            async for env in envelopes:
+                if isinstance(env.message, State):
+                    self.core.arm_state(env.message.q_deg, time.monotonic())
+
+    async def serve(self) -> None:
+        """Run every loop until one fails or Shutdown is raised (by wait_for_signals)."""
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(wait_for_signals(), name="vision.signals")
+            tg.create_task(self.robot_loop(), name="vision.robot")
+            tg.create_task(self.state_loop(), name="vision.state")
+            tg.create_task(self.frame_loop(), name="vision.frames")
+
+
+async def run(cfg: VisionConfig) -> None:
+    """The daemon: open the bus, announce, serve until SIGINT/SIGTERM."""
+    core = await asyncio.to_thread(build_core, cfg)
+    async with AsyncExitStack() as stack:
+        bus = await stack.enter_async_context(open_bus(cfg.bus, "vision"))
+        await stack.enter_async_context(bus.announce())
+        app = VisionApp(cfg, bus, open_source(cfg.camera, bus), core, DataProcessor(cfg.data))
+        log.info(
+            "vision: camera %s, %dx%d, %d templates",
+            cfg.camera.url,
+            cfg.camera.width_px,
+            cfg.camera.height_px,
+            len(core.recogniser.templates),
+        )
+        try:
+            await app.serve()
+        except* Shutdown:
+            log.info("vision stopped; counters: %s", app.counters())

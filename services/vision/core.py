@@ -1,0 +1,216 @@
+"""The vision computer's per-frame logic, free of any I/O (so tests drive it frame by frame).
+
+    frame ─▶ calibration scan (first frames) ─▶ segment ─▶ hide the arm ─▶ regions
+          ─▶ recognise + model ─▶ movement / debounce ─▶ Change, all-clear
+
+While the arm is under the camera the pixels of its silhouette keep the state they had
+before it came (the picture's memory); everywhere else the picture is live.  When the
+arm's position is not known (ROBOT-ENTERING without fresh State messages) the whole
+picture is held, as the 1990 cell did (§3.4c).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.camera import CameraCalibration
+from cell.robot import RobotModel
+from services.vision.armmask import ArmMasker
+from services.vision.config import VisionConfig
+from services.vision.pipeline import (
+    Image,
+    Mask,
+    Reference,
+    RegionFinder,
+    as_gray,
+    calibration_scan,
+    check_size,
+    segment,
+    self_reference,
+)
+from services.vision.templates import Recogniser, load_templates
+from services.vision.tracker import Change, ChangeDetector, Detection
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class FrameResult:
+    """What one frame showed.
+
+    Args:
+        frame_t: the frame's time (Frame.t).
+        detections: every object in view now (not debounced).
+        dark_px: dark pixels in the picture (arm hidden), for the all-clear test.
+        change: a confirmed change of the picture, to be reported.
+        all_clear: the bench has just become empty (dark_px below the noise level).
+        arm_hidden_px: pixels hidden because the arm is over them.
+        process_s: time taken by the pipeline for this frame.
+    """
+
+    frame_t: float
+    detections: tuple[Detection, ...]
+    dark_px: int
+    change: Change | None
+    all_clear: bool
+    arm_hidden_px: int
+    process_s: float
+
+
+def describe(mask: Mask, finder: RegionFinder, recogniser: Recogniser) -> tuple[Detection, ...]:
+    """Regions of a binary picture → named, modelled objects (largest first)."""
+    out = []
+    for region in finder.find(mask):
+        match = recogniser.match(region.features)
+        out.append(Detection(match.name, match.error, region, recogniser.model(region, match)))
+    return tuple(out)
+
+
+def build_recogniser(cfg: VisionConfig) -> Recogniser:
+    """The recogniser with the configured template file."""
+    return Recogniser(
+        load_templates(cfg.recognition.templates_file),
+        unknown_error=cfg.recognition.unknown_error,
+        axis_tolerance_deg=cfg.recognition.axis_tolerance_deg,
+    )
+
+
+def default_calibration(width_px: int, height_px: int) -> CameraCalibration:
+    """The cell's camera (§5.3c) sampled at `width_px` × `height_px`."""
+    return CameraCalibration().for_resolution(width_px, height_px)
+
+
+class VisionCore:
+    """One camera's processing state: reference, picture memory, reported picture, flags.
+
+    Args:
+        cfg: the daemon's configuration.
+        calibration: the camera's pixel ↔ mm mapping; its size is the size frames must have.
+        recogniser: templates.
+        model: robot radii for the arm mask.
+        reference: a ready reference (from `camera.reference_file`); None = scan the first frames.
+    """
+
+    def __init__(
+        self,
+        cfg: VisionConfig,
+        calibration: CameraCalibration,
+        recogniser: Recogniser,
+        model: RobotModel | None = None,
+        reference: Reference | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.calibration = calibration
+        self.finder = RegionFinder(calibration, cfg.pipeline)
+        self.recogniser = recogniser
+        self.masker = ArmMasker(calibration, model or RobotModel(), cfg.events.arm_margin_mm)
+        self.detector = ChangeDetector(cfg.events)
+        self.stats: Counter[str] = Counter()
+        self.reference: Reference | None = None
+        self._scan: list[Image] = []
+        self._memory: Mask = np.zeros((calibration.height_px, calibration.width_px), dtype=np.bool_)
+        self.all_clear = False
+        self._arm_q: npt.NDArray[np.float64] | None = None
+        self._arm_t = -float("inf")
+        self._arm_entering = False
+        if reference is not None:
+            self._set_reference(reference)
+
+    @property
+    def noise_level_px(self) -> int:
+        """§3.4 background noise level: the all-clear threshold on the dark-pixel count."""
+        scanned = self.reference.noise_px if self.reference is not None else 0
+        ev = self.cfg.events
+        return max(ev.min_noise_px, int(np.ceil(ev.noise_factor * scanned)))
+
+    def _set_reference(self, reference: Reference) -> None:
+        check_size(reference.image, (self.calibration.height_px, self.calibration.width_px))
+        self.reference = reference
+
+    def robot_entering(self, q_deg: Sequence[float], now_s: float) -> None:
+        """ROBOT-ENTERING: the arm is coming under the camera at about `q_deg`."""
+        self._arm_entering = True
+        self.arm_state(q_deg, now_s)
+
+    def robot_leaving(self) -> None:
+        """ROBOT-LEAVING: the arm has gone; the picture is live everywhere again."""
+        self._arm_entering = False
+
+    def arm_state(self, q_deg: Sequence[float], now_s: float) -> None:
+        """The arm's configuration from the controller's State message (time.monotonic())."""
+        self._arm_q = np.asarray(q_deg, dtype=np.float64).reshape(3)
+        self._arm_t = now_s
+
+    def arm_mask(self, now_s: float) -> Mask | None:
+        """Pixels to hold from memory now: the arm's silhouette, everything, or None."""
+        q = self._arm_q
+        if q is not None and now_s - self._arm_t <= self.cfg.events.state_stale_s:
+            hidden = self.masker.mask(q)
+            return hidden if hidden.any() else None
+        if self._arm_entering:
+            return np.ones_like(self._memory)
+        return None
+
+    def process(
+        self, frame: npt.ArrayLike, frame_t: float, now_s: float | None = None
+    ) -> FrameResult | None:
+        """One frame; None while the calibration scan is still collecting frames.
+
+        Raises:
+            FrameError: the frame is not a grey image of the camera's size (nothing changes).
+        """
+        img = check_size(as_gray(frame), (self.calibration.height_px, self.calibration.width_px))
+        if self.reference is None:
+            self._scan.append(img)
+            if len(self._scan) >= self.cfg.camera.calibration_frames:
+                self._set_reference(calibration_scan(self._scan, self.cfg.pipeline))
+                self._scan = []
+            return None
+        start = time.perf_counter()
+        live = segment(img, self.reference, self.cfg.pipeline)
+        hidden = self.arm_mask(time.monotonic() if now_s is None else now_s)
+        picture = live if hidden is None else np.where(hidden, self._memory, live)
+        self._memory = picture
+        detections = describe(picture, self.finder, self.recogniser)
+        dark_px = int(np.count_nonzero(picture))
+        change = self.detector.update(detections, frame_t)
+        empty = not self.detector.reported and dark_px < self.noise_level_px
+        newly_clear = empty and not self.all_clear
+        if change is not None and change.detections:
+            self.all_clear = False
+        elif newly_clear:
+            self.all_clear = True
+        self.stats["frames"] += 1
+        return FrameResult(
+            frame_t=frame_t,
+            detections=detections,
+            dark_px=dark_px,
+            change=change,
+            all_clear=newly_clear,
+            arm_hidden_px=0 if hidden is None else int(np.count_nonzero(hidden)),
+            process_s=time.perf_counter() - start,
+        )
+
+
+def detect_image(
+    image: Image, cfg: VisionConfig, reference: Image | None = None
+) -> tuple[tuple[Detection, ...], float]:
+    """Objects in one image (calibration scaled to its size) and the time taken in s."""
+    start = time.perf_counter()
+    img = as_gray(image)
+    calibration = default_calibration(img.shape[1], img.shape[0])
+    ref = (
+        self_reference(img, cfg.pipeline)
+        if reference is None
+        else calibration_scan([reference], cfg.pipeline)
+    )
+    finder = RegionFinder(calibration, cfg.pipeline)
+    detections = describe(segment(img, ref, cfg.pipeline), finder, build_recogniser(cfg))
+    return detections, time.perf_counter() - start
