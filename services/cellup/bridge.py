@@ -76,28 +76,28 @@ class Bridge:
         async with self.line.subscribe(everything(), maxsize=1024) as samples:
             async for sample in samples:
                 self.up.received += 1
-                reason = self._check_up(sample.key, sample.payload)
+                reason, detail = self._check_up(sample.key, sample.payload)
                 if reason:
                     self.up.reject(reason)
-                    log.warning("up: dropped %s: %s", sample.key, reason)
+                    log.warning("up: dropped %s (%s): %s", sample.key, reason, detail)
                     continue
                 await self.zenoh.publish(sample.key, sample.payload)
                 self.up.sent += 1
 
-    def _check_up(self, keyexpr: str, payload: bytes) -> str:
-        """Why a message from the line may not go onto the network ("" = it may)."""
+    def _check_up(self, keyexpr: str, payload: bytes) -> tuple[str, str]:
+        """Why a message from the line may not go onto the network: (counted reason, detail); ("", "") = it may."""
         try:
             key = parse(keyexpr)
             decode(payload, expected=key.code)
         except DecodeError as err:
-            return f"undecodable: {err}"
+            return "undecodable", str(err)
         if key.cell != self.cell:
-            return f"cell {key.cell!r} is not this bridge's {self.cell!r}"
+            return "wrong cell", f"cell {key.cell!r} is not this bridge's {self.cell!r}"
         if key.sender != self.party:
-            return f"sender {key.sender!r} on {self.party!r}'s line"
+            return "wrong sender", f"sender {key.sender!r} on {self.party!r}'s line"
         if key.recipient == self.party:
-            return "addressed to the line's own party"
-        return ""
+            return "loop", "addressed to the line's own party"
+        return "", ""
 
     def summary(self) -> str:
         """Counters for the log."""

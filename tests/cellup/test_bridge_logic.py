@@ -44,7 +44,8 @@ async def test_both_directions_and_refusals(sides: tuple[Transport, Transport, T
         down = tg.create_task(bridge.run_down())
         up = tg.create_task(bridge.run_up())
         await asyncio.sleep(0.05)
-        async with far.subscribe("workcell/**") as at_far, peer.subscribe("workcell/**") as at_peer:
+        async with far.subscribe("workcell/rm501/*/planner/*") as at_far, \
+                peer.subscribe("workcell/*/*/controller/*") as at_peer:
             # network → line: addressed to the planner
             await peer.publish(key(CELL, "controller", "planner", Code.VIA_POINT), via)
             got = await first(at_far)
@@ -60,7 +61,11 @@ async def test_both_directions_and_refusals(sides: tuple[Transport, Transport, T
             await far.publish(key(CELL, "planner", "planner", Code.STOP), stop)
             await far.publish(key(CELL, "planner", "controller", Code.STATE), stop)  # payload is not a STATE
             await asyncio.sleep(0.1)
-            assert bridge.up.rejected == 5 and bridge.up.sent == 1
+            assert bridge.up.sent == 1
+            # (the memory hub also echoes the bridge's own down-going via-point: one more "wrong sender")
+            assert bridge.up.reasons["undecodable"] == 2  # garbage, and a STOP payload on a STATE key
+            assert bridge.up.reasons["wrong cell"] == 1 and bridge.up.reasons["loop"] == 1
+            assert bridge.up.reasons["wrong sender"] >= 1
             assert at_peer.qsize() == 0  # type: ignore[attr-defined]
             # still running after the garbage
             await far.publish(key(CELL, "planner", "controller", Code.STOP), stop)
