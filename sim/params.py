@@ -81,19 +81,22 @@ class FrictionParams:
         static_nm: torque that must be exceeded before a stationary joint moves.
         coulomb_nm: kinetic friction while moving (below static: no chatter at breakaway).
         viscous_nm_s_per_rad: mechanical viscous damping (the back-EMF damping is separate).
+        stribeck_deg_s: speed over which friction falls from static to Coulomb
+            (``F_c + (F_s − F_c)·exp(−(v/v_s)²)``), so a slow creep is caught by stiction.
     """
 
     static_nm: float
     coulomb_nm: float
     viscous_nm_s_per_rad: float
+    stribeck_deg_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.coulomb_nm <= self.static_nm:
             raise ValueError(
                 f"need 0 <= coulomb_nm <= static_nm, got {self.coulomb_nm}, {self.static_nm}"
             )
-        if self.viscous_nm_s_per_rad < 0:
-            raise ValueError("viscous_nm_s_per_rad must be >= 0")
+        if self.viscous_nm_s_per_rad < 0 or not self.stribeck_deg_s > 0:
+            raise ValueError("need viscous_nm_s_per_rad >= 0 and stribeck_deg_s > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,7 +235,8 @@ class PlantParams:
         joints: end stops, switches, encoders.
         start_deg: the configuration at power-up (default: park).
         physics_dt_s: the integration step; `Plant.step` sub-steps by it.
-        rest_speed_deg_s: below this a joint counts as stationary for static friction.
+        rest_speed_deg_s: below this a joint counts as stationary, and sticks if static
+            friction can hold it (about one encoder count in 0.12 s: slower creep is caught).
     """
 
     masses: MassParams = field(default_factory=MassParams)
@@ -247,7 +251,7 @@ class PlantParams:
     joints: JointRangeParams = field(default_factory=JointRangeParams)
     start_deg: Triple = PARK_DEG
     physics_dt_s: float = 1.0e-3
-    rest_speed_deg_s: float = 1.0e-4
+    rest_speed_deg_s: float = 0.1
 
     def __post_init__(self) -> None:
         if not 0 < self.physics_dt_s <= 5e-3:

@@ -12,7 +12,8 @@ Model (sim/PLANT.md has the derivation and the figures it reproduces):
 * Motors: V = R·i + L·di/dt + k·N·ω; the current is integrated exactly over a step
   (stable for any L/R), so the current follows torque and, when a joint is jammed,
   climbs to V/R as the back-EMF vanishes (§7.4).
-* Semi-implicit Euler at `physics_dt_s` (1 ms).  Static friction is a constraint:
+* Semi-implicit Euler at `physics_dt_s` (1 ms).  Friction follows a Stribeck curve
+  from static to Coulomb.  Static friction is a constraint:
   stationary joints stay stuck while the force needed to hold them is within their
   static friction; a moving joint whose velocity would cross zero stops exactly.  Jams,
   end stops and obstacle contacts are the same constraint with unlimited holding force
@@ -83,10 +84,13 @@ class Plant:
         self._kt = np.array([mo.torque_constant_nm_per_a for mo in p.motors])
         self._r_ohm = np.array([mo.resistance_ohm for mo in p.motors])
         self._l_h = np.array([mo.inductance_h for mo in p.motors])
+        with np.errstate(divide="ignore"):
+            self._r_per_l = self._r_ohm / self._l_h  # inf without inductance: current follows at once
         self._reflected = self._gear**2 * np.array([mo.rotor_inertia_kg_m2 for mo in p.motors])
         self._fs = np.array([f.static_nm for f in p.friction])
         self._fc = np.array([f.coulomb_nm for f in p.friction])
         self._visc = np.array([f.viscous_nm_s_per_rad for f in p.friction])
+        self._stribeck_rad_s = np.radians([f.stribeck_deg_s for f in p.friction])
         jr = p.joints
         self._stop_lo = np.radians(np.asarray(jr.lower_deg) - jr.stop_beyond_deg)
         self._stop_hi = np.radians(np.asarray(jr.upper_deg) + jr.stop_beyond_deg)
@@ -222,15 +226,20 @@ class Plant:
         """
         elbow, foretip = elbow_and_foretip(np.degrees(q))
         e_mm, f_mm = elbow[0], foretip[0]
-        pts = np.stack([e_mm / 2.0, (e_mm + f_mm) / 2.0, f_mm]) / 1000.0
         c1, s1 = math.cos(q[0]), math.sin(q[0])
-        r = pts[:, 0] * c1 + pts[:, 1] * s1
-        z = pts[:, 2]
         r_e = (e_mm[0] * c1 + e_mm[1] * s1) / 1000.0
         z_e = e_mm[2] / 1000.0
+        r_f = (f_mm[0] * c1 + f_mm[1] * s1) / 1000.0
+        z_f = f_mm[2] / 1000.0
+        r = np.array([r_e / 2.0, (r_e + r_f) / 2.0, r_f])
+        z = np.array([z_e / 2.0, (z_e + z_f) / 2.0, z_f])
         w = _FOREARM_POINT
-        jac_r = np.stack([-z, -w * (z - z_e)], axis=1)  # (points, joints 2..3)
-        jac_z = np.stack([r, w * (r - r_e)], axis=1)
+        jac_r = np.empty((3, 2))  # (points, joints 2..3)
+        jac_r[:, 0] = -z
+        jac_r[:, 1] = -w * (z - z_e)
+        jac_z = np.empty((3, 2))
+        jac_z[:, 0] = r
+        jac_z[:, 1] = w * (r - r_e)
         m = self._m_kg
         rd = jac_r @ qd[1:]
         zd = jac_z @ qd[1:]
@@ -281,8 +290,7 @@ class Plant:
         q, qd = self._q, self._qd
         back_emf = self._kt * self._gear * qd
         i_ss = (self._volts - back_emf) / self._r_ohm
-        with np.errstate(divide="ignore"):
-            decay = np.exp(-h * self._r_ohm / self._l_h)
+        decay = np.exp(-h * self._r_per_l)
         self._i_a = i_ss + (self._i_a - i_ss) * decay
         mass, bias, gravity, tilt, _ = self._arm(q, qd)
         force = self._gear * self._kt * self._i_a - bias - gravity - self._visc * qd
@@ -301,12 +309,15 @@ class Plant:
         cap_neg = np.where(hard_neg, np.inf, static)
         moving = np.abs(qd) > self._rest_rad_s
         stuck = ~moving
-        friction = -coulomb * np.sign(qd) * moving
+        kinetic = coulomb + (static - coulomb) * np.exp(-((qd / self._stribeck_rad_s) ** 2))
+        friction = -kinetic * np.sign(qd) * moving
         acc = np.zeros(3)
         while True:
             free = ~stuck
             acc[:] = 0.0
-            if free.any():
+            if free.all():
+                acc[:] = np.linalg.solve(mass, force + friction)
+            elif free.any():
                 acc[free] = np.linalg.solve(mass[np.ix_(free, free)], (force + friction)[free])
             push = force - mass @ acc  # force each stuck joint's constraint must resist
             up = stuck & (push > cap_pos)
@@ -314,8 +325,8 @@ class Plant:
             if not (up.any() or down.any()):
                 break
             stuck &= ~(up | down)
-            friction[up] = -coulomb[up]
-            friction[down] = coulomb[down]
+            friction[up] = -static[up]  # breakaway: the Stribeck curve starts at static friction
+            friction[down] = static[down]
 
         qd_new = np.where(stuck, 0.0, qd + acc * h)
         qd_new[moving & (np.sign(qd_new) != np.sign(qd))] = 0.0  # friction stops it exactly
@@ -354,3 +365,95 @@ class Plant:
             self._block_neg |= self._qd < 0
             self._qd = np.where(self._block_pos | self._block_neg, 0.0, self._qd)
         self._last_depth_mm = depth
+
+
+# ------------------------------------------------------ §8.4 identification experiments
+def _test_plant(params: PlantParams, q_deg: Sequence[float], joint: int) -> Plant:
+    """A quiet plant at `q_deg` (no current noise, encoder zero at 0°) with every other joint jammed."""
+    import dataclasses  # local: only the experiments rebuild parameters
+
+    quiet = dataclasses.replace(
+        params,
+        start_deg=(float(q_deg[0]), float(q_deg[1]), float(q_deg[2])),
+        current=dataclasses.replace(params.current, noise_a=0.0),
+        joints=dataclasses.replace(params.joints, random_zero=False),
+    )
+    plant = Plant(quiet, seed=None)
+    for other in {0, 1, 2} - {joint}:
+        plant.jam(other)
+    return plant
+
+
+def _moves(params: PlantParams, q_deg: Sequence[float], joint: int, code: int, direction: int, trial_s: float) -> bool:
+    """Whether one DAC code, held for `trial_s`, moves `joint` by a count in `direction`."""
+    plant = _test_plant(params, q_deg, joint)
+    start = plant.encoder_counts[joint]
+    dacs = [0x80, 0x80, 0x80]
+    dacs[joint] = code
+    plant.set_dacs(dacs)
+    plant.step(trial_s)
+    moved = (plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2) % COUNTER_MODULUS - COUNTER_MODULUS // 2
+    return moved * direction >= 1
+
+
+def breakaway_currents_a(
+    params: PlantParams, q_deg: Sequence[float], joint: int, trial_s: float = 0.1
+) -> tuple[float, float]:
+    """The §8.4i static test: the motor currents at which `joint` starts to move up and down.
+
+    As in the dissertation, the other joints are held, and the DAC output is raised one
+    bit at a time until the encoder shows motion (here by bisection over the 256 codes,
+    which gives the same code because motion is monotone in the drive).  The current is
+    the stall current at that code.  Gravity is then ``(i_up + i_down) / 2`` and the
+    static friction ``(i_up − i_down) / 2``.
+
+    Returns:
+        (i_up, i_down) in A; ``nan`` where even full drive does not move the joint.
+    """
+    found: list[float] = []
+    for direction in (1, -1):
+        lo, hi = (0, 0xFF) if direction > 0 else (0xFF, 0)
+        if not _moves(params, q_deg, joint, hi, direction, trial_s):
+            found.append(math.nan)
+            continue
+        if _moves(params, q_deg, joint, lo, direction, trial_s):
+            hi = lo
+        while abs(hi - lo) > 1:  # invariant: `hi` moves the joint, `lo` does not
+            mid = (lo + hi) // 2
+            if _moves(params, q_deg, joint, mid, direction, trial_s):
+                hi = mid
+            else:
+                lo = mid
+        volts = params.amplifier.motor_volts(hi)
+        found.append(volts / params.motors[joint].resistance_ohm)
+    return found[0], found[1]
+
+
+def steady_velocity(
+    params: PlantParams,
+    q_deg: Sequence[float],
+    joint: int,
+    code: int,
+    run_s: float = 1.5,
+    window_s: float = 0.5,
+) -> tuple[float, float]:
+    """The §8.4ii single-joint motion test: constant drive, the other joints held.
+
+    Returns:
+        (velocity in °/s from the encoder over the last `window_s`, mean current in A).
+    """
+    plant = _test_plant(params, q_deg, joint)
+    dacs = [0x80, 0x80, 0x80]
+    dacs[joint] = code
+    plant.set_dacs(dacs)
+    plant.step(run_s - window_s)
+    start = plant.encoder_counts[joint]
+    dt_s = params.physics_dt_s
+    n = max(1, round(window_s / dt_s))
+    current = 0.0
+    for _ in range(n):
+        plant.step(dt_s)
+        current += plant.true_currents_a[joint]
+    counts = (plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2) % COUNTER_MODULUS - COUNTER_MODULUS // 2
+    cpd = params.joints.counts_per_deg[joint]
+    return counts / cpd / (n * dt_s), current / n
