@@ -1,0 +1,368 @@
+"""`workcell sim`: the world as the daemons see it — plant, bench timeline, camera, G64 map.
+
+Two layers:
+
+* `SimWorld` (synchronous, no I/O): steps the plant at `rate_hz` with collision truth
+  attached (`sim.truth.CollisionTruth`, checked by the plant after every physics step),
+  applies the scenario timeline at the step it falls in, and returns what the outside
+  world should hear: camera frames due (at the scenario's fps, in simulated time),
+  motor-current batches and ground-truth events.  Everything is a function of the
+  scenario, the seed and the DAC inputs, so a run is deterministic for a seed.
+* `run(cfg)` (asyncio): one TaskGroup with the physics pacer (real time, ``--speed X``
+  times real time, or lock-step, where each controller bus cycle that reads an encoder
+  advances the world by one servo period), the publisher (renders frames off the loop
+  with `asyncio.to_thread` and sends FRAME → vision, MOTOR-CURRENTS → planner,
+  SIM-EVENT → operator), the G64 register-map server, and the optional serial G64
+  bridge on a pseudo-terminal.  SIGINT/SIGTERM stop it cleanly (`protocol.runtime`).
+
+Timestamps: in real-time mode a message's `t` is `time.time()` when the physics reached
+that instant (a frame's capture time); in the other modes it is the start's wall time
+plus simulated time, so downstream clocks follow the simulation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Sequence
+from contextlib import AsyncExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cell.obstacles import Obstacle
+from protocol.bus import Bus
+from protocol.g64 import serve_register_map
+from protocol.g64.registers import ENCODER_ADDRESSES, READABLE
+from protocol.messages import Frame, Message, MotorCurrents, SimEvent
+from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from sim.camera import Camera
+from sim.plant import Plant
+from sim.registers import PlantRegisterMap
+from sim.scenario import ObstacleEvent, Scenario, obstacle_detail
+from sim.truth import CollisionTruth, Contact
+
+log = logging.getLogger(__name__)
+
+MOTION_UPDATE_S = 0.01
+"""While an obstacle glides, collision truth gets its new position this often (sim time)."""
+
+_ENCODERS = frozenset(a for pair in ENCODER_ADDRESSES for a in pair)
+
+
+@dataclass(frozen=True, slots=True)
+class FrameJob:
+    """A frame to render: the bench and the arm at one simulated instant."""
+
+    seq: int
+    t_sim_s: float
+    obstacles: tuple[Obstacle, ...]
+    q_deg: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class CurrentsBatch:
+    """Motor currents sampled every physics step since `t0_sim_s` (A, rows = samples)."""
+
+    t0_sim_s: float
+    samples: tuple[tuple[float, float, float], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class WorldEvent:
+    """Ground truth for the operator: a timeline step or a collision."""
+
+    t_sim_s: float
+    kind: str
+    detail: dict[str, object]
+
+
+Output = FrameJob | CurrentsBatch | WorldEvent
+
+
+def timeline_event(ev: ObstacleEvent) -> WorldEvent:
+    """The SIM-EVENT for one timeline step, with the obstacle's parameters."""
+    kind = {"add": "obstacle-added", "move": "obstacle-moved", "remove": "obstacle-removed"}[ev.action]
+    detail: dict[str, object] = {"name": ev.name, "t_sim_s": ev.t_s, "obstacle": obstacle_detail(ev.obstacle)}
+    if ev.action == "move":
+        detail |= {"by_mm": list(ev.by_mm), "duration_s": ev.duration_s}
+    return WorldEvent(ev.t_s, kind, detail)
+
+
+def contact_event(contact: Contact) -> WorldEvent:
+    """The SIM-EVENT for the start of one contact between the arm and an obstacle or the bench."""
+    return WorldEvent(
+        contact.t_s,
+        "collision",
+        {"obstacle": contact.obstacle, "q_deg": list(contact.q_deg), "depth_mm": contact.depth_mm,
+         "t_sim_s": contact.t_s},
+    )
+
+
+class SimWorld:
+    """Plant + timeline + collision truth + the camera's and current sensor's schedules.
+
+    Args:
+        scenario: what happens on the bench.
+        rate_hz: physics steps per simulated second (the plant sub-steps further if needed).
+        currents_per_batch: samples per MOTOR-CURRENTS message (50 at 1 kHz = 20 messages/s).
+    """
+
+    def __init__(self, scenario: Scenario, rate_hz: float = 1000.0, currents_per_batch: int = 50) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+        if currents_per_batch < 1:
+            raise ValueError(f"currents_per_batch must be >= 1, got {currents_per_batch}")
+        self.scenario = scenario
+        self.rate_hz = float(rate_hz)
+        self.dt_s = 1.0 / self.rate_hz
+        self.currents_per_batch = currents_per_batch
+        self.truth = CollisionTruth(scenario.obstacles_at(0.0))
+        self.plant = Plant(scenario.plant, seed=scenario.seed, truth=self.truth)
+        self.obstacles: tuple[Obstacle, ...] = self.truth.obstacles
+        self.steps = 0
+        self.frames = 0
+        self._frame_period_s = 1.0 / scenario.camera.fps
+        self._next_frame_s = 0.0
+        self._contacts_seen = 0
+        self._last_motion_update_s = -math.inf
+        self._currents: list[tuple[float, float, float]] = []
+        self._currents_t0_s = 0.0
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time: the plant's clock."""
+        return self.plant.t_s
+
+    def start(self) -> list[Output]:
+        """What is true before the first step: the initial obstacles and the first frame."""
+        out: list[Output] = [
+            WorldEvent(0.0, "obstacle-added", {"name": o.name or f"obstacle-{i}", "t_sim_s": 0.0,
+                                               "obstacle": obstacle_detail(o)})
+            for i, o in enumerate(self.obstacles)
+        ]
+        out += self._frame_if_due()
+        return out
+
+    def _frame_if_due(self) -> list[Output]:
+        if self.t_s + 1e-9 < self._next_frame_s:
+            return []
+        self._next_frame_s += self._frame_period_s
+        self.frames += 1
+        return [FrameJob(self.frames, self.t_s, self.obstacles, self.plant.q_deg)]
+
+    def _apply_timeline(self, t0_s: float, t1_s: float) -> list[Output]:
+        """Bring the bench (and collision truth) up to t1_s; announce the events in (t0_s, t1_s]."""
+        started = self.scenario.events_between(t0_s, t1_s)
+        gliding = self.scenario.moving_at(t1_s)
+        finished = any(ev.action == "move" and t0_s < ev.end_s <= t1_s for ev in self.scenario.events)
+        due = gliding and t1_s - self._last_motion_update_s >= MOTION_UPDATE_S
+        if started or finished or due:
+            self.obstacles = self.scenario.obstacles_at(t1_s)
+            self.truth.set_obstacles(self.obstacles)
+            self._last_motion_update_s = t1_s
+        return [timeline_event(ev) for ev in started]
+
+    def advance(self, dt_s: float) -> list[Output]:
+        """Step the world by `dt_s` (a whole number of physics steps, at least one)."""
+        n = max(1, round(dt_s * self.rate_hz))
+        out: list[Output] = []
+        for _ in range(n):
+            t0 = self.t_s
+            self.plant.step(self.dt_s)
+            self.steps += 1
+            out += self._apply_timeline(t0, self.t_s)
+            contacts = self.truth.contacts
+            if len(contacts) > self._contacts_seen:
+                out += [contact_event(c) for c in contacts[self._contacts_seen:]]
+                self._contacts_seen = len(contacts)
+            if not self._currents:
+                self._currents_t0_s = self.t_s
+            self._currents.append(self.plant.currents_a)
+            if len(self._currents) >= self.currents_per_batch:
+                out.append(CurrentsBatch(self._currents_t0_s, tuple(self._currents)))
+                self._currents = []
+            out += self._frame_if_due()
+        return out
+
+
+class WorldRegisterMap(PlantRegisterMap):
+    """The plant's register map; in lock-step each encoder-reading cycle advances the whole world.
+
+    `PlantRegisterMap`'s own lock-step advances only the plant; here the timeline, the
+    camera schedule and the current batches move with it, and their outputs are handed
+    to `offer` (which must not block: it runs inside the bus cycle).
+    """
+
+    def __init__(self, world: SimWorld, lockstep_dt_s: float | None, offer: OutputSink) -> None:
+        super().__init__(world.plant)
+        self.world = world
+        self.step_s = lockstep_dt_s
+        self.offer = offer
+
+    async def read(self, addresses: Sequence[int]) -> bytes:
+        """Advance first (lock-step, valid encoder read), then read from that instant."""
+        if (
+            self.step_s is not None
+            and all(a in READABLE for a in addresses)
+            and any(a in _ENCODERS for a in addresses)
+        ):
+            for item in self.world.advance(self.step_s):
+                self.offer(item)
+        return await super().read(addresses)
+
+
+class OutputSink:
+    """A bounded queue of world outputs between the physics and the publisher.
+
+    `put` waits for room (back-pressure: a faster-than-real-time run slows down rather
+    than drop frames, so it stays deterministic); `__call__` never blocks and drops and
+    counts when full (lock-step cycles run inside the register server).
+    """
+
+    def __init__(self, maxsize: int = 256) -> None:
+        self.queue: asyncio.Queue[Output] = asyncio.Queue(maxsize)
+        self.dropped = 0
+
+    async def put(self, item: Output) -> None:
+        await self.queue.put(item)
+
+    def __call__(self, item: Output) -> None:
+        try:
+            self.queue.put_nowait(item)
+        except asyncio.QueueFull:
+            self.dropped += 1
+            log.warning("publisher is behind: dropped a %s (%d dropped so far)", type(item).__name__, self.dropped)
+
+
+@dataclass(frozen=True, slots=True)
+class SimConfig:
+    """What `workcell sim` was asked to do.
+
+    Args:
+        scenario_path: the scenario file.
+        rate_hz: physics rate.
+        speed: simulated seconds per wall second (1 = real time); ignored in lock-step.
+        lockstep_dt_s: if set, lock-step: each controller cycle advances the world this much.
+        duration_s: stop after this much simulated time (None: run until a signal).
+        serial_g64: also emulate the serial G64 bridge on a pseudo-terminal.
+        bus: the `protocol.runtime.add_bus_arguments` settings (argparse namespace or mapping).
+        chunk_s: simulated time stepped between two yields to the event loop.
+    """
+
+    scenario_path: Path
+    rate_hz: float = 1000.0
+    speed: float = 1.0
+    lockstep_dt_s: float | None = None
+    duration_s: float | None = None
+    serial_g64: bool = False
+    bus: object = None
+    chunk_s: float = 0.005
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"speed must be a finite number > 0, got {self.speed!r}")
+        if self.lockstep_dt_s is not None and not self.lockstep_dt_s > 0:
+            raise ValueError(f"lockstep step must be > 0, got {self.lockstep_dt_s!r}")
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s!r}")
+
+    @property
+    def real_time(self) -> bool:
+        return self.lockstep_dt_s is None and self.speed == 1.0
+
+
+class Publisher:
+    """Turns world outputs into messages: renders frames (off the loop) and sends everything."""
+
+    def __init__(self, bus: Bus, world: SimWorld, real_time: bool, epoch_s: float) -> None:
+        scenario = world.scenario
+        self.bus = bus
+        self.rate_hz = world.rate_hz
+        self.camera = Camera(scenario.camera.calibration, scenario.camera.noise,
+                             seed=int(np.random.SeedSequence(scenario.seed).generate_state(1)[0]))
+        self.real_time = real_time
+        self.epoch_s = epoch_s
+        self.sent: dict[str, int] = {"frame": 0, "motor-currents": 0, "sim-event": 0}
+
+    def stamp(self, t_sim_s: float) -> float:
+        """The wall-clock time a message carries for simulated instant `t_sim_s`."""
+        return time.time() if self.real_time else self.epoch_s + t_sim_s
+
+    async def publish(self, item: Output) -> None:
+        recipient: str
+        msg: Message
+        if isinstance(item, FrameJob):
+            t = self.stamp(item.t_sim_s)
+            image = await asyncio.to_thread(self.camera.render, item.obstacles, item.q_deg)
+            h, w = image.shape
+            recipient, msg = "vision", Frame(seq=item.seq, t=t, width=w, height=h, encoding="gray8",
+                                             data=image.tobytes())
+        elif isinstance(item, CurrentsBatch):
+            recipient, msg = "planner", MotorCurrents(t0=self.stamp(item.t0_sim_s), rate_hz=self.rate_hz,
+                                                      samples=item.samples)
+        else:
+            recipient, msg = "operator", SimEvent(t=self.stamp(item.t_sim_s), kind=item.kind, detail=item.detail)
+        await self.bus.send(recipient, msg)
+        self.sent[msg.code.value] += 1
+
+
+async def _physics(cfg: SimConfig, world: SimWorld, sink: OutputSink) -> None:
+    """Step the world against the wall clock (or as fast as `speed` allows) until the duration."""
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    while cfg.duration_s is None or world.t_s < cfg.duration_s - 1e-9:
+        for item in world.advance(cfg.chunk_s):
+            await sink.put(item)
+        delay = start + world.t_s / cfg.speed - loop.time()
+        if delay < -1.0 and cfg.real_time:
+            log.warning("physics is %.1f s behind real time", -delay)
+            start -= delay  # do not sprint to catch up; keep the pace from here
+        await asyncio.sleep(max(delay, 0.0))
+    log.info("reached the duration %.3f s of simulated time", world.t_s)
+    raise Shutdown()
+
+
+async def _until_duration(cfg: SimConfig, world: SimWorld) -> None:
+    """Lock-step: the controller moves time; stop once it has moved it past the duration."""
+    while cfg.duration_s is None or world.t_s < cfg.duration_s - 1e-9:
+        await asyncio.sleep(0.05)
+    raise Shutdown()
+
+
+async def _publish(publisher: Publisher, sink: OutputSink) -> None:
+    while True:
+        await publisher.publish(await sink.queue.get())
+
+
+async def run(cfg: SimConfig, scenario: Scenario) -> None:
+    """The sim daemon: returns after a clean shutdown (signal or the end of the duration)."""
+    world = SimWorld(scenario, cfg.rate_hz)
+    sink = OutputSink()
+    regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink)
+    async with AsyncExitStack() as stack:
+        bus = await stack.enter_async_context(open_bus(cfg.bus or {}, "sim"))
+        await stack.enter_async_context(bus.announce())
+        publisher = Publisher(bus, world, cfg.real_time, time.time())
+        for item in world.start():
+            await sink.put(item)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(wait_for_signals(), name="sim.signals")
+                tg.create_task(_publish(publisher, sink), name="sim.publish")
+                tg.create_task(serve_register_map(bus, regmap), name="sim.g64")
+                if cfg.lockstep_dt_s is None:
+                    tg.create_task(_physics(cfg, world, sink), name="sim.physics")
+                else:
+                    tg.create_task(_until_duration(cfg, world), name="sim.lockstep")
+        except* Shutdown:
+            pass
+        log.info(
+            "sim stopped at t=%.3f s: %d steps, %d frames sent, %d current batches, %d events, "
+            "%d contacts, %d outputs dropped",
+            world.t_s, world.steps, publisher.sent["frame"], publisher.sent["motor-currents"],
+            publisher.sent["sim-event"], len(world.truth.contacts), sink.dropped,
+        )
