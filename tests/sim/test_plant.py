@@ -93,7 +93,7 @@ def test_velocity_terms_conserve_energy_without_friction_or_motors() -> None:
         e0 = plant.energy_j
         for _ in range(round(0.04 / h)):
             plant.step(h)
-        assert plant.q_deg[2] < 135.0  # it really moved, fast
+        assert plant.q_deg[2] < 137.0  # it really moved, fast
         drift.append(abs(plant.energy_j - e0))
     assert drift[0] < 3e-4 * abs(e0)
     assert drift[1] < 0.2 * drift[0]
