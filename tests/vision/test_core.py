@@ -1,0 +1,107 @@
+"""VisionCore frame by frame on sim-rendered frames: events, all-clear, the arm's silhouette."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cell.obstacles import Box, Cylinder
+from services.vision.config import VisionConfig
+from services.vision.pipeline import FrameError
+from sim.camera import Camera
+from tests.vision.helpers import calibrated_core, feed
+
+CAN = Cylinder(centre_mm=(60.0, 330.0), diameter_mm=60.0, height_mm=140.0, name="beer can upright")
+BOX = Box(centre_mm=(-120.0, 250.0), size_mm=(110.0, 55.0, 35.0), name="matchbox flat")
+ARM_OVER_CAN = (80.0, 15.0, 150.0)
+"""Base 80°, shoulder 15°, elbow 150°: the forearm lies over the can at (60, 330)."""
+
+
+def test_calibration_then_all_clear_on_the_empty_bench(cfg: VisionConfig, camera: Camera) -> None:
+    core = calibrated_core(cfg, camera)
+    first, *rest = feed(core, camera, [], 20, t0=100.0)
+    assert first.all_clear and first.change is None
+    assert not any(r.all_clear or r.change or r.detections for r in rest)  # noise never triggers
+    assert all(r.dark_px < core.noise_level_px for r in rest)
+
+
+def test_appear_move_remove(cfg: VisionConfig, camera: Camera) -> None:
+    n = cfg.events.debounce_frames
+    core = calibrated_core(cfg, camera)
+    feed(core, camera, [], 1, t0=0.0)
+    appear = feed(core, camera, [CAN, BOX], n, t0=10.0)
+    assert [r.change for r in appear[:-1]] == [None] * (n - 1)
+    change = appear[-1].change
+    assert change is not None and change.reason == "appeared" and change.frame_t == 10.0
+    assert sorted(d.name for d in change.detections) == ["beer can upright", "matchbox flat"]
+    assert not core.all_clear
+
+    moved_can = Cylinder(centre_mm=(80.0, 330.0), diameter_mm=60.0, height_mm=140.0, name=CAN.name)
+    move = feed(core, camera, [moved_can, BOX], n, t0=20.0)
+    assert move[-1].change is not None and move[-1].change.reason == "moved"
+    assert move[-1].change.frame_t == 20.0
+
+    still = feed(core, camera, [moved_can, BOX], 5, t0=30.0)
+    assert all(r.change is None for r in still)
+
+    gone = feed(core, camera, [], n, t0=40.0)
+    last = gone[-1]
+    assert (
+        last.change is not None and last.change.reason == "removed" and last.change.detections == ()
+    )
+    assert last.all_clear and core.all_clear
+
+
+def test_obstacles_stay_visible_under_the_arm(cfg: VisionConfig, camera: Camera) -> None:
+    """With the arm's State known, its silhouette keeps the picture it hid: no false change."""
+    core = calibrated_core(cfg, camera)
+    feed(core, camera, [CAN, BOX], cfg.events.debounce_frames, t0=0.0)
+    assert len(core.detector.reported) == 2
+    u, v = np.rint(camera.calibration.mm_to_px(CAN.centre_mm)).astype(int)
+    assert core.masker.mask(ARM_OVER_CAN)[v, u], "the arm must hide the can for this test"
+    core.arm_state(ARM_OVER_CAN, now_s=0.0)
+    over = feed(core, camera, [CAN, BOX], 6, t0=10.0, q_deg=ARM_OVER_CAN)
+    assert all(r.arm_hidden_px > 0 and r.change is None for r in over)
+    assert sorted(d.name for d in over[-1].detections) == ["beer can upright", "matchbox flat"]
+    # A new object beside the arm is still seen while the arm is there.
+    cube = Box(centre_mm=(-150.0, 380.0), size_mm=(70.0, 70.0, 70.0), name="cube")
+    seen = feed(
+        core, camera, [CAN, BOX, cube], cfg.events.debounce_frames, t0=20.0, q_deg=ARM_OVER_CAN
+    )
+    assert seen[-1].change is not None and seen[-1].change.reason == "appeared"
+    assert "cube" in {d.name for d in seen[-1].change.detections}
+
+
+def test_robot_entering_without_state_freezes_the_picture(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    core = calibrated_core(cfg, camera)
+    feed(core, camera, [], 1, t0=0.0)
+    core.robot_entering(ARM_OVER_CAN, now_s=-10.0)  # a configuration too old to place the mask
+    frozen = feed(core, camera, [CAN], 5, t0=10.0, q_deg=ARM_OVER_CAN)
+    assert all(r.change is None and not r.detections for r in frozen)
+    core.robot_leaving()
+    after = feed(core, camera, [CAN], cfg.events.debounce_frames, t0=20.0)
+    assert after[-1].change is not None and after[-1].change.frame_t == 20.0
+
+
+def test_bad_frames_change_nothing(cfg: VisionConfig, camera: Camera) -> None:
+    core = calibrated_core(cfg, camera)
+    feed(core, camera, [CAN], 1, t0=0.0)
+    before = core.stats["frames"]
+    with pytest.raises(FrameError, match="wrong-size"):
+        core.process(np.zeros((120, 160), np.uint8), frame_t=1.0)
+    with pytest.raises(FrameError, match="bad-type"):
+        core.process(np.zeros((160, 256), np.int16), frame_t=1.0)
+    assert core.stats["frames"] == before
+    result = feed(core, camera, [CAN], cfg.events.debounce_frames - 1, t0=2.0)[-1]
+    assert result.change is not None  # the debounce count went on across the bad frames
+
+
+def test_wrong_size_during_the_scan_is_rejected(cfg: VisionConfig, camera: Camera) -> None:
+    from services.vision.core import VisionCore, build_recogniser
+
+    core = VisionCore(cfg, camera.calibration, build_recogniser(cfg))
+    with pytest.raises(FrameError):
+        core.process(np.zeros((10, 10), np.uint8), frame_t=0.0)
+    assert core.reference is None
