@@ -33,7 +33,7 @@ def _value(value: Any) -> str:
     if isinstance(value, enum.Flag):
         return str(value.name or int(value))
     if isinstance(value, float):
-        return f"{value:.3f}" if abs(value) < 1e6 else f"{value:.0f}"
+        return f"{value:.3f}"
     if isinstance(value, bytes):
         return f"<{len(value)} B>"
     if isinstance(value, tuple):

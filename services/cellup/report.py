@@ -19,11 +19,13 @@ anything.  Definitions (where the issue was silent, these are our decisions):
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from protocol.keys import Key
 from protocol.messages import (
+    AllClear,
     Collision,
     EndOfFile,
     EnvironmentChanged,
@@ -59,6 +61,7 @@ class Move:
     path_id: int
     moves: int | None = None
     goal_deg: tuple[float, float, float] | None = None
+    path_deg: tuple[tuple[float, float, float], ...] = ()
     start_t: float | None = None
     end_t: float | None = None
     final_q_deg: tuple[float, float, float] | None = None
@@ -110,11 +113,13 @@ class Recorder:
         self.trace = Trace()
         self.controller_path_id = 0
         self.controller_mode = ""
+        self.all_clear_t: list[float] = []
 
-    def locus(self, path_id: int, moves: int, goal_deg: tuple[float, float, float]) -> None:
+    def locus(self, path_id: int, path_deg: Sequence[tuple[float, float, float]]) -> None:
         """A complete trajectory locus went to the controller (the console reassembles it)."""
         move = self.moves.setdefault(path_id, Move(path_id))
-        move.moves, move.goal_deg = moves, goal_deg
+        move.path_deg = tuple(path_deg)
+        move.moves, move.goal_deg = len(move.path_deg), move.path_deg[-1]
 
     def offer(self, key: Key, msg: Message, rx_t: float) -> None:
         """Account for one message seen on the bus at wall-clock time `rx_t`."""
@@ -122,6 +127,8 @@ class Recorder:
         self.counts[name] = self.counts.get(name, 0) + 1
         if isinstance(msg, EnvironmentChanged) and key.recipient == "planner":
             self.replans.append(Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id))
+        elif isinstance(msg, AllClear) and key.recipient == "controller":
+            self.all_clear_t.append(msg.frame_t)
         elif isinstance(msg, EndOfFile) and key.sender == "planner" and key.recipient == "controller":
             for replan in self.replans:
                 if replan.eof_latency_ms is None:
@@ -177,7 +184,7 @@ class Recorder:
             if move.goal_deg is not None and move.final_q_deg is not None:
                 error = max(abs(a - b) for a, b in zip(move.goal_deg, move.final_q_deg, strict=True))
             moves.append(
-                {"path_id": move.path_id, "moves": move.moves, "goal_deg": move.goal_deg,
+                {"path_id": move.path_id, "moves": move.moves, "path_deg": move.path_deg, "goal_deg": move.goal_deg,
                  "goal_reached": move.goal_reached, "duration_s": move.duration_s,
                  "goal_error_deg": error, "superseded_by": move.superseded_by}
             )
@@ -188,6 +195,7 @@ class Recorder:
             "replan_latency_ms_max": max(latencies) if latencies else None,
             "moves": moves,
             "collisions": self.collisions,
+            "all_clear_t": self.all_clear_t,
             "detected_collisions": self.detected_collisions,
             "task_results": self.task_results,
             "message_counts": dict(sorted(self.counts.items())),

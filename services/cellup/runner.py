@@ -53,6 +53,9 @@ class CellOptions:
         ready_timeout_s: how long the daemons may take to announce themselves.
         verbose: -v flags passed to every daemon.
         extra: per daemon, further arguments (tests shorten timeouts this way).
+        embedded_router: start `workcell router`; False = join the router already on `port`
+            (a second cell on the same network).
+        daemons: which daemons to run (default all four).
     """
 
     scenario: Path
@@ -63,6 +66,8 @@ class CellOptions:
     ready_timeout_s: float = 30.0
     verbose: int = 0
     extra: dict[str, list[str]] = field(default_factory=dict)
+    embedded_router: bool = True
+    daemons: tuple[str, ...] = DAEMONS
 
 
 def _free_port() -> int:
@@ -132,8 +137,9 @@ class Cell:
     async def _start(self) -> None:
         # Unwound in reverse: daemons stop first (the console still watches the controller
         # park), then the watchers, the operator's session, the cables, and the router last.
-        self._stack.push_async_callback(self.supervisor.stop, "router")
-        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+        if self.options.embedded_router:
+            self._stack.push_async_callback(self.supervisor.stop, "router")
+            await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = await self._wire()
         self.bus = await self._stack.enter_async_context(open_bus(operator_config(self.command), "operator"))
@@ -142,14 +148,14 @@ class Cell:
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
         self._spawn(self._count_stream(), "cellup.frames")
-        for party in (*DAEMONS, *(("bridge",) if self.options.g64_serial else ())):
+        for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
             self._spawn(self._watch(party), f"cellup.alive.{party}")
         self._spawn(self._status(), "cellup.status")
-        for name in DAEMONS:
+        for name in self.options.daemons:
             await self.start_daemon(name)
         if self.options.g64_serial:
             await self.supervisor.start("bridge", workcell_argv(self._bridge_argv()))
-        await self.wait_alive(DAEMONS, self.options.ready_timeout_s)
+        await self.wait_alive(self.options.daemons, self.options.ready_timeout_s)
         self.console.line("cell", f"all daemons up on {self.endpoint} (cell {self.options.cell!r})")
 
     async def _wire(self) -> CellCommand:
@@ -239,7 +245,7 @@ class Cell:
         locus = decode_locus(body)
         goal = locus.moves[-1].q_deg if locus.moves else None
         if goal is not None:
-            self.recorder.locus(locus.path_id, len(locus.moves), tuple(goal))  # type: ignore[arg-type]
+            self.recorder.locus(locus.path_id, [tuple(m.q_deg) for m in locus.moves])  # type: ignore[misc]
         self.console.line(
             "cell", f"new trajectory locus path {locus.path_id} (task {locus.task_id}): "
             f"{len(locus.moves)} moves → {goal}"

@@ -38,8 +38,8 @@ def feed(rec: Recorder, items: list[tuple[Key, Message, float]]) -> None:
 
 def test_replan_latency_runs_from_the_camera_frame_to_the_controllers_new_path() -> None:
     rec = Recorder()
-    rec.locus(1, 2, (150.0, 20.0, 120.0))
-    rec.locus(2, 3, (150.0, 20.0, 120.0))
+    rec.locus(1, [(60.0, 5.0, 100.0), (150.0, 20.0, 120.0)])
+    rec.locus(2, [(60.0, 5.0, 100.0), (90.0, 5.0, 100.0), (150.0, 20.0, 120.0)])
     feed(rec, [
         (k("controller", "planner", Code.STATE), state(99.0, 0, "idle-task"), 99.0),
         (k("controller", "planner", Code.NEW_DEMAND), NewDemand(1, 0, MoveFlags.VITAL, (30.0, 5.0, 100.0), 100.0), 100.0),

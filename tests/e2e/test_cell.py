@@ -1,0 +1,140 @@
+"""The whole cell on real processes and a real router: the §6.6 demonstration and its failures.
+
+Each test starts `workcell router` and the four daemons as separate processes (the argv
+from services/cellup/commands.py), watches the protocol traffic as the operator, and
+judges the run on the sim's ground truth (SIM-EVENT collisions) and the controller's
+own markers (STATE, VIA-POINT, NEW-DEMAND).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cell.collision import clearance_mm
+from cell.obstacles import Cylinder
+from protocol.codes import Code
+from protocol.messages import State
+from services.cellup.commands import DAEMONS, daemon_argv
+from services.cellup.runner import Cell, CellOptions
+from services.cellup.supervisor import workcell_argv
+from sim.scenario import load_scenario
+from tests.e2e.conftest import SHORT_DEMO, next_message, until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
+
+CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
+TASKS = load_scenario(SHORT_DEMO).task_messages
+
+
+def replanned(cell: Cell, reason: str) -> bool:
+    return any(r.reason == reason and r.latency_ms is not None for r in cell.recorder.replans)
+
+
+def goal_reached(cell: Cell) -> bool:
+    return any(m.goal_reached for m in cell.recorder.moves.values())
+
+
+async def run_demonstration(cell: Cell) -> dict[str, object]:
+    """Tasks in, obstacle in, re-plan, obstacle out, all-clear and re-plan, goal reached."""
+    async with asyncio.TaskGroup() as tg:
+        tg.create_task(cell.run_tasks(TASKS), name="test.tasks")
+        await until(cell, lambda: replanned(cell, "appeared"), 40, "a re-plan after the beer can appeared")
+        await until(cell, lambda: replanned(cell, "removed") and bool(cell.recorder.all_clear_t), 40,
+                    "all-clear and a re-plan after the beer can was removed")
+        await until(cell, lambda: goal_reached(cell), 40, "the goal reached")
+    return cell.report()
+
+
+def assert_demonstration(report: dict[str, object]) -> None:
+    assert report["collisions"] == [], f"the sim recorded collisions: {report['collisions']}"
+    replans = report["replans"]
+    assert isinstance(replans, list) and replans
+    for replan in replans:
+        if replan["latency_ms"] is not None:
+            assert 0 < replan["latency_ms"] < 5_000, replan
+    moves = report["moves"]
+    assert isinstance(moves, list) and any(m["goal_reached"] and m["duration_s"] > 0 for m in moves)
+
+
+async def test_demonstration_replans_around_the_can_and_back(tmp_path: Path) -> None:
+    async with Cell(CellOptions(scenario=SHORT_DEMO, cell="e2e")) as cell:
+        for name in DAEMONS:  # the processes run exactly what compose.yaml runs, bar the endpoint
+            assert cell.supervisor.children[name].argv == workcell_argv(daemon_argv(cell.command, name))
+        report = await run_demonstration(cell)
+        avoiding = [m for m in cell.recorder.moves.values() if m.path_deg and m.path_id == _path_after(cell, "appeared")]
+        direct = [m for m in cell.recorder.moves.values() if m.path_deg and m.path_id == _path_after(cell, "removed")]
+    assert_demonstration(report)
+    assert report["exits"]["controller"] == [0], "the controller parked and exited cleanly"
+    # The path planned with the can on the bench keeps clear of it; the one after the
+    # all-clear is the direct one, straight through where the can stood.
+    assert avoiding and direct
+    assert _min_clearance(avoiding[0].path_deg) > 0
+    assert _min_clearance(direct[0].path_deg) < _min_clearance(avoiding[0].path_deg)
+
+
+def _path_after(cell: Cell, reason: str) -> int | None:
+    for replan in cell.recorder.replans:
+        if replan.reason == reason:
+            return replan.new_path_id
+    return None
+
+
+def _min_clearance(path_deg: tuple[tuple[float, float, float], ...]) -> float:
+    """Smallest gap to the can along the straight joint-space segments of a path, mm."""
+    path = np.asarray(path_deg, dtype=np.float64)
+    t = np.linspace(0.0, 1.0, 50)[:, None, None]
+    samples = (path[:-1][None] + t * (path[1:] - path[:-1])[None]).reshape(-1, 3)
+    return float(clearance_mm(samples, [CAN]).min())
+
+
+async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> None:
+    async with Cell(CellOptions(scenario=SHORT_DEMO, cell="e2e-kill")) as cell:
+        async with cell.messages(Code.STATE) as states:
+            await cell.send_task(TASKS[0][1])
+            await next_message(states, lambda m: isinstance(m, State) and m.path_id > 0 and m.mode == "following",
+                               30, "the controller following a path")
+            cell.kill("planner", signal.SIGKILL)
+            await cell.wait_alive(["planner"], 10, up=False)
+            held = await next_message(states, lambda m: isinstance(m, State) and m.mode == "holding", 15,
+                                      "the controller holding after the planner died")
+            assert held.path_id > 0
+            # Restart only the planner; the cell carries on without restarting anything else.
+            await cell.start_daemon("planner")
+            await cell.wait_alive(["planner"], 30)
+            await cell.send_task(TASKS[0][1].__class__(**{**_fields(TASKS[0][1]), "task_id": 2}))
+            await next_message(states, lambda m: isinstance(m, State) and m.path_id > held.path_id, 30,
+                               "a new path after the planner came back")
+            await until(cell, lambda: goal_reached(cell), 40, "the goal reached after the restart")
+        for name in ("sim", "vision", "controller"):
+            assert len(cell.supervisor.children[name].exits) == 0, f"{name} was restarted or died"
+    assert cell.report()["collisions"] == []
+
+
+def _fields(msg: object) -> dict[str, object]:
+    return {name: getattr(msg, name) for name in msg.__dataclass_fields__}  # type: ignore[attr-defined]
+
+
+async def test_serial_links_and_g64_over_the_bridge() -> None:
+    options = CellOptions(scenario=SHORT_DEMO, cell="e2e-serial", serial_links=True, g64_serial=True)
+    async with Cell(options) as cell:
+        assert any("--link" in child.argv for child in cell.supervisor.children.values())
+        report = await run_demonstration(cell)
+    assert_demonstration(report)
+
+
+async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
+    async with Cell(CellOptions(scenario=SHORT_DEMO, cell="a")) as a:
+        options_b = CellOptions(scenario=SHORT_DEMO, cell="b", port=a.port, embedded_router=False)
+        async with Cell(options_b) as b:
+            await a.send_task(TASKS[0][1])
+            await until(a, lambda: goal_reached(a), 40, "cell a's goal reached")
+        b_counts = b.report()["message_counts"]
+    a_counts = a.report()["message_counts"]
+    assert not any(k.startswith("operator>planner:task") for k in b_counts), "cell b got cell a's task"
+    assert a_counts.get("operator>planner:task") == 1
+    assert not any(m.path_id > 0 for m in b.recorder.moves.values()), "cell b moved on cell a's task"
