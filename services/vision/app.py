@@ -79,7 +79,9 @@ class VisionApp:
 
     def counters(self) -> dict[str, int]:
         """Everything counted so far: frames, rejects by reason, events sent."""
-        return dict(self.stats + self.core.stats + self.source.stats)
+        bus = Counter(self.bus.stats.reasons)
+        bus["bus-dropped"] = self.bus.stats.dropped
+        return dict(self.stats + self.core.stats + self.source.stats + bus)
 
     async def frame_loop(self) -> None:
         """Process every frame the source gives; bad frames are counted and skipped."""
