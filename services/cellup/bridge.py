@@ -1,7 +1,7 @@
 """`workcell bridge`: one serial line joined to the Zenoh network as one named party.
 
     workcell bridge --serial serial:///dev/ttyUSB0?baud=115200 --party vision [bus args]
-                    [--message CODE ...] [--no-announce]
+                    [--message CODE ...] [--no-liveliness]
 
 The machine at the far end of the cable is party NAME (fig 3.12: one computer on an
 RS-232 line while the rest of the cell is on Zenoh).  Every message addressed to NAME
@@ -9,9 +9,12 @@ on Zenoh goes down the line; every message coming up the line is checked — a w
 key of this cell, sent by NAME, not addressed to NAME, a payload that decodes as the
 key's message — and published on Zenoh unchanged.  Anything else is logged, counted and
 dropped; the bridge keeps running.  `--message` restricts what goes down the line (the
-controller's G64 hookup needs only g64-reply).  The bridge holds NAME's liveliness token
-on Zenoh (unless `--no-announce`, for a party that is on Zenoh already) and its own
-"bridge" token.
+controller's G64 hookup needs only g64-reply).
+
+Liveliness is mirrored both ways: NAME's heartbeat on the line becomes NAME's token on
+Zenoh, and every other party's Zenoh token becomes a heartbeat on the line, so watchdogs
+on either side see the truth (`--no-liveliness` for a party that is on Zenoh already,
+like the controller behind its G64 line).  The bridge also holds its own "bridge" token.
 """
 
 from __future__ import annotations
@@ -107,6 +110,31 @@ class Bridge:
         )
 
 
+async def mirror_liveliness(source: Transport, target: Transport, pattern: str, skip: str = "") -> None:
+    """Hold a token on `target` for every token matching `pattern` alive on `source` (but `skip`)."""
+    held: dict[str, asyncio.Task[None]] = {}
+
+    async def hold(keyexpr: str) -> None:
+        async with target.liveliness_token(keyexpr):
+            await asyncio.Event().wait()
+
+    try:
+        async with source.watch_liveliness(pattern) as changes:
+            async for keyexpr, is_alive in changes:
+                if keyexpr == skip:
+                    continue
+                if is_alive and keyexpr not in held:
+                    held[keyexpr] = asyncio.create_task(hold(keyexpr), name=f"bridge.token[{keyexpr}]")
+                    log.info("liveliness: %s is up (mirrored)", keyexpr)
+                elif not is_alive and keyexpr in held:
+                    held.pop(keyexpr).cancel()
+                    log.info("liveliness: %s is gone (mirrored)", keyexpr)
+    finally:
+        for task in held.values():
+            task.cancel()
+        await asyncio.gather(*held.values(), return_exceptions=True)
+
+
 async def _report(bridge: Bridge) -> None:
     while True:
         await asyncio.sleep(STATS_PERIOD_S)
@@ -122,8 +150,11 @@ async def run(args: argparse.Namespace) -> None:
         async with bus.announce():
             try:
                 async with asyncio.TaskGroup() as tg:
-                    if args.announce:
-                        tg.create_task(_hold_token(bus.transport, alive(bus.cell, args.party)), name="bridge.token")
+                    if args.liveliness:
+                        party_token = alive(bus.cell, args.party)
+                        tg.create_task(mirror_liveliness(line, bus.transport, party_token), name="bridge.alive.up")
+                        tg.create_task(mirror_liveliness(bus.transport, line, alive(bus.cell, "*"), skip=party_token),
+                                       name="bridge.alive.down")
                     tg.create_task(bridge.run_down(), name="bridge.down")
                     tg.create_task(bridge.run_up(), name="bridge.up")
                     tg.create_task(_report(bridge), name="bridge.stats")
@@ -133,11 +164,6 @@ async def run(args: argparse.Namespace) -> None:
         log.info("bridge %s stopped: %s", args.party, bridge.summary())
 
 
-async def _hold_token(transport: Transport, keyexpr: str) -> None:
-    async with transport.liveliness_token(keyexpr):
-        await asyncio.Event().wait()
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell bridge` options (plus the common bus arguments)."""
     parser = argparse.ArgumentParser(prog="workcell bridge", description=__doc__.split("\n\n")[0])
@@ -145,8 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--party", required=True, choices=PARTIES, help="who is at the far end of the line")
     parser.add_argument("--message", action="append", default=[], choices=[c.value for c in Code],
                         help="send only these messages down the line (repeatable; default all)")
-    parser.add_argument("--no-announce", dest="announce", action="store_false",
-                        help="do not hold the party's liveliness token (it is on Zenoh already)")
+    parser.add_argument("--no-liveliness", dest="liveliness", action="store_false",
+                        help="do not mirror liveliness tokens (the party is on Zenoh already)")
     parser.add_argument("-v", "--verbose", action="count", default=0)
     add_bus_arguments(parser)
     return parser

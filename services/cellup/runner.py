@@ -179,7 +179,7 @@ class Cell:
     def _bridge_argv(self) -> list[str]:
         """`workcell bridge` joining the controller's G64 line to the bus as the controller."""
         return ["bridge", "--serial", self._bridge_url, "--party", "controller",
-                "--message", Code.G64_REPLY.value, "--no-announce", *bus_argv(self.command, "bridge")]
+                "--message", Code.G64_REPLY.value, "--no-liveliness", *bus_argv(self.command, "bridge")]
 
     async def start_daemon(self, name: str) -> None:
         """Start (or restart) one daemon with its argv from the shared builder."""
