@@ -200,13 +200,20 @@ class IdleConfig:
 class CalibrationConfig:
     """Limit-switch calibration and park (§3.6).
 
+    Each joint in turn is servoed along a slowly moving target towards its switch:
+    fast until the switch makes, back off, then very slowly to catch the switch's
+    edge to within a count or two; the others hold still.
+
     Args:
-        enabled: calibrate at start (off: the encoders' zero is taken as calibrated).
-        order: joints in the safe order: shoulder, then elbow, then base.
-        direction: per joint (base, shoulder, elbow), the sign of the drive towards its switch.
+        enabled: calibrate at start (off: the counters' power-up value is taken as zero).
+        order: joints in the safe order: shoulder, then elbow, then base (§3.6).
+        direction: per joint (base, shoulder, elbow), the sign of the motion towards its switch
+            (the sim's switches sit at the upper ends: shoulder up, elbow raised, base clockwise).
         switch_deg: per joint, the angle at which its limit switch makes.
-        drive: the slow drive used (fraction of full).
-        timeout_s: give up (fault) if a switch has not made within this time.
+        speed_deg_s: the search speed.
+        slow_speed_deg_s: the speed of the final approach to the switch's edge.
+        backoff_deg: how far to back off before the final approach.
+        travel_deg: give up (fault) if a switch has not made within this much travel.
         park: park at `cell.robot.PARK_DEG` afterwards.
     """
 
@@ -214,8 +221,10 @@ class CalibrationConfig:
     order: tuple[int, int, int] = (1, 2, 0)
     direction: tuple[int, int, int] = (1, 1, 1)
     switch_deg: tuple[float, float, float] = UPPER_DEG
-    drive: float = 0.12
-    timeout_s: float = 60.0
+    speed_deg_s: float = 20.0
+    slow_speed_deg_s: float = 1.0
+    backoff_deg: float = 1.0
+    travel_deg: float = 320.0
     park: bool = True
 
     def __post_init__(self) -> None:
@@ -223,9 +232,8 @@ class CalibrationConfig:
             raise ValueError(f"calibration.order must be a permutation of 0, 1, 2, got {self.order}")
         if any(d not in (1, -1) for d in self.direction):
             raise ValueError("calibration.direction entries must be +1 or -1")
-        if not 0 < self.drive <= 0.5:
-            raise ValueError(f"calibration.drive must be in (0, 0.5], got {self.drive}")
-        _positive(self, "timeout_s")
+        for name in ("speed_deg_s", "slow_speed_deg_s", "backoff_deg", "travel_deg"):
+            _positive(self, name)
 
 
 @dataclass(frozen=True, slots=True)

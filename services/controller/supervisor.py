@@ -181,7 +181,7 @@ class Supervisor:
         self.detector = CollisionDetector(cfg.safety, COUNTS_PER_DEG)
         self.stats = SupervisorStats()
         self._decel_cpp2 = np.array([law.decel_cpp2 for law in self._laws])
-        self._state_every = max(1, round(servo.rate_hz / cfg.telemetry.state_rate_hz))
+        self.state_every = max(1, round(servo.rate_hz / cfg.telemetry.state_rate_hz))
         self._cycles = 0
 
         self.mode = Mode.CALIBRATING
@@ -263,8 +263,14 @@ class Supervisor:
             self._hold_here("empty locus")
         else:
             self._next_move()
-        self._send_state()
+        self.send_state()
         return True
+
+    def _refuse_locus(self, locus: Locus, why: str) -> bool:
+        self.stats.loci_rejected += 1
+        self.stats.reject(why)
+        log.warning("locus %d refused: %s", locus.path_id, why)
+        return False
 
     def lut_change(self, msg: LutChange) -> bool:
         """Record a §7.3 table change; applies at once if it names the current move."""
@@ -317,8 +323,8 @@ class Supervisor:
             self.dacs = ZERO_DACS
         else:
             self.dacs = self._drive(counts, dt_s)
-        if self._cycles % self._state_every == 0:
-            self._send_state()
+        if self._cycles % self.state_every == 0:
+            self.send_state()
         return self.dacs
 
     def _drive(self, counts: IntArray, dt_s: float) -> tuple[int, int, int]:
@@ -460,7 +466,7 @@ class Supervisor:
         self.servo.reset()
         self.detector.reset()
         self.dacs = ZERO_DACS
-        self._send_state()
+        self.send_state()
 
     def _collision(self, joint: int, error: IntArray) -> None:
         self.stats.collisions += 1
@@ -469,7 +475,8 @@ class Supervisor:
         self._emit(Collision("controller", joint, self.q_deg, self._now(), reason))
         self._stop(f"collision, {reason}")
 
-    def _send_state(self) -> None:
+    def send_state(self) -> None:
+        """Emit one STATE (telemetry, and at once on accepting a locus)."""
         target = self._move.target_deg if self._move is not None else (
             _q(self._hold_counts / CPD) if self._hold_counts is not None else self.q_deg
         )

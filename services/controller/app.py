@@ -1,0 +1,311 @@
+"""The controller daemon: one TaskGroup owning the servo loop, the inbox, the outbox and the watchdog.
+
+    servo     fixed-rate loop: G64 bus cycle → Supervisor.cycle → DACs (calibration first)
+    inbox     messages addressed to the controller → the supervisor (trajectory transfers
+              through protocol.transfer.TransferReceiver: only complete, intact loci)
+    outbox    the supervisor's messages → the bus (bounded; telemetry is dropped first)
+    watchdog  the planner's liveliness → Supervisor.planner_alive
+
+The arm is reached only through a `RegisterMap` (`--g64 URL`, or handed in by a test).
+Whatever ends the daemon — SIGINT/SIGTERM, cancellation, an unhandled fault — the
+`finally` writes zero drive (0x80) to every DAC before the register map closes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable
+from contextlib import AsyncExitStack
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.camera import CameraCalibration
+from protocol.bus import Bus
+from protocol.codes import Code
+from protocol.errors import DecodeError, RegisterError, TransportError
+from protocol.g64 import EncoderUnwrapper, G64Arm, RegisterMap, open_register_map
+from protocol.g64.registers import DAC_ADDRESSES
+from protocol.messages import (
+    CONTENT_TRAJECTORY,
+    AllClear,
+    EndOfFile,
+    EnvironmentChanged,
+    LutChange,
+    Message,
+    RobotEntering,
+    RobotLeaving,
+    StartOfFile,
+    State,
+    Stop,
+    Trajectory,
+)
+from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from protocol.transfer import Locus, TransferReceiver, decode_locus
+from services.controller.calibration import Calibrator, Switches
+from services.controller.config import ControllerConfig
+from services.controller.servo import ZERO_DACS, CycleClock
+from services.controller.supervisor import Mode, Supervisor, WorkArea
+
+log = logging.getLogger(__name__)
+
+IntArray = npt.NDArray[np.int64]
+
+INBOX_CODES: tuple[Code, ...] = (
+    Code.START_OF_FILE,
+    Code.TRAJECTORY,
+    Code.END_OF_FILE,
+    Code.ENVIRONMENT_CHANGED,
+    Code.ALL_CLEAR,
+    Code.LUT_CHANGE,
+    Code.STOP,
+)
+"""What the controller listens to (DESIGN.md §4)."""
+
+SEND_TIMEOUT_S = 1.0
+SHUTDOWN_TIMEOUT_S = 2.0
+LINK_FAILURES_TO_STOP = 3
+"""Consecutive failed bus cycles after which the supervisor stops the arm."""
+
+
+def recipient_of(msg: Message) -> str:
+    """Who each outgoing message is for: entering/leaving to vision, the rest to the planner."""
+    return "vision" if isinstance(msg, RobotEntering | RobotLeaving) else "planner"
+
+
+@dataclass(slots=True)
+class AppStats:
+    """Counters of the daemon's own I/O."""
+
+    cycles: int = 0
+    link_failures: int = 0
+    outbox_dropped: int = 0
+    send_failures: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected input."""
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+
+class ControllerApp:
+    """The controller daemon over one bus and one register map.
+
+    Args:
+        cfg: configuration.
+        bus: the cell bus (opened by the caller).
+        regmap: the arm's register map (opened by the caller).
+        throttled: keep to real time (False: lock-step simulated time, for tests and benchmarks).
+        work_area: the camera area test; default `CameraCalibration().work_area_contains`.
+        on_cycle: called after every cycle with the supervisor (tests record joint angles with it).
+    """
+
+    def __init__(
+        self,
+        cfg: ControllerConfig,
+        bus: Bus,
+        regmap: RegisterMap,
+        *,
+        throttled: bool = True,
+        work_area: WorkArea | None = None,
+        on_cycle: Callable[[Supervisor], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.arm = G64Arm(regmap)
+        self.clock = CycleClock(cfg.servo.period_s, throttled=throttled)
+        area = work_area if work_area is not None else CameraCalibration().work_area_contains
+        self.outbox: asyncio.Queue[Message] = asyncio.Queue(cfg.telemetry.outbox_size)
+        self.supervisor = Supervisor(cfg, area, self._emit, self.clock.now)
+        self.receiver = TransferReceiver(CONTENT_TRAJECTORY)
+        self.unwrapper = EncoderUnwrapper()
+        self.stats = AppStats()
+        self.ready = asyncio.Event()
+        self._on_cycle = on_cycle
+        self._dacs: tuple[int, int, int] = ZERO_DACS
+
+    # ------------------------------------------------------------------ run
+
+    async def run(self, *, signals: bool = False) -> None:
+        """Run until cancelled (or, with `signals`, SIGINT/SIGTERM raise Shutdown); DACs to zero on the way out."""
+        try:
+            async with AsyncExitStack() as stack:
+                inbox = await stack.enter_async_context(self.bus.subscribe(*INBOX_CODES, maxsize=1024))
+                await stack.enter_async_context(self.bus.announce())
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self._outbox_loop(), name="controller.outbox")
+                    tg.create_task(self._inbox_loop(inbox), name="controller.inbox")
+                    tg.create_task(self._watchdog(), name="controller.watchdog")
+                    tg.create_task(self._servo_loop(), name="controller.servo")
+                    if signals:
+                        tg.create_task(wait_for_signals(), name="controller.signals")
+        except BaseException as err:
+            if not _is_shutdown(err):
+                self.supervisor.fault(repr(err))
+            raise
+        finally:
+            await self._zero_drive()
+
+    async def _zero_drive(self) -> None:
+        """Zero drive on every DAC; best effort, bounded in time."""
+        try:
+            async with asyncio.timeout(SHUTDOWN_TIMEOUT_S):
+                await self.arm.regmap.write(dict(zip(DAC_ADDRESSES, ZERO_DACS, strict=True)))
+            self._dacs = ZERO_DACS
+            log.info("DACs at zero drive")
+        except (TimeoutError, TransportError, RegisterError) as err:
+            log.error("could not zero the DACs on the way out: %s", err)
+
+    # ------------------------------------------------------------------ servo
+
+    async def _read(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches]:
+        reading = await self.arm.cycle(dacs)
+        counts = np.asarray(self.unwrapper.update(reading.counts), dtype=np.int64)
+        return counts, reading.limits
+
+    async def _cycle(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches, float]:
+        """Wait for the next cycle, then one bus cycle (used by the calibration)."""
+        dt = await self.clock.tick()
+        counts, limits = await self._read(dacs)
+        self.stats.cycles += 1
+        self._dacs = dacs
+        if self.stats.cycles % self.supervisor.state_every == 0:
+            self.supervisor.counts, self.supervisor.dacs = counts, dacs
+            self.supervisor.send_state()
+        return counts, limits, dt
+
+    async def _servo_loop(self) -> None:
+        counts, limits = await self._read(ZERO_DACS)
+        if self.cfg.calibration.enabled:
+            self.supervisor.mode = Mode.CALIBRATING
+            calibrator = Calibrator(
+                self.cfg.calibration,
+                self.supervisor.servo,
+                self.supervisor.strategic.optimum,
+                self._cycle,
+                (counts, limits),
+                self.cfg.servo.period_s,
+            )
+            offsets = await calibrator.run()
+            counts = calibrator.counts + offsets
+            self.unwrapper.reset((int(counts[0]), int(counts[1]), int(counts[2])))
+            self.supervisor.servo.reset()
+        self.supervisor.start(counts)
+        self.ready.set()
+        failures = 0
+        while True:
+            dt = await self.clock.tick()
+            try:
+                counts, _ = await self._read(self._dacs)
+            except (TransportError, RegisterError) as err:
+                failures += 1
+                self.stats.link_failures += 1
+                log.warning("G64 cycle failed (%d in a row): %s", failures, err)
+                if failures == LINK_FAILURES_TO_STOP:
+                    self.supervisor.stop(f"G64 link failing: {err}")
+                self._dacs = ZERO_DACS
+                continue
+            failures = 0
+            self.stats.cycles += 1
+            self._dacs = self.supervisor.cycle(counts, dt)
+            if self._on_cycle is not None:
+                self._on_cycle(self.supervisor)
+
+    # ------------------------------------------------------------------ messages
+
+    def _emit(self, msg: Message) -> None:
+        """Queue one outgoing message without blocking; on overflow telemetry goes first."""
+        if self.outbox.full():
+            self.stats.outbox_dropped += 1
+            if isinstance(msg, State):
+                return
+            log.warning("outbox full: dropping the oldest message to keep %s", msg.code.value)
+            self.outbox.get_nowait()
+        self.outbox.put_nowait(msg)
+
+    async def _outbox_loop(self) -> None:
+        while True:
+            msg = await self.outbox.get()
+            try:
+                async with asyncio.timeout(SEND_TIMEOUT_S):
+                    await self.bus.send(recipient_of(msg), msg)
+            except (TimeoutError, TransportError) as err:
+                self.stats.send_failures += 1
+                log.warning("could not send %s: %s", msg.code.value, err)
+
+    async def _inbox_loop(self, inbox: object) -> None:
+        async for envelope in inbox:  # type: ignore[attr-defined]
+            self.handle(envelope.message)
+
+    def handle(self, msg: Message) -> None:
+        """Apply one message addressed to the controller; bad input is logged, counted and ignored."""
+        sup = self.supervisor
+        if isinstance(msg, StartOfFile | Trajectory | EndOfFile):
+            body = self.receiver.offer(msg)
+            if body is None:
+                return
+            if not body:
+                log.info("empty trajectory transfer: no path, holding")
+                sup.accept_locus(Locus(path_id=0, moves=()))
+                return
+            try:
+                locus = decode_locus(body)
+            except DecodeError as err:
+                self.stats.reject("bad locus")
+                log.warning("trajectory refused: %s", err)
+                return
+            sup.accept_locus(locus)
+        elif isinstance(msg, EnvironmentChanged):
+            sup.environment_changed()
+        elif isinstance(msg, AllClear):
+            log.info("all clear from vision")
+        elif isinstance(msg, LutChange):
+            sup.lut_change(msg)
+        elif isinstance(msg, Stop):
+            sup.stop(msg.reason)
+        else:
+            self.stats.reject(f"unexpected {msg.code.value}")
+            log.warning("ignored unexpected %s", msg.code.value)
+
+    async def _watchdog(self) -> None:
+        if not self.cfg.safety.watch_planner:
+            return
+        async with self.bus.watch_alive("planner") as changes:
+            async for alive in changes:
+                log.info("planner %s", "alive" if alive else "gone")
+                self.supervisor.planner_alive(alive)
+
+
+def _is_shutdown(err: BaseException) -> bool:
+    """A clean end: cancellation, Ctrl-C, or a Shutdown (possibly inside an exception group)."""
+    if isinstance(err, BaseExceptionGroup):
+        return all(_is_shutdown(e) for e in err.exceptions)
+    return isinstance(err, asyncio.CancelledError | KeyboardInterrupt | Shutdown)
+
+
+@dataclass(frozen=True, slots=True)
+class RunOptions:
+    """How the daemon reaches the cell and the arm.
+
+    Args:
+        g64_url: the register map (`protocol.g64.open_register_map`).
+        bus: the `protocol.runtime.add_bus_arguments` settings (namespace or mapping).
+        throttled: real time (False: unthrottled, only sensible against a lock-step plant).
+    """
+
+    g64_url: str
+    bus: object
+    throttled: bool = True
+
+
+async def run(cfg: ControllerConfig, options: RunOptions) -> None:
+    """The daemon: open the bus and the register map, run until SIGINT/SIGTERM."""
+    async with open_bus(options.bus, "controller") as bus:
+        async with open_register_map(options.g64_url, cell=bus.cell) as regmap:
+            app = ControllerApp(cfg, bus, regmap, throttled=options.throttled)
+            try:
+                await app.run(signals=True)
+            except* Shutdown:
+                log.info("controller stopped")

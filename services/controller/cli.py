@@ -1,0 +1,54 @@
+"""`workcell controller --g64 URL [--config PATH] [bus options]`: run the controller daemon."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import logging
+from pathlib import Path
+
+from protocol.runtime import add_bus_arguments, configure_logging
+from services.controller.app import RunOptions, run
+from services.controller.config import load_config
+
+log = logging.getLogger(__name__)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command's options."""
+    parser = argparse.ArgumentParser(
+        prog="workcell controller",
+        description="The controller daemon: supervisory, strategic and joint servo levels over a G64 register map.",
+    )
+    parser.add_argument(
+        "--g64",
+        required=True,
+        metavar="URL",
+        help="the arm's register map: zenoh[:?connect=…] (the sim daemon), serial:///dev/ttyX?baud=… "
+        "(the serial bridge), memory:// (an inert in-process map)",
+    )
+    parser.add_argument("--config", type=Path, default=None, help="controller TOML (default: built-in)")
+    parser.add_argument("--no-calibrate", action="store_true", help="skip the limit-switch calibration")
+    parser.add_argument("--no-idle", action="store_true", help="no simulated task while no path is pending")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings only")
+    add_bus_arguments(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Entry point; argv[0] is the command name."""
+    args = build_parser().parse_args(argv[1:])
+    configure_logging(-1 if args.quiet else args.verbose)
+    try:
+        cfg = load_config(args.config)
+    except (OSError, ValueError) as err:
+        log.error("bad configuration: %s", err)
+        return 2
+    if args.no_calibrate:
+        cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, enabled=False))
+    if args.no_idle:
+        cfg = dataclasses.replace(cfg, idle=dataclasses.replace(cfg.idle, enabled=False))
+    asyncio.run(run(cfg, RunOptions(g64_url=args.g64, bus=args)))
+    return 0
