@@ -122,7 +122,7 @@ class CameraCalibration:
         return np.stack([u, v], axis=-1)
 
     def distance_to_field_mm(self, xy: npt.ArrayLike) -> FloatArray:
-        """Distance in the bench plane from each point to the field rectangle (0 inside). Shape (...)."""
+        """Bench-plane distance from each point to the field rectangle, 0 inside. Shape (...)."""
         a = _as_xy(xy, "xy")
         x_min, x_max, y_min, y_max = self.bounds_mm
         dx = np.maximum(np.maximum(x_min - a[..., 0], a[..., 0] - x_max), 0.0)
@@ -131,7 +131,8 @@ class CameraCalibration:
 
     def covers_xy(self, xy: npt.ArrayLike) -> BoolArray:
         """Whether the camera sees each bench point (X, Y) mm (edges included). Shape (...)."""
-        return self.distance_to_field_mm(xy) == 0.0
+        covered: BoolArray = self.distance_to_field_mm(xy) == 0.0
+        return covered
 
     def work_area_contains(
         self, q_deg: npt.ArrayLike, model: RobotModel | None = None, per_link: int = 16

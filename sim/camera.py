@@ -40,6 +40,10 @@ _SHIFT_BITS = 8
 """Fractional bits of the fixed-point vertices handed to cv2.fillPoly (1/256 px)."""
 
 
+FINE_MASK_PX = 700_000
+"""Target size of the supersampled silhouette mask (256 × 160 × 4² ≈ 655 k)."""
+
+
 class Footprinted(Protocol):
     """Anything with a top-down silhouette: every obstacle of `cell.obstacles`."""
 
@@ -121,7 +125,9 @@ class Camera:
         seed: seed of the noise generator.
         model: robot model whose radii, less `margin_mm`, give the arm's silhouette.
         margin_mm: the safety margin included in the model radii (§3.6: 10 mm).
-        supersample: mask oversampling factor for anti-aliased, area-true edges.
+        supersample: mask oversampling factor for anti-aliased, area-true edges; None
+            chooses 4 at the original resolution and less for large images, keeping the
+            fine mask near `FINE_MASK_PX` pixels (render time stays a few ms).
     """
 
     def __init__(
@@ -132,11 +138,14 @@ class Camera:
         *,
         model: RobotModel | None = None,
         margin_mm: float = 10.0,
-        supersample: int = 4,
+        supersample: int | None = None,
     ) -> None:
+        self.calibration = CameraCalibration() if calibration is None else calibration
+        if supersample is None:
+            pixels = self.calibration.width_px * self.calibration.height_px
+            supersample = max(1, min(4, round(math.sqrt(FINE_MASK_PX / pixels))))
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
-        self.calibration = CameraCalibration() if calibration is None else calibration
         self.noise = CameraNoise() if noise is None else noise
         m = RobotModel() if model is None else model
         self.arm_radii_mm = tuple(
@@ -162,7 +171,10 @@ class Camera:
         radial = 1.0 - n.vignetting * (un**2 + vn**2) / 2.0
         a = math.radians(n.gradient_angle_deg)
         ramp = 1.0 - n.gradient * (1.0 + un * math.cos(a) + vn * math.sin(a)) / 2.0
-        return (n.background_level * radial * ramp).astype(np.float32)
+        background: npt.NDArray[np.float32] = (n.background_level * radial * ramp).astype(
+            np.float32
+        )
+        return background
 
     def _polygons_px(
         self, obstacles: Iterable[Footprinted], q_deg: npt.ArrayLike | None
@@ -183,9 +195,12 @@ class Camera:
                 _circle_xy(tip[0, :2], r_grip, 48),
             ]
         for p in polygons_mm:
-            if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3 or not np.isfinite(p).all():
-                raise ValueError(f"a silhouette polygon must be finite with shape (N>=3, 2), got {p.shape}")
-        return [self.calibration.mm_to_px(p) for p in polygons_mm]
+            if p.ndim != 2 or p.shape[1] != 2 or not np.isfinite(p).all():
+                raise ValueError(
+                    f"a silhouette must be a finite (N, 2) polygon, got shape {p.shape}"
+                )
+        # An empty footprint (the bench itself) casts no silhouette.
+        return [self.calibration.mm_to_px(p) for p in polygons_mm if len(p)]
 
     def coverage(
         self, obstacles: Iterable[Footprinted], q_deg: npt.ArrayLike | None = None
@@ -193,7 +208,7 @@ class Camera:
         """Fraction of each pixel hidden from the back light, 0..1, shape (H, W); noise-free."""
         h, w = self.shape
         s = self.supersample
-        mask = np.zeros((h * s, w * s), dtype=np.uint8)
+        mask: npt.NDArray[np.uint8] = np.zeros((h * s, w * s), dtype=np.uint8)
         polygons = self._polygons_px(obstacles, q_deg)
         if polygons:
             # Pixel centres at integers: a fine pixel's centre k maps to coarse (k + 0.5)/s − 0.5.
@@ -206,8 +221,9 @@ class Camera:
             for pts in fixed:
                 cv2.fillPoly(mask, [pts], 255, cv2.LINE_AA, _SHIFT_BITS)
         if s > 1:
-            mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)
-        return mask.astype(np.float32) / np.float32(255.0)
+            mask = np.asarray(cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA), np.uint8)
+        coverage: npt.NDArray[np.float32] = mask.astype(np.float32) / np.float32(255.0)
+        return coverage
 
     def render(self, obstacles: Iterable[Footprinted], q_deg: npt.ArrayLike | None = None) -> Image:
         """One frame, uint8 (H, W): lit background, dark silhouettes, sensor and spot noise.
@@ -220,10 +236,12 @@ class Camera:
         cov = self.coverage(obstacles, q_deg)
         img = self._background * (1.0 - cov) + np.float32(n.dark_level) * cov
         if n.sensor_sigma > 0.0:
-            img += self._rng.normal(0.0, n.sensor_sigma, img.shape).astype(np.float32)
+            noise = self._rng.standard_normal(img.shape, dtype=np.float32)
+            img += noise * np.float32(n.sensor_sigma)
         if n.spot_fraction > 0.0:
             count = int(self._rng.binomial(img.size, n.spot_fraction))
             flat = img.reshape(-1)
             where = self._rng.integers(0, img.size, size=count)
             flat[where] = self._rng.choice(np.array([0.0, 255.0], np.float32), size=count)
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        frame: Image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        return frame

@@ -40,11 +40,30 @@ def _positive(text: str) -> float:
 
 def render_main(argv: list[str]) -> int:
     """`workcell render --scene FILE [--pose t1,t2,t3] [--width W --height H] --out FRAME.png`."""
-    parser = argparse.ArgumentParser(prog="workcell render", description="Render one overhead camera frame of a scene.")
-    parser.add_argument("--scene", type=Path, required=True, help="scene TOML (obstacles; see cell/scene.py)")
-    parser.add_argument("--pose", type=_pose, default=None, help="arm configuration t1,t2,t3 in degrees (default: no arm)")
-    parser.add_argument("--width", type=int, default=CameraCalibration().width_px, help="columns (default: %(default)s)")
-    parser.add_argument("--height", type=int, default=CameraCalibration().height_px, help="rows (default: %(default)s)")
+    parser = argparse.ArgumentParser(
+        prog="workcell render", description="Render one overhead camera frame of a scene."
+    )
+    parser.add_argument(
+        "--scene", type=Path, required=True, help="scene TOML (obstacles; see cell/scene.py)"
+    )
+    parser.add_argument(
+        "--pose",
+        type=_pose,
+        default=None,
+        help="arm configuration t1,t2,t3 in degrees (default: no arm)",
+    )
+    parser.add_argument(
+        "--width",
+        type=int,
+        default=CameraCalibration().width_px,
+        help="columns (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--height",
+        type=int,
+        default=CameraCalibration().height_px,
+        help="rows (default: %(default)s)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
     parser.add_argument("--clean", action="store_true", help="even lighting, no noise")
     parser.add_argument("--out", type=Path, required=True, help="image file to write (PNG)")
@@ -62,29 +81,57 @@ def render_main(argv: list[str]) -> int:
     if not cv2.imwrite(str(args.out), image):
         print(f"workcell render: could not write {args.out}", file=sys.stderr)
         return 1
-    log.info("wrote %s (%dx%d, %d obstacles)", args.out, args.width, args.height, len(scene.obstacles))
+    log.info(
+        "wrote %s (%dx%d, %d obstacles)", args.out, args.width, args.height, len(scene.obstacles)
+    )
     return 0
 
 
 def sim_main(argv: list[str]) -> int:
-    """`workcell sim --scenario FILE [--rate-hz 1000] [--speed X | --lockstep] [--serial-g64] [bus args]`."""
+    """`workcell sim --scenario FILE [--rate-hz HZ] [--speed X | --lockstep] [--serial-g64]`."""
     from sim.daemon import SimConfig, run  # the daemon pulls in the bus; render does not need it
     from sim.scenario import load_scenario
 
     parser = argparse.ArgumentParser(prog="workcell sim", description="Run the simulator daemon.")
-    parser.add_argument("--scenario", type=Path, required=True, help="scenario TOML (see sim/README.md)")
-    parser.add_argument("--rate-hz", type=_positive, default=1000.0, help="physics rate (default: %(default)s)")
+    parser.add_argument(
+        "--scenario", type=Path, required=True, help="scenario TOML (see sim/README.md)"
+    )
+    parser.add_argument(
+        "--rate-hz", type=_positive, default=1000.0, help="physics rate (default: %(default)s)"
+    )
     timing = parser.add_mutually_exclusive_group()
-    timing.add_argument("--speed", type=_positive, default=1.0,
-                        help="simulated seconds per wall second (default: 1, real time)")
-    timing.add_argument("--lockstep", action="store_true",
-                        help="advance only when the controller reads the encoders, one servo period per cycle")
-    parser.add_argument("--lockstep-dt", dest="lockstep_dt_s", type=_positive, default=0.01, metavar="S",
-                        help="simulated time per lock-step cycle (default: %(default)s s)")
-    parser.add_argument("--duration", dest="duration_s", type=_positive, default=None, metavar="S",
-                        help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)")
-    parser.add_argument("--serial-g64", action="store_true",
-                        help="also emulate the serial G64 bridge on a pseudo-terminal (prints its path)")
+    timing.add_argument(
+        "--speed",
+        type=_positive,
+        default=1.0,
+        help="simulated seconds per wall second (default: 1, real time)",
+    )
+    timing.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance only when the controller reads the encoders, one servo period per cycle",
+    )
+    parser.add_argument(
+        "--lockstep-dt",
+        dest="lockstep_dt_s",
+        type=_positive,
+        default=0.01,
+        metavar="S",
+        help="simulated time per lock-step cycle (default: %(default)s s)",
+    )
+    parser.add_argument(
+        "--duration",
+        dest="duration_s",
+        type=_positive,
+        default=None,
+        metavar="S",
+        help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)",
+    )
+    parser.add_argument(
+        "--serial-g64",
+        action="store_true",
+        help="also emulate the serial G64 bridge on a pseudo-terminal (prints its path)",
+    )
     parser.add_argument("-v", "--verbose", action="count", default=0)
     add_bus_arguments(parser)
     args = parser.parse_args(argv[1:])

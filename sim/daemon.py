@@ -85,8 +85,14 @@ Output = FrameJob | CurrentsBatch | WorldEvent
 
 def timeline_event(ev: ObstacleEvent) -> WorldEvent:
     """The SIM-EVENT for one timeline step, with the obstacle's parameters."""
-    kind = {"add": "obstacle-added", "move": "obstacle-moved", "remove": "obstacle-removed"}[ev.action]
-    detail: dict[str, object] = {"name": ev.name, "t_sim_s": ev.t_s, "obstacle": obstacle_detail(ev.obstacle)}
+    kind = {"add": "obstacle-added", "move": "obstacle-moved", "remove": "obstacle-removed"}[
+        ev.action
+    ]
+    detail: dict[str, object] = {
+        "name": ev.name,
+        "t_sim_s": ev.t_s,
+        "obstacle": obstacle_detail(ev.obstacle),
+    }
     if ev.action == "move":
         detail |= {"by_mm": list(ev.by_mm), "duration_s": ev.duration_s}
     return WorldEvent(ev.t_s, kind, detail)
@@ -97,8 +103,12 @@ def contact_event(contact: Contact) -> WorldEvent:
     return WorldEvent(
         contact.t_s,
         "collision",
-        {"obstacle": contact.obstacle, "q_deg": list(contact.q_deg), "depth_mm": contact.depth_mm,
-         "t_sim_s": contact.t_s},
+        {
+            "obstacle": contact.obstacle,
+            "q_deg": list(contact.q_deg),
+            "depth_mm": contact.depth_mm,
+            "t_sim_s": contact.t_s,
+        },
     )
 
 
@@ -111,7 +121,9 @@ class SimWorld:
         currents_per_batch: samples per MOTOR-CURRENTS message (50 at 1 kHz = 20 messages/s).
     """
 
-    def __init__(self, scenario: Scenario, rate_hz: float = 1000.0, currents_per_batch: int = 50) -> None:
+    def __init__(
+        self, scenario: Scenario, rate_hz: float = 1000.0, currents_per_batch: int = 50
+    ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         if currents_per_batch < 1:
@@ -140,8 +152,11 @@ class SimWorld:
     def start(self) -> list[Output]:
         """What is true before the first step: the initial obstacles and the first frame."""
         out: list[Output] = [
-            WorldEvent(0.0, "obstacle-added", {"name": o.name or f"obstacle-{i}", "t_sim_s": 0.0,
-                                               "obstacle": obstacle_detail(o)})
+            WorldEvent(
+                0.0,
+                "obstacle-added",
+                {"name": o.name or f"obstacle-{i}", "t_sim_s": 0.0, "obstacle": obstacle_detail(o)},
+            )
             for i, o in enumerate(self.obstacles)
         ]
         out += self._frame_if_due()
@@ -158,7 +173,9 @@ class SimWorld:
         """Bring the bench (and collision truth) up to t1_s; announce the events in (t0_s, t1_s]."""
         started = self.scenario.events_between(t0_s, t1_s)
         gliding = self.scenario.moving_at(t1_s)
-        finished = any(ev.action == "move" and t0_s < ev.end_s <= t1_s for ev in self.scenario.events)
+        finished = any(
+            ev.action == "move" and t0_s < ev.end_s <= t1_s for ev in self.scenario.events
+        )
         due = gliding and t1_s - self._last_motion_update_s >= MOTION_UPDATE_S
         if started or finished or due:
             self.obstacles = self.scenario.obstacles_at(t1_s)
@@ -177,7 +194,7 @@ class SimWorld:
             out += self._apply_timeline(t0, self.t_s)
             contacts = self.truth.contacts
             if len(contacts) > self._contacts_seen:
-                out += [contact_event(c) for c in contacts[self._contacts_seen:]]
+                out += [contact_event(c) for c in contacts[self._contacts_seen :]]
                 self._contacts_seen = len(contacts)
             if not self._currents:
                 self._currents_t0_s = self.t_s
@@ -197,11 +214,20 @@ class WorldRegisterMap(PlantRegisterMap):
     to `offer` (which must not block: it runs inside the bus cycle).
     """
 
-    def __init__(self, world: SimWorld, lockstep_dt_s: float | None, offer: OutputSink) -> None:
+    def __init__(
+        self,
+        world: SimWorld,
+        lockstep_dt_s: float | None,
+        offer: OutputSink,
+        stop_at_s: float | None = None,
+    ) -> None:
         super().__init__(world.plant)
         self.world = world
         self.step_s = lockstep_dt_s
         self.offer = offer
+        self.stop_at_s = stop_at_s
+        self.finished = asyncio.Event()
+        """Set once lock-step time has reached `stop_at_s`."""
 
     async def read(self, addresses: Sequence[int]) -> bytes:
         """Advance first (lock-step, valid encoder read), then read from that instant."""
@@ -212,6 +238,8 @@ class WorldRegisterMap(PlantRegisterMap):
         ):
             for item in self.world.advance(self.step_s):
                 self.offer(item)
+            if self.stop_at_s is not None and self.world.t_s >= self.stop_at_s - 1e-9:
+                self.finished.set()
         return await super().read(addresses)
 
 
@@ -235,7 +263,11 @@ class OutputSink:
             self.queue.put_nowait(item)
         except asyncio.QueueFull:
             self.dropped += 1
-            log.warning("publisher is behind: dropped a %s (%d dropped so far)", type(item).__name__, self.dropped)
+            log.warning(
+                "publisher is behind: dropped a %s (%d dropped so far)",
+                type(item).__name__,
+                self.dropped,
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,8 +314,11 @@ class Publisher:
         scenario = world.scenario
         self.bus = bus
         self.rate_hz = world.rate_hz
-        self.camera = Camera(scenario.camera.calibration, scenario.camera.noise,
-                             seed=int(np.random.SeedSequence(scenario.seed).generate_state(1)[0]))
+        self.camera = Camera(
+            scenario.camera.calibration,
+            scenario.camera.noise,
+            seed=int(np.random.SeedSequence(scenario.seed).generate_state(1)[0]),
+        )
         self.real_time = real_time
         self.epoch_s = epoch_s
         self.sent: dict[str, int] = {"frame": 0, "motor-currents": 0, "sim-event": 0}
@@ -299,13 +334,22 @@ class Publisher:
             t = self.stamp(item.t_sim_s)
             image = await asyncio.to_thread(self.camera.render, item.obstacles, item.q_deg)
             h, w = image.shape
-            recipient, msg = "vision", Frame(seq=item.seq, t=t, width=w, height=h, encoding="gray8",
-                                             data=image.tobytes())
+            recipient, msg = (
+                "vision",
+                Frame(seq=item.seq, t=t, width=w, height=h, encoding="gray8", data=image.tobytes()),
+            )
         elif isinstance(item, CurrentsBatch):
-            recipient, msg = "planner", MotorCurrents(t0=self.stamp(item.t0_sim_s), rate_hz=self.rate_hz,
-                                                      samples=item.samples)
+            recipient, msg = (
+                "planner",
+                MotorCurrents(
+                    t0=self.stamp(item.t0_sim_s), rate_hz=self.rate_hz, samples=item.samples
+                ),
+            )
         else:
-            recipient, msg = "operator", SimEvent(t=self.stamp(item.t_sim_s), kind=item.kind, detail=item.detail)
+            recipient, msg = (
+                "operator",
+                SimEvent(t=self.stamp(item.t_sim_s), kind=item.kind, detail=item.detail),
+            )
         await self.bus.send(recipient, msg)
         self.sent[msg.code.value] += 1
 
@@ -326,10 +370,9 @@ async def _physics(cfg: SimConfig, world: SimWorld, sink: OutputSink) -> None:
     raise Shutdown()
 
 
-async def _until_duration(cfg: SimConfig, world: SimWorld) -> None:
+async def _until_duration(regmap: WorldRegisterMap) -> None:
     """Lock-step: the controller moves time; stop once it has moved it past the duration."""
-    while cfg.duration_s is None or world.t_s < cfg.duration_s - 1e-9:
-        await asyncio.sleep(0.05)
+    await regmap.finished.wait()
     raise Shutdown()
 
 
@@ -342,7 +385,7 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
     """The sim daemon: returns after a clean shutdown (signal or the end of the duration)."""
     world = SimWorld(scenario, cfg.rate_hz)
     sink = OutputSink()
-    regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink)
+    regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink, cfg.duration_s)
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(open_bus(cfg.bus or {}, "sim"))
         await stack.enter_async_context(bus.announce())
@@ -357,12 +400,17 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
                 if cfg.lockstep_dt_s is None:
                     tg.create_task(_physics(cfg, world, sink), name="sim.physics")
                 else:
-                    tg.create_task(_until_duration(cfg, world), name="sim.lockstep")
+                    tg.create_task(_until_duration(regmap), name="sim.lockstep")
         except* Shutdown:
             pass
         log.info(
             "sim stopped at t=%.3f s: %d steps, %d frames sent, %d current batches, %d events, "
             "%d contacts, %d outputs dropped",
-            world.t_s, world.steps, publisher.sent["frame"], publisher.sent["motor-currents"],
-            publisher.sent["sim-event"], len(world.truth.contacts), sink.dropped,
+            world.t_s,
+            world.steps,
+            publisher.sent["frame"],
+            publisher.sent["motor-currents"],
+            publisher.sent["sim-event"],
+            len(world.truth.contacts),
+            sink.dropped,
         )

@@ -23,7 +23,7 @@ from typing import Any, Literal
 import numpy as np
 
 from cell.camera import CameraCalibration
-from cell.obstacles import Obstacle, Polyhedron, Slice
+from cell.obstacles import HalfSpace, Obstacle, Polyhedron, Slice
 from cell.robot import LOWER_DEG, UPPER_DEG
 from cell.scene import load_scene, parse_scene
 from protocol.messages import Q, Task
@@ -38,8 +38,18 @@ OBSTACLE_KEY = "obstacle"
 Action = Literal["add", "move", "remove"]
 ACTIONS: tuple[Action, ...] = ("add", "move", "remove")
 
-_TOP_KEYS = {"name", "description", "seed", "duration_s", "scene", OBSTACLE_KEY, "event", "task",
-             "camera", "plant"}
+_TOP_KEYS = {
+    "name",
+    "description",
+    "seed",
+    "duration_s",
+    "scene",
+    OBSTACLE_KEY,
+    "event",
+    "task",
+    "camera",
+    "plant",
+}
 _EVENT_KEYS = {"t_s", "add", "move", "remove", "to_mm", "by_mm", "duration_s"}
 _TASK_KEYS = {"goal_deg", "start_deg", "via_deg", "vital", "repeat", "at_s", "approach_mm"}
 _CAMERA_KEYS = {"width_px", "height_px", "fps", "noise"}
@@ -159,8 +169,9 @@ def _name(obstacle: Obstacle, index: int) -> str:
 def translate_xy(obstacle: Obstacle, by_mm: tuple[float, float]) -> Obstacle:
     """The obstacle moved by (dx, dy) in the bench plane.  A Slice is polar: it cannot move."""
     dx, dy = by_mm
-    if isinstance(obstacle, Slice):
-        raise ValueError(f"slice {obstacle.name!r} cannot be moved (remove it and add another)")
+    if isinstance(obstacle, Slice | HalfSpace):
+        kind = type(obstacle).__name__.lower()
+        raise ValueError(f"{kind} {obstacle.name!r} cannot be moved (remove it and add another)")
     if isinstance(obstacle, Polyhedron):
         v = np.asarray(obstacle.vertices_mm) + [dx, dy, 0.0]
         return dataclasses.replace(obstacle, vertices_mm=tuple(map(tuple, v.tolist())))
@@ -197,7 +208,9 @@ def _check_keys(where: str, table: Mapping[str, Any], allowed: set[str]) -> None
         raise _fail(where, f"unknown field(s) {unknown}; allowed: {sorted(allowed)}")
 
 
-def _number(where: str, value: Any, *, minimum: float | None = None, positive: bool = False) -> float:
+def _number(
+    where: str, value: Any, *, minimum: float | None = None, positive: bool = False
+) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise _fail(where, f"must be a finite number, got {value!r}")
     if positive and value <= 0:
@@ -234,7 +247,11 @@ def _obstacles(where: str, tables: Any) -> tuple[Obstacle, ...]:
 
 
 def _parse_event(
-    where: str, table: Any, bench: dict[str, Obstacle], last_t_s: float, busy_until: dict[str, float]
+    where: str,
+    table: Any,
+    bench: dict[str, Obstacle],
+    last_t_s: float,
+    busy_until: dict[str, float],
 ) -> ObstacleEvent:
     if not isinstance(table, dict):
         raise _fail(where, "must be a table")
@@ -243,7 +260,9 @@ def _parse_event(
         raise _fail(where, "needs t_s (seconds from the start)")
     t_s = _number(f"{where}.t_s", table["t_s"], minimum=0.0)
     if t_s < last_t_s:
-        raise _fail(where, f"t_s = {t_s} comes before the previous event's {last_t_s}: sort the events")
+        raise _fail(
+            where, f"t_s = {t_s} comes before the previous event's {last_t_s}: sort the events"
+        )
     actions = [a for a in ACTIONS if a in table]
     if len(actions) != 1:
         raise _fail(where, f"needs exactly one of {list(ACTIONS)}, got {actions}")
@@ -254,15 +273,21 @@ def _parse_event(
     if action == "add":
         (obstacle,) = _obstacles(f"{where}.add", [table["add"]])
         if not obstacle.name:
-            raise _fail(f"{where}.add", "an added obstacle needs a name (to move or remove it later)")
+            raise _fail(
+                f"{where}.add", "an added obstacle needs a name (to move or remove it later)"
+            )
         if obstacle.name in bench:
-            raise _fail(f"{where}.add", f"an obstacle named {obstacle.name!r} is already on the bench")
+            raise _fail(
+                f"{where}.add", f"an obstacle named {obstacle.name!r} is already on the bench"
+            )
         bench[obstacle.name] = obstacle
         return ObstacleEvent(t_s, "add", obstacle.name, obstacle)
     name = table[action]
     if not isinstance(name, str) or name not in bench:
-        raise _fail(f"{where}.{action}", f"no obstacle named {name!r} on the bench at t = {t_s} s "
-                    f"(there are {sorted(bench)})")
+        raise _fail(
+            f"{where}.{action}",
+            f"no obstacle named {name!r} on the bench at t = {t_s} s (there are {sorted(bench)})",
+        )
     if busy_until.get(name, -math.inf) > t_s:
         raise _fail(where, f"{name!r} is still moving until t = {busy_until[name]} s")
     if action == "remove":
@@ -300,13 +325,17 @@ def _parse_task(where: str, table: Any) -> ScenarioTask:
     vital_raw = table.get("vital", True)
     if isinstance(vital_raw, bool):
         vital = (vital_raw,) * moves
-    elif isinstance(vital_raw, list) and len(vital_raw) == moves and all(
-        isinstance(v, bool) for v in vital_raw
+    elif (
+        isinstance(vital_raw, list)
+        and len(vital_raw) == moves
+        and all(isinstance(v, bool) for v in vital_raw)
     ):
         vital = tuple(vital_raw)
     else:
-        raise _fail(f"{where}.vital", f"must be true/false or {moves} booleans (one per move), "
-                    f"got {vital_raw!r}")
+        raise _fail(
+            f"{where}.vital",
+            f"must be true/false or {moves} booleans (one per move), got {vital_raw!r}",
+        )
     repeat = table.get("repeat", 1)
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
         raise _fail(f"{where}.repeat", f"must be an integer >= 1, got {repeat!r}")
@@ -424,7 +453,11 @@ def load_scenario(path: str | Path) -> Scenario:
         scenario = parse_scenario(data, base_dir=p.parent)
     except ValueError as err:
         raise ValueError(f"{p}: {err}") from err
-    log.debug("loaded scenario %s: %d obstacles, %d events, %d tasks", p,
-              len(scenario.initial), len(scenario.events), len(scenario.tasks))
+    log.debug(
+        "loaded scenario %s: %d obstacles, %d events, %d tasks",
+        p,
+        len(scenario.initial),
+        len(scenario.events),
+        len(scenario.tasks),
+    )
     return scenario
-

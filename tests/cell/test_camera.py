@@ -39,9 +39,7 @@ def test_dissertation_positions_are_in_view() -> None:
 
 
 @given(
-    st.lists(
-        st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)), min_size=1, max_size=20
-    ),
+    st.lists(st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)), min_size=1, max_size=20),
     st.integers(1, 2000),
     st.integers(1, 2000),
 )
@@ -73,8 +71,14 @@ def test_vectorised_shapes() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"width_px": 0}, {"height_px": -3}, {"mm_per_px_x": 0.0}, {"mm_per_px_y": float("nan")},
-     {"width_px": 2.5}, {"near_y_mm": float("inf")}],
+    [
+        {"width_px": 0},
+        {"height_px": -3},
+        {"mm_per_px_x": 0.0},
+        {"mm_per_px_y": float("nan")},
+        {"width_px": 2.5},
+        {"near_y_mm": float("inf")},
+    ],
 )
 def test_bad_calibration_is_refused(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
@@ -84,10 +88,10 @@ def test_bad_calibration_is_refused(kwargs: dict[str, float]) -> None:
 def test_work_area_contains_the_arm_over_the_field() -> None:
     q = np.array(
         [
-            [90.0, 30.0, 120.0],   # straight over the middle of the field
-            [30.0, 5.0, 100.0],    # §6.6 pick at +30°: the fore-tip is at the field's edge
+            [90.0, 30.0, 120.0],  # straight over the middle of the field
+            [30.0, 5.0, 100.0],  # §6.6 pick at +30°: the fore-tip is at the field's edge
             [-90.0, 30.0, 120.0],  # behind the robot
-            [0.0, 0.0, 180.0],     # park: along +X, well clear of Y ≥ 170
+            [0.0, 0.0, 180.0],  # park: along +X, well clear of Y ≥ 170
         ]
     )
     inside = CAL.work_area_contains(q)

@@ -68,7 +68,9 @@ def test_silhouette_area_is_true() -> None:
 
 def test_back_lit_frame_is_bright_and_uneven_with_dark_silhouettes() -> None:
     noise = CameraNoise(sensor_sigma=0.0, spot_fraction=0.0)
-    img = Camera(CAL, noise).render([Cylinder(centre_mm=(0.0, 300.0), diameter_mm=60.0, height_mm=140.0)])
+    img = Camera(CAL, noise).render(
+        [Cylinder(centre_mm=(0.0, 300.0), diameter_mm=60.0, height_mm=140.0)]
+    )
     centre_bg = img[10:20, 120:136].mean()
     corners = [img[:5, :5].mean(), img[:5, -5:].mean(), img[-5:, :5].mean(), img[-5:, -5:].mean()]
     assert centre_bg > 150 and max(corners) < centre_bg - 5 and np.ptp(corners) > 3
@@ -139,8 +141,15 @@ def test_any_resolution(size: tuple[int, int]) -> None:
 def test_unknown_shape_polyhedron_renders_its_hull() -> None:
     prism = Polyhedron(
         vertices_mm=np.array(
-            [[-40, 260, -225], [40, 260, -225], [0, 330, -225],
-             [-40, 260, -145], [40, 260, -145], [0, 330, -145]], dtype=np.float64
+            [
+                [-40, 260, -225],
+                [40, 260, -225],
+                [0, 330, -225],
+                [-40, 260, -145],
+                [40, 260, -145],
+                [0, 330, -145],
+            ],
+            dtype=np.float64,
         )
     )
     cov = Camera(CAL, CameraNoise.clean()).coverage([prism])
@@ -166,7 +175,7 @@ def footprint_centroid_mm(obstacle: Any) -> tuple[tuple[float, float], float]:
 
 
 def check_silhouettes(cam: Camera, obstacles: tuple[Any, ...], q_deg: Any = None) -> None:
-    """Every blob in the noisy frame sits within 2 px of where the calibration puts its obstacles."""
+    """Every blob in the noisy frame is within 2 px of where the calibration puts its obstacles."""
     cal = cam.calibration
     img = cam.render(obstacles, q_deg)
     mask = cv2.threshold(cv2.medianBlur(img, 3), 110, 255, cv2.THRESH_BINARY_INV)[1]

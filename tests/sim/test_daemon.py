@@ -1,11 +1,10 @@
-"""sim.daemon: the world's schedule and truth in-process; the daemon as a real subprocess on zenoh."""
+"""sim.daemon: the world's schedule and truth in-process; the daemon as a subprocess on zenoh."""
 
 from __future__ import annotations
 
 import asyncio
 import os
 import signal
-import subprocess
 import sys
 import time
 import tomllib
@@ -43,7 +42,9 @@ def scenario(extra: str = "") -> Scenario:
     return parse_scenario(tomllib.loads(QUIET + extra))
 
 
-def run_world(world: SimWorld, seconds: float, dacs: tuple[int, int, int] = (0x80, 0x80, 0x80)) -> list[object]:
+def run_world(
+    world: SimWorld, seconds: float, dacs: tuple[int, int, int] = (0x80, 0x80, 0x80)
+) -> list[object]:
     world.plant.set_dacs(dacs)
     out: list[object] = list(world.start())
     while world.t_s < seconds - 1e-9:
@@ -72,7 +73,10 @@ remove = "can"
     assert len(batches) == 20 and all(len(b.samples) == 50 for b in batches)
     assert batches[1].t0_sim_s == pytest.approx(0.051)
     events = [o for o in out if isinstance(o, WorldEvent)]
-    assert [(e.kind, e.detail["name"]) for e in events] == [("obstacle-added", "can"), ("obstacle-removed", "can")]
+    assert [(e.kind, e.detail["name"]) for e in events] == [
+        ("obstacle-added", "can"),
+        ("obstacle-removed", "can"),
+    ]
     assert events[0].detail["obstacle"]["diameter_mm"] == 60.0  # type: ignore[index]
     assert world.steps == 1000
 
@@ -86,15 +90,18 @@ def test_deterministic_for_a_seed() -> None:
 
 def test_a_collision_is_recorded_and_a_free_run_records_none() -> None:
     # A box right in front of the arm at park (the arm lies along +X); drive the base into it.
-    wall = '[[obstacle]]\nshape = "box"\nname = "wall"\ncentre = [250.0, 150.0]\nsize = [200.0, 40.0, 300.0]\n'
+    wall = (
+        '[[obstacle]]\nshape = "box"\nname = "wall"\n'
+        "centre = [250.0, 150.0]\nsize = [200.0, 40.0, 300.0]\n"
+    )
     world = SimWorld(scenario(wall))
-    out = run_world(world, 3.0, (0xFF, 0x80, 0x80))
+    out = run_world(world, 1.0, (0xFF, 0x80, 0x80))
     hits = [o for o in out if isinstance(o, WorldEvent) and o.kind == "collision"]
     assert hits and hits[0].detail["obstacle"] == "wall"
     assert world.truth.contacts[0].obstacle == "wall"
-    assert world.plant.q_deg[0] < 40.0  # the arm is stopped by the wall
+    assert world.plant.q_deg[0] < 20.0  # the arm is stopped by the wall
     free = SimWorld(scenario())
-    out = run_world(free, 3.0, (0xFF, 0x80, 0x80))
+    out = run_world(free, 1.0, (0xFF, 0x80, 0x80))
     assert not [o for o in out if isinstance(o, WorldEvent) and o.kind == "collision"]
     assert free.plant.q_deg[0] > 40.0
 
@@ -120,8 +127,21 @@ def test_render_cli_writes_a_png_that_opencv_reads(tmp_path: Path) -> None:
     out = tmp_path / "frame.png"
     from sim.cli import main
 
-    code = main(["render", "--scene", str(ROOT / "scenes" / "two_obstacles.toml"),
-                 "--pose", "90,30,120", "--width", "320", "--height", "200", "--out", str(out)])
+    code = main(
+        [
+            "render",
+            "--scene",
+            str(ROOT / "scenes" / "two_obstacles.toml"),
+            "--pose",
+            "90,30,120",
+            "--width",
+            "320",
+            "--height",
+            "200",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     img = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
     assert img is not None and img.shape == (200, 320) and img.dtype == np.uint8
@@ -142,17 +162,25 @@ async def router(port: int) -> AsyncIterator[ZenohTransport]:
 
 
 @asynccontextmanager
-async def sim_process(args: list[str], log_path: Path) -> AsyncIterator[subprocess.Popen[bytes]]:
-    """`workcell sim ARGS` as a subprocess, its output in `log_path` (a pipe could fill and stall it)."""
+async def sim_process(args: list[str], log_path: Path) -> AsyncIterator[asyncio.subprocess.Process]:
+    """`workcell sim ARGS` as a subprocess, output to `log_path` (a pipe could fill up)."""
     with log_path.open("wb") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sim", *args],
-                                stdout=log_file, stderr=subprocess.STDOUT, cwd=ROOT)
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "services.cli",
+            "sim",
+            *args,
+            stdout=log_file,
+            stderr=asyncio.subprocess.STDOUT,
+            cwd=ROOT,
+        )
         try:
             yield proc
         finally:
-            if proc.poll() is None:
+            if proc.returncode is None:
                 proc.kill()
-            await asyncio.to_thread(proc.wait)
+            await proc.wait()
 
 
 async def test_daemon_publishes_frames_and_answers_g64_then_exits_0_on_sigterm(
@@ -160,11 +188,15 @@ async def test_daemon_publishes_frames_and_answers_g64_then_exits_0_on_sigterm(
 ) -> None:
     path = tmp_path / "sc.toml"
     path.write_text(
-        'seed = 1\n[camera]\nfps = 20\n'
-        '[[obstacle]]\nshape = "cylinder"\nname = "can"\ncentre = [0.0, 310.0]\ndiameter = 60\nheight = 140\n'
+        "seed = 1\n[camera]\nfps = 20\n"
+        '[[obstacle]]\nshape = "cylinder"\nname = "can"\n'
+        "centre = [0.0, 310.0]\ndiameter = 60\nheight = 140\n"
     )
     bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
-    async with router(tcp_port), ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t:
+    async with (
+        router(tcp_port),
+        ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t,
+    ):
         vision = Bus(t, party="vision")
         planner = Bus(t, party="planner")
         operator = Bus(t, party="operator")
@@ -186,7 +218,11 @@ async def test_daemon_publishes_frames_and_answers_g64_then_exits_0_on_sigterm(
             u, v = cal.mm_to_px([0.0, 310.0])
             assert abs(m["m10"] / m["m00"] - u) < 2 and abs(m["m01"] / m["m00"] - v) < 2
             assert abs(frame.t - time.time()) < 5.0  # wall clock in real time
-            assert isinstance(batch, MotorCurrents) and batch.rate_hz == 1000.0 and len(batch.samples) == 50
+            assert (
+                isinstance(batch, MotorCurrents)
+                and batch.rate_hz == 1000.0
+                and len(batch.samples) == 50
+            )
             assert isinstance(event, SimEvent) and event.kind == "obstacle-added"
             controller = Bus(t, party="controller")
             regmap = RemoteRegisterMap(controller, server_party="sim", timeout_s=2.0)
@@ -202,24 +238,33 @@ async def test_daemon_publishes_frames_and_answers_g64_then_exits_0_on_sigterm(
             async with asyncio.timeout(TIMEOUT_S):
                 assert len((await G64Arm(regmap).cycle(None)).counts) == 3  # still serving
             proc.send_signal(signal.SIGTERM)
-            code = await asyncio.wait_for(asyncio.to_thread(proc.wait), TIMEOUT_S)
+            code = await asyncio.wait_for(proc.wait(), TIMEOUT_S)
             output = (tmp_path / "sim.log").read_text()
             assert code == 0, output
             assert "sim stopped" in output
 
 
-async def test_lockstep_daemon_moves_only_when_the_controller_cycles(tcp_port: int, tmp_path: Path) -> None:
+async def test_lockstep_daemon_moves_only_when_the_controller_cycles(
+    tcp_port: int, tmp_path: Path
+) -> None:
     path = tmp_path / "sc.toml"
     path.write_text("seed = 2\n[camera]\nfps = 10\n")
     bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
-    async with router(tcp_port), ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t:
+    async with (
+        router(tcp_port),
+        ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t,
+    ):
         vision = Bus(t, party="vision")
         async with (
             vision.subscribe(Code.FRAME, sender="sim", maxsize=64) as frames,
-            sim_process(["--scenario", str(path), "--lockstep", "--lockstep-dt", "0.01", *bus_args],
-                        tmp_path / "sim.log") as proc,
+            sim_process(
+                ["--scenario", str(path), "--lockstep", "--lockstep-dt", "0.01", *bus_args],
+                tmp_path / "sim.log",
+            ) as proc,
         ):
-            regmap = RemoteRegisterMap(Bus(t, party="controller"), server_party="sim", timeout_s=2.0)
+            regmap = RemoteRegisterMap(
+                Bus(t, party="controller"), server_party="sim", timeout_s=2.0
+            )
             arm = G64Arm(regmap)
             async with asyncio.timeout(TIMEOUT_S):
                 first = (await anext(frames)).message  # the frame at t = 0
@@ -231,4 +276,4 @@ async def test_lockstep_daemon_moves_only_when_the_controller_cycles(tcp_port: i
             # Off real time, timestamps follow simulated time: frames 0.1 s apart exactly.
             assert later[0].t - first.t == pytest.approx(0.1, abs=1e-6)  # type: ignore[attr-defined]
             os.kill(proc.pid, signal.SIGINT)
-            assert await asyncio.wait_for(asyncio.to_thread(proc.wait), TIMEOUT_S) == 0
+            assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0

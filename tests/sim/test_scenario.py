@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -150,10 +149,16 @@ def with_changes(path: str, value: Any) -> dict[str, Any]:
         ("obstacle.0.size", [40.0, -1.0, 40.0], "obstacle"),
         ("event.0.t_s", KeyError, "needs t_s"),
         ("event.0.t_s", 5.0, "sort the events"),
-        ("event.0.add", {"shape": "cylinder", "centre": [0.0, 300.0], "diameter": 10.0, "height": 5.0},
-         "needs a name"),
-        ("event.0.add", {"shape": "box", "name": "box", "centre": [0.0, 300.0], "size": [1.0, 1.0, 1.0]},
-         "already on the bench"),
+        (
+            "event.0.add",
+            {"shape": "cylinder", "centre": [0.0, 300.0], "diameter": 10.0, "height": 5.0},
+            "needs a name",
+        ),
+        (
+            "event.0.add",
+            {"shape": "box", "name": "box", "centre": [0.0, 300.0], "size": [1.0, 1.0, 1.0]},
+            "already on the bench",
+        ),
         ("event.0.add", {"shape": "teapot", "name": "t"}, "event"),
         ("event.1.move", "ghost", "no obstacle named 'ghost'"),
         ("event.1.by_mm", [1.0], r"\[x, y\]"),
