@@ -11,7 +11,7 @@ from protocol.messages import Message
 from services.cellup.runner import Cell
 
 HERE = Path(__file__).resolve().parent
-SHORT_DEMO = HERE / "short_demo.toml"
+SHORT_DEMO = Path(__file__).resolve().parents[2] / "services" / "cellup" / "short_demo.toml"
 
 
 async def next_message(

@@ -1,0 +1,261 @@
+"""`workcell bench`: the dissertation's headline figures beside ours, measured in the same run.
+
+    workcell bench [--quick] [--repeat N] [--out bench/results/cell_up.md]
+
+Each row calls the package that owns the figure (vision's core, the cell model's
+transform, the planner's global and local planners and its adapter) on the §6.6 scene —
+the beer can upright at X = 0, Y = 310 mm, task (30, 5, 100) → (150, 5, 100) — and the
+re-plan row runs the whole cell (router + four daemons on loopback) on the short
+demonstration, camera frame → new trajectory at the controller.  `--quick` skips that.
+Times are medians over `--repeat` runs; ratio = dissertation ÷ ours (how many times faster),
+or, for the adaption savings, ours ÷ dissertation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cell.camera import CameraCalibration
+from cell.grid import JointGrid
+from cell.obstacles import Cylinder
+
+log = logging.getLogger(__name__)
+
+CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
+"""§6.6 / fig 4.5: the beer can, upright, 60 mm across, 140 mm tall, at X = 0, Y = 310 mm."""
+TASK_DEG = ((30.0, 5.0, 100.0), (150.0, 5.0, 100.0))
+"""§6.6: pick at base +30°, place at +150° (the poses of figs 6.17–6.28)."""
+REPLAN_TARGET_MS = 100.0
+RANDOM_PATHS = 30
+"""§9: "after considering 30 random paths, the average improvement was only 2.8 %"."""
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    """One line of the table.
+
+    Args:
+        figure: what is measured.
+        section: where the dissertation gives it.
+        theirs: the dissertation's figure as printed.
+        theirs_value: the number the ratio uses (the upper end of a range).
+        ours: our figure (seconds, or percent for savings), None if it could not be measured.
+        unit: "s" or "%".
+        note: how ours was measured, or why it is missing.
+    """
+
+    figure: str
+    section: str
+    theirs: str
+    theirs_value: float
+    ours: float | None
+    unit: str
+    note: str
+
+    @property
+    def ratio(self) -> float | None:
+        """Dissertation ÷ ours for times; ours ÷ dissertation for savings."""
+        if self.ours is None or self.ours <= 0:
+            return None
+        return self.ours / self.theirs_value if self.unit == "%" else self.theirs_value / self.ours
+
+    def cells(self) -> list[str]:
+        """Markdown table cells."""
+        if self.ours is None:
+            ours = "—"
+        elif self.unit == "%":
+            ours = f"{self.ours:.1f} %"
+        else:
+            ours = f"{self.ours * 1e3:.2f} ms" if self.ours < 1 else f"{self.ours:.2f} s"
+        ratio = "—" if self.ratio is None else f"{self.ratio:,.0f}×" if self.ratio >= 10 else f"{self.ratio:.2f}×"
+        return [self.figure, self.section, self.theirs, ours, ratio, self.note]
+
+
+def median_s(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
+    """Median wall time of `repeat` calls (after one warm-up call) and the last result."""
+    result = fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), result
+
+
+def bench_vision(repeat: int) -> list[Row]:
+    """Frame → obstacle list, and frame → BLOCKED transfer body, on a sim frame of the can."""
+    from services.vision.config import VisionConfig
+    from services.vision.core import VisionCore, build_recogniser
+    from services.vision.dataproc import DataProcessor
+    from sim.camera import Camera
+
+    cfg = VisionConfig()
+    calibration = CameraCalibration()
+    camera = Camera(calibration, seed=1)
+    core = VisionCore(cfg, calibration, build_recogniser(cfg))
+    t = 0.0
+    while core.process(camera.render(()), t) is None:  # the calibration scan on an empty bench
+        t += 0.04
+    frames = [camera.render((CAN,)) for _ in range(repeat + 1)]
+    found = core.process(frames[0], t)
+    assert found is not None
+    names = ", ".join(d.name for d in found.detections) or "nothing"
+    recognise_s, result = median_s(lambda: core.process(frames[1], t), repeat)
+    models = [d.model for d in result.detections]
+    # A fresh Data Processor each time: its per-obstacle cache would otherwise hide the transform.
+    transfer_s, body = median_s(lambda: DataProcessor(cfg.data).body(models), repeat)
+    return [
+        Row("vision: frame → obstacle list", "§5.6 fig 5.15", "0.45–0.95 s", 0.95, recognise_s, "s",
+            f"256×160 sim frame; found {names}"),
+        Row("vision: frame → BLOCKED transfer", "§5.6 fig 5.17", "3.4–5.7 s", 5.7, recognise_s + transfer_s, "s",
+            f"+ Data Processor ({cfg.data.method}, {cfg.data.step_deg:g}°), {len(body)} B body"),
+    ]
+
+
+def bench_transform(repeat: int) -> list[Row]:
+    """The beer can into BLOCKED units at 5°, the dissertation's 2-D slices and our exact method."""
+    from cell.cspace import blocked_units
+
+    grid = JointGrid(5.0)
+    rows = []
+    for method in ("slices", "exact"):
+        took_s, units = median_s(lambda m=method: blocked_units([CAN], grid, method=m), repeat)
+        rows.append(Row(f"transform, one obstacle ({method})", "§4.10 fig 4.41", "5.9 s", 5.9, took_s, "s",
+                        f"5° grid, {int(units.sum())} of {units.size} units BLOCKED"))
+    return rows
+
+
+def _world(grid: JointGrid) -> Any:
+    from cell.cspace import blocked_units
+    from cell.static_env import static_blocked
+    from services.planner.world import WorldModel
+
+    return WorldModel.static_only(grid, static_blocked(grid)).with_obstacles(
+        [CAN], blocked_units([CAN], grid))
+
+
+def bench_planners(repeat: int) -> list[Row]:
+    """Global grid search (+ post-processing) and the local heuristic on the §6.6 task."""
+    from services.planner.global_planner import GlobalPlanner
+    from services.planner.local import LocalPlanner
+
+    world = _world(JointGrid(5.0))
+    global_s, plan = median_s(lambda: GlobalPlanner(world).plan(list(TASK_DEG)), repeat)
+    local_s, local = median_s(lambda: LocalPlanner([CAN]).plan(list(TASK_DEG)), repeat)
+    return [
+        Row("global plan (grid search + smoothing)", "§6.6", "1.4 s", 1.4, global_s, "s",
+            f"5° grid; {len(plan.path_deg)} via points, L1 {plan.l1_deg:.0f}°"),
+        Row("local heuristic plan (spheres)", "§6.6", "3 s", 3.0, local_s, "s",
+            f"{len(local.path_deg)} via points, L1 {local.l1_deg:.0f}°"),
+    ]
+
+
+def bench_rules() -> list[Row]:
+    """The §8.6 rules on 30 random CLEAR paths: mean motion-time saving (the planner's time model)."""
+    from services.planner.adapter import apply_rules
+    from services.planner.global_planner import GlobalPlanner
+    from services.planner.timing import TimingConfig
+
+    grid = JointGrid(5.0)
+    world = _world(grid)
+    rng = np.random.default_rng(42)
+    lo, hi = np.asarray(grid.lower_deg), np.asarray(grid.upper_deg)
+    savings: list[float] = []
+    planner, timing = GlobalPlanner(world), TimingConfig()
+    while len(savings) < RANDOM_PATHS:
+        a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        try:
+            plan = planner.plan([a, b])
+        except Exception:  # noqa: BLE001 - infeasible random ends are simply redrawn
+            continue
+        adaption = apply_rules(plan.path_deg, world.blocked, grid, timing)
+        savings.append(100.0 * adaption.saving_s / adaption.time_before_s)
+    return [Row("adaption by the §8.6 rules", "§8.7, §9", "2.8 %", 2.8, float(np.mean(savings)), "%",
+                f"mean over {RANDOM_PATHS} random paths, planner's time model (max {max(savings):.1f} %)")]
+
+
+def bench_replan(scenario: Path) -> list[Row]:
+    """The whole cell on loopback: camera frame of the change → new trajectory at the controller."""
+    from services.cellup.console import Console
+    from services.cellup.runner import Cell, CellOptions
+    from sim.scenario import load_scenario
+
+    async def run() -> dict[str, Any]:
+        quiet = Console(open("/dev/null", "w"))  # noqa: SIM115 - closed with the process
+        async with Cell(CellOptions(scenario=scenario, cell="bench"), quiet) as cell:
+            tasks = asyncio.create_task(cell.run_tasks(load_scenario(scenario).task_messages), name="bench.tasks")
+            try:
+                async with asyncio.timeout(60):
+                    while sum(r.latency_ms is not None for r in cell.recorder.replans) < 2:
+                        await asyncio.sleep(0.2)
+            except TimeoutError:
+                log.warning("bench: the cell did not re-plan twice within 60 s")
+            tasks.cancel()
+            return cell.report()
+
+    report = asyncio.run(run())
+    latencies = [r["latency_ms"] for r in report["replans"] if r["latency_ms"] is not None]
+    if not latencies:
+        return [Row("re-plan after a new obstacle", "§6.6", "< 9 s", 9.0, None, "s", "no re-plan completed")]
+    worst_ms = max(latencies)
+    verdict = "meets" if worst_ms < REPLAN_TARGET_MS else "misses"
+    return [Row("re-plan after a new obstacle (frame → controller)", "§6.6", "< 9 s", 9.0, worst_ms / 1e3, "s",
+                f"whole cell, worst of {len(latencies)} ({', '.join(f'{v:.0f}' for v in latencies)} ms); "
+                f"{verdict} the {REPLAN_TARGET_MS:.0f} ms target; collisions {len(report['collisions'])}")]
+
+
+def table(rows: list[Row]) -> str:
+    """The markdown table."""
+    head = ["figure", "where", "dissertation", "ours", "ratio", "how ours was measured"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(row.cells()) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `workcell bench` options."""
+    parser = argparse.ArgumentParser(prog="workcell bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="skip the whole-cell re-plan run")
+    parser.add_argument("--repeat", type=int, default=10, help="timed runs per figure (default 10)")
+    parser.add_argument("--scenario", type=Path, default=None, help="scenario of the re-plan run")
+    parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of `workcell bench`."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv[1:])
+    scenario = args.scenario or Path(__file__).resolve().parent / "short_demo.toml"
+    sections: list[tuple[str, Callable[[], list[Row]]]] = [
+        ("vision", lambda: bench_vision(args.repeat)),
+        ("transform", lambda: bench_transform(args.repeat)),
+        ("planners", lambda: bench_planners(args.repeat)),
+        ("rules", bench_rules),
+    ]
+    if not args.quick:
+        sections.append(("re-plan", lambda: bench_replan(scenario)))
+    rows: list[Row] = []
+    for name, measure in sections:
+        print(f"measuring {name} ...", file=sys.stderr, flush=True)
+        try:
+            rows += measure()
+        except ImportError as err:  # a package not installed or not built yet: say so in the table
+            log.warning("%s not measured: %s", name, err)
+            rows.append(Row(name, "", "", 1.0, None, "s", f"not measured: {err}"))
+    text = table(rows)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    return 0
