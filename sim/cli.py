@@ -137,8 +137,6 @@ def sim_main(argv: list[str]) -> int:
     args = parser.parse_args(argv[1:])
     configure_logging(args.verbose)
     try:
-        if args.serial_g64:
-            raise ValueError("--serial-g64 needs sim/serial_bridge.py, which has not landed yet")
         scenario = load_scenario(args.scenario)
         cfg = SimConfig(
             scenario_path=args.scenario,

@@ -13,7 +13,9 @@ Two layers:
   advances the world by one servo period), the publisher (renders frames off the loop
   with `asyncio.to_thread` and sends FRAME → vision, MOTOR-CURRENTS → planner,
   SIM-EVENT → operator), the G64 register-map server, and the optional serial G64
-  bridge on a pseudo-terminal.  SIGINT/SIGTERM stop it cleanly (`protocol.runtime`).
+  bridge on a pseudo-terminal (`sim.serial_bridge`; its device path is printed alone on a
+  stdout line for the controller's `--g64 serial://PATH`).  SIGINT/SIGTERM stop it
+  cleanly (`protocol.runtime`).
 
 Timestamps: in real-time mode a message's `t` is `time.time()` when the physics reached
 that instant (a frame's capture time); in the other modes it is the start's wall time
@@ -43,6 +45,7 @@ from sim.camera import Camera
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
 from sim.scenario import ObstacleEvent, Scenario, obstacle_detail
+from sim.serial_bridge import SerialBridge
 from sim.truth import CollisionTruth, Contact
 
 log = logging.getLogger(__name__)
@@ -376,6 +379,11 @@ async def _until_duration(regmap: WorldRegisterMap) -> None:
     raise Shutdown()
 
 
+def _print_device(path: str) -> None:
+    """The serial bridge's device, alone on a stdout line (logs go to stderr), for the controller."""
+    print(path, flush=True)
+
+
 async def _publish(publisher: Publisher, sink: OutputSink) -> None:
     while True:
         await publisher.publish(await sink.queue.get())
@@ -401,6 +409,9 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
                     tg.create_task(_physics(cfg, world, sink), name="sim.physics")
                 else:
                     tg.create_task(_until_duration(regmap), name="sim.lockstep")
+                if cfg.serial_g64:
+                    bridge = SerialBridge(regmap, cell=bus.cell)
+                    tg.create_task(bridge.run(ready=_print_device), name="sim.serial-g64")
         except* Shutdown:
             pass
         log.info(

@@ -163,7 +163,7 @@ async def router(port: int) -> AsyncIterator[ZenohTransport]:
 
 @asynccontextmanager
 async def sim_process(args: list[str], log_path: Path) -> AsyncIterator[asyncio.subprocess.Process]:
-    """`workcell sim ARGS` as a subprocess, output to `log_path` (a pipe could fill up)."""
+    """`workcell sim ARGS` as a subprocess: logs (stderr) to `log_path`, stdout piped."""
     with log_path.open("wb") as log_file:
         proc = await asyncio.create_subprocess_exec(
             sys.executable,
@@ -171,8 +171,8 @@ async def sim_process(args: list[str], log_path: Path) -> AsyncIterator[asyncio.
             "services.cli",
             "sim",
             *args,
-            stdout=log_file,
-            stderr=asyncio.subprocess.STDOUT,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=log_file,
             cwd=ROOT,
         )
         try:
@@ -277,3 +277,25 @@ async def test_lockstep_daemon_moves_only_when_the_controller_cycles(
             assert later[0].t - first.t == pytest.approx(0.1, abs=1e-6)  # type: ignore[attr-defined]
             os.kill(proc.pid, signal.SIGINT)
             assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0
+
+
+async def test_serial_g64_bridge_on_a_pty(tcp_port: int, tmp_path: Path) -> None:
+    """--serial-g64 prints a device; the controller's serial hookup cycles the plant through it."""
+    from protocol.g64 import open_register_map
+
+    path = tmp_path / "sc.toml"
+    path.write_text("seed = 3\n")
+    bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
+    async with (
+        router(tcp_port),
+        sim_process(["--scenario", str(path), "--serial-g64", *bus_args], tmp_path / "sim.log") as proc,
+    ):
+        assert proc.stdout is not None
+        async with asyncio.timeout(TIMEOUT_S):
+            device = (await proc.stdout.readline()).decode().strip()
+        assert device.startswith("/dev/") and os.path.exists(device)
+        async with asyncio.timeout(TIMEOUT_S), open_register_map(f"serial://{device}?baud=115200") as regmap:
+            reading = await G64Arm(regmap).cycle((0x80, 0x80, 0x80))
+        assert reading.limits[2]  # the elbow at park sits on its switch
+        proc.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0, (tmp_path / "sim.log").read_text()
