@@ -29,7 +29,7 @@ from services.vision.config import BusConfig, VisionConfig, load_config
 from services.vision.core import detect_image
 from services.vision.pipeline import FrameError, Image, as_gray
 from services.vision.sources import FOLDER_PREFIX, FolderSource, read_image
-from services.vision.templates import SHAPES, Template, append_template
+from services.vision.templates import SHAPES, Recogniser, Template, append_template
 from services.vision.tracker import Detection
 
 log = logging.getLogger(__name__)
@@ -155,7 +155,9 @@ def _learn_main(argv: list[str]) -> int:
         cfg = _config(args)
         image = read_image(args.image) if args.image is not None else _grab(args.camera)
         reference = None if args.reference is None else read_image(args.reference)
-        detections, _ = detect_image(image, cfg, reference)
+        # A new template file starts with no templates.
+        known = None if cfg.recognition.templates_file.exists() else Recogniser([])
+        detections, _ = detect_image(image, cfg, reference, known)
         if len(detections) != 1:
             print(
                 f"workcell vision learn: need exactly one object in view, found {len(detections)}",

@@ -200,9 +200,20 @@ class VisionCore:
 
 
 def detect_image(
-    image: Image, cfg: VisionConfig, reference: Image | None = None
+    image: Image,
+    cfg: VisionConfig,
+    reference: Image | None = None,
+    recogniser: Recogniser | None = None,
 ) -> tuple[tuple[Detection, ...], float]:
-    """Objects in one image (calibration scaled to its size) and the time taken in s."""
+    """Objects in one image (calibration scaled to its size) and the time taken in s.
+
+    Args:
+        image: the frame.
+        cfg: pipeline and recognition settings.
+        reference: the empty bench; None = a uniformly lit bench (`self_reference`).
+        recogniser: None = the configured template file.
+    """
+    rec = build_recogniser(cfg) if recogniser is None else recogniser
     start = time.perf_counter()
     img = as_gray(image)
     calibration = default_calibration(img.shape[1], img.shape[0])
@@ -212,5 +223,5 @@ def detect_image(
         else calibration_scan([reference], cfg.pipeline)
     )
     finder = RegionFinder(calibration, cfg.pipeline)
-    detections = describe(segment(img, ref, cfg.pipeline), finder, build_recogniser(cfg))
+    detections = describe(segment(img, ref, cfg.pipeline), finder, rec)
     return detections, time.perf_counter() - start

@@ -68,23 +68,33 @@ class Change:
     detections: tuple[Detection, ...]
 
 
-def compare(now: Sequence[Detection], before: Sequence[Detection], cfg: EventsConfig) -> str | None:
-    """The reason `now` differs from `before` (see REASONS), or None if it does not."""
-    if not now and not before:
-        return None
+def _pairs(
+    now: Sequence[Detection], before: Sequence[Detection], cfg: EventsConfig
+) -> list[tuple[int, int, float]]:
+    """(index in now, index in before, centre distance) of objects that are the same one."""
     if not now or not before:
-        return "appeared" if now else "removed"
+        return []
     a = np.array([d.centre_mm for d in now])
     b = np.array([d.centre_mm for d in before])
     dist = np.linalg.norm(a[:, np.newaxis, :] - b[np.newaxis, :, :], axis=2)
     rows, cols = linear_sum_assignment(dist)
-    paired = dist[rows, cols] <= cfg.match_radius_mm
-    if np.count_nonzero(paired) < len(now):
+    return [
+        (int(r), int(c), float(dist[r, c]))
+        for r, c in zip(rows, cols, strict=True)
+        if dist[r, c] <= cfg.match_radius_mm
+    ]
+
+
+def _unchanged(now: Detection, before: Detection, dist_mm: float, cfg: EventsConfig) -> bool:
+    return dist_mm <= cfg.move_limit_mm and now.name == before.name
+
+
+def compare(now: Sequence[Detection], before: Sequence[Detection], cfg: EventsConfig) -> str | None:
+    """The reason `now` differs from `before` (see REASONS), or None if it does not."""
+    pairs = _pairs(now, before, cfg)
+    if len(pairs) < len(now):
         return "appeared"
-    moved = (dist[rows, cols] > cfg.move_limit_mm) | np.array(
-        [now[r].name != before[c].name for r, c in zip(rows, cols, strict=True)]
-    )
-    if np.any(moved & paired):
+    if not all(_unchanged(now[r], before[c], d, cfg) for r, c, d in pairs):
         return "moved"
     if len(before) > len(now):
         return "removed"
@@ -119,5 +129,14 @@ class ChangeDetector:
         self._count += 1
         if self._count < self.cfg.debounce_frames:
             return None
-        self.reported, self._candidate, self._count = now, None, 0
-        return Change(reason=reason, frame_t=self._first_t, detections=now)
+        self.reported, self._candidate, self._count = self._keep_unchanged(now), None, 0
+        return Change(reason=reason, frame_t=self._first_t, detections=self.reported)
+
+    def _keep_unchanged(self, now: tuple[Detection, ...]) -> tuple[Detection, ...]:
+        """Objects that did not move keep their reported detection (and model), so that the
+        Data Processor can reuse their BLOCKED units when only another object changed."""
+        kept = list(now)
+        for r, c, d in _pairs(now, self.reported, self.cfg):
+            if _unchanged(now[r], self.reported[c], d, self.cfg):
+                kept[r] = self.reported[c]
+        return tuple(kept)

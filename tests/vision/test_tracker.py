@@ -63,3 +63,13 @@ def test_a_candidate_that_changes_again_restarts_the_count() -> None:
     assert d.update([det(30, 300)], 3.0) is None
     change = d.update([det(30, 300)], 4.0)
     assert change is not None and change.frame_t == 2.0
+
+
+def test_objects_that_did_not_move_keep_their_reported_model() -> None:
+    d = ChangeDetector(EventsConfig(debounce_frames=1))
+    can = det(0, 300)
+    d.update([can], 0.0)
+    change = d.update([det(1.5, 300.5), det(120, 250, "cube")], 1.0)
+    assert change is not None and change.reason == "appeared"
+    assert change.detections[0] is can  # noise-shifted re-detection replaced by the old one
+    assert change.detections[1].name == "cube"
