@@ -380,7 +380,7 @@ async def _until_duration(regmap: WorldRegisterMap) -> None:
 
 
 def _print_device(path: str) -> None:
-    """The serial bridge's device, alone on a stdout line (logs go to stderr), for the controller."""
+    """The serial bridge's device alone on a stdout line (logs go to stderr), for the controller."""
     print(path, flush=True)
 
 

@@ -288,14 +288,21 @@ async def test_serial_g64_bridge_on_a_pty(tcp_port: int, tmp_path: Path) -> None
     bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
     async with (
         router(tcp_port),
-        sim_process(["--scenario", str(path), "--serial-g64", *bus_args], tmp_path / "sim.log") as proc,
+        sim_process(
+            ["--scenario", str(path), "--serial-g64", *bus_args], tmp_path / "sim.log"
+        ) as proc,
     ):
         assert proc.stdout is not None
         async with asyncio.timeout(TIMEOUT_S):
             device = (await proc.stdout.readline()).decode().strip()
-        assert device.startswith("/dev/") and os.path.exists(device)
-        async with asyncio.timeout(TIMEOUT_S), open_register_map(f"serial://{device}?baud=115200") as regmap:
+        assert device.startswith("/dev/pts/")
+        async with (
+            asyncio.timeout(TIMEOUT_S),
+            open_register_map(f"serial://{device}?baud=115200") as regmap,
+        ):
             reading = await G64Arm(regmap).cycle((0x80, 0x80, 0x80))
         assert reading.limits[2]  # the elbow at park sits on its switch
         proc.send_signal(signal.SIGTERM)
-        assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0, (tmp_path / "sim.log").read_text()
+        assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0, (
+            tmp_path / "sim.log"
+        ).read_text()
