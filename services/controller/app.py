@@ -171,9 +171,11 @@ class ControllerApp:
         counts, limits = await self._read(dacs)
         self.stats.cycles += 1
         self._dacs = dacs
+        self.supervisor.counts, self.supervisor.dacs = counts, dacs
         if self.stats.cycles % self.supervisor.state_every == 0:
-            self.supervisor.counts, self.supervisor.dacs = counts, dacs
             self.supervisor.send_state()
+        if self._on_cycle is not None:
+            self._on_cycle(self.supervisor)
         return counts, limits, dt
 
     async def _servo_loop(self) -> None:

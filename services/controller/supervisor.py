@@ -357,6 +357,8 @@ class Supervisor:
         if self._env_hold and not now_in and ahead_in and self._hold_counts is None:
             self.stats.env_holds += 1
             self._hold_here("environment changed: next motion would enter the camera area")
+        if self._hold_counts is not None:
+            ahead_in = now_in  # braking onto a point outside: only a real entry counts
         if ahead_in and not self._in_area:
             self._in_area = True
             self._emit(RobotEntering(q_deg=_q(q)))

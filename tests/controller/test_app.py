@@ -1,0 +1,217 @@
+"""The whole controller daemon over a memory bus against the in-process plant (lock-step)."""
+
+from __future__ import annotations
+
+import asyncio
+import numpy as np
+import pytest
+
+from cell.camera import CameraCalibration
+from protocol.errors import RegisterError
+from protocol.messages import (
+    CONTENT_TRAJECTORY,
+    Collision,
+    EnvironmentChanged,
+    LutChange,
+    MoveFlags,
+    NewDemand,
+    RobotEntering,
+    RobotLeaving,
+    State,
+    Stop,
+    ViaPoint,
+)
+from protocol.transfer import TransferSender, encode_locus
+from services.controller.app import ControllerApp
+from tests.controller.helpers import CPD, FIG_7_6, locus, make_config, open_rig
+
+ZERO = (0x80, 0x80, 0x80)
+AREA = CameraCalibration().work_area_contains
+
+
+async def test_locus_by_transfer_is_followed_with_markers_and_state() -> None:
+    async with open_rig() as rig:
+        await rig.sim_sleep(0.1)
+        await rig.send_locus(locus(11, FIG_7_6))
+        await rig.until(lambda: any(s.path_id == 11 for s in rig.received(State)))
+        state = next(s for s in rig.received(State) if s.path_id == 11)
+        await rig.until(lambda: len(rig.received(ViaPoint)) == 3)
+        vias = rig.received(ViaPoint)
+        assert [(v.path_id, v.move) for v in vias] == [(11, 0), (11, 1), (11, 2)]
+        demands = [d for d in rig.received(NewDemand) if d.path_id == 11]
+        assert [d.move for d in demands] == [0, 1, 2]
+        # The STATE with the new path id went out in the cycle the locus was accepted.
+        assert abs(state.t - demands[0].t) < 1e-9 and state.mode == "following"
+        final = np.rint(np.multiply(vias[-1].q_deg, CPD)) - np.rint(np.multiply(FIG_7_6[-1], CPD))
+        assert np.max(np.abs(final)) <= 4
+
+
+async def test_broken_transfer_changes_nothing() -> None:
+    async with open_rig() as rig:
+        await rig.sim_sleep(0.1)
+        msgs = TransferSender(first_id=50).messages(CONTENT_TRAJECTORY, encode_locus(locus(7, FIG_7_6)), 16)
+        assert len(msgs) > 3
+        for m in msgs[:-2] + msgs[-1:]:  # one chunk lost
+            await rig.planner.send("controller", m)
+        await rig.sim_sleep(0.3)
+        assert rig.app.supervisor.path_id == 0
+        assert not rig.received(NewDemand)
+        assert rig.app.receiver.stats.dropped >= 1
+        # and the daemon still takes the next, intact transfer
+        await rig.send_locus(locus(8, ((10.0, 0.0, 180.0),)))
+        await rig.until(lambda: any(v.path_id == 8 for v in rig.received(ViaPoint)))
+
+
+async def test_shutdown_leaves_every_dac_at_zero_drive() -> None:
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((120.0, 60.0, 120.0),)))
+        await rig.sim_sleep(0.3)
+        assert rig.plant.dacs != ZERO  # moving at full drive
+    assert rig.plant.dacs == ZERO
+
+
+class FailingMap:
+    """A register map whose bus cycles raise an unexpected error after `after` cycles."""
+
+    def __init__(self, inner: object, after: int) -> None:
+        self.inner, self.after, self.cycles = inner, after, 0
+
+    async def exchange(self, values: dict[int, int], addresses: list[int]) -> bytes:
+        self.cycles += 1
+        if self.cycles > self.after:
+            raise ZeroDivisionError("a bug in a backend")
+        return await self.inner.exchange(values, addresses)  # type: ignore[attr-defined]
+
+    async def write(self, values: dict[int, int]) -> None:
+        await self.inner.write(values)  # type: ignore[attr-defined]
+
+
+async def test_unhandled_fault_zeroes_the_dacs() -> None:
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((120.0, 0.0, 180.0),)))
+        await rig.sim_sleep(0.3)
+        assert rig.plant.dacs != ZERO
+        failing = FailingMap(rig.app.arm.regmap, after=0)
+        rig.app.arm.regmap = failing  # type: ignore[assignment]
+        app_task = next(t for t in asyncio.all_tasks() if t.get_name() == "test.controller")
+        with pytest.raises(BaseExceptionGroup) as info:
+            async with asyncio.timeout(10):
+                await app_task
+        assert info.group_contains(ZeroDivisionError)
+        assert rig.plant.dacs == ZERO
+        assert rig.app.supervisor.mode.value == "fault"
+
+
+async def test_register_errors_stop_the_arm_and_the_daemon_keeps_running() -> None:
+    class Refusing(FailingMap):
+        async def exchange(self, values: dict[int, int], addresses: list[int]) -> bytes:
+            self.cycles += 1
+            if self.cycles <= self.after:
+                raise RegisterError("bus error")
+            return await self.inner.exchange(values, addresses)  # type: ignore[attr-defined]
+
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((120.0, 0.0, 180.0),)))
+        await rig.sim_sleep(0.3)
+        rig.app.arm.regmap = Refusing(rig.app.arm.regmap, after=5)  # type: ignore[assignment]
+        await rig.until(lambda: rig.app.stats.link_failures == 5 and rig.plant.dacs == ZERO, wall_s=10)
+        assert rig.app.supervisor.mode.value == "stopped"
+        await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
+        await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
+
+
+async def test_stop_from_the_planner_zeroes_the_drive() -> None:
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((120.0, 0.0, 180.0),)))
+        await rig.sim_sleep(0.3)
+        await rig.planner.send("controller", Stop("peak detector: collision"))
+        await rig.until(lambda: rig.app.supervisor.mode.value == "stopped")
+        await rig.sim_sleep(0.05)
+        assert rig.plant.dacs == ZERO
+
+
+async def test_environment_changed_keeps_the_arm_out_of_the_area_until_a_new_locus() -> None:
+    start = (-20.0, 0.0, 180.0)
+    goal = (90.0, 0.0, 180.0)
+    async with open_rig(start_deg=start) as rig:
+        await rig.send_locus(locus(1, (goal,)))
+        await rig.sim_sleep(0.15)
+        assert not AREA(np.array(rig.plant.q_deg))[0]
+        await rig.vision.send("controller", EnvironmentChanged(1, "appeared", 0.0))
+        await rig.until(lambda: rig.app.supervisor.mode.value == "holding")
+        await rig.sim_sleep(1.5)
+        n_before = len(rig.q_trace)
+        assert not np.any(AREA(np.array(rig.q_trace)))
+        assert rig.plant.q_deg[0] > 5.0  # it did move towards the area, and stopped short
+        await rig.send_locus(locus(2, (goal,)))
+        await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
+        assert np.any(AREA(np.array(rig.q_trace[n_before:])))
+        entering = rig.received(RobotEntering)
+        assert len(entering) == 1 and not AREA(np.array(entering[0].q_deg))[0]
+
+
+async def test_robot_entering_before_and_leaving_after_the_area() -> None:
+    async with open_rig(start_deg=(-20.0, 0.0, 180.0)) as rig:
+        await rig.send_locus(locus(1, ((90.0, 0.0, 180.0), (-20.0, 0.0, 180.0))))
+        await rig.until(lambda: len(rig.received(ViaPoint)) == 2)
+        await rig.sim_sleep(0.1)
+        kinds = [type(e.message) for e in rig.inbox if isinstance(e.message, RobotEntering | RobotLeaving)]
+        assert kinds == [RobotEntering, RobotLeaving]
+        assert all(e.key.recipient == "vision" for e in rig.inbox if isinstance(e.message, RobotEntering))
+        inside = AREA(np.array(rig.q_trace))
+        assert inside.any() and not inside[-1]
+
+
+async def test_planner_lost_mid_path_finishes_the_move_and_holds() -> None:
+    async with open_rig() as rig:
+        token = rig.planner.announce()
+        await token.__aenter__()
+        await rig.sim_sleep(0.05)
+        await rig.send_locus(locus(3, ((60.0, 0.0, 180.0), (60.0, 40.0, 180.0), (0.0, 0.0, 180.0))))
+        await rig.sim_sleep(0.2)
+        await token.__aexit__(None, None, None)
+        await rig.until(lambda: rig.app.supervisor.mode.value == "holding")
+        await rig.sim_sleep(1.0)
+        vias = rig.received(ViaPoint)
+        assert [v.move for v in vias] == [0]
+        assert abs(rig.plant.q_deg[0] - 60.0) < 0.1 and abs(rig.plant.q_deg[1]) < 0.2
+
+
+async def test_bad_lut_change_is_counted_and_ignored() -> None:
+    async with open_rig() as rig:
+        await rig.planner.send("controller", LutChange(move=0, flags=MoveFlags.CHANGE_LUT, joint=7))
+        await rig.planner.send("controller", LutChange(move=0, flags=MoveFlags.CHANGE_LUT, joint=0, gain=0.5))
+        await rig.until(lambda: rig.app.supervisor.stats.lut_changes == 1)
+        assert rig.app.supervisor.stats.lut_changes_rejected == 1
+        assert rig.app.supervisor.strategic.changes == {(0, 0): (0x80, 0.5, 0.0)}
+
+
+async def test_idle_task_swings_the_waist_and_resumes_after_a_path() -> None:
+    cfg = make_config(idle=True)
+    async with open_rig(cfg) as rig:
+        await rig.sim_sleep(3.0)
+        q = np.array(rig.q_trace)
+        assert q[:, 0].min() < -25.0 and q[:, 0].max() > 25.0 and np.all(np.abs(q[:, 0]) < 31.0)
+        assert set(rig.modes) == {"idle-task"}
+        await rig.send_locus(locus(4, ((0.0, 45.0, 120.0), (20.0, 60.0, 150.0))))
+        await rig.until(lambda: len(rig.received(ViaPoint)) == 2)
+        n = len(rig.q_trace)
+        await rig.sim_sleep(4.0)
+        assert rig.modes[-1] == "idle-task"
+        back = np.array(rig.q_trace[n:])
+        assert np.any(np.abs(back - (0.0, 45.0, 120.0)).max(axis=1) < 1.0)  # retraced the path
+        assert np.abs(back[-1, 1:] - (0.0, 180.0)).max() < 1.0  # and swings the waist again
+
+
+async def test_calibration_against_the_limit_switches_then_park() -> None:
+    cfg = make_config(calibrate=True, park=True)
+    async with open_rig(cfg, start_deg=(10.0, 20.0, 150.0), random_zero=True) as rig:
+        sup = rig.app.supervisor
+        await rig.until(lambda: sup.mode.value == "parked", wall_s=60)
+        true_counts = np.rint(np.multiply(rig.plant.q_deg, CPD))
+        assert np.max(np.abs(sup.counts - true_counts)) <= 2  # the encoder zero is right
+        assert np.max(np.abs(np.subtract(rig.plant.q_deg, (0.0, 0.0, 180.0))) * CPD) <= 6
+        q = np.array(rig.q_trace)
+        # the safe order: shoulder up first, then the elbow, then the base (§3.6)
+        first_up = [int(np.argmax(q[:, j] > lim - 0.5)) for j, lim in enumerate((150.0, 110.0, 180.0))]
+        assert 0 < first_up[1] < first_up[2] < first_up[0]
