@@ -40,10 +40,6 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 Q = tuple[float, float, float]
 
-_FOREARM_POINT = np.array([0.0, 1.0, 1.0])
-"""Which mass points ride on the forearm (moved by θ3): upper-arm centre, forearm centre, gripper."""
-
-
 class ContactSensor(Protocol):
     """What the plant needs from collision truth (sim.truth.CollisionTruth implements it)."""
 
@@ -77,7 +73,7 @@ class Plant:
         self.params = p = params if params is not None else PlantParams()
         self._rng = np.random.default_rng(seed)
         m = p.masses
-        self._m_kg = np.array([m.upper_arm_kg, m.forearm_kg, m.gripper_kg])
+        self._m_kg = (m.upper_arm_kg, m.forearm_kg, m.gripper_kg)
         self._tail_moment_kg_m = m.tail_kg * m.tail_behind_mm / 1000.0
         self._base_inertia = m.base_inertia_kg_m2 + m.tail_kg * (m.tail_behind_mm / 1000.0) ** 2
         self._gear = np.array([mo.gear_ratio for mo in p.motors])
@@ -86,7 +82,9 @@ class Plant:
         self._l_h = np.array([mo.inductance_h for mo in p.motors])
         with np.errstate(divide="ignore"):
             self._r_per_l = self._r_ohm / self._l_h  # inf without inductance: current follows at once
-        self._reflected = self._gear**2 * np.array([mo.rotor_inertia_kg_m2 for mo in p.motors])
+        self._reflected = tuple(
+            float(mo.gear_ratio**2 * mo.rotor_inertia_kg_m2) for mo in p.motors
+        )
         self._fs = np.array([f.static_nm for f in p.friction])
         self._fc = np.array([f.coulomb_nm for f in p.friction])
         self._visc = np.array([f.viscous_nm_s_per_rad for f in p.friction])
@@ -222,43 +220,47 @@ class Plant:
 
         Each point mass moves in the arm's vertical plane at radius r, height z; the base
         turns that plane.  ∂(r, z)/∂θ2 = (−z, r) (rotation about the shoulder) and
-        ∂(r, z)/∂θ3 = (−(z − z_e), r − r_e) for points on the forearm.
+        ∂(r, z)/∂θ3 = (−(z − z_e), r − r_e) for points on the forearm.  The velocity
+        terms are Σ m·Jᵀ·(J̇·q̇) in the plane plus the base's centripetal and Coriolis
+        parts.  Scalar arithmetic: three points, and numpy's per-call cost would dominate.
         """
         elbow, foretip = elbow_and_foretip(np.degrees(q))
-        e_mm, f_mm = elbow[0], foretip[0]
-        c1, s1 = math.cos(q[0]), math.sin(q[0])
-        r_e = (e_mm[0] * c1 + e_mm[1] * s1) / 1000.0
-        z_e = e_mm[2] / 1000.0
-        r_f = (f_mm[0] * c1 + f_mm[1] * s1) / 1000.0
-        z_f = f_mm[2] / 1000.0
-        r = np.array([r_e / 2.0, (r_e + r_f) / 2.0, r_f])
-        z = np.array([z_e / 2.0, (z_e + z_f) / 2.0, z_f])
-        w = _FOREARM_POINT
-        jac_r = np.empty((3, 2))  # (points, joints 2..3)
-        jac_r[:, 0] = -z
-        jac_r[:, 1] = -w * (z - z_e)
-        jac_z = np.empty((3, 2))
-        jac_z[:, 0] = r
-        jac_z[:, 1] = w * (r - r_e)
-        m = self._m_kg
-        rd = jac_r @ qd[1:]
-        zd = jac_z @ qd[1:]
-        r_e_d, z_e_d = -z_e * qd[1], r_e * qd[1]
-        r_acc = -zd * qd[1] - w * (zd - z_e_d) * qd[2]  # velocity-product accelerations
-        z_acc = rd * qd[1] + w * (rd - r_e_d) * qd[2]
-
-        mass = np.zeros((3, 3))
-        mass[0, 0] = self._base_inertia + float(m @ r**2)
-        mass[1:, 1:] = (jac_r.T * m) @ jac_r + (jac_z.T * m) @ jac_z
-        mass[np.diag_indices(3)] += self._reflected
-        bias = np.empty(3)
-        bias[0] = 2.0 * qd[0] * float(m @ (r * rd))
-        bias[1:] = (jac_r.T * m) @ r_acc + (jac_z.T * m) @ z_acc - (jac_r.T @ (m * r)) * qd[0] ** 2
-        gravity = np.zeros(3)
-        gravity[1:] = GRAVITY_M_S2 * (jac_z.T @ m)
-        tilt = GRAVITY_M_S2 * (float(m @ r) - self._tail_moment_kg_m)
-        potential = GRAVITY_M_S2 * float(m @ z)
-        return mass, bias, gravity, tilt, potential
+        ex, ey, ez = elbow[0].tolist()
+        fx, fy, fz = foretip[0].tolist()
+        q1, w1, w2, w3 = float(q[0]), float(qd[0]), float(qd[1]), float(qd[2])
+        c1, s1 = math.cos(q1), math.sin(q1)
+        r_e, z_e = (ex * c1 + ey * s1) / 1000.0, ez / 1000.0
+        r_f, z_f = (fx * c1 + fy * s1) / 1000.0, fz / 1000.0
+        r_e_d, z_e_d = -z_e * w2, r_e * w2  # the elbow's planar velocity
+        m11 = self._base_inertia
+        m22 = m23 = m33 = b1 = b2 = b3 = g2 = g3 = mr = mz = 0.0
+        points = (
+            (self._m_kg[0], r_e / 2.0, z_e / 2.0, 0.0),
+            (self._m_kg[1], (r_e + r_f) / 2.0, (z_e + z_f) / 2.0, 1.0),
+            (self._m_kg[2], r_f, z_f, 1.0),
+        )
+        for m, r, z, w in points:
+            jr2, jr3, jz2, jz3 = -z, -w * (z - z_e), r, w * (r - r_e)
+            rd, zd = jr2 * w2 + jr3 * w3, jz2 * w2 + jz3 * w3
+            ra = -zd * w2 - w * (zd - z_e_d) * w3  # velocity-product accelerations
+            za = rd * w2 + w * (rd - r_e_d) * w3
+            m11 += m * r * r
+            m22 += m * (jr2 * jr2 + jz2 * jz2)
+            m23 += m * (jr2 * jr3 + jz2 * jz3)
+            m33 += m * (jr3 * jr3 + jz3 * jz3)
+            b1 += 2.0 * w1 * m * r * rd
+            b2 += m * (jr2 * ra + jz2 * za - r * jr2 * w1 * w1)
+            b3 += m * (jr3 * ra + jz3 * za - r * jr3 * w1 * w1)
+            g2 += m * jz2
+            g3 += m * jz3
+            mr += m * r
+            mz += m * z
+        j1, j2, j3 = self._reflected
+        mass = np.array([[m11 + j1, 0.0, 0.0], [0.0, m22 + j2, m23], [0.0, m23, m33 + j3]])
+        bias = np.array([b1, b2, b3])
+        gravity = np.array([0.0, GRAVITY_M_S2 * g2, GRAVITY_M_S2 * g3])
+        tilt = GRAVITY_M_S2 * (mr - self._tail_moment_kg_m)
+        return mass, bias, gravity, tilt, GRAVITY_M_S2 * mz
 
     def _spring_torque(self, q2_rad: float) -> float:
         """The balance spring's lifting torque, C·cos(90°·θ2/cutoff) below the cutoff (§8.6a)."""
