@@ -24,7 +24,7 @@ def _segment_distance(points: FloatArray, a: FloatArray, b: FloatArray) -> Float
     ab = b - a
     denom = float(ab @ ab)
     t = np.zeros(len(points)) if denom == 0.0 else np.clip((points - a) @ ab / denom, 0.0, 1.0)
-    return np.linalg.norm(points - (a + t[:, np.newaxis] * ab), axis=1)
+    return np.asarray(np.linalg.norm(points - (a + t[:, np.newaxis] * ab), axis=1), np.float64)
 
 
 class ArmMasker:

@@ -175,7 +175,7 @@ class Reference:
         span = np.maximum(
             self.image.astype(np.float32) - np.float32(self.black_level), np.float32(1.0)
         )
-        return np.float32(255.0) / span
+        return np.asarray(np.float32(255.0) / span, np.float32)
 
     def stretch(self, frame: Image) -> Image:
         """§5.2 I_new = (I − Imin)·255 / (Imax − Imin), with Imax the bench under each pixel.
@@ -185,7 +185,7 @@ class Reference:
         so the stretched empty bench is 255 everywhere however the light falls off.
         """
         lifted = frame.astype(np.float32) - np.float32(self.black_level)
-        return np.clip(lifted * self._gain, 0.0, 255.0).astype(np.uint8)
+        return np.asarray(np.clip(lifted * self._gain, 0.0, 255.0), np.uint8)
 
 
 def as_gray(frame: npt.ArrayLike) -> Image:
@@ -297,7 +297,8 @@ class RegionFinder:
         count, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
         keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= self.cfg.min_area_px) + 1
         keep = keep[np.argsort(-stats[keep, cv2.CC_STAT_AREA], kind="stable")]
-        return [self._measure(labels, stats[i], centroids[i], int(i)) for i in keep]
+        labels_i32 = np.asarray(labels, np.int32)
+        return [self._measure(labels_i32, stats[i], centroids[i], int(i)) for i in keep]
 
     def _measure(
         self,

@@ -21,9 +21,10 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import numpy.typing as npt
 
 from cell.obstacles import Box, Cylinder, Obstacle
 from services.vision.pipeline import FEATURE_NAMES, Features, Region
@@ -192,9 +193,10 @@ class Recogniser:
             -1, len(FEATURE_NAMES)
         )
 
-    def errors(self, features: Features) -> np.ndarray[Any, np.dtype[np.float64]]:
+    def errors(self, features: Features) -> npt.NDArray[np.float64]:
         """Average error to every template. Shape (n_templates,)."""
-        return np.mean(np.abs(features.vector() - self._table) / self._table, axis=1)
+        errors = np.abs(features.vector() - self._table) / self._table
+        return np.asarray(errors.mean(axis=1), np.float64)
 
     def match(self, features: Features) -> Match:
         """The best template, or unknown when even the best is above the limit."""
@@ -240,7 +242,7 @@ class Recogniser:
         return Box(centre_mm=centre, size_mm=size, yaw_deg=yaw, name=t.name)
 
 
-def _axis_for(yaw_deg: float, tolerance_deg: float) -> str | None:
+def _axis_for(yaw_deg: float, tolerance_deg: float) -> Literal["x", "y"] | None:
     """The axis ("x" or "y") when the long side lies within the tolerance of that axis."""
     if abs(yaw_deg) <= tolerance_deg:
         return "x"

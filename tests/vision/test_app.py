@@ -1,0 +1,133 @@
+"""The daemon's loops in-process over the memory transport: the controller's ROBOT-ENTERING
+and State messages, the folder source, run() with a reference file and SIGTERM."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import signal
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+from cell.obstacles import Cylinder
+from protocol.bus import Bus, Envelope
+from protocol.codes import Code
+from protocol.messages import (
+    CONTENT_BLOCKED,
+    EnvironmentChanged,
+    Frame,
+    RobotEntering,
+    RobotLeaving,
+    State,
+)
+from protocol.transfer import TransferReceiver, decode_blocked
+from protocol.transport.memory import MemoryTransport
+from services.vision.app import VisionApp, build_core, run
+from services.vision.config import BusConfig, DataConfig, VisionConfig
+from services.vision.dataproc import DataProcessor
+from services.vision.sources import BusSource
+from sim.camera import Camera
+from tests.vision.helpers import save_png
+
+TIMEOUT_S = 10.0
+CAN = Cylinder(centre_mm=(60.0, 330.0), diameter_mm=60.0, height_mm=140.0, name="beer can upright")
+BESIDE = Cylinder(centre_mm=(-150.0, 300.0), diameter_mm=60.0, height_mm=140.0, name=CAN.name)
+ARM = (80.0, 15.0, 150.0)
+FAST = dataclasses.replace(VisionConfig(), data=DataConfig(step_deg=10.0, method="slices"))
+
+
+async def expect(inbox: AsyncIterator[Envelope], code: Code) -> Envelope:
+    async with asyncio.timeout(TIMEOUT_S):
+        while True:
+            env = await anext(inbox)
+            if env.message.code == code:
+                return env
+
+
+async def test_arm_reported_by_the_controller_is_never_an_obstacle() -> None:
+    hub = MemoryTransport("vision-app-test")
+    async with hub:
+        vision, sim = Bus(hub, party="vision"), Bus(hub, party="sim")
+        controller, planner = Bus(hub, party="controller"), Bus(hub, party="planner")
+        app = VisionApp(
+            FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
+        )
+        camera = Camera(seed=2)
+        seq = 0
+
+        async def frames(n: int, obstacles: tuple = (), q_deg: tuple | None = None) -> None:
+            nonlocal seq
+            for _ in range(n):
+                seq += 1
+                img = camera.render(obstacles, q_deg)
+                msg = Frame(seq, float(seq), img.shape[1], img.shape[0], "gray8", img.tobytes())
+                await sim.send("vision", msg)
+                await asyncio.sleep(0.03)
+
+        async with (
+            planner.subscribe(sender="vision", maxsize=4096) as to_planner,
+            controller.subscribe(sender="vision") as to_controller,
+            asyncio.TaskGroup() as tg,
+        ):
+            tasks = [
+                tg.create_task(app.frame_loop(), name="t.frames"),
+                tg.create_task(app.robot_loop(), name="t.robot"),
+                tg.create_task(app.state_loop(), name="t.state"),
+            ]
+            await asyncio.sleep(0.05)
+            await frames(5)
+            await expect(to_controller, Code.ALL_CLEAR)
+            # The arm comes under the camera: ROBOT-ENTERING, then State telemetry with q.
+            await controller.send("vision", RobotEntering(q_deg=ARM))
+            state = State(0.0, ARM, ARM, (128, 128, 128), "following", 1, 1)
+            for _ in range(3):
+                await controller.send("planner", state)
+                await frames(4, q_deg=ARM)
+            assert app.stats["transfers"] == 1  # only the start-up one: the arm is no obstacle
+            # A can is put down beside the arm: it is seen, the arm is not.
+            await controller.send("planner", state)
+            await frames(5, obstacles=(BESIDE,), q_deg=ARM)
+            env = await expect(to_planner, Code.ENVIRONMENT_CHANGED)
+            assert isinstance(env.message, EnvironmentChanged) and env.message.reason == "appeared"
+            await expect(to_planner, Code.END_OF_FILE)
+            await controller.send("vision", RobotLeaving(q_deg=ARM))
+            await frames(5, obstacles=(BESIDE,))
+            for task in tasks:
+                task.cancel()
+        assert [d.name for d in app.core.detector.reported] == ["beer can upright"]
+        assert app.stats["transfers"] == 2
+
+
+async def test_run_with_a_folder_camera_and_a_reference_file(tmp_path: Path) -> None:
+    camera = Camera(seed=4)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(4):
+        save_png(folder / f"{i:03d}.png", camera.render([CAN]))
+    (folder / "004.png").write_bytes(b"broken")
+    reference = save_png(tmp_path / "empty.png", camera.render([]))
+    cfg = dataclasses.replace(
+        FAST,
+        camera=dataclasses.replace(
+            FAST.camera, url=f"dir:{folder}", reference_file=reference, folder_period_s=0.01
+        ),
+        bus=BusConfig(transport="memory://vision-run-test"),
+    )
+    hub = MemoryTransport("vision-run-test")
+    async with hub:
+        planner = Bus(hub, party="planner")
+        async with planner.subscribe(sender="vision", maxsize=4096) as inbox:
+            daemon = asyncio.create_task(run(cfg), name="t.vision")
+            env = await expect(inbox, Code.ENVIRONMENT_CHANGED)
+            assert env.message.reason == "appeared"
+            body = None
+            rx = TransferReceiver(CONTENT_BLOCKED)
+            async with asyncio.timeout(TIMEOUT_S):
+                while body is None:
+                    body = rx.offer((await anext(inbox)).message)
+            step, blocked = decode_blocked(body)
+            assert step == 10.0 and blocked.any()
+            os.kill(os.getpid(), signal.SIGTERM)  # wait_for_signals has its handler installed
+            async with asyncio.timeout(TIMEOUT_S):
+                await daemon
