@@ -48,7 +48,8 @@ services:
     depends_on:
       - router
       - sim
-    command: ["controller", "--mode", "client", "--connect", "tcp/router:7447", "--cell", "${WORKCELL_CELL:-rm501}"]
-    # A real G64 bridge on a serial cable instead of the sim:
+    command: ["controller", "--g64", "zenoh:?mode=client&connect=tcp/router:7447", "--mode", "client", "--connect", "tcp/router:7447", "--cell", "${WORKCELL_CELL:-rm501}"]
+    # A real G64 bridge on a serial cable instead of the sim: pass the device through and
+    # replace the --g64 URL, e.g.
     #   devices: ["/dev/ttyUSB0:/dev/ttyUSB0"]
-    #   command: ["controller", "--g64", "serial:///dev/ttyUSB0?baud=115200", ...]
+    #   --g64 serial:///dev/ttyUSB0?baud=115200

@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)")
     parser.add_argument("--g64-serial", action="store_true", help="controller G64 over a pty cable and the bridge")
+    parser.add_argument("--no-calibrate", action="store_true", help="controller skips the limit-switch calibration")
     parser.add_argument("--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (also for the daemons)")
     return parser
@@ -56,6 +57,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
     options = CellOptions(
         scenario=scenario, cell=args.cell, port=args.port, serial_links=args.serial_links,
         g64_serial=args.g64_serial, ready_timeout_s=args.ready_timeout, verbose=args.verbose,
+        extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
     )
     async with Cell(options) as cell:
         try:

@@ -32,7 +32,7 @@ class CellCommand:
         cell: the `<cell>` part of every key-expression.
         scenario: the scenario file the sim plays.
         links: per daemon, `PARTY=URL` links (serial lines of fig 3.12) replacing zenoh for that peer.
-        g64: the controller's register map URL; None = the sim over the bus.
+        g64: the controller's register map URL; None = the sim, over Zenoh through the router.
         serial_g64: the sim also emulates the serial G64 bridge on a pseudo-terminal.
         extra: per daemon, further arguments appended verbatim (e.g. `-v`).
     """
@@ -64,7 +64,7 @@ def daemon_argv(cmd: CellCommand, daemon: str) -> list[str]:
     if daemon == "sim":
         own = ["sim", "--scenario", cmd.scenario, *(["--serial-g64"] if cmd.serial_g64 else [])]
     elif daemon == "controller":
-        own = ["controller", *(["--g64", cmd.g64] if cmd.g64 else [])]
+        own = ["controller", "--g64", cmd.g64 or f"zenoh:?mode=client&connect={cmd.connect}"]
     elif daemon in ("vision", "planner"):
         own = [daemon]
     else:
