@@ -66,6 +66,7 @@ INBOX_CODES: tuple[Code, ...] = (
 
 SEND_TIMEOUT_S = 1.0
 SHUTDOWN_TIMEOUT_S = 2.0
+FIRST_READING_RETRY_S = 0.5
 LINK_FAILURES_TO_STOP = 3
 """Consecutive failed bus cycles after which the supervisor stops the arm."""
 
@@ -178,8 +179,21 @@ class ControllerApp:
             self._on_cycle(self.supervisor)
         return counts, limits, dt
 
+    async def _first_reading(self) -> tuple[IntArray, Switches]:
+        """The first bus cycle, retried while the arm's server is not up yet (the sim may start later)."""
+        attempts = 0
+        while True:
+            try:
+                return await self._read(ZERO_DACS)
+            except (TransportError, RegisterError) as err:
+                attempts += 1
+                self.stats.link_failures += 1
+                if attempts == 1 or attempts % 10 == 0:
+                    log.warning("arm not answering yet (%d attempts): %s", attempts, err)
+                await asyncio.sleep(FIRST_READING_RETRY_S)
+
     async def _servo_loop(self) -> None:
-        counts, limits = await self._read(ZERO_DACS)
+        counts, limits = await self._first_reading()
         if self.cfg.calibration.enabled:
             self.supervisor.mode = Mode.CALIBRATING
             calibrator = Calibrator(

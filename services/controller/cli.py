@@ -31,6 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", type=Path, default=None, help="controller TOML (default: built-in)")
     parser.add_argument("--no-calibrate", action="store_true", help="skip the limit-switch calibration")
     parser.add_argument("--no-idle", action="store_true", help="no simulated task while no path is pending")
+    parser.add_argument(
+        "--unthrottled",
+        action="store_true",
+        help="run cycles back to back (time = cycles × period): only against a lock-step sim",
+    )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings only")
     add_bus_arguments(parser)
@@ -50,5 +55,5 @@ def main(argv: list[str]) -> int:
         cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, enabled=False))
     if args.no_idle:
         cfg = dataclasses.replace(cfg, idle=dataclasses.replace(cfg.idle, enabled=False))
-    asyncio.run(run(cfg, RunOptions(g64_url=args.g64, bus=args)))
+    asyncio.run(run(cfg, RunOptions(g64_url=args.g64, bus=args, throttled=not args.unthrottled)))
     return 0
