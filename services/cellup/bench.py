@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import logging
+import os
 import statistics
 import sys
 import time
@@ -78,7 +80,13 @@ class Row:
             ours = f"{self.ours:.1f} %"
         else:
             ours = f"{self.ours * 1e3:.2f} ms" if self.ours < 1 else f"{self.ours:.2f} s"
-        ratio = "—" if self.ratio is None else f"{self.ratio:,.0f}×" if self.ratio >= 10 else f"{self.ratio:.2f}×"
+        ratio = (
+            "—"
+            if self.ratio is None
+            else f"{self.ratio:,.0f}×"
+            if self.ratio >= 10
+            else f"{self.ratio:.2f}×"
+        )
         return [self.figure, self.section, self.theirs, ours, ratio, self.note]
 
 
@@ -116,10 +124,24 @@ def bench_vision(repeat: int) -> list[Row]:
     # A fresh Data Processor each time: its per-obstacle cache would otherwise hide the transform.
     transfer_s, body = median_s(lambda: DataProcessor(cfg.data).body(models), repeat)
     return [
-        Row("vision: frame → obstacle list", "§5.6 fig 5.15", "0.45–0.95 s", 0.95, recognise_s, "s",
-            f"256×160 sim frame; found {names}"),
-        Row("vision: frame → BLOCKED transfer", "§5.6 fig 5.17", "3.4–5.7 s", 5.7, recognise_s + transfer_s, "s",
-            f"+ Data Processor ({cfg.data.method}, {cfg.data.step_deg:g}°), {len(body)} B body"),
+        Row(
+            "vision: frame → obstacle list",
+            "§5.6 fig 5.15",
+            "0.45–0.95 s",
+            0.95,
+            recognise_s,
+            "s",
+            f"256×160 sim frame; found {names}",
+        ),
+        Row(
+            "vision: frame → BLOCKED transfer",
+            "§5.6 fig 5.17",
+            "3.4–5.7 s",
+            5.7,
+            recognise_s + transfer_s,
+            "s",
+            f"+ Data Processor ({cfg.data.method}, {cfg.data.step_deg:g}°), {len(body)} B body",
+        ),
     ]
 
 
@@ -130,19 +152,31 @@ def bench_transform(repeat: int) -> list[Row]:
     grid = JointGrid(5.0)
     rows = []
     for method in ("slices", "exact"):
-        took_s, units = median_s(lambda m=method: blocked_units([CAN], grid, method=m), repeat)
-        rows.append(Row(f"transform, one obstacle ({method})", "§4.10 fig 4.41", "5.9 s", 5.9, took_s, "s",
-                        f"5° grid, {int(units.sum())} of {units.size} units BLOCKED"))
+        transform = functools.partial(blocked_units, [CAN], grid, method=method)
+        took_s, units = median_s(transform, repeat)
+        rows.append(
+            Row(
+                f"transform, one obstacle ({method})",
+                "§4.10 fig 4.41",
+                "5.9 s",
+                5.9,
+                took_s,
+                "s",
+                f"5° grid, {int(units.sum())} of {units.size} units BLOCKED",
+            )
+        )
     return rows
 
 
 def _world(grid: JointGrid) -> Any:
-    from cell.cspace import blocked_units
     from cell.static_env import static_blocked
+
+    from cell.cspace import blocked_units
     from services.planner.world import WorldModel
 
     return WorldModel.static_only(grid, static_blocked(grid)).with_obstacles(
-        [CAN], blocked_units([CAN], grid))
+        [CAN], blocked_units([CAN], grid)
+    )
 
 
 def bench_planners(repeat: int) -> list[Row]:
@@ -154,15 +188,29 @@ def bench_planners(repeat: int) -> list[Row]:
     global_s, plan = median_s(lambda: GlobalPlanner(world).plan(list(TASK_DEG)), repeat)
     local_s, local = median_s(lambda: LocalPlanner([CAN]).plan(list(TASK_DEG)), repeat)
     return [
-        Row("global plan (grid search + smoothing)", "§6.6", "1.4 s", 1.4, global_s, "s",
-            f"5° grid; {len(plan.path_deg)} via points, L1 {plan.l1_deg:.0f}°"),
-        Row("local heuristic plan (spheres)", "§6.6", "3 s", 3.0, local_s, "s",
-            f"{len(local.path_deg)} via points, L1 {local.l1_deg:.0f}°"),
+        Row(
+            "global plan (grid search + smoothing)",
+            "§6.6",
+            "1.4 s",
+            1.4,
+            global_s,
+            "s",
+            f"5° grid; {len(plan.path_deg)} via points, L1 {plan.l1_deg:.0f}°",
+        ),
+        Row(
+            "local heuristic plan (spheres)",
+            "§6.6",
+            "3 s",
+            3.0,
+            local_s,
+            "s",
+            f"{len(local.path_deg)} via points, L1 {local.l1_deg:.0f}°",
+        ),
     ]
 
 
 def bench_rules() -> list[Row]:
-    """The §8.6 rules on 30 random CLEAR paths: mean motion-time saving (the planner's time model)."""
+    """The §8.6 rules on 30 random CLEAR paths: mean saving in the planner's time model."""
     from services.planner.adapter import apply_rules
     from services.planner.global_planner import GlobalPlanner
     from services.planner.timing import TimingConfig
@@ -181,8 +229,17 @@ def bench_rules() -> list[Row]:
             continue
         adaption = apply_rules(plan.path_deg, world.blocked, grid, timing)
         savings.append(100.0 * adaption.saving_s / adaption.time_before_s)
-    return [Row("adaption by the §8.6 rules", "§8.7, §9", "2.8 %", 2.8, float(np.mean(savings)), "%",
-                f"mean over {RANDOM_PATHS} random paths, planner's time model (max {max(savings):.1f} %)")]
+    return [
+        Row(
+            "adaption by the §8.6 rules",
+            "§8.7, §9",
+            "2.8 %",
+            2.8,
+            float(np.mean(savings)),
+            "%",
+            f"mean of {RANDOM_PATHS} random paths, planner's time model (max {max(savings):.1f} %)",
+        )
+    ]
 
 
 def bench_replan(scenario: Path) -> list[Row]:
@@ -191,28 +248,53 @@ def bench_replan(scenario: Path) -> list[Row]:
     from services.cellup.runner import Cell, CellOptions
     from sim.scenario import load_scenario
 
-    async def run() -> dict[str, Any]:
-        quiet = Console(open("/dev/null", "w"))  # noqa: SIM115 - closed with the process
-        async with Cell(CellOptions(scenario=scenario, cell="bench"), quiet) as cell:
-            tasks = asyncio.create_task(cell.run_tasks(load_scenario(scenario).task_messages), name="bench.tasks")
+    async def run(console: Console) -> dict[str, Any]:
+        options = CellOptions(
+            scenario=scenario, cell="bench", extra={"controller": ["--no-calibrate"]}
+        )
+        async with Cell(options, console) as cell:
+            tasks = asyncio.create_task(
+                cell.run_tasks(load_scenario(scenario).task_messages), name="bench.tasks"
+            )
             try:
-                async with asyncio.timeout(60):
-                    while sum(r.latency_ms is not None for r in cell.recorder.replans) < 2:
-                        await asyncio.sleep(0.2)
+                await cell.wait_until(
+                    lambda: sum(r.latency_ms is not None for r in cell.recorder.replans) >= 2, 60
+                )
             except TimeoutError:
                 log.warning("bench: the cell did not re-plan twice within 60 s")
             tasks.cancel()
             return cell.report()
 
-    report = asyncio.run(run())
+    with open(os.devnull, "w") as quiet:
+        report = asyncio.run(run(Console(quiet)))
     latencies = [r["latency_ms"] for r in report["replans"] if r["latency_ms"] is not None]
     if not latencies:
-        return [Row("re-plan after a new obstacle", "§6.6", "< 9 s", 9.0, None, "s", "no re-plan completed")]
+        return [
+            Row(
+                "re-plan after a new obstacle",
+                "§6.6",
+                "< 9 s",
+                9.0,
+                None,
+                "s",
+                "no re-plan completed",
+            )
+        ]
     worst_ms = max(latencies)
     verdict = "meets" if worst_ms < REPLAN_TARGET_MS else "misses"
-    return [Row("re-plan after a new obstacle (frame → controller)", "§6.6", "< 9 s", 9.0, worst_ms / 1e3, "s",
-                f"whole cell, worst of {len(latencies)} ({', '.join(f'{v:.0f}' for v in latencies)} ms); "
-                f"{verdict} the {REPLAN_TARGET_MS:.0f} ms target; collisions {len(report['collisions'])}")]
+    return [
+        Row(
+            "re-plan after a new obstacle (frame → controller)",
+            "§6.6",
+            "< 9 s",
+            9.0,
+            worst_ms / 1e3,
+            "s",
+            f"whole cell, worst of {len(latencies)} ({', '.join(f'{v:.0f}' for v in latencies)} ms)"
+            f" {verdict} the {REPLAN_TARGET_MS:.0f} ms target;"
+            f" collisions {len(report['collisions'])}",
+        )
+    ]
 
 
 def table(rows: list[Row]) -> str:
@@ -229,7 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="skip the whole-cell re-plan run")
     parser.add_argument("--repeat", type=int, default=10, help="timed runs per figure (default 10)")
     parser.add_argument("--scenario", type=Path, default=None, help="scenario of the re-plan run")
-    parser.add_argument("--out", type=Path, default=None, help="also write the table to this markdown file")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="also write the table to this markdown file"
+    )
     return parser
 
 

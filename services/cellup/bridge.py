@@ -28,7 +28,13 @@ from protocol.codec import decode
 from protocol.codes import PARTIES, Code
 from protocol.errors import DecodeError, TransportError
 from protocol.keys import addressed_to, alive, everything, parse
-from protocol.runtime import Shutdown, add_bus_arguments, configure_logging, open_bus, wait_for_signals
+from protocol.runtime import (
+    Shutdown,
+    add_bus_arguments,
+    configure_logging,
+    open_bus,
+    wait_for_signals,
+)
 from protocol.transport import Transport, TransportStats, open_transport
 
 log = logging.getLogger(__name__)
@@ -48,7 +54,13 @@ class Bridge:
     """
 
     def __init__(
-        self, zenoh: Transport, line: Transport, *, cell: str, party: str, down_codes: Collection[Code] = ()
+        self,
+        zenoh: Transport,
+        line: Transport,
+        *,
+        cell: str,
+        party: str,
+        down_codes: Collection[Code] = (),
     ) -> None:
         if party not in PARTIES:
             raise ValueError(f"unknown party {party!r}; parties are {', '.join(PARTIES)}")
@@ -60,7 +72,9 @@ class Bridge:
 
     async def run_down(self) -> None:
         """Zenoh → line: everything addressed to the party (filtered by `down_codes`)."""
-        async with self.zenoh.subscribe(addressed_to(self.cell, self.party), maxsize=1024) as samples:
+        async with self.zenoh.subscribe(
+            addressed_to(self.cell, self.party), maxsize=1024
+        ) as samples:
             async for sample in samples:
                 self.down.received += 1
                 try:
@@ -88,7 +102,7 @@ class Bridge:
                 self.up.sent += 1
 
     def _check_up(self, keyexpr: str, payload: bytes) -> tuple[str, str]:
-        """Why a message from the line may not go onto the network: (counted reason, detail); ("", "") = it may."""
+        """Why a line message may not go on: (counted reason, detail); ("", "") = it may."""
         try:
             key = parse(keyexpr)
             decode(payload, expected=key.code)
@@ -106,12 +120,15 @@ class Bridge:
         """Counters for the log."""
         return (
             f"down {self.down.sent}/{self.down.received} (rejected {self.down.rejected}), "
-            f"up {self.up.sent}/{self.up.received} (rejected {self.up.rejected} {self.up.reasons or ''})"
+            f"up {self.up.sent}/{self.up.received}"
+            f" (rejected {self.up.rejected} {self.up.reasons or ''})"
         )
 
 
-async def mirror_liveliness(source: Transport, target: Transport, pattern: str, skip: str = "") -> None:
-    """Hold a token on `target` for every token matching `pattern` alive on `source` (but `skip`)."""
+async def mirror_liveliness(
+    source: Transport, target: Transport, pattern: str, skip: str = ""
+) -> None:
+    """Hold a token on `target` for each token matching `pattern` alive on `source`, but `skip`."""
     held: dict[str, asyncio.Task[None]] = {}
 
     async def hold(keyexpr: str) -> None:
@@ -124,7 +141,9 @@ async def mirror_liveliness(source: Transport, target: Transport, pattern: str, 
                 if keyexpr == skip:
                     continue
                 if is_alive and keyexpr not in held:
-                    held[keyexpr] = asyncio.create_task(hold(keyexpr), name=f"bridge.token[{keyexpr}]")
+                    held[keyexpr] = asyncio.create_task(
+                        hold(keyexpr), name=f"bridge.token[{keyexpr}]"
+                    )
                     log.info("liveliness: %s is up (mirrored)", keyexpr)
                 elif not is_alive and keyexpr in held:
                     held.pop(keyexpr).cancel()
@@ -152,9 +171,16 @@ async def run(args: argparse.Namespace) -> None:
                 async with asyncio.TaskGroup() as tg:
                     if args.liveliness:
                         party_token = alive(bus.cell, args.party)
-                        tg.create_task(mirror_liveliness(line, bus.transport, party_token), name="bridge.alive.up")
-                        tg.create_task(mirror_liveliness(bus.transport, line, alive(bus.cell, "*"), skip=party_token),
-                                       name="bridge.alive.down")
+                        tg.create_task(
+                            mirror_liveliness(line, bus.transport, party_token),
+                            name="bridge.alive.up",
+                        )
+                        tg.create_task(
+                            mirror_liveliness(
+                                bus.transport, line, alive(bus.cell, "*"), skip=party_token
+                            ),
+                            name="bridge.alive.down",
+                        )
                     tg.create_task(bridge.run_down(), name="bridge.down")
                     tg.create_task(bridge.run_up(), name="bridge.up")
                     tg.create_task(_report(bridge), name="bridge.stats")
@@ -167,12 +193,25 @@ async def run(args: argparse.Namespace) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell bridge` options (plus the common bus arguments)."""
     parser = argparse.ArgumentParser(prog="workcell bridge", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--serial", required=True, help="the line, e.g. serial:///dev/ttyUSB0?baud=115200")
-    parser.add_argument("--party", required=True, choices=PARTIES, help="who is at the far end of the line")
-    parser.add_argument("--message", action="append", default=[], choices=[c.value for c in Code],
-                        help="send only these messages down the line (repeatable; default all)")
-    parser.add_argument("--no-liveliness", dest="liveliness", action="store_false",
-                        help="do not mirror liveliness tokens (the party is on Zenoh already)")
+    parser.add_argument(
+        "--serial", required=True, help="the line, e.g. serial:///dev/ttyUSB0?baud=115200"
+    )
+    parser.add_argument(
+        "--party", required=True, choices=PARTIES, help="who is at the far end of the line"
+    )
+    parser.add_argument(
+        "--message",
+        action="append",
+        default=[],
+        choices=[c.value for c in Code],
+        help="send only these messages down the line (repeatable; default all)",
+    )
+    parser.add_argument(
+        "--no-liveliness",
+        dest="liveliness",
+        action="store_false",
+        help="do not mirror liveliness tokens (the party is on Zenoh already)",
+    )
     parser.add_argument("-v", "--verbose", action="count", default=0)
     add_bus_arguments(parser)
     return parser

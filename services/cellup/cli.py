@@ -34,17 +34,42 @@ def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell up` options."""
     parser = argparse.ArgumentParser(prog="workcell up", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: the §6.6 demonstration)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
-    parser.add_argument("--report", type=Path, default=None, help="write the JSON report here at the end")
-    parser.add_argument("--plot", type=Path, default=None, help="joint angles and motor currents over time (PNG)")
-    parser.add_argument("--cell", default="rm501", help="the <cell> part of every key (default rm501)")
-    parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
-    parser.add_argument("--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)")
-    parser.add_argument("--g64-serial", action="store_true", help="controller G64 over a pty cable and the bridge")
-    parser.add_argument("--no-calibrate", action="store_true", help="controller skips the limit-switch calibration")
-    parser.add_argument("--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (also for the daemons)")
+    parser.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        help="scenario TOML (default: the §6.6 demonstration)",
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop after S seconds"
+    )
+    parser.add_argument(
+        "--report", type=Path, default=None, help="write the JSON report here at the end"
+    )
+    parser.add_argument(
+        "--plot", type=Path, default=None, help="joint angles and motor currents over time (PNG)"
+    )
+    parser.add_argument(
+        "--cell", default="rm501", help="the <cell> part of every key (default rm501)"
+    )
+    parser.add_argument(
+        "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
+    )
+    parser.add_argument(
+        "--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)"
+    )
+    parser.add_argument(
+        "--g64-serial", action="store_true", help="controller G64 over a pty cable and the bridge"
+    )
+    parser.add_argument(
+        "--no-calibrate", action="store_true", help="controller skips the limit-switch calibration"
+    )
+    parser.add_argument(
+        "--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline"
+    )
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (also for the daemons)"
+    )
     return parser
 
 
@@ -55,8 +80,13 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         raise FileNotFoundError(f"scenario {scenario} does not exist")
     tasks = scenario_tasks(scenario)
     options = CellOptions(
-        scenario=scenario, cell=args.cell, port=args.port, serial_links=args.serial_links,
-        g64_serial=args.g64_serial, ready_timeout_s=args.ready_timeout, verbose=args.verbose,
+        scenario=scenario,
+        cell=args.cell,
+        port=args.port,
+        serial_links=args.serial_links,
+        g64_serial=args.g64_serial,
+        ready_timeout_s=args.ready_timeout,
+        verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
     )
     async with Cell(options) as cell:

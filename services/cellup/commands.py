@@ -31,7 +31,7 @@ class CellCommand:
         connect: the router endpoint every daemon connects to in client mode.
         cell: the `<cell>` part of every key-expression.
         scenario: the scenario file the sim plays.
-        links: per daemon, `PARTY=URL` links (serial lines of fig 3.12) replacing zenoh for that peer.
+        links: per daemon, `PARTY=URL` links (the serial lines of fig 3.12) replacing zenoh.
         g64: the controller's register map URL; None = the sim, over Zenoh through the router.
         serial_g64: the sim also emulates the serial G64 bridge on a pseudo-terminal.
         extra: per daemon, further arguments appended verbatim (e.g. `-v`).

@@ -21,7 +21,14 @@ from protocol.keys import Key
 from protocol.messages import Message, State
 
 SUMMARISED: frozenset[Code] = frozenset(
-    {Code.FRAME, Code.MOTOR_CURRENTS, Code.G64_REQUEST, Code.G64_REPLY, Code.BLOCKED, Code.TRAJECTORY}
+    {
+        Code.FRAME,
+        Code.MOTOR_CURRENTS,
+        Code.G64_REQUEST,
+        Code.G64_REPLY,
+        Code.BLOCKED,
+        Code.TRAJECTORY,
+    }
 )
 """Counted, not printed one by one."""
 
@@ -30,7 +37,7 @@ def _value(value: Any) -> str:
     """A compact rendering of one payload field."""
     if isinstance(value, bool):
         return str(value).lower()
-    if isinstance(value, enum.Flag):
+    if isinstance(value, enum.IntFlag):
         return str(value.name or int(value))
     if isinstance(value, float):
         return f"{value:.3f}"
@@ -48,7 +55,8 @@ def _value(value: Any) -> str:
 def describe(key: Key, msg: Message) -> str:
     """One line for one message: `sender → recipient  message  field=value ...`."""
     fields = " ".join(
-        f"{f.name}={_value(getattr(msg, f.name))}" for f in dataclasses.fields(msg)  # type: ignore[arg-type]
+        f"{f.name}={_value(getattr(msg, f.name))}"
+        for f in dataclasses.fields(msg)  # type: ignore[arg-type]
     )
     return f"{key.sender:>10} → {key.recipient:<10} {key.code.value:<19} {fields}"
 

@@ -72,14 +72,27 @@ def plot_slices(blocked: BoolArray, grid: JointGrid, out: Path, title: str = "")
     extent = (t2[0] - half, t2[-1] + half, t3[0] - half, t3[-1] + half)
     for i, row in enumerate(rows):
         ax = fig.add_subplot(math.ceil(n / cols), cols, i + 1)
-        ax.imshow(blocked[row].T, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1,
-                  aspect="auto", interpolation="nearest")
-        ax.set_title(f"θ1 = {grid.axis_deg(0)[row]:g}°  ({int(blocked[row].sum())} blocked)", fontsize=9)
+        ax.imshow(
+            blocked[row].T,
+            origin="lower",
+            extent=extent,
+            cmap="Greys",
+            vmin=0,
+            vmax=1,
+            aspect="auto",
+            interpolation="nearest",
+        )
+        ax.set_title(
+            f"θ1 = {grid.axis_deg(0)[row]:g}°  ({int(blocked[row].sum())} blocked)", fontsize=9
+        )
         ax.set_xlabel("θ2 shoulder (°)", fontsize=8)
         ax.set_ylabel("θ3 elbow (°)", fontsize=8)
     if not len(rows):
         fig.add_subplot(1, 1, 1).text(0.5, 0.5, "no BLOCKED units", ha="center", va="center")
-    fig.suptitle(title or f"BLOCKED units of joint space, {grid.step_deg:g}° grid ({int(blocked.sum())} units)")
+    fig.suptitle(
+        title
+        or f"BLOCKED units of joint space, {grid.step_deg:g}° grid ({int(blocked.sum())} units)"
+    )
     fig.savefig(out, dpi=110)
     return out
 
@@ -91,9 +104,16 @@ def plot_foretips(layers: Sequence[tuple[str, BoolArray, str]], grid: JointGrid,
     for label, blocked, colour in layers:
         _, tips = elbow_and_foretip(blocked_angles(blocked, grid))
         radial = np.hypot(tips[:, 0], tips[:, 1])
-        top.scatter(tips[:, 1], tips[:, 0], s=2, c=colour, label=f"{label} ({len(tips)})", alpha=0.5)
+        top.scatter(
+            tips[:, 1], tips[:, 0], s=2, c=colour, label=f"{label} ({len(tips)})", alpha=0.5
+        )
         side.scatter(radial, tips[:, 2], s=2, c=colour, alpha=0.5)
-    top.set(xlabel="Y (mm, along the bench)", ylabel="X (mm, front to back)", title="top view", aspect="equal")
+    top.set(
+        xlabel="Y (mm, along the bench)",
+        ylabel="X (mm, front to back)",
+        title="top view",
+        aspect="equal",
+    )
     side.set(xlabel="distance from the base axis (mm)", ylabel="Z (mm)", title="side view")
     side.axhline(BENCH_Z_MM, color="saddlebrown", lw=1, label="bench top")
     top.legend(loc="upper right", fontsize=8, markerscale=4)
@@ -120,14 +140,30 @@ def plot_path(path_deg: FloatArray, obstacles: Sequence[Any], out: Path) -> Path
         chain = np.vstack([np.zeros(3), elbows[i], tips[i]])
         for poly in footprints:
             top.fill(poly[:, 1], poly[:, 0], color="0.2", alpha=0.7)
-        top.plot(tips[:i + 1, 1], tips[:i + 1, 0], ":", color="tab:blue", lw=1)
+        top.plot(tips[: i + 1, 1], tips[: i + 1, 0], ":", color="tab:blue", lw=1)
         top.plot(chain[:, 1], chain[:, 0], "-o", color="tab:orange", lw=3, ms=3)
-        top.set(xlim=(-REACH_MM, REACH_MM), ylim=(-REACH_MM, REACH_MM), aspect="equal", xticks=[], yticks=[])
+        top.set(
+            xlim=(-REACH_MM, REACH_MM),
+            ylim=(-REACH_MM, REACH_MM),
+            aspect="equal",
+            xticks=[],
+            yticks=[],
+        )
         top.set_title(", ".join(f"{a:g}" for a in np.round(path[i], 1)), fontsize=8)
         side.axhline(BENCH_Z_MM, color="saddlebrown", lw=2)
-        side.plot(np.hypot(chain[:, 0], chain[:, 1]), chain[:, 2], "-o", color="tab:orange", lw=3, ms=3)
-        side.set(xlim=(-50, REACH_MM), ylim=(BENCH_Z_MM - 20, REACH_MM), aspect="equal", xticks=[], yticks=[])
-    fig.suptitle("The arm along the planned path (figs 6.17–6.28): top view (X up, Y across), side view")
+        side.plot(
+            np.hypot(chain[:, 0], chain[:, 1]), chain[:, 2], "-o", color="tab:orange", lw=3, ms=3
+        )
+        side.set(
+            xlim=(-50, REACH_MM),
+            ylim=(BENCH_Z_MM - 20, REACH_MM),
+            aspect="equal",
+            xticks=[],
+            yticks=[],
+        )
+    fig.suptitle(
+        "The arm along the planned path (figs 6.17–6.28): top view (X up, Y across), side view"
+    )
     fig.savefig(out, dpi=110)
     return out
 
@@ -160,20 +196,37 @@ def _q(text: str) -> tuple[float, float, float]:
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell plot` options."""
     parser = argparse.ArgumentParser(prog="workcell plot", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scene", type=Path, required=True, help="scene TOML (obstacles, optional [task])")
-    parser.add_argument("--from", dest="start", type=_q, default=None, help="start t1,t2,t3 (°; default: the scene's task)")
-    parser.add_argument("--to", dest="goal", type=_q, default=None, help="goal t1,t2,t3 (°; default: the scene's task)")
+    parser.add_argument(
+        "--scene", type=Path, required=True, help="scene TOML (obstacles, optional [task])"
+    )
+    parser.add_argument(
+        "--from",
+        dest="start",
+        type=_q,
+        default=None,
+        help="start t1,t2,t3 (°; default: the scene's task)",
+    )
+    parser.add_argument(
+        "--to",
+        dest="goal",
+        type=_q,
+        default=None,
+        help="goal t1,t2,t3 (°; default: the scene's task)",
+    )
     parser.add_argument("--step", type=float, default=5.0, help="grid step in degrees (default 5)")
-    parser.add_argument("--method", default="exact", choices=("exact", "slices", "spheres"), help="C-space method")
+    parser.add_argument(
+        "--method", default="exact", choices=("exact", "slices", "spheres"), help="C-space method"
+    )
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     return parser
 
 
 def main(argv: list[str]) -> int:
     """Entry point of `workcell plot`."""
+    from cell.static_env import static_blocked
+
     from cell.cspace import blocked_units
     from cell.scene import load_scene
-    from cell.static_env import static_blocked
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = build_parser().parse_args(argv[1:])
@@ -187,9 +240,20 @@ def main(argv: list[str]) -> int:
     dynamic = blocked_units(scene.obstacles, grid, method=args.method)
     static = static_blocked(grid)
     written = [
-        plot_slices(dynamic, grid, args.out / "slices.png", f"{args.scene.name}: BLOCKED units ({args.method})"),
-        plot_foretips([("static environment", static & ~dynamic, "tab:brown"), ("obstacles", dynamic, "black")],
-                      grid, args.out / "foretips.png"),
+        plot_slices(
+            dynamic,
+            grid,
+            args.out / "slices.png",
+            f"{args.scene.name}: BLOCKED units ({args.method})",
+        ),
+        plot_foretips(
+            [
+                ("static environment", static & ~dynamic, "tab:brown"),
+                ("obstacles", dynamic, "black"),
+            ],
+            grid,
+            args.out / "foretips.png",
+        ),
     ]
     start = args.start or (scene.task.start_deg if scene.task else None)
     goal = args.goal or (scene.task.goal_deg if scene.task else None)
@@ -200,7 +264,9 @@ def main(argv: list[str]) -> int:
         if result.path_deg is None or len(result.path_deg) == 0:
             log.error("workcell plot: no path from %s to %s: %s", start, goal, result.reason)
             return 1
-        written.append(plot_path(np.asarray(result.path_deg), scene.obstacles, args.out / "path.png"))
+        written.append(
+            plot_path(np.asarray(result.path_deg), scene.obstacles, args.out / "path.png")
+        )
     else:
         log.info("no --from/--to and no [task] in the scene: no path picture")
     for path in written:

@@ -129,7 +129,9 @@ class Recorder:
             self.replans.append(Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id))
         elif isinstance(msg, AllClear) and key.recipient == "controller":
             self.all_clear_t.append(msg.frame_t)
-        elif isinstance(msg, EndOfFile) and key.sender == "planner" and key.recipient == "controller":
+        elif (
+            isinstance(msg, EndOfFile) and key.sender == "planner" and key.recipient == "controller"
+        ):
             for replan in self.replans:
                 if replan.eof_latency_ms is None:
                     replan.eof_latency_ms = (rx_t - replan.frame_t) * 1e3
@@ -147,8 +149,14 @@ class Recorder:
             self.detected_collisions.append(asdict(msg))
         elif isinstance(msg, TaskResult):
             self.task_results.append(
-                {"task_id": msg.task_id, "ok": msg.ok, "reason": msg.reason, "plan_ms": msg.plan_ms,
-                 "motion_time_s": msg.motion_time_s, "via_points": len(msg.path_deg)}
+                {
+                    "task_id": msg.task_id,
+                    "ok": msg.ok,
+                    "reason": msg.reason,
+                    "plan_ms": msg.plan_ms,
+                    "motion_time_s": msg.motion_time_s,
+                    "via_points": len(msg.path_deg),
+                }
             )
         elif isinstance(msg, MotorCurrents):
             self.trace.add_currents(msg)
@@ -182,11 +190,20 @@ class Recorder:
                 continue  # path 0 is the controller's own simulated task (§6.5)
             error = None
             if move.goal_deg is not None and move.final_q_deg is not None:
-                error = max(abs(a - b) for a, b in zip(move.goal_deg, move.final_q_deg, strict=True))
+                error = max(
+                    abs(a - b) for a, b in zip(move.goal_deg, move.final_q_deg, strict=True)
+                )
             moves.append(
-                {"path_id": move.path_id, "moves": move.moves, "path_deg": move.path_deg, "goal_deg": move.goal_deg,
-                 "goal_reached": move.goal_reached, "duration_s": move.duration_s,
-                 "goal_error_deg": error, "superseded_by": move.superseded_by}
+                {
+                    "path_id": move.path_id,
+                    "moves": move.moves,
+                    "path_deg": move.path_deg,
+                    "goal_deg": move.goal_deg,
+                    "goal_reached": move.goal_reached,
+                    "duration_s": move.duration_s,
+                    "goal_error_deg": error,
+                    "superseded_by": move.superseded_by,
+                }
             )
         replans = [asdict(r) for r in self.replans]
         latencies = [r.latency_ms for r in self.replans if r.latency_ms is not None]

@@ -25,7 +25,14 @@ from protocol.codes import Code
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
-from services.cellup.commands import DAEMONS, DEFAULT_SCENARIO, CellCommand, bus_argv, daemon_argv, router_argv
+from services.cellup.commands import (
+    DAEMONS,
+    DEFAULT_SCENARIO,
+    CellCommand,
+    bus_argv,
+    daemon_argv,
+    router_argv,
+)
 from services.cellup.console import Console
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
@@ -33,10 +40,16 @@ from services.cellup.supervisor import Supervisor, workcell_argv
 
 log = logging.getLogger(__name__)
 
-LINKS: tuple[tuple[str, str], ...] = (("vision", "planner"), ("planner", "controller"), ("vision", "controller"))
+LINKS: tuple[tuple[str, str], ...] = (
+    ("vision", "planner"),
+    ("planner", "controller"),
+    ("vision", "controller"),
+)
 """The three RS-232 cables of fig 3.12: every computer wired to the other two."""
 
-_OBSERVED: tuple[Code, ...] = tuple(c for c in Code if c not in (Code.FRAME, Code.G64_REQUEST, Code.G64_REPLY))
+_OBSERVED: tuple[Code, ...] = tuple(
+    c for c in Code if c not in (Code.FRAME, Code.G64_REQUEST, Code.G64_REPLY)
+)
 """What the operator decodes; frames and bus cycles are only counted (see `_count_stream`)."""
 
 
@@ -111,7 +124,9 @@ class Cell:
         self.alive: set[str] = set()
         self.port = options.port or _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.command = CellCommand(connect=self.endpoint, cell=options.cell, scenario=str(options.scenario))
+        self.command = CellCommand(
+            connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
+        )
         self.bus: Bus | None = None
         self.sim_up_t = 0.0
         self._stack = AsyncExitStack()
@@ -142,7 +157,9 @@ class Cell:
             await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = await self._wire()
-        self.bus = await self._stack.enter_async_context(open_bus(operator_config(self.command), "operator"))
+        self.bus = await self._stack.enter_async_context(
+            open_bus(operator_config(self.command), "operator")
+        )
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         self._stack.push_async_callback(self._cancel_tasks)
         self._stack.push_async_callback(self._stop_daemons)
@@ -161,7 +178,10 @@ class Cell:
     async def _wire(self) -> CellCommand:
         """Open the pty cables the options ask for and put their ends on the command lines."""
         links: dict[str, dict[str, str]] = {}
-        extra = {name: ["-v"] * self.options.verbose + self.options.extra.get(name, []) for name in DAEMONS}
+        extra = {
+            name: ["-v"] * self.options.verbose + self.options.extra.get(name, [])
+            for name in DAEMONS
+        }
         cmd = replace(self.command, extra=extra)
         if self.options.serial_links:
             for left, right in LINKS:
@@ -173,13 +193,24 @@ class Cell:
         if self.options.g64_serial:
             cable = await self._stack.enter_async_context(PtyPair("g64"))
             g64, self._bridge_url = cable.url("a"), cable.url("b")
-            self.console.line("cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}")
+            self.console.line(
+                "cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}"
+            )
         return replace(cmd, links=links, g64=g64)
 
     def _bridge_argv(self) -> list[str]:
         """`workcell bridge` joining the controller's G64 line to the bus as the controller."""
-        return ["bridge", "--serial", self._bridge_url, "--party", "controller",
-                "--message", Code.G64_REPLY.value, "--no-liveliness", *bus_argv(self.command, "bridge")]
+        return [
+            "bridge",
+            "--serial",
+            self._bridge_url,
+            "--party",
+            "controller",
+            "--message",
+            Code.G64_REPLY.value,
+            "--no-liveliness",
+            *bus_argv(self.command, "bridge"),
+        ]
 
     async def start_daemon(self, name: str) -> None:
         """Start (or restart) one daemon with its argv from the shared builder."""
@@ -189,7 +220,9 @@ class Cell:
         """Controller first, so it parks and zeroes its DACs while the sim still answers."""
         order = ["controller", "bridge", "planner", "vision", "sim"]
         codes = {n: await self.supervisor.stop(n) for n in order if n in self.supervisor.children}
-        self.console.line("cell", "stopped: " + ", ".join(f"{n}={c}" for n, c in codes.items() if n != "router"))
+        self.console.line(
+            "cell", "stopped: " + ", ".join(f"{n}={c}" for n, c in codes.items() if n != "router")
+        )
 
     async def _cancel_tasks(self) -> None:
         for task in self._tasks:
@@ -214,19 +247,28 @@ class Cell:
     async def wait_alive(self, parties: Sequence[str], timeout_s: float, up: bool = True) -> None:
         """Wait until every party in `parties` is (or, with up=False, is no longer) alive."""
         async with asyncio.timeout(timeout_s), self._alive_changed:
-            await self._alive_changed.wait_for(lambda: all((p in self.alive) == up for p in parties))
+            await self._alive_changed.wait_for(
+                lambda: all((p in self.alive) == up for p in parties)
+            )
 
     async def _observe(self) -> None:
         """Decode every message of the cell for the console, the recorder and waiters."""
         assert self.bus is not None
         trajectories = TransferReceiver(CONTENT_TRAJECTORY)
         blocked = TransferReceiver(CONTENT_BLOCKED)
-        async with self.bus.subscribe(*_OBSERVED, sender="*", recipient="*", maxsize=8192) as envelopes:
+        async with self.bus.subscribe(
+            *_OBSERVED, sender="*", recipient="*", maxsize=8192
+        ) as envelopes:
             async for envelope in envelopes:
                 key, msg, rx_t = envelope.key, envelope.message, time.time()
                 self.console.event(key, msg)
                 self.recorder.offer(key, msg, rx_t)
-                if key.code in (Code.START_OF_FILE, Code.TRAJECTORY, Code.BLOCKED, Code.END_OF_FILE):
+                if key.code in (
+                    Code.START_OF_FILE,
+                    Code.TRAJECTORY,
+                    Code.BLOCKED,
+                    Code.END_OF_FILE,
+                ):
                     if key.sender == "planner" and key.recipient == "controller":
                         body = trajectories.offer(msg)
                         if body is not None:
@@ -247,8 +289,9 @@ class Cell:
         if goal is not None:
             self.recorder.locus(locus.path_id, [tuple(m.q_deg) for m in locus.moves])  # type: ignore[misc]
         self.console.line(
-            "cell", f"new trajectory locus path {locus.path_id} (task {locus.task_id}): "
-            f"{len(locus.moves)} moves → {goal}"
+            "cell",
+            f"new trajectory locus path {locus.path_id} (task {locus.task_id}): "
+            f"{len(locus.moves)} moves → {goal}",
         )
 
     def _on_blocked(self, body: bytes) -> None:
@@ -256,12 +299,16 @@ class Cell:
             self.console.line("cell", "vision: no obstacles (start-of-file, end-of-file)")
             return
         step_deg, units = decode_blocked(body)
-        self.console.line("cell", f"vision: {int(units.sum())} of {units.size} units BLOCKED at {step_deg:g}°")
+        self.console.line(
+            "cell", f"vision: {int(units.sum())} of {units.size} units BLOCKED at {step_deg:g}°"
+        )
 
     async def _count_stream(self) -> None:
         """Count camera frames by their sequence number (the latest only, so never a backlog)."""
         assert self.bus is not None
-        async with self.bus.subscribe(Code.FRAME, sender="*", recipient="*", maxsize=2, latest_only=True) as frames:
+        async with self.bus.subscribe(
+            Code.FRAME, sender="*", recipient="*", maxsize=2, latest_only=True
+        ) as frames:
             async for envelope in frames:
                 self._frames = envelope.message.seq  # type: ignore[attr-defined]
 
@@ -271,12 +318,15 @@ class Cell:
             rec = self.recorder
             self.console.status(
                 self.alive,
-                f"frames seen {self._frames} | controller {rec.controller_mode or '?'} path {rec.controller_path_id}"
+                f"frames seen {self._frames} | controller {rec.controller_mode or '?'}"
+                f" path {rec.controller_path_id}"
                 f" | re-plans {len(rec.replans)} | collisions {len(rec.collisions)}",
             )
 
     @contextlib.asynccontextmanager
-    async def messages(self, *codes: Code, maxsize: int = 1024) -> AsyncIterator[asyncio.Queue[Message]]:
+    async def messages(
+        self, *codes: Code, maxsize: int = 1024
+    ) -> AsyncIterator[asyncio.Queue[Message]]:
         """A queue of every observed message with one of `codes` while the context is open."""
         queue: asyncio.Queue[Message] = asyncio.Queue(maxsize)
 
@@ -290,11 +340,19 @@ class Cell:
         finally:
             self._waiters = [w for w in self._waiters if w is not offer]
 
+    async def wait_until(self, check: Callable[[], bool], timeout_s: float) -> None:
+        """Wait until `check()` holds, re-checked on every message; TimeoutError at `timeout_s`."""
+        async with asyncio.timeout(timeout_s), self.messages(*Code) as queue:
+            while not check():
+                await queue.get()
+
     # -- tasks --------------------------------------------------------------------------
     async def send_task(self, task: Task) -> None:
         """Send one TASK to the planner."""
         assert self.bus is not None
-        self.console.line("cell", f"task {task.task_id} → planner: goal {task.goal_deg} via {task.via_deg}")
+        self.console.line(
+            "cell", f"task {task.task_id} → planner: goal {task.goal_deg} via {task.via_deg}"
+        )
         await self.bus.send("planner", task)
 
     async def run_tasks(self, tasks: Sequence[tuple[float, Task]]) -> None:

@@ -90,7 +90,9 @@ class Supervisor:
         )
         child.started_t = time.time()
         log.info("started %s (pid %s): %s", name, child.process.pid, " ".join(child.argv))
-        child.reader = asyncio.create_task(self._read(child, child.process), name=f"cellup.read.{name}")
+        child.reader = asyncio.create_task(
+            self._read(child, child.process), name=f"cellup.read.{name}"
+        )
         return child
 
     async def _read(self, child: Child, process: asyncio.subprocess.Process) -> None:
@@ -120,7 +122,7 @@ class Supervisor:
         return code
 
     async def stop(self, name: str) -> int | None:
-        """SIGTERM the child's group, wait, then SIGKILL; its exit status (None if never started)."""
+        """SIGTERM the child's group, wait, then SIGKILL; its exit status (None: never started)."""
         child = self.children.get(name)
         if child is None or child.process is None:
             return None

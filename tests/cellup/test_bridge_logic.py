@@ -1,4 +1,4 @@
-"""Bridge logic between two in-memory hubs (the network and the line): what crosses, what is refused."""
+"""Bridge logic between two in-memory hubs (network and line): what crosses, what is refused."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from protocol.codec import encode
 from protocol.codes import Code
 from protocol.keys import key
-from protocol.messages import G64Reply, Stop, ViaPoint, MoveFlags
+from protocol.messages import G64Reply, MoveFlags, Stop, ViaPoint
 from protocol.transport.base import Sample, Transport
 from protocol.transport.memory import MemoryTransport
 from services.cellup.bridge import Bridge
@@ -24,11 +24,17 @@ async def first(samples: AsyncIterator[Sample], timeout_s: float = 2.0) -> Sampl
 
 
 @pytest.fixture
-async def sides(request: pytest.FixtureRequest) -> AsyncIterator[tuple[Transport, Transport, Transport, Transport]]:
-    """(network side of the bridge, a network peer, line side of the bridge, the far end of the line)."""
+async def sides(
+    request: pytest.FixtureRequest,
+) -> AsyncIterator[tuple[Transport, Transport, Transport, Transport]]:
+    """(bridge's network side, a network peer, bridge's line side, the far end of the line)."""
     name = request.node.name
-    transports = [MemoryTransport(f"net-{name}"), MemoryTransport(f"net-{name}"),
-                  MemoryTransport(f"line-{name}"), MemoryTransport(f"line-{name}")]
+    transports = [
+        MemoryTransport(f"net-{name}"),
+        MemoryTransport(f"net-{name}"),
+        MemoryTransport(f"line-{name}"),
+        MemoryTransport(f"line-{name}"),
+    ]
     for t in transports:
         await t.open()
     yield transports[0], transports[1], transports[2], transports[3]
@@ -36,7 +42,9 @@ async def sides(request: pytest.FixtureRequest) -> AsyncIterator[tuple[Transport
         await t.close()
 
 
-async def test_both_directions_and_refusals(sides: tuple[Transport, Transport, Transport, Transport]) -> None:
+async def test_both_directions_and_refusals(
+    sides: tuple[Transport, Transport, Transport, Transport],
+) -> None:
     net, peer, line, far = sides
     bridge = Bridge(net, line, cell=CELL, party="planner")
     via = encode(ViaPoint(3, 1, MoveFlags.VITAL, (1.0, 2.0, 3.0), 9.0))
@@ -44,12 +52,16 @@ async def test_both_directions_and_refusals(sides: tuple[Transport, Transport, T
         down = tg.create_task(bridge.run_down())
         up = tg.create_task(bridge.run_up())
         await asyncio.sleep(0.05)
-        async with far.subscribe("workcell/rm501/*/planner/*") as at_far, \
-                peer.subscribe("workcell/*/*/controller/*") as at_peer:
+        async with (
+            far.subscribe("workcell/rm501/*/planner/*") as at_far,
+            peer.subscribe("workcell/*/*/controller/*") as at_peer,
+        ):
             # network → line: addressed to the planner
             await peer.publish(key(CELL, "controller", "planner", Code.VIA_POINT), via)
             got = await first(at_far)
-            assert got.key == key(CELL, "controller", "planner", Code.VIA_POINT) and got.payload == via
+            assert (
+                got.key == key(CELL, "controller", "planner", Code.VIA_POINT) and got.payload == via
+            )
             # line → network: from the planner, checked and forwarded unchanged
             stop = encode(Stop("operator"))
             await far.publish(key(CELL, "planner", "controller", Code.STOP), stop)
@@ -59,11 +71,15 @@ async def test_both_directions_and_refusals(sides: tuple[Transport, Transport, T
             await far.publish(key(CELL, "planner", "controller", Code.STOP), b"\xc1garbage")
             await far.publish(key("other", "planner", "controller", Code.STOP), stop)
             await far.publish(key(CELL, "planner", "planner", Code.STOP), stop)
-            await far.publish(key(CELL, "planner", "controller", Code.STATE), stop)  # payload is not a STATE
+            await far.publish(
+                key(CELL, "planner", "controller", Code.STATE), stop
+            )  # payload is not a STATE
             await asyncio.sleep(0.1)
             assert bridge.up.sent == 1
-            # (the memory hub also echoes the bridge's own down-going via-point: one more "wrong sender")
-            assert bridge.up.reasons["undecodable"] == 2  # garbage, and a STOP payload on a STATE key
+            # (the memory hub echoes the bridge's own down-going via-point: one more "wrong sender")
+            assert (
+                bridge.up.reasons["undecodable"] == 2
+            )  # garbage, and a STOP payload on a STATE key
             assert bridge.up.reasons["wrong cell"] == 1 and bridge.up.reasons["loop"] == 1
             assert bridge.up.reasons["wrong sender"] >= 1
             assert at_peer.qsize() == 0  # type: ignore[attr-defined]

@@ -1,4 +1,4 @@
-"""`workcell bridge` as a real process: a real router, a real pty cable, real serial and zenoh ends."""
+"""`workcell bridge` as a real process: real router, real pty cable, real serial and zenoh ends."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from protocol.bus import Bus
 from protocol.codes import Code
-from protocol.messages import Stop, ViaPoint, MoveFlags
+from protocol.messages import MoveFlags, Stop, ViaPoint
 from protocol.transport.serial import SerialTransport
 from protocol.transport.zenoh import ZenohTransport
 from services.cellup.commands import router_argv
@@ -31,27 +31,50 @@ async def router(tcp_port: int) -> AsyncIterator[tuple[Supervisor, str]]:
         yield sup, endpoint
 
 
-async def test_bridge_joins_a_pty_line_to_zenoh_as_the_planner(router: tuple[Supervisor, str]) -> None:
+async def test_bridge_joins_a_pty_line_to_zenoh_as_the_planner(
+    router: tuple[Supervisor, str],
+) -> None:
     sup, endpoint = router
     async with PtyPair("test") as cable:
-        await sup.start("bridge", workcell_argv([
-            "bridge", "--serial", cable.url("b"), "--party", "planner",
-            "--mode", "client", "--connect", endpoint, "--cell", CELL,
-        ]))
+        await sup.start(
+            "bridge",
+            workcell_argv(
+                [
+                    "bridge",
+                    "--serial",
+                    cable.url("b"),
+                    "--party",
+                    "planner",
+                    "--mode",
+                    "client",
+                    "--connect",
+                    endpoint,
+                    "--cell",
+                    CELL,
+                ]
+            ),
+        )
         line = SerialTransport(cable.a_path)
         net = ZenohTransport("client", [endpoint])
         async with line, net:
             planner = Bus(line, cell=CELL, party="planner")  # the machine on the cable
             controller = Bus(net, cell=CELL, party="controller")  # a daemon on zenoh
-            async with AsyncExitStack() as planner_token, controller.announce(), \
-                    planner.subscribe(Code.VIA_POINT) as at_planner, \
-                    controller.subscribe(Code.STOP) as at_controller, \
-                    controller.watch_alive("planner") as planner_alive, \
-                    planner.watch_alive("controller") as controller_alive:
+            async with (
+                AsyncExitStack() as planner_token,
+                controller.announce(),
+                planner.subscribe(Code.VIA_POINT) as at_planner,
+                controller.subscribe(Code.STOP) as at_controller,
+                controller.watch_alive("planner") as planner_alive,
+                planner.watch_alive("controller") as controller_alive,
+            ):
                 await planner_token.enter_async_context(planner.announce())
                 async with asyncio.timeout(20):
-                    assert await anext(planner_alive) is True  # the line's heartbeat, mirrored onto zenoh
-                    assert await anext(controller_alive) is True  # zenoh's token, mirrored down the line
+                    assert (
+                        await anext(planner_alive) is True
+                    )  # the line's heartbeat, mirrored onto zenoh
+                    assert (
+                        await anext(controller_alive) is True
+                    )  # zenoh's token, mirrored down the line
                     via = ViaPoint(4, 2, MoveFlags.VITAL, (90.0, 30.0, 120.0), 12.5)
                     await controller.send("planner", via)  # zenoh → line
                     assert (await anext(at_planner)).message == via

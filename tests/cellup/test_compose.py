@@ -15,7 +15,9 @@ from services.cellup.commands import COMPOSE_ROUTER, DAEMONS, CellCommand, compo
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "compose.yaml"
-needs_compose = pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
+needs_compose = pytest.mark.skipif(
+    shutil.which("docker-compose") is None, reason="docker-compose not installed"
+)
 
 
 def raw_commands(text: str) -> dict[str, list[str]]:
@@ -52,9 +54,13 @@ def resolved_commands(text: str) -> dict[str, list[str]]:
 
 def test_compose_commands_are_the_builders() -> None:
     commands = raw_commands(COMPOSE.read_text())
-    assert set(DAEMONS) <= set(commands), f"compose.yaml lacks a one-line command for {set(DAEMONS) - set(commands)}"
+    assert set(DAEMONS) <= set(commands), (
+        f"compose.yaml lacks a one-line command for {set(DAEMONS) - set(commands)}"
+    )
     for daemon in DAEMONS:
-        assert commands[daemon] == compose_argv(daemon), f"compose.yaml's {daemon} command drifted from commands.py"
+        assert commands[daemon] == compose_argv(daemon), (
+            f"compose.yaml's {daemon} command drifted from commands.py"
+        )
 
 
 def test_compose_router_service_uses_the_official_image_and_our_config() -> None:
@@ -63,13 +69,18 @@ def test_compose_router_service_uses_the_official_image_and_our_config() -> None
     assert raw_commands(text)["router"] == ["-c", "/etc/zenohd/zenohd.json5"]
     assert (ROOT / "deploy" / "zenohd.json5").exists()
     assert COMPOSE_ROUTER == "tcp/router:7447"
-    assert not re.search(r"^(name|develop):", text, re.M), "docker-compose 1.29 rejects top-level name/develop"
+    assert not re.search(r"^(name|develop):", text, re.M), (
+        "docker-compose 1.29 rejects top-level name/develop"
+    )
 
 
 @needs_compose
 def test_docker_compose_validates_offline() -> None:
     result = subprocess.run(
-        ["docker-compose", "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, timeout=60
+        ["docker-compose", "-f", str(COMPOSE), "config", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 0, result.stderr
 
@@ -78,11 +89,17 @@ def test_docker_compose_validates_offline() -> None:
 def test_docker_compose_interpolates_cell_and_scenario_like_the_builder() -> None:
     env = {**os.environ, "WORKCELL_CELL": "b", "WORKCELL_SCENARIO": "two.toml"}
     result = subprocess.run(
-        ["docker-compose", "-f", str(COMPOSE), "config"], capture_output=True, text=True, timeout=60, env=env
+        ["docker-compose", "-f", str(COMPOSE), "config"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
     )
     assert result.returncode == 0, result.stderr
     resolved = resolved_commands(result.stdout)
-    expected = CellCommand(connect=COMPOSE_ROUTER, cell="b", scenario="/workcell/scenarios/two.toml")
+    expected = CellCommand(
+        connect=COMPOSE_ROUTER, cell="b", scenario="/workcell/scenarios/two.toml"
+    )
     for daemon in DAEMONS:
         assert resolved[daemon] == daemon_argv(expected, daemon)
 
@@ -91,7 +108,11 @@ def test_docker_compose_interpolates_cell_and_scenario_like_the_builder() -> Non
 def test_docker_compose_rejects_a_broken_file(tmp_path: Path) -> None:
     """The validation can fail: an unknown key is refused (so the test above means something)."""
     broken = tmp_path / "compose.yaml"
-    broken.write_text(COMPOSE.read_text().replace("    restart: unless-stopped\n", "    restartt: no\n", 1))
+    broken.write_text(
+        COMPOSE.read_text().replace("    restart: unless-stopped\n", "    restartt: no\n", 1)
+    )
     (tmp_path / "Dockerfile").write_text("FROM scratch\n")
-    result = subprocess.run(["docker-compose", "-f", str(broken), "config", "-q"], capture_output=True, timeout=60)
+    result = subprocess.run(
+        ["docker-compose", "-f", str(broken), "config", "-q"], capture_output=True, timeout=60
+    )
     assert result.returncode != 0

@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from cell.grid import JointGrid
-from services.cellup.plot import blocked_angles, plot_foretips, plot_path, plot_slices, plot_trace, slice_indices
+from services.cellup.plot import (
+    blocked_angles,
+    plot_foretips,
+    plot_path,
+    plot_slices,
+    plot_trace,
+    slice_indices,
+)
 from services.cellup.report import Trace
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -40,10 +47,16 @@ def test_pictures_are_written(tmp_path: Path) -> None:
     outs = [
         plot_slices(blocked, grid, tmp_path / "slices.png"),
         plot_foretips([("obstacles", blocked, "black")], grid, tmp_path / "tips.png"),
-        plot_path(np.array([[30, 5, 100], [90, 30, 120], [140, 5, 105]], float), [], tmp_path / "path.png"),
+        plot_path(
+            np.array([[30, 5, 100], [90, 30, 120], [140, 5, 105]], float), [], tmp_path / "path.png"
+        ),
     ]
-    trace = Trace(state_t=[0.0, 0.1], q_deg=[(0.0, 0.0, 180.0), (1.0, 0.0, 179.0)],
-                  currents_t=[0.0, 0.05], currents_a=[(0.1, 0.2, 0.3), (0.2, 0.1, 0.0)])
+    trace = Trace(
+        state_t=[0.0, 0.1],
+        q_deg=[(0.0, 0.0, 180.0), (1.0, 0.0, 179.0)],
+        currents_t=[0.0, 0.05],
+        currents_a=[(0.1, 0.2, 0.3), (0.2, 0.1, 0.0)],
+    )
     outs.append(plot_trace(trace, tmp_path / "trace.png"))
     for out in outs:
         data = out.read_bytes()

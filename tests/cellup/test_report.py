@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import io
 
-from protocol.keys import Key
 from protocol.codes import Code
+from protocol.keys import Key
 from protocol.messages import (
     EndOfFile,
     EnvironmentChanged,
@@ -27,8 +27,15 @@ def k(sender: str, recipient: str, code: Code) -> Key:
 
 
 def state(t: float, path_id: int, mode: str = "following") -> State:
-    return State(t=t, q_deg=(0.0, 0.0, 180.0), target_deg=(0.0, 0.0, 180.0), dacs=(128, 128, 128),
-                 mode=mode, path_id=path_id, move=0)
+    return State(
+        t=t,
+        q_deg=(0.0, 0.0, 180.0),
+        target_deg=(0.0, 0.0, 180.0),
+        dacs=(128, 128, 128),
+        mode=mode,
+        path_id=path_id,
+        move=0,
+    )
 
 
 def feed(rec: Recorder, items: list[tuple[Key, Message, float]]) -> None:
@@ -40,21 +47,50 @@ def test_replan_latency_runs_from_the_camera_frame_to_the_controllers_new_path()
     rec = Recorder()
     rec.locus(1, [(60.0, 5.0, 100.0), (150.0, 20.0, 120.0)])
     rec.locus(2, [(60.0, 5.0, 100.0), (90.0, 5.0, 100.0), (150.0, 20.0, 120.0)])
-    feed(rec, [
-        (k("controller", "planner", Code.STATE), state(99.0, 0, "idle-task"), 99.0),
-        (k("controller", "planner", Code.NEW_DEMAND), NewDemand(1, 0, MoveFlags.VITAL, (30.0, 5.0, 100.0), 100.0), 100.0),
-        (k("controller", "planner", Code.STATE), state(100.01, 1), 100.01),
-        (k("vision", "planner", Code.ENVIRONMENT_CHANGED), EnvironmentChanged(1, "appeared", 101.000), 101.02),
-        (k("vision", "controller", Code.ENVIRONMENT_CHANGED), EnvironmentChanged(1, "appeared", 101.000), 101.02),
-        (k("planner", "controller", Code.END_OF_FILE), EndOfFile(7), 101.030),
-        (k("controller", "planner", Code.STATE), state(101.040, 1), 101.04),
-        (k("controller", "planner", Code.STATE), state(101.045, 2), 101.045),
-        (k("controller", "planner", Code.NEW_DEMAND), NewDemand(2, 0, MoveFlags.VITAL, (60.0, 5.0, 100.0), 101.05), 101.05),
-        (k("controller", "planner", Code.VIA_POINT), ViaPoint(2, 1, MoveFlags.VITAL, (90.0, 5.0, 100.0), 103.0), 103.0),
-        (k("controller", "planner", Code.VIA_POINT), ViaPoint(2, 2, MoveFlags.VITAL, (150.01, 20.0, 120.0), 106.05), 106.05),
-    ])
+    feed(
+        rec,
+        [
+            (k("controller", "planner", Code.STATE), state(99.0, 0, "idle-task"), 99.0),
+            (
+                k("controller", "planner", Code.NEW_DEMAND),
+                NewDemand(1, 0, MoveFlags.VITAL, (30.0, 5.0, 100.0), 100.0),
+                100.0,
+            ),
+            (k("controller", "planner", Code.STATE), state(100.01, 1), 100.01),
+            (
+                k("vision", "planner", Code.ENVIRONMENT_CHANGED),
+                EnvironmentChanged(1, "appeared", 101.000),
+                101.02,
+            ),
+            (
+                k("vision", "controller", Code.ENVIRONMENT_CHANGED),
+                EnvironmentChanged(1, "appeared", 101.000),
+                101.02,
+            ),
+            (k("planner", "controller", Code.END_OF_FILE), EndOfFile(7), 101.030),
+            (k("controller", "planner", Code.STATE), state(101.040, 1), 101.04),
+            (k("controller", "planner", Code.STATE), state(101.045, 2), 101.045),
+            (
+                k("controller", "planner", Code.NEW_DEMAND),
+                NewDemand(2, 0, MoveFlags.VITAL, (60.0, 5.0, 100.0), 101.05),
+                101.05,
+            ),
+            (
+                k("controller", "planner", Code.VIA_POINT),
+                ViaPoint(2, 1, MoveFlags.VITAL, (90.0, 5.0, 100.0), 103.0),
+                103.0,
+            ),
+            (
+                k("controller", "planner", Code.VIA_POINT),
+                ViaPoint(2, 2, MoveFlags.VITAL, (150.01, 20.0, 120.0), 106.05),
+                106.05,
+            ),
+        ],
+    )
     report = rec.report()
-    assert len(report["replans"]) == 1, "the copy of ENVIRONMENT-CHANGED to the controller is the same event"
+    assert len(report["replans"]) == 1, (
+        "the copy of ENVIRONMENT-CHANGED to the controller is the same event"
+    )
     replan = report["replans"][0]
     assert replan["new_path_id"] == 2 and replan["old_path_id"] == 1
     assert abs(replan["latency_ms"] - 45.0) < 1e-6
@@ -68,21 +104,33 @@ def test_replan_latency_runs_from_the_camera_frame_to_the_controllers_new_path()
 
 def test_collisions_come_from_the_sims_ground_truth() -> None:
     rec = Recorder()
-    rec.offer(k("sim", "operator", Code.SIM_EVENT), SimEvent(5.0, "obstacle-added", {"name": "can"}), 5.0)
-    rec.offer(k("sim", "operator", Code.SIM_EVENT), SimEvent(6.0, "collision", {"obstacle": "can", "joint": 0}), 6.0)
+    rec.offer(
+        k("sim", "operator", Code.SIM_EVENT), SimEvent(5.0, "obstacle-added", {"name": "can"}), 5.0
+    )
+    rec.offer(
+        k("sim", "operator", Code.SIM_EVENT),
+        SimEvent(6.0, "collision", {"obstacle": "can", "joint": 0}),
+        6.0,
+    )
     assert rec.report()["collisions"] == [{"t": 6.0, "obstacle": "can", "joint": 0}]
 
 
 def test_the_controllers_own_idle_task_is_not_a_move() -> None:
     rec = Recorder()
-    rec.offer(k("controller", "planner", Code.NEW_DEMAND), NewDemand(0, 0, MoveFlags.VITAL, (30.0, 0.0, 180.0), 1.0), 1.0)
+    rec.offer(
+        k("controller", "planner", Code.NEW_DEMAND),
+        NewDemand(0, 0, MoveFlags.VITAL, (30.0, 0.0, 180.0), 1.0),
+        1.0,
+    )
     assert rec.report()["moves"] == []
 
 
 def test_console_prints_events_and_summarises_streams() -> None:
     out = io.StringIO()
     console = Console(out)
-    console.event(k("vision", "planner", Code.ENVIRONMENT_CHANGED), EnvironmentChanged(3, "moved", 12.5))
+    console.event(
+        k("vision", "planner", Code.ENVIRONMENT_CHANGED), EnvironmentChanged(3, "moved", 12.5)
+    )
     for t in range(3):
         console.event(k("controller", "planner", Code.STATE), state(float(t), 4))
     text = out.getvalue()
@@ -90,5 +138,6 @@ def test_console_prints_events_and_summarises_streams() -> None:
     assert text.count("state") == 1, "a STATE line only when mode or path changes"
     assert console.summarised["state"] == 2
     assert "flags=VITAL" in describe(
-        k("controller", "planner", Code.VIA_POINT), ViaPoint(1, 0, MoveFlags.VITAL, (1.0, 2.0, 3.0), 0.0)
+        k("controller", "planner", Code.VIA_POINT),
+        ViaPoint(1, 0, MoveFlags.VITAL, (1.0, 2.0, 3.0), 0.0),
     )

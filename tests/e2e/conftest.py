@@ -6,7 +6,6 @@ import asyncio
 from collections.abc import Callable
 from pathlib import Path
 
-from protocol.codes import Code
 from protocol.messages import Message
 from services.cellup.runner import Cell
 
@@ -31,8 +30,6 @@ async def next_message(
 async def until(cell: Cell, check: Callable[[], bool], timeout_s: float, what: str) -> None:
     """Wait until `check()` holds, re-checking on every message the cell observes."""
     try:
-        async with asyncio.timeout(timeout_s), cell.messages(*Code) as queue:
-            while not check():
-                await queue.get()
+        await cell.wait_until(check, timeout_s)
     except TimeoutError:
         raise AssertionError(f"{what}: not within {timeout_s:g} s") from None

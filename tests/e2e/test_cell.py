@@ -43,9 +43,15 @@ async def run_demonstration(cell: Cell) -> dict[str, object]:
     """Tasks in, obstacle in, re-plan, obstacle out, all-clear and re-plan, goal reached."""
     async with asyncio.TaskGroup() as tg:
         tg.create_task(cell.run_tasks(TASKS), name="test.tasks")
-        await until(cell, lambda: replanned(cell, "appeared"), 40, "a re-plan after the beer can appeared")
-        await until(cell, lambda: replanned(cell, "removed") and bool(cell.recorder.all_clear_t), 40,
-                    "all-clear and a re-plan after the beer can was removed")
+        await until(
+            cell, lambda: replanned(cell, "appeared"), 40, "a re-plan after the beer can appeared"
+        )
+        await until(
+            cell,
+            lambda: replanned(cell, "removed") and bool(cell.recorder.all_clear_t),
+            40,
+            "all-clear and a re-plan after the beer can was removed",
+        )
         await until(cell, lambda: goal_reached(cell), 40, "the goal reached")
     return cell.report()
 
@@ -64,10 +70,20 @@ def assert_demonstration(report: dict[str, object]) -> None:
 async def test_demonstration_replans_around_the_can_and_back(tmp_path: Path) -> None:
     async with Cell(CellOptions(scenario=SHORT_DEMO, cell="e2e")) as cell:
         for name in DAEMONS:  # the processes run exactly what compose.yaml runs, bar the endpoint
-            assert cell.supervisor.children[name].argv == workcell_argv(daemon_argv(cell.command, name))
+            assert cell.supervisor.children[name].argv == workcell_argv(
+                daemon_argv(cell.command, name)
+            )
         report = await run_demonstration(cell)
-        avoiding = [m for m in cell.recorder.moves.values() if m.path_deg and m.path_id == _path_after(cell, "appeared")]
-        direct = [m for m in cell.recorder.moves.values() if m.path_deg and m.path_id == _path_after(cell, "removed")]
+        avoiding = [
+            m
+            for m in cell.recorder.moves.values()
+            if m.path_deg and m.path_id == _path_after(cell, "appeared")
+        ]
+        direct = [
+            m
+            for m in cell.recorder.moves.values()
+            if m.path_deg and m.path_id == _path_after(cell, "removed")
+        ]
     assert_demonstration(report)
     assert report["exits"]["controller"] == [0], "the controller parked and exited cleanly"
     # The path planned with the can on the bench keeps clear of it; the one after the
@@ -96,19 +112,31 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
     async with Cell(CellOptions(scenario=SHORT_DEMO, cell="e2e-kill")) as cell:
         async with cell.messages(Code.STATE) as states:
             await cell.send_task(TASKS[0][1])
-            await next_message(states, lambda m: isinstance(m, State) and m.path_id > 0 and m.mode == "following",
-                               30, "the controller following a path")
+            await next_message(
+                states,
+                lambda m: isinstance(m, State) and m.path_id > 0 and m.mode == "following",
+                30,
+                "the controller following a path",
+            )
             cell.kill("planner", signal.SIGKILL)
             await cell.wait_alive(["planner"], 10, up=False)
-            held = await next_message(states, lambda m: isinstance(m, State) and m.mode == "holding", 15,
-                                      "the controller holding after the planner died")
+            held = await next_message(
+                states,
+                lambda m: isinstance(m, State) and m.mode == "holding",
+                15,
+                "the controller holding after the planner died",
+            )
             assert held.path_id > 0
             # Restart only the planner; the cell carries on without restarting anything else.
             await cell.start_daemon("planner")
             await cell.wait_alive(["planner"], 30)
             await cell.send_task(TASKS[0][1].__class__(**{**_fields(TASKS[0][1]), "task_id": 2}))
-            await next_message(states, lambda m: isinstance(m, State) and m.path_id > held.path_id, 30,
-                               "a new path after the planner came back")
+            await next_message(
+                states,
+                lambda m: isinstance(m, State) and m.path_id > held.path_id,
+                30,
+                "a new path after the planner came back",
+            )
             await until(cell, lambda: goal_reached(cell), 40, "the goal reached after the restart")
         for name in ("sim", "vision", "controller"):
             assert len(cell.supervisor.children[name].exits) == 0, f"{name} was restarted or died"
@@ -120,7 +148,9 @@ def _fields(msg: object) -> dict[str, object]:
 
 
 async def test_serial_links_and_g64_over_the_bridge() -> None:
-    options = CellOptions(scenario=SHORT_DEMO, cell="e2e-serial", serial_links=True, g64_serial=True)
+    options = CellOptions(
+        scenario=SHORT_DEMO, cell="e2e-serial", serial_links=True, g64_serial=True
+    )
     async with Cell(options) as cell:
         assert any("--link" in child.argv for child in cell.supervisor.children.values())
         report = await run_demonstration(cell)
@@ -135,6 +165,10 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
             await until(a, lambda: goal_reached(a), 40, "cell a's goal reached")
         b_counts = b.report()["message_counts"]
     a_counts = a.report()["message_counts"]
-    assert not any(k.startswith("operator>planner:task") for k in b_counts), "cell b got cell a's task"
+    assert not any(k.startswith("operator>planner:task") for k in b_counts), (
+        "cell b got cell a's task"
+    )
     assert a_counts.get("operator>planner:task") == 1
-    assert not any(m.path_id > 0 for m in b.recorder.moves.values()), "cell b moved on cell a's task"
+    assert not any(m.path_id > 0 for m in b.recorder.moves.values()), (
+        "cell b moved on cell a's task"
+    )

@@ -29,9 +29,22 @@ def _alive(pid: int) -> bool:
 async def test_up_console_report_and_clean_sigterm(tmp_path: Path) -> None:
     report_path, plot_path = tmp_path / "report.json", tmp_path / "trace.png"
     up = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "services.cli", "up", "--scenario", str(SHORT_DEMO), "--no-calibrate",
-        "--report", str(report_path), "--plot", str(plot_path), "--cell", "e2e-up",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, start_new_session=True,
+        sys.executable,
+        "-m",
+        "services.cli",
+        "up",
+        "--scenario",
+        str(SHORT_DEMO),
+        "--no-calibrate",
+        "--report",
+        str(report_path),
+        "--plot",
+        str(plot_path),
+        "--cell",
+        "e2e-up",
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.STDOUT,
+        start_new_session=True,
     )
     assert up.stdout is not None
     lines: list[str] = []
@@ -47,8 +60,15 @@ async def test_up_console_report_and_clean_sigterm(tmp_path: Path) -> None:
                 break
     assert {"router", "sim", "vision", "planner", "controller"} <= set(pids), lines[-20:]
     console = "\n".join(lines)
-    for expected in ("sim is UP", "vision is UP", "planner is UP", "controller is UP", "all daemons up",
-                     "operator → planner", "task"):
+    for expected in (
+        "sim is UP",
+        "vision is UP",
+        "planner is UP",
+        "controller is UP",
+        "all daemons up",
+        "operator → planner",
+        "task",
+    ):
         assert expected in console, f"console lacks {expected!r}"
     up.send_signal(signal.SIGTERM)
     async with asyncio.timeout(60):
