@@ -39,7 +39,7 @@ STALL_CPP = 1.0
 
 def drive_to_dacs(drive: FloatArray, dac_sign: FloatArray) -> tuple[int, int, int]:
     """Drives in [-1, 1] (shape (3,)) → offset-binary DAC bytes."""
-    raw = np.clip(np.rint(DAC_ZERO + drive * dac_sign * DAC_SPAN), 0, 255).astype(np.int64)
+    raw = np.rint(DAC_ZERO + np.clip(drive, -1.0, 1.0) * dac_sign * DAC_SPAN).astype(np.int64)
     return (int(raw[0]), int(raw[1]), int(raw[2]))
 
 
