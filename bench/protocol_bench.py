@@ -1,4 +1,4 @@
-"""Protocol benchmark: zenoh latency through an embedded router, serial framing overhead, blocked transfer time.
+"""Protocol benchmark: zenoh latency via an embedded router, serial framing, blocked transfer time.
 
     .venv/bin/python bench/protocol_bench.py [--messages 2000]
 
@@ -66,10 +66,20 @@ def percentiles_ms(samples_ns: list[int]) -> tuple[float, float, float]:
 async def zenoh_latency(n: int) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    state = State(t=0.0, q_deg=(10.0, 20.0, 150.0), target_deg=(0.0, 0.0, 180.0), dacs=(128, 128, 128),
-                  mode="following", path_id=1, move=3)
-    async with ZenohTransport("router", listen=[endpoint]), \
-            ZenohTransport("client", connect=[endpoint]) as a, ZenohTransport("client", connect=[endpoint]) as b:
+    state = State(
+        t=0.0,
+        q_deg=(10.0, 20.0, 150.0),
+        target_deg=(0.0, 0.0, 180.0),
+        dacs=(128, 128, 128),
+        mode="following",
+        path_id=1,
+        move=3,
+    )
+    async with (
+        ZenohTransport("router", listen=[endpoint]),
+        ZenohTransport("client", connect=[endpoint]) as a,
+        ZenohTransport("client", connect=[endpoint]) as b,
+    ):
         controller, planner = Bus(a, party="controller"), Bus(b, party="planner")
         async with planner.subscribe(Code.STATE, maxsize=4096) as inbox:
             await controller.wait_matched("planner", Code.STATE, 5.0)
@@ -80,13 +90,21 @@ async def zenoh_latency(n: int) -> None:
                 await anext(inbox)
                 samples.append(time.perf_counter_ns() - t0)
             p50, p99, worst = percentiles_ms(samples[100:])  # first 100: warm-up
-            print(f"zenoh put→receive (Bus, {len(encode(state))} B State, client→router→client, one process, n={n})")
+            print(
+                f"zenoh put→receive (Bus, {len(encode(state))} B State, "
+                f"client→router→client, one process, n={n})"
+            )
             print(f"  ours:      p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {worst:.3f} ms")
-            print("  reference: p50 ≈ 0.25 ms  p99 ≈ 1 ms (DESIGN.md §7, raw zenoh-python, three processes)")
+            print(
+                "  reference: p50 ≈ 0.25 ms  p99 ≈ 1 ms "
+                "(DESIGN.md §7, raw zenoh-python, three processes)"
+            )
 
         payload = os.urandom(32)
         count = 20_000
-        async with b.subscribe("workcell/rm501/controller/planner/motor-currents", maxsize=count + 10) as raw:
+        async with b.subscribe(
+            "workcell/rm501/controller/planner/motor-currents", maxsize=count + 10
+        ) as raw:
             await controller.wait_matched("planner", Code.MOTOR_CURRENTS, 5.0)
             t0 = time.perf_counter()
             for _ in range(count):
@@ -101,29 +119,54 @@ async def zenoh_latency(n: int) -> None:
             except TimeoutError:
                 pass
             dt = time.perf_counter() - t0
-            print(f"  throughput: {got}/{count} 32-byte puts received in {dt:.2f} s = {got / dt / 1e3:.0f} k msg/s "
-                  f"(reference ≈ 500 k msg/s raw zenoh)")
+            print(
+                f"  throughput: {got}/{count} 32-byte puts received in {dt:.2f} s = "
+                f"{got / dt / 1e3:.0f} k msg/s "
+                f"(reference ≈ 500 k msg/s raw zenoh)"
+            )
 
 
 def framing_overhead() -> None:
     rng = np.random.default_rng(42)
     samples: list[tuple[str, Message]] = [
         ("STOP", Stop("collision")),
-        ("STATE", State(1.0, (10.0, 20.0, 150.0), (0.0, 0.0, 180.0), (128, 130, 120), "following", 7, 3)),
-        ("MOTOR-CURRENTS ×50", MotorCurrents(0.0, 500.0, tuple(tuple(map(float, r)) for r in rng.normal(0, 1, (50, 3))))),
-        ("BLOCKED chunk 1 KiB", Blocked(1, 0, rng.integers(0, 256, 1024, dtype=np.uint8).tobytes())),
-        ("FRAME 256×160 gray8", Frame(1, 0.0, 256, 160, "gray8", rng.integers(0, 256, 256 * 160, dtype=np.uint8).tobytes())),
+        (
+            "STATE",
+            State(1.0, (10.0, 20.0, 150.0), (0.0, 0.0, 180.0), (128, 130, 120), "following", 7, 3),
+        ),
+        (
+            "MOTOR-CURRENTS ×50",
+            MotorCurrents(
+                0.0, 500.0, tuple(tuple(map(float, r)) for r in rng.normal(0, 1, (50, 3)))
+            ),
+        ),
+        (
+            "BLOCKED chunk 1 KiB",
+            Blocked(1, 0, rng.integers(0, 256, 1024, dtype=np.uint8).tobytes()),
+        ),
+        (
+            "FRAME 256×160 gray8",
+            Frame(
+                1, 0.0, 256, 160, "gray8", rng.integers(0, 256, 256 * 160, dtype=np.uint8).tobytes()
+            ),
+        ),
     ]
     print("\nserial framing overhead (wire bytes ÷ bytes of the data itself)")
-    print(f"  {'message':<22}{'data B':>8}{'msgpack B':>11}{'wire B':>9}{'wire/msgpack':>14}{'wire/data':>11}")
+    print(
+        f"  {'message':<22}{'data B':>8}{'msgpack B':>11}{'wire B':>9}"
+        f"{'wire/msgpack':>14}{'wire/data':>11}"
+    )
     for name, msg in samples:
         payload = encode(msg)
         data = getattr(msg, "data", payload)
         key = f"workcell/rm501/planner/controller/{msg.code.value}"
         wire = frame(message_content(key, payload))
         data_len = len(data) if isinstance(data, bytes) else len(payload)
-        print(f"  {name:<22}{data_len:>8}{len(payload):>11}{len(wire):>9}{len(wire) / len(payload):>14.3f}"
-              f"{len(wire) / data_len:>11.3f}")
+        print(
+            f"  {name:<22}{data_len:>8}{len(payload):>11}{len(wire):>9}"
+            f"{len(wire) / len(payload):>14.3f}"
+            f"{len(wire) / data_len:>11.3f}"
+        )
 
 
 def cylinder_units() -> tuple[npt.NDArray[np.bool_], str]:
@@ -140,7 +183,7 @@ def random_units(n: int) -> tuple[npt.NDArray[np.bool_], str]:
 
 
 async def transfer_over_pty(body: bytes) -> float:
-    """Wall time to move one transfer through two SerialTransports on a pty cable (CPU cost only)."""
+    """Wall time to move one transfer between two SerialTransports on a pty cable (CPU cost)."""
     import pty
     import select
     import threading
@@ -160,7 +203,10 @@ async def transfer_over_pty(body: bytes) -> float:
     thread = threading.Thread(target=relay, daemon=True)
     thread.start()
     try:
-        async with SerialTransport(os.ttyname(fds[0][1])) as a, SerialTransport(os.ttyname(fds[1][1])) as b:
+        async with (
+            SerialTransport(os.ttyname(fds[0][1])) as a,
+            SerialTransport(os.ttyname(fds[1][1])) as b,
+        ):
             rx = TransferReceiver(CONTENT_BLOCKED)
             codes = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE)
             async with Bus(b, party="planner").subscribe(*codes, maxsize=4096) as inbox:
@@ -184,18 +230,31 @@ async def blocked_transfer() -> None:
         nodes = int(units.sum())
         body = encode_blocked(5.0, units)
         msgs = TransferSender().messages(CONTENT_BLOCKED, body, SERIAL_CHUNK_BYTES)
-        wire = sum(len(frame(message_content(f"workcell/rm501/vision/planner/{m.code.value}", encode(m))))
-                   for m in msgs)
+        wire = sum(
+            len(frame(message_content(f"workcell/rm501/vision/planner/{m.code.value}", encode(m))))
+            for m in msgs
+        )
         explicit = nodes * 3  # the 1990 form: one byte per joint index per node, nothing else
         pty_s = await transfer_over_pty(body)
         print(f"  {what}: {nodes} BLOCKED nodes")
-        print(f"    body {len(body)} B ({'bitmap' if body[0] == 1 else 'delta'}+zlib), {len(msgs)} messages, "
-              f"{wire} B on the wire")
+        print(
+            f"    body {len(body)} B ({'bitmap' if body[0] == 1 else 'delta'}+zlib), "
+            f"{len(msgs)} messages, "
+            f"{wire} B on the wire"
+        )
         print(f"    ours at line rate:           {line_time_s(wire) * 1e3:8.1f} ms")
-        print(f"    line-rate minimum (body):    {line_time_s(len(body)) * 1e3:8.1f} ms   "
-              f"(framing+messages ×{wire / len(body):.2f})")
-        print(f"    1990-style list, 3 B/node:   {line_time_s(explicit) * 1e3:8.1f} ms   ({explicit} B)")
-        print(f"    measured over a pty:         {pty_s * 1e3:8.1f} ms   (unthrottled: CPU cost of framing/decoding)")
+        print(
+            f"    line-rate minimum (body):    {line_time_s(len(body)) * 1e3:8.1f} ms   "
+            f"(framing+messages ×{wire / len(body):.2f})"
+        )
+        print(
+            f"    1990-style list, 3 B/node:   {line_time_s(explicit) * 1e3:8.1f} ms   "
+            f"({explicit} B)"
+        )
+        print(
+            f"    measured over a pty:         {pty_s * 1e3:8.1f} ms   "
+            "(unthrottled: CPU cost of framing/decoding)"
+        )
 
 
 async def main() -> None:

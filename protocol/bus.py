@@ -1,4 +1,4 @@
-"""The Bus: one party's view of the cell — typed messages on `workcell/<cell>/<from>/<to>/<message>`.
+"""The Bus: one party's view of the cell, typed messages on `workcell/<cell>/<from>/<to>/<msg>`.
 
 A Bus wraps a default transport plus optional per-peer links
 (`links={"planner": serial_transport}`): messages to a peer with a link go over
@@ -82,8 +82,10 @@ class Bus:
         self.stats.sent += 1
         log.debug("sent %s", k)
 
-    async def wait_matched(self, recipient: str, code: Code, timeout_s: float, poll_s: float = 0.01) -> None:
-        """Wait until `recipient` subscribes to `code` from us (zenoh routing takes a few ms to propagate).
+    async def wait_matched(
+        self, recipient: str, code: Code, timeout_s: float, poll_s: float = 0.01
+    ) -> None:
+        """Wait until `recipient` subscribes to `code` from us (zenoh routes take a few ms).
 
         Raises:
             LinkTimeout: nobody subscribed within `timeout_s`.
@@ -91,7 +93,7 @@ class Bus:
         k = key(self.cell, self.party, recipient, code)
         try:
             async with asyncio.timeout(timeout_s):
-                while not await self.link(recipient).matched(k):
+                while not await self.link(recipient).matched(k):  # noqa: ASYNC110 - polled status
                     await asyncio.sleep(poll_s)
         except TimeoutError:
             raise LinkTimeout(f"subscriber for {k}", timeout_s) from None
@@ -120,7 +122,9 @@ class Bus:
             log.warning("%s: rejected %s: %s", self.party, sample.key, err)
             return None
 
-    async def _forward(self, source: AsyncIterator[Sample], out: Channel[Envelope], done: list[int]) -> None:
+    async def _forward(
+        self, source: AsyncIterator[Sample], out: Channel[Envelope], done: list[int]
+    ) -> None:
         try:
             async for sample in source:
                 envelope = self._accept(sample)
@@ -149,17 +153,26 @@ class Bus:
         keyexpr = key(self.cell, sender, to, codes[0] if len(codes) == 1 else ANY)
         names = frozenset(c.value for c in codes)
         accept = None if len(codes) < 2 else (lambda k: k.rpartition("/")[2] in names)
-        out: Channel[Envelope] = Channel(maxsize, latest_only, self.stats, f"{self.party} {keyexpr}")
+        out: Channel[Envelope] = Channel(
+            maxsize, latest_only, self.stats, f"{self.party} {keyexpr}"
+        )
         async with AsyncExitStack() as stack:
             sources = [
-                (t, await stack.enter_async_context(
-                    t.subscribe(keyexpr, maxsize=maxsize, latest_only=latest_only, accept=accept)
-                ))
+                (
+                    t,
+                    await stack.enter_async_context(
+                        t.subscribe(
+                            keyexpr, maxsize=maxsize, latest_only=latest_only, accept=accept
+                        )
+                    ),
+                )
                 for t in self._transports()
             ]
             done = [len(sources)]
             tasks = [
-                asyncio.create_task(self._forward(src, out, done), name=f"bus.{self.party}.recv[{t.url}]")
+                asyncio.create_task(
+                    self._forward(src, out, done), name=f"bus.{self.party}.recv[{t.url}]"
+                )
                 for t, src in sources
             ]
             try:
@@ -179,7 +192,7 @@ class Bus:
 
     @asynccontextmanager
     async def watch_alive(self, party: str) -> AsyncIterator[AsyncIterator[bool]]:
-        """Yield True when `party` is (or comes) alive, False when it goes, on the link that reaches it."""
+        """Yield True when `party` is (or comes) alive, False when it goes (on its link)."""
         async with self.link(party).watch_liveliness(alive(self.cell, party)) as changes:
 
             async def states() -> AsyncIterator[bool]:

@@ -1,7 +1,8 @@
 """`workcell router | send | watch`: an embedded zenoh router and operator tools for the wire.
 
     workcell router --listen tcp/127.0.0.1:7447
-    workcell send vision planner environment-changed --json '{"seq": 1, "reason": "appeared", "frame_t": 0}' \
+    workcell send vision planner environment-changed \
+        --json '{"seq": 1, "reason": "appeared", "frame_t": 0}' \
         --connect tcp/127.0.0.1:7447
     workcell watch 'workcell/rm501/**' --connect tcp/127.0.0.1:7447
     workcell watch --transport serial:///dev/ttyUSB0?baud=115200
@@ -102,7 +103,9 @@ async def _watch(args: argparse.Namespace) -> None:
                     async with bus.transport.subscribe(keyexpr, maxsize=4096) as samples:
                         print(f"watching {keyexpr} on {bus.transport.url}", flush=True)
                         async for sample in samples:
-                            print(f"{sample.key} {describe(sample.key, sample.payload)}", flush=True)
+                            print(
+                                f"{sample.key} {describe(sample.key, sample.payload)}", flush=True
+                            )
                             seen += 1
                             if args.count and seen >= args.count:
                                 raise Shutdown()
@@ -118,25 +121,54 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0)
     if command == "router":
         parser.description = "Run an embedded zenoh router (nothing else need be installed)."
-        parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                            help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
-        parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                            help="another router to join (repeatable)")
+        parser.add_argument(
+            "--listen",
+            action="append",
+            default=[],
+            metavar="ENDPOINT",
+            help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)",
+        )
+        parser.add_argument(
+            "--connect",
+            action="append",
+            default=[],
+            metavar="ENDPOINT",
+            help="another router to join (repeatable)",
+        )
         return parser
     add_bus_arguments(parser)
     if command == "send":
         parser.description = "Publish one protocol message."
-        parser.add_argument("sender", choices=PARTIES, metavar="FROM", help=f"one of {', '.join(PARTIES)}")
+        parser.add_argument(
+            "sender", choices=PARTIES, metavar="FROM", help=f"one of {', '.join(PARTIES)}"
+        )
         parser.add_argument("recipient", choices=PARTIES, metavar="TO")
-        parser.add_argument("message", choices=[c.value for c in Code], metavar="MESSAGE",
-                            help="a message name, e.g. stop, environment-changed")
-        parser.add_argument("--json", default="{}", metavar="PAYLOAD", help="the message's fields as a JSON object")
-        parser.add_argument("--wait", dest="wait_s", type=float, default=MATCH_WAIT_S, metavar="S",
-                            help="wait up to S seconds for a subscriber first (default: %(default)s)")
+        parser.add_argument(
+            "message",
+            choices=[c.value for c in Code],
+            metavar="MESSAGE",
+            help="a message name, e.g. stop, environment-changed",
+        )
+        parser.add_argument(
+            "--json", default="{}", metavar="PAYLOAD", help="the message's fields as a JSON object"
+        )
+        parser.add_argument(
+            "--wait",
+            dest="wait_s",
+            type=float,
+            default=MATCH_WAIT_S,
+            metavar="S",
+            help="wait up to S seconds for a subscriber first (default: %(default)s)",
+        )
     else:
         parser.description = "Print decoded protocol traffic, one line per message."
-        parser.add_argument("keyexpr", nargs="?", default=None, metavar="KEYEXPR",
-                            help="key-expression to watch (default: workcell/**)")
+        parser.add_argument(
+            "keyexpr",
+            nargs="?",
+            default=None,
+            metavar="KEYEXPR",
+            help="key-expression to watch (default: workcell/**)",
+        )
         parser.add_argument("--count", type=int, default=0, help="exit after this many messages")
     return parser
 

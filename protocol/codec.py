@@ -1,4 +1,4 @@
-"""Messages ⇄ bytes: msgpack maps `{"v": 1, "c": <code>, ...fields}` checked against the dataclasses.
+"""Messages ⇄ bytes: msgpack maps `{"v": 1, "c": <code>, ...fields}` checked against dataclasses.
 
 The schema is read from the dataclasses in `protocol.messages` (their type hints),
 so a new message needs no codec change.  Encoding coerces at the boundary (numpy

@@ -1,13 +1,13 @@
 """Errors of the wire.  One root, so a daemon can catch everything the protocol raises.
 
-    WorkcellError
-    ├── TransportError
-    │   ├── LinkTimeout        a bus wait ran past its deadline
-    │   └── LinkClosed         the link (session, port) is gone
-    ├── DecodeError            bytes that are not a valid message (bad msgpack, schema, version, size)
-    ├── FramingError           a serial frame that failed COBS or CRC
-    ├── TransferError          a transfer dropped: lost, duplicated, reordered or corrupt chunk
-    └── RegisterError          a G64 address or value out of range, or a register access that failed
+WorkcellError
+├── TransportError
+│   ├── LinkTimeout        a bus wait ran past its deadline
+│   └── LinkClosed         the link (session, port) is gone
+├── DecodeError            bytes that are not a valid message (bad msgpack, schema, version, size)
+├── FramingError           a serial frame that failed COBS or CRC
+├── TransferError          a transfer dropped: lost, duplicated, reordered or corrupt chunk
+└── RegisterError          a G64 address or value out of range, or a register access that failed
 """
 
 from __future__ import annotations

@@ -33,9 +33,14 @@ class Key:
 
 
 def key(cell: str, sender: str, recipient: str, code: Code | str) -> str:
-    """Build `workcell/<cell>/<from>/<to>/<message>`; `*` is allowed in any part for subscriptions."""
+    """Build `workcell/<cell>/<from>/<to>/<message>`; `*` is allowed in any part (subscriptions)."""
     name = code.value if isinstance(code, Code) else code
-    for what, value in (("cell", cell), ("sender", sender), ("recipient", recipient), ("message", name)):
+    for what, value in (
+        ("cell", cell),
+        ("sender", sender),
+        ("recipient", recipient),
+        ("message", name),
+    ):
         _check_chunk(what, value)
     return f"{ROOT}/{cell}/{sender}/{recipient}/{name}"
 

@@ -240,7 +240,8 @@ class Task(Message):
         via_deg: intermediate destinations in order.
         vital: one flag per move (len(via_deg) + 1); empty = all vital.
         repeat: how many times to run the task (the adapter learns across repetitions).
-        approach_mm: if > 0, approach the goal from this far above, the last part at 1/3 speed (§6.2).
+        approach_mm: if > 0, approach the goal from this far above, the last part at 1/3 speed
+            (§6.2).
     """
 
     code: ClassVar[Code] = Code.TASK
@@ -283,7 +284,8 @@ class Frame(Message):
 class SimEvent(Message):
     """Ground truth from the simulator for tests and reports (collision, scenario step).
 
-    `kind`: "collision", "obstacle-added", "obstacle-moved", "obstacle-removed"; `detail` is free-form.
+    `kind`: "collision", "obstacle-added", "obstacle-moved", "obstacle-removed";
+    `detail` is free-form.
     """
 
     code: ClassVar[Code] = Code.SIM_EVENT

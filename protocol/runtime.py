@@ -1,13 +1,13 @@
 """Daemon plumbing every service shares: logging, signals, bus arguments, opening the bus.
 
-    async def run(cfg):
-        async with open_bus(cfg, "planner") as bus, bus.announce():
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(wait_for_signals(), name="planner.signals")
-                    ...
-            except* Shutdown:
-                log.info("planner stopped")
+async def run(cfg):
+    async with open_bus(cfg, "planner") as bus, bus.announce():
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(wait_for_signals(), name="planner.signals")
+                ...
+        except* Shutdown:
+            log.info("planner stopped")
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ DEFAULT_LEASE_S = 3.0
 
 
 def configure_logging(verbosity: int = 0) -> None:
-    """Root logging for a daemon's `__main__`: -1 WARNING, 0 INFO, ≥1 DEBUG; zenoh's own at error."""
+    """Root logging for a daemon's `__main__`: -1 WARNING, 0 INFO, ≥1 DEBUG; zenoh's at error."""
     level = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
     logging.basicConfig(
         level=level, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", force=True
@@ -54,7 +54,10 @@ class Shutdown(Exception):
 
 
 async def wait_for_signals(signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM)) -> NoReturn:
-    """Wait for SIGINT/SIGTERM, then raise Shutdown.  The handlers are removed first, so a second signal kills."""
+    """Wait for SIGINT/SIGTERM, then raise Shutdown.
+
+    The handlers are removed first, so a second signal kills the process.
+    """
     loop = asyncio.get_running_loop()
     received: asyncio.Queue[int] = asyncio.Queue(maxsize=len(signals))
     for signum in signals:
@@ -71,19 +74,48 @@ async def wait_for_signals(signals: Sequence[int] = (signal.SIGINT, signal.SIGTE
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every daemon takes to join the cell."""
     group = parser.add_argument_group("bus")
-    group.add_argument("--transport", default="zenoh", metavar="URL",
-                       help="zenoh[:?…], serial:///dev/ttyX?baud=115200 or memory://NAME (default: zenoh)")
-    group.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                       help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                       help="zenoh endpoint to listen on (repeatable)")
-    group.add_argument("--mode", choices=("peer", "client"), default=None,
-                       help="zenoh mode (default: peer, or as the URL says)")
+    group.add_argument(
+        "--transport",
+        default="zenoh",
+        metavar="URL",
+        help="zenoh[:?…], serial:///dev/ttyX?baud=115200 or memory://NAME (default: zenoh)",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (repeatable)",
+    )
+    group.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="zenoh mode (default: peer, or as the URL says)",
+    )
     group.add_argument("--cell", default=DEFAULT_CELL, help=f"cell name (default: {DEFAULT_CELL})")
-    group.add_argument("--link", action="append", default=[], metavar="PARTY=URL",
-                       help="reach PARTY over its own transport, e.g. planner=serial:///dev/ttyUSB0 (repeatable)")
-    group.add_argument("--open-timeout", dest="open_timeout_s", type=float, default=DEFAULT_OPEN_TIMEOUT_S,
-                       metavar="S", help="keep retrying to open the bus this long (default: %(default)s)")
+    group.add_argument(
+        "--link",
+        action="append",
+        default=[],
+        metavar="PARTY=URL",
+        help="reach PARTY over its own transport, e.g. planner=serial:///dev/ttyUSB0 (repeatable)",
+    )
+    group.add_argument(
+        "--open-timeout",
+        dest="open_timeout_s",
+        type=float,
+        default=DEFAULT_OPEN_TIMEOUT_S,
+        metavar="S",
+        help="keep retrying to open the bus this long (default: %(default)s)",
+    )
 
 
 def _setting(source: object, name: str, default: Any) -> Any:
@@ -93,7 +125,11 @@ def _setting(source: object, name: str, default: Any) -> Any:
 
 
 def parse_links(specs: Sequence[str]) -> dict[str, str]:
-    """["planner=serial:///dev/ttyUSB0", …] → {"planner": "serial:///dev/ttyUSB0"}; ValueError if malformed."""
+    """["planner=serial:///dev/ttyUSB0", …] → {"planner": "serial:///dev/ttyUSB0"}.
+
+    Raises:
+        ValueError: a spec that is not PARTY=URL.
+    """
     links: dict[str, str] = {}
     for spec in specs:
         party, sep, url = spec.partition("=")
@@ -133,6 +169,13 @@ async def open_bus(source: object, party: str) -> AsyncIterator[Bus]:
         for transport in (default, *links.values()):
             await open_retrying(transport, timeout_s)
             stack.push_async_callback(transport.close)
-        bus = Bus(default, cell=str(_setting(source, "cell", DEFAULT_CELL)), party=party, links=links)
-        log.info("%s on %s%s", party, default.url, "".join(f", {p} via {t.url}" for p, t in links.items()))
+        bus = Bus(
+            default, cell=str(_setting(source, "cell", DEFAULT_CELL)), party=party, links=links
+        )
+        log.info(
+            "%s on %s%s",
+            party,
+            default.url,
+            "".join(f", {p} via {t.url}" for p, t in links.items()),
+        )
         yield bus

@@ -184,11 +184,19 @@ class Locus:
 
 
 def encode_locus(locus: Locus) -> bytes:
-    """The body of a TRAJECTORY transfer: msgpack {"v", "path_id", "task_id", "moves": [[θ1, θ2, θ3, flags, speed], …]}."""
+    """The body of a TRAJECTORY transfer.
+
+    msgpack {"v", "path_id", "task_id", "moves": [[θ1, θ2, θ3, flags, speed], …]}.
+    """
     moves = [[*map(float, m.q_deg), int(m.flags), float(m.speed)] for m in locus.moves]
     if any(len(m) != 5 for m in moves):
         raise ValueError("every locus move needs three joint angles")
-    wire = {"v": SCHEMA_VERSION, "path_id": int(locus.path_id), "task_id": int(locus.task_id), "moves": moves}
+    wire = {
+        "v": SCHEMA_VERSION,
+        "path_id": int(locus.path_id),
+        "task_id": int(locus.task_id),
+        "moves": moves,
+    }
     body: bytes = msgpack.packb(wire, use_bin_type=True)
     return body
 
@@ -217,7 +225,8 @@ def decode_locus(body: bytes) -> Locus:
     if not all(isinstance(r[3], int) and 0 <= r[3] <= 0xFF for r in rows):
         raise DecodeError("locus move flags must be byte integers")
     moves = tuple(
-        LocusMove((float(r[0]), float(r[1]), float(r[2])), MoveFlags(r[3]), float(r[4])) for r in rows
+        LocusMove((float(r[0]), float(r[1]), float(r[2])), MoveFlags(r[3]), float(r[4]))
+        for r in rows
     )
     return Locus(path_id=ids[0], moves=moves, task_id=ids[1])
 
@@ -233,7 +242,9 @@ def _chunk_type(content: str) -> type[Blocked] | type[Trajectory]:
     try:
         return CHUNK_TYPES[content]
     except KeyError:
-        raise ValueError(f"unknown transfer content {content!r}; known: {sorted(CHUNK_TYPES)}") from None
+        raise ValueError(
+            f"unknown transfer content {content!r}; known: {sorted(CHUNK_TYPES)}"
+        ) from None
 
 
 class TransferSender:
@@ -242,7 +253,9 @@ class TransferSender:
     def __init__(self, first_id: int = 1) -> None:
         self._ids = itertools.count(first_id)
 
-    def messages(self, content: str, body: bytes, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> list[Message]:
+    def messages(
+        self, content: str, body: bytes, chunk_bytes: int = DEFAULT_CHUNK_BYTES
+    ) -> list[Message]:
         """SOF, the data chunks, EOF for one body (an empty body: SOF then EOF)."""
         chunk_type = _chunk_type(content)
         if chunk_bytes < 1:
@@ -251,7 +264,9 @@ class TransferSender:
             raise ValueError(f"transfer body of {len(body)} bytes exceeds {MAX_TRANSFER_BYTES}")
         transfer_id = next(self._ids)
         pieces = [body[i : i + chunk_bytes] for i in range(0, len(body), chunk_bytes)]
-        out: list[Message] = [StartOfFile(transfer_id, content, len(pieces), len(body), digest(body))]
+        out: list[Message] = [
+            StartOfFile(transfer_id, content, len(pieces), len(body), digest(body))
+        ]
         out += [chunk_type(transfer_id, seq, piece) for seq, piece in enumerate(pieces)]
         out.append(EndOfFile(transfer_id))
         return out
@@ -297,7 +312,9 @@ class TransferReceiver:
         error = TransferError(transfer_id, reason)
         log.warning("%s %s", self.content, error)
         self.stats.dropped += 1
-        self.stats.reasons[reason.split(":")[0]] = self.stats.reasons.get(reason.split(":")[0], 0) + 1
+        self.stats.reasons[reason.split(":")[0]] = (
+            self.stats.reasons.get(reason.split(":")[0], 0) + 1
+        )
         self.stats.last_error = error
         self._pending = None
 
@@ -309,7 +326,8 @@ class TransferReceiver:
     def offer(self, msg: Message) -> bytes | None:
         """Feed one message; returns the body when an intact transfer completes, else None."""
         if isinstance(msg, StartOfFile):
-            return self._start(msg)
+            self._start(msg)
+            return None
         if isinstance(msg, self._chunk_type):
             self._chunk(msg)
             return None
@@ -323,8 +341,15 @@ class TransferReceiver:
             self._ignore(sof, f"start-of-file for {sof.content!r}")
             return None
         if self._pending is not None:
-            self._drop(self._pending.start.transfer_id, f"superseded: start-of-file {sof.transfer_id} before end-of-file")
-        if sof.chunks < 0 or not 0 <= sof.size <= MAX_TRANSFER_BYTES or (sof.chunks == 0) != (sof.size == 0):
+            self._drop(
+                self._pending.start.transfer_id,
+                f"superseded: start-of-file {sof.transfer_id} before end-of-file",
+            )
+        if (
+            sof.chunks < 0
+            or not 0 <= sof.size <= MAX_TRANSFER_BYTES
+            or (sof.chunks == 0) != (sof.size == 0)
+        ):
             self._drop(sof.transfer_id, f"bad header: {sof.chunks} chunks, {sof.size} bytes")
             return None
         if len(sof.digest) != DIGEST_BYTES:
@@ -346,8 +371,14 @@ class TransferReceiver:
             what = "duplicated" if chunk.seq < expected else "lost or reordered"
             self._drop(chunk.transfer_id, f"{what}: chunk {chunk.seq} where {expected} was due")
             return
-        if expected >= pending.start.chunks or pending.received_bytes + len(chunk.data) > pending.start.size:
-            self._drop(chunk.transfer_id, f"oversize: more than {pending.start.chunks} chunks / {pending.start.size} bytes")
+        if (
+            expected >= pending.start.chunks
+            or pending.received_bytes + len(chunk.data) > pending.start.size
+        ):
+            self._drop(
+                chunk.transfer_id,
+                f"oversize: more than {pending.start.chunks} chunks / {pending.start.size} bytes",
+            )
             return
         pending.parts.append(chunk.data)
         pending.received_bytes += len(chunk.data)

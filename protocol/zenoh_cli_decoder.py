@@ -1,6 +1,7 @@
 """Readable one-line rendering of workcell traffic, for `workcell watch` and the zenoh-cli plugin.
 
-    zenoh --connect tcp/127.0.0.1:7447 subscribe -k 'workcell/**' --decoder workcell --line '{key} {value}'
+    zenoh --connect tcp/127.0.0.1:7447 subscribe -k 'workcell/**' \
+        --decoder workcell --line '{key} {value}'
 
 prints e.g. ``workcell/rm501/planner/controller/stop stop {"reason": "collision"}``.
 Registered in pyproject.toml under the entry-point group `zenoh_cli.codecs.decoders`.

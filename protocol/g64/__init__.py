@@ -1,15 +1,22 @@
 """The G64 bus (§3.5): the register map, its backends, and the arm façade the controller uses.
 
-    async with open_register_map(args.g64) as regmap:
-        arm = G64Arm(regmap)
-        reading = await arm.cycle((0x80, 0x80, 0x80))
+async with open_register_map(args.g64) as regmap:
+    arm = G64Arm(regmap)
+    reading = await arm.cycle((0x80, 0x80, 0x80))
 """
 
 from __future__ import annotations
 
 from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
-from protocol.g64.arm import ArmReading, EncoderUnwrapper, G64Arm, counts_to_deg, counts_to_raw, deg_to_counts
+from protocol.g64.arm import (
+    ArmReading,
+    EncoderUnwrapper,
+    G64Arm,
+    counts_to_deg,
+    counts_to_raw,
+    deg_to_counts,
+)
 from protocol.g64.memory import MemoryRegisterMap
 from protocol.g64.registers import RegisterMap
 from protocol.g64.remote import DEFAULT_TIMEOUT_S, RemoteRegisterMap, serve_register_map

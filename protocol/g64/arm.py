@@ -1,4 +1,4 @@
-"""The arm as the controller sees it through the G64 bus: three DACs, three encoders, the limit byte.
+"""The arm as the controller sees it through the G64 bus: 3 DACs, 3 encoders, the limit byte.
 
 `G64Arm.cycle` is one servo-period bus cycle (write the DACs, read encoders and
 switches in one trip).  Encoders are 16-bit counters that wrap; `EncoderUnwrapper`
@@ -23,7 +23,10 @@ from protocol.g64.registers import (
     RegisterMap,
 )
 
-READ_CYCLE: tuple[int, ...] = (*(a for pair in ENCODER_ADDRESSES for a in pair), LIMIT_SWITCH_ADDRESS)
+READ_CYCLE: tuple[int, ...] = (
+    *(a for pair in ENCODER_ADDRESSES for a in pair),
+    LIMIT_SWITCH_ADDRESS,
+)
 """Addresses one cycle reads: base hi, lo, shoulder hi, lo, elbow hi, lo, limits."""
 
 _CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
@@ -57,8 +60,10 @@ class G64Arm:
         self.regmap = regmap
 
     async def cycle(self, dacs: tuple[int, int, int] | None) -> ArmReading:
-        """Write the three DACs (None: leave them) and read encoders and switches in one bus cycle."""
-        writes = {} if dacs is None else dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True))
+        """Write the three DACs (None: leave them), read encoders and switches: one bus cycle."""
+        writes = (
+            {} if dacs is None else dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True))
+        )
         return parse_reading(await self.regmap.exchange(writes, READ_CYCLE))
 
 
@@ -75,11 +80,13 @@ class EncoderUnwrapper:
         self._total: npt.NDArray[np.int64] = self._offset.copy()
 
     def update(self, raw: tuple[int, int, int] | npt.ArrayLike) -> tuple[int, int, int]:
-        """Feed one raw reading; returns continuous counts (the shortest way round since the last one)."""
+        """Feed one raw reading; returns continuous counts (shortest way round since the last)."""
         now = np.asarray(raw, dtype=np.int64) % COUNTER_MODULUS
         if self._last_raw is None:
-            # First reading: take the raw value as signed, so a joint just below zero reads negative.
-            self._total = self._offset + np.where(now >= COUNTER_MODULUS // 2, now - COUNTER_MODULUS, now)
+            # First reading: the raw value as signed, so a joint just below zero reads negative.
+            self._total = self._offset + np.where(
+                now >= COUNTER_MODULUS // 2, now - COUNTER_MODULUS, now
+            )
         else:
             half = COUNTER_MODULUS // 2
             self._total = self._total + (now - self._last_raw + half) % COUNTER_MODULUS - half
@@ -88,7 +95,7 @@ class EncoderUnwrapper:
         return (int(t[0]), int(t[1]), int(t[2]))
 
     def reset(self, counts: tuple[int, int, int]) -> None:
-        """Declare the current position to be `counts` (after calibrating against the limit switches)."""
+        """Declare the current position to be `counts` (after calibrating on the limit switches)."""
         self._total = np.asarray(counts, dtype=np.int64)
 
 

@@ -11,13 +11,20 @@ import logging
 from collections.abc import Mapping, Sequence
 
 from protocol.errors import RegisterError
-from protocol.g64.registers import DAC_ADDRESSES, DAC_ZERO, READABLE, WRITABLE, RegisterMap, check_byte
+from protocol.g64.registers import (
+    DAC_ADDRESSES,
+    DAC_ZERO,
+    READABLE,
+    WRITABLE,
+    RegisterMap,
+    check_byte,
+)
 
 log = logging.getLogger(__name__)
 
 
 def check_cycle(values: Mapping[int, int], addresses: Sequence[int]) -> None:
-    """Raise RegisterError unless every write is a byte to a writable address and every read is readable."""
+    """Raise RegisterError unless each write is a byte to a writable address, each read readable."""
     for address, value in values.items():
         if address not in WRITABLE:
             raise RegisterError(f"&{address:X} is not writable")

@@ -62,7 +62,7 @@ class RegisterMap(abc.ABC):
         """Write byte registers; raises RegisterError for an unwritable address or bad value."""
 
     async def exchange(self, values: Mapping[int, int], addresses: Sequence[int]) -> bytes:
-        """One bus cycle: write `values`, then read `addresses`.  Remote backends do it in one trip."""
+        """One bus cycle: write `values`, then read `addresses` (remote backends: one trip)."""
         await self.write(values)
         return await self.read(addresses)
 

@@ -1,4 +1,4 @@
-"""The G64 register map over any transport: G64-REQUEST / G64-REPLY (the serial bridge protocol too).
+"""The G64 register map over any transport: G64-REQUEST / G64-REPLY (also the serial bridge's).
 
 One request is one bus cycle: `writes` (address, byte) pairs applied atomically,
 then `reads` read from one instant; the reply echoes `req_id` and carries the
@@ -72,7 +72,7 @@ class RemoteRegisterMap(RegisterMap):
         self.timeouts = 0
 
     async def open(self) -> None:
-        """Open an owned transport and start listening for replies (idempotent; done on first use)."""
+        """Open an owned transport, start listening for replies (idempotent; done on first use)."""
         async with self._started:
             if self._stack is not None:
                 return
@@ -110,7 +110,7 @@ class RemoteRegisterMap(RegisterMap):
             await stack.aclose()
 
     async def exchange(self, values: Mapping[int, int], addresses: Sequence[int]) -> bytes:
-        """One bus cycle in one trip; RegisterError if the server refused it, LinkTimeout if it is silent."""
+        """One bus cycle in one trip; RegisterError if refused, LinkTimeout if nobody answers."""
         await self.open()
         writes = tuple((int(a), int(v)) for a, v in values.items())
         reads = tuple(int(a) for a in addresses)
@@ -125,14 +125,21 @@ class RemoteRegisterMap(RegisterMap):
                     reply = await future
             except TimeoutError:
                 self.timeouts += 1
-                log.warning("G64 cycle %d: no reply from %s (attempt %d)", req_id, self.server_party, attempt + 1)
+                log.warning(
+                    "G64 cycle %d: no reply from %s (attempt %d)",
+                    req_id,
+                    self.server_party,
+                    attempt + 1,
+                )
                 continue
             finally:
                 del self._waiting[req_id]
             if reply.error:
                 raise RegisterError(f"{self.server_party}: {reply.error}")
             if len(reply.data) != len(reads):
-                raise RegisterError(f"{self.server_party}: {len(reply.data)} bytes for {len(reads)} reads")
+                raise RegisterError(
+                    f"{self.server_party}: {len(reply.data)} bytes for {len(reads)} reads"
+                )
             return reply.data
         raise LinkTimeout(f"G64 cycle to {self.server_party}", self.timeout_s * (self.retries + 1))
 
@@ -161,6 +168,8 @@ async def serve_register_map(bus: Bus, regmap: RegisterMap, *, sender: str = "*"
                 reply = G64Reply(request.req_id, data=data)
             except RegisterError as err:
                 bus.stats.reject("register")
-                log.warning("G64 request %d from %s refused: %s", request.req_id, envelope.key.sender, err)
+                log.warning(
+                    "G64 request %d from %s refused: %s", request.req_id, envelope.key.sender, err
+                )
                 reply = G64Reply(request.req_id, error=str(err))
             await bus.send(envelope.key.sender, reply)

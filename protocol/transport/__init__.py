@@ -1,9 +1,9 @@
 """Transports chosen by URL; see `protocol.transport.base` for the interface.
 
-    zenoh                                        peer mode, default zenoh config
-    zenoh:?mode=client&connect=tcp/127.0.0.1:7447  (connect/listen repeatable or comma-separated)
-    serial:///dev/ttyUSB0?baud=115200
-    memory://NAME                                an in-process hub
+zenoh                                        peer mode, default zenoh config
+zenoh:?mode=client&connect=tcp/127.0.0.1:7447  (connect/listen repeatable or comma-separated)
+serial:///dev/ttyUSB0?baud=115200
+memory://NAME                                an in-process hub
 """
 
 from __future__ import annotations
@@ -68,4 +68,6 @@ def open_transport(
         from protocol.transport.memory import MemoryTransport
 
         return MemoryTransport(parts.netloc or "default")
-    raise ValueError(f"unknown transport URL {url!r}; use zenoh[:?…], serial://PATH or memory://NAME")
+    raise ValueError(
+        f"unknown transport URL {url!r}; use zenoh[:?…], serial://PATH or memory://NAME"
+    )

@@ -129,7 +129,7 @@ class Transport(abc.ABC):
 
 
 async def open_retrying(transport: Transport, timeout_s: float, retry_s: float = 0.25) -> None:
-    """Open `transport`, retrying while it fails (router down, port not there yet) until `timeout_s`.
+    """Open `transport`, retrying while it fails (router down, no port yet) until `timeout_s`.
 
     Raises:
         LinkClosed: still failing at the deadline (chained to the last error).
@@ -144,7 +144,9 @@ async def open_retrying(transport: Transport, timeout_s: float, retry_s: float =
             return
         except TransportError as err:
             if loop.time() + retry_s > deadline:
-                raise LinkClosed(f"{transport.url} (gave up after {attempt} attempts, {timeout_s:g} s)") from err
+                raise LinkClosed(
+                    f"{transport.url} (gave up after {attempt} attempts, {timeout_s:g} s)"
+                ) from err
             if attempt == 1:
                 log.warning("%s: %s; retrying for up to %g s", transport.url, err, timeout_s)
             await asyncio.sleep(retry_s)

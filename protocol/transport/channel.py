@@ -34,7 +34,9 @@ class Channel(Generic[T], AsyncIterator[T]):
     def __init__(self, maxsize: int, latest_only: bool, stats: TransportStats, name: str) -> None:
         if maxsize < 1:
             raise ValueError(f"maxsize must be >= 1, got {maxsize}")
-        self._queue: asyncio.Queue[object] = asyncio.Queue(maxsize + 1)  # +1: room for the end marker
+        self._queue: asyncio.Queue[object] = asyncio.Queue(
+            maxsize + 1
+        )  # +1: room for the end marker
         self._maxsize = maxsize
         self._latest_only = latest_only
         self._stats = stats
@@ -50,7 +52,9 @@ class Channel(Generic[T], AsyncIterator[T]):
             self._stats.dropped += 1
             dropped = self._stats.dropped
             if dropped & (dropped - 1) == 0:  # 1, 2, 4, 8 ...: visible but never a flood
-                log.warning("%s: queue full (%d), %d dropped so far", self._name, self._maxsize, dropped)
+                log.warning(
+                    "%s: queue full (%d), %d dropped so far", self._name, self._maxsize, dropped
+                )
             if not self._latest_only:
                 return
             self._queue.get_nowait()

@@ -64,7 +64,9 @@ def cobs_decode(data: bytes) -> bytes:
             raise FramingError("zero byte inside a COBS frame")
         end = i + code
         if end > n:
-            raise FramingError(f"COBS block of {code - 1} bytes runs past the end of a {n}-byte frame")
+            raise FramingError(
+                f"COBS block of {code - 1} bytes runs past the end of a {n}-byte frame"
+            )
         out += data[i + 1 : end]
         i = end
         if code != 0xFF and i < n:
@@ -232,7 +234,9 @@ class FrameDecoder:
             self.stats.bad_cobs += 1
             self._count("cobs")
             return None
-        if len(raw) <= CRC_BYTES or crc16(raw[:-CRC_BYTES]) != int.from_bytes(raw[-CRC_BYTES:], "big"):
+        if len(raw) <= CRC_BYTES or crc16(raw[:-CRC_BYTES]) != int.from_bytes(
+            raw[-CRC_BYTES:], "big"
+        ):
             self.stats.bad_crc += 1
             self._count("crc")
             return None

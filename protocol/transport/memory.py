@@ -94,7 +94,9 @@ class MemoryTransport(Transport):
     ) -> AsyncIterator[AsyncIterator[Sample]]:
         """Receive samples matching `keyexpr` until the context exits."""
         self._check_open()
-        channel: Channel[Sample] = Channel(maxsize, latest_only, self.stats, f"{self.url} {keyexpr}")
+        channel: Channel[Sample] = Channel(
+            maxsize, latest_only, self.stats, f"{self.url} {keyexpr}"
+        )
         entry = (keyexpr, channel, accept)
         self._hub.subscribers.append(entry)
         try:
@@ -119,10 +121,14 @@ class MemoryTransport(Transport):
                 self._hub.notify(keyexpr, False)
 
     @asynccontextmanager
-    async def watch_liveliness(self, keyexpr: str) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
+    async def watch_liveliness(
+        self, keyexpr: str
+    ) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
         """Report tokens matching `keyexpr`: those alive now first, then changes."""
         self._check_open()
-        channel: Channel[tuple[str, bool]] = Channel(256, False, self.stats, f"{self.url} alive {keyexpr}")
+        channel: Channel[tuple[str, bool]] = Channel(
+            256, False, self.stats, f"{self.url} alive {keyexpr}"
+        )
         for key in self._hub.tokens:
             if matches(keyexpr, key):
                 channel.offer((key, True))

@@ -90,7 +90,9 @@ class SerialTransport(Transport):
         if self._serial is not None:
             return
         loop = asyncio.get_running_loop()
-        executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"serial{self.port.replace('/', '-')}")
+        executor = ThreadPoolExecutor(
+            max_workers=2, thread_name_prefix=f"serial{self.port.replace('/', '-')}"
+        )
         try:
             self._serial = await loop.run_in_executor(
                 executor,
@@ -122,10 +124,10 @@ class SerialTransport(Transport):
         log.info("serial %s closed", self.port)
 
     def _end_all(self) -> None:
-        for _, _, channel in self._subscribers:
-            channel.close()
-        for _, channel in self._watchers:
-            channel.close()
+        for _, _, samples in self._subscribers:
+            samples.close()
+        for _, changes in self._watchers:
+            changes.close()
 
     def _port(self) -> serial.Serial:
         if self._serial is None:
@@ -153,7 +155,9 @@ class SerialTransport(Transport):
         loop = asyncio.get_running_loop()
         while True:
             try:
-                data = await loop.run_in_executor(self._executor, lambda: port.read(max(1, port.in_waiting)))
+                data = await loop.run_in_executor(
+                    self._executor, lambda: port.read(max(1, port.in_waiting))
+                )
             except (serial.SerialException, OSError) as err:
                 log.error("serial %s lost: %s", self.port, err)
                 self._end_all()
@@ -211,7 +215,9 @@ class SerialTransport(Transport):
     ) -> AsyncIterator[AsyncIterator[Sample]]:
         """Receive MESSAGE frames whose key matches `keyexpr` until the context exits."""
         self._port()
-        channel: Channel[Sample] = Channel(maxsize, latest_only, self.stats, f"{self.url} {keyexpr}")
+        channel: Channel[Sample] = Channel(
+            maxsize, latest_only, self.stats, f"{self.url} {keyexpr}"
+        )
         entry = (keyexpr, accept, channel)
         self._subscribers.append(entry)
         try:
@@ -227,7 +233,9 @@ class SerialTransport(Transport):
 
         async def heartbeat() -> None:
             while True:
-                with suppress(TransportError):  # a stalled line: keep trying, the far end times us out
+                with suppress(
+                    TransportError
+                ):  # a stalled line: keep trying, the far end times us out
                     await self._write(beat)
                 await asyncio.sleep(self.heartbeat_s)
 
@@ -242,10 +250,14 @@ class SerialTransport(Transport):
                     await self._write(frame(liveliness_content(keyexpr, False)))
 
     @asynccontextmanager
-    async def watch_liveliness(self, keyexpr: str) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
+    async def watch_liveliness(
+        self, keyexpr: str
+    ) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
         """(key, alive) for heartbeating tokens matching `keyexpr`: those alive now first."""
         self._port()
-        channel: Channel[tuple[str, bool]] = Channel(256, False, self.stats, f"{self.url} alive {keyexpr}")
+        channel: Channel[tuple[str, bool]] = Channel(
+            256, False, self.stats, f"{self.url} alive {keyexpr}"
+        )
         for k in self._alive:
             if matches(keyexpr, k):
                 channel.offer((k, True))

@@ -15,6 +15,7 @@ import json
 import logging
 from collections.abc import AsyncIterator, Mapping, Sequence
 from contextlib import asynccontextmanager
+from typing import cast
 
 import zenoh
 
@@ -35,7 +36,8 @@ class ZenohTransport(Transport):
         connect: endpoints to connect to, e.g. "tcp/127.0.0.1:7447".
         listen: endpoints to listen on.
         lease_s: link lease: how soon a hung peer's liveliness token expires (zenoh default 10 s).
-        options: further zenoh config as {json5 path: value}, e.g. {"transport/auth/usrpwd/user": "vision"}.
+        options: further zenoh config as {json5 path: value},
+            e.g. {"transport/auth/usrpwd/user": "vision"}.
     """
 
     def __init__(
@@ -56,7 +58,9 @@ class ZenohTransport(Transport):
         self.listen = tuple(listen)
         self.lease_s = lease_s
         self.options = dict(options or {})
-        query = "&".join([f"mode={mode}", *(f"connect={e}" for e in connect), *(f"listen={e}" for e in listen)])
+        query = "&".join(
+            [f"mode={mode}", *(f"connect={e}" for e in connect), *(f"listen={e}" for e in listen)]
+        )
         self.url = f"zenoh:?{query}"
         self.stats = TransportStats()
         self._session: zenoh.Session | None = None
@@ -102,14 +106,16 @@ class ZenohTransport(Transport):
             return
         publishers, self._publishers = self._publishers, {}
         for publisher in publishers.values():
-            publisher.undeclare()
+            publisher.undeclare()  # type: ignore[no-untyped-call]
         await asyncio.to_thread(session.close)
         log.info("zenoh session closed (%s)", self.url)
 
     def _publisher(self, key: str) -> zenoh.Publisher:
         publisher = self._publishers.get(key)
         if publisher is None:
-            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            publisher = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             self._publishers[key] = publisher
         return publisher
 
@@ -122,8 +128,9 @@ class ZenohTransport(Transport):
         self.stats.sent += 1
 
     async def matched(self, key: str) -> bool:
-        """True once a subscriber matching `key` is known to this session (routing has propagated)."""
-        status: zenoh.MatchingStatus = self._publisher(key).matching_status  # typed bool in the stubs
+        """True once a subscriber matching `key` is known to this session (routes propagated)."""
+        # The stubs say bool; the object is a MatchingStatus, always truthy (STYLE.md).
+        status = cast(zenoh.MatchingStatus, self._publisher(key).matching_status)
         return bool(status.matching)
 
     @asynccontextmanager
@@ -139,7 +146,9 @@ class ZenohTransport(Transport):
         loop = asyncio.get_running_loop()
         channel: Channel[Sample] = Channel(maxsize, latest_only, self.stats, f"zenoh {keyexpr}")
 
-        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: filter, copy and hop, nothing else
+        def on_sample(
+            sample: zenoh.Sample,
+        ) -> None:  # zenoh thread: filter, copy and hop, nothing else
             key = str(sample.key_expr)
             if accept is None or accept(key):
                 channel.offer_threadsafe(loop, Sample(key, sample.payload.to_bytes()))
@@ -147,12 +156,14 @@ class ZenohTransport(Transport):
         def on_drop() -> None:  # zenoh thread: the subscriber is gone
             channel.close_threadsafe(loop)
 
-        subscriber = self.session.declare_subscriber(keyexpr, zenoh.handlers.Callback(on_sample, on_drop))
+        subscriber = self.session.declare_subscriber(
+            keyexpr, zenoh.handlers.Callback(on_sample, on_drop)
+        )
         try:
             yield channel
         finally:
             if self._session is not None:
-                subscriber.undeclare()
+                subscriber.undeclare()  # type: ignore[no-untyped-call]
             channel.close()
 
     @asynccontextmanager
@@ -163,16 +174,22 @@ class ZenohTransport(Transport):
             yield
         finally:
             if self._session is not None:
-                token.undeclare()
+                token.undeclare()  # type: ignore[no-untyped-call]
 
     @asynccontextmanager
-    async def watch_liveliness(self, keyexpr: str) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
+    async def watch_liveliness(
+        self, keyexpr: str
+    ) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
         """(key, alive) for tokens matching `keyexpr`; history=True reports those already alive."""
         loop = asyncio.get_running_loop()
-        channel: Channel[tuple[str, bool]] = Channel(256, False, self.stats, f"zenoh alive {keyexpr}")
+        channel: Channel[tuple[str, bool]] = Channel(
+            256, False, self.stats, f"zenoh alive {keyexpr}"
+        )
 
         def on_change(sample: zenoh.Sample) -> None:  # zenoh thread
-            channel.offer_threadsafe(loop, (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            channel.offer_threadsafe(
+                loop, (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            )
 
         subscriber = self.session.liveliness().declare_subscriber(
             keyexpr, zenoh.handlers.Callback(on_change), history=True
@@ -181,5 +198,5 @@ class ZenohTransport(Transport):
             yield channel
         finally:
             if self._session is not None:
-                subscriber.undeclare()
+                subscriber.undeclare()  # type: ignore[no-untyped-call]
             channel.close()

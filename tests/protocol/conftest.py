@@ -47,7 +47,9 @@ def pty_cable() -> Iterator[PtyCable]:
     for fd in (slave_a, slave_b):
         tty.setraw(fd)  # no echo or newline translation before pyserial configures the port
     stop = threading.Event()
-    thread = threading.Thread(target=_relay, args=(master_a, master_b, stop), name="pty-cable", daemon=True)
+    thread = threading.Thread(
+        target=_relay, args=(master_a, master_b, stop), name="pty-cable", daemon=True
+    )
     thread.start()
     try:
         yield PtyCable(os.ttyname(slave_a), os.ttyname(slave_b), master_a, master_b)

@@ -35,7 +35,9 @@ def for_hint(hint: Any) -> st.SearchStrategy[Any]:
     if origin in (typing.Union, types.UnionType):
         return st.one_of(*(st.none() if a is type(None) else for_hint(a) for a in args))
     if origin is dict:
-        return st.dictionaries(st.text(max_size=8), st.integers(-100, 100) | st.text(max_size=8), max_size=4)
+        return st.dictionaries(
+            st.text(max_size=8), st.integers(-100, 100) | st.text(max_size=8), max_size=4
+        )
     raise TypeError(hint)
 
 
@@ -45,4 +47,6 @@ def message_of(cls: type[Message]) -> st.SearchStrategy[Message]:
     return st.builds(cls, **{f.name: for_hint(hints[f.name]) for f in dataclasses.fields(cls)})  # type: ignore[type-var]
 
 
-any_message: st.SearchStrategy[Message] = st.one_of(*(message_of(c) for c in MESSAGE_TYPES.values()))
+any_message: st.SearchStrategy[Message] = st.one_of(
+    *(message_of(c) for c in MESSAGE_TYPES.values())
+)

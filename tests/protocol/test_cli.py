@@ -1,4 +1,4 @@
-"""`workcell router|send|watch` and the zenoh-cli decoder plugin, as real processes on loopback and ptys."""
+"""`workcell router|send|watch` and the zenoh-cli decoder plugin: real processes, loopback, ptys."""
 
 from __future__ import annotations
 
@@ -43,7 +43,9 @@ async def process(*argv: str) -> AsyncIterator[asyncio.subprocess.Process]:
                 await proc.wait()
 
 
-async def line_with(proc: asyncio.subprocess.Process, text: str, timeout_s: float = TIMEOUT_S) -> str:
+async def line_with(
+    proc: asyncio.subprocess.Process, text: str, timeout_s: float = TIMEOUT_S
+) -> str:
     """The first stdout line containing `text` (fails after `timeout_s`)."""
     assert proc.stdout is not None
     async with asyncio.timeout(timeout_s):
@@ -58,7 +60,9 @@ async def line_with(proc: asyncio.subprocess.Process, text: str, timeout_s: floa
 
 
 async def run(*argv: str) -> tuple[int, str, str]:
-    proc = await asyncio.create_subprocess_exec(*argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    proc = await asyncio.create_subprocess_exec(
+        *argv, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
     async with asyncio.timeout(TIMEOUT_S):
         out, err = await proc.communicate()
     assert proc.returncode is not None
@@ -66,17 +70,28 @@ async def run(*argv: str) -> tuple[int, str, str]:
 
 
 def test_plugin_decoder_output() -> None:
-    assert plugin_decode("workcell/rm501/planner/controller/stop", encode(Stop("collision"))) == STOP_LINE.split(" ", 1)[1]
-    line = plugin_decode("workcell/rm501/planner/controller/lut-change", encode(LutChange(2, MoveFlags(0x81), 1)))
+    assert (
+        plugin_decode("workcell/rm501/planner/controller/stop", encode(Stop("collision")))
+        == STOP_LINE.split(" ", 1)[1]
+    )
+    line = plugin_decode(
+        "workcell/rm501/planner/controller/lut-change", encode(LutChange(2, MoveFlags(0x81), 1))
+    )
     assert line == 'lut-change {"move": 2, "flags": 129, "joint": 1, "gain": 1.0, "creep": 0.0}'
-    assert plugin_decode("workcell/rm501/planner/controller/stop", b"\xc1").startswith("<undecodable: not msgpack")
-    assert "where 'stop' was expected" in plugin_decode("workcell/rm501/planner/controller/stop",
-                                                        encode(LutChange(2, MoveFlags(1), 1)))
+    assert plugin_decode("workcell/rm501/planner/controller/stop", b"\xc1").startswith(
+        "<undecodable: not msgpack"
+    )
+    assert "where 'stop' was expected" in plugin_decode(
+        "workcell/rm501/planner/controller/stop", encode(LutChange(2, MoveFlags(1), 1))
+    )
 
 
 def test_message_from_json() -> None:
-    sof = message_from_json(Code.START_OF_FILE, '{"transfer_id": 1, "content": "blocked", "chunks": 0, '
-                            '"size": 0, "digest": {"hex": "00ff"}}')
+    sof = message_from_json(
+        Code.START_OF_FILE,
+        '{"transfer_id": 1, "content": "blocked", "chunks": 0, '
+        '"size": 0, "digest": {"hex": "00ff"}}',
+    )
     assert sof.digest == b"\x00\xff"  # type: ignore[attr-defined]
     with pytest.raises(DecodeError, match="not valid JSON"):
         message_from_json(Code.STOP, "{reason")
@@ -88,21 +103,52 @@ async def test_router_send_and_both_subscribers_show_the_decoded_message(tcp_por
     endpoint = f"tcp/127.0.0.1:{tcp_port}"
     async with process(WORKCELL, "router", "--listen", endpoint) as router:
         await line_with(router, "router listening")
-        async with process(ZENOH, "--mode", "client", "--connect", endpoint, "subscribe", "-k", "workcell/**",
-                           "--decoder", "workcell", "--line", "{key} {value}") as zsub, \
-                process(WORKCELL, "watch", "--connect", endpoint, "--count", "2") as watch:
+        async with (
+            process(
+                ZENOH,
+                "--mode",
+                "client",
+                "--connect",
+                endpoint,
+                "subscribe",
+                "-k",
+                "workcell/**",
+                "--decoder",
+                "workcell",
+                "--line",
+                "{key} {value}",
+            ) as zsub,
+            process(WORKCELL, "watch", "--connect", endpoint, "--count", "2") as watch,
+        ):
             await line_with(watch, "watching workcell/**")
-            async with ZenohTransport("client", connect=[endpoint]) as probe:  # is zenoh-cli subscribed yet?
+            async with ZenohTransport(
+                "client", connect=[endpoint]
+            ) as probe:  # is zenoh-cli subscribed yet?
                 async with asyncio.timeout(TIMEOUT_S):
-                    while not await probe.matched("workcell/rm501/vision/planner/blocked"):
+                    while not await probe.matched(  # noqa: ASYNC110 - polled status
+                        "workcell/rm501/vision/planner/blocked"
+                    ):
                         await asyncio.sleep(0.02)
-                code, out, err = await run(WORKCELL, "send", "planner", "controller", "stop",
-                                           "--json", '{"reason": "collision"}', "--connect", endpoint)
+                code, out, err = await run(
+                    WORKCELL,
+                    "send",
+                    "planner",
+                    "controller",
+                    "stop",
+                    "--json",
+                    '{"reason": "collision"}',
+                    "--connect",
+                    endpoint,
+                )
                 assert code == 0, err
                 assert (await line_with(zsub, "stop")) == STOP_LINE
                 assert (await line_with(watch, "stop")) == STOP_LINE
-                await probe.publish("workcell/rm501/sim/vision/frame", b"\x81\xa1v\x07")  # bad version
-                assert "<undecodable: schema version 7" in await line_with(watch, "sim/vision/frame")
+                await probe.publish(
+                    "workcell/rm501/sim/vision/frame", b"\x81\xa1v\x07"
+                )  # bad version
+                assert "<undecodable: schema version 7" in await line_with(
+                    watch, "sim/vision/frame"
+                )
             async with asyncio.timeout(TIMEOUT_S):
                 assert await watch.wait() == 0  # --count 2
         router.send_signal(signal.SIGTERM)
@@ -111,17 +157,33 @@ async def test_router_send_and_both_subscribers_show_the_decoded_message(tcp_por
 
 
 async def test_send_rejects_a_bad_payload_clearly() -> None:
-    code, _, err = await run(WORKCELL, "send", "planner", "controller", "stop", "--json", '{"reason": 5}')
+    code, _, err = await run(
+        WORKCELL, "send", "planner", "controller", "stop", "--json", '{"reason": 5}'
+    )
     assert code == 2 and "stop.reason: expected a string, got int" in err
 
 
 async def test_watch_and_send_over_a_pty_serial_pair(pty_cable: PtyCable) -> None:
-    async with process(WORKCELL, "watch", "--transport", f"serial://{pty_cable.a_path}", "--count", "1") as watch:
+    async with process(
+        WORKCELL, "watch", "--transport", f"serial://{pty_cable.a_path}", "--count", "1"
+    ) as watch:
         await line_with(watch, "watching workcell/**")
-        code, _, err = await run(WORKCELL, "send", "controller", "vision", "robot-entering",
-                                 "--json", '{"q_deg": [30, 10, 150]}', "--transport", f"serial://{pty_cable.b_path}")
+        code, _, err = await run(
+            WORKCELL,
+            "send",
+            "controller",
+            "vision",
+            "robot-entering",
+            "--json",
+            '{"q_deg": [30, 10, 150]}',
+            "--transport",
+            f"serial://{pty_cable.b_path}",
+        )
         assert code == 0, err
         line = await line_with(watch, "robot-entering")
-        assert line == 'workcell/rm501/controller/vision/robot-entering robot-entering {"q_deg": [30.0, 10.0, 150.0]}'
+        assert (
+            line == "workcell/rm501/controller/vision/robot-entering "
+            'robot-entering {"q_deg": [30.0, 10.0, 150.0]}'
+        )
         async with asyncio.timeout(TIMEOUT_S):
             assert await watch.wait() == 0

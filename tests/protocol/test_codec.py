@@ -36,12 +36,27 @@ def test_every_code_has_a_message_class() -> None:
 def test_wire_form_is_a_versioned_map_with_flags_as_int() -> None:
     msg = LutChange(move=3, flags=MoveFlags.VITAL | MoveFlags.CHANGE_LUT, joint=2, gain=0.5)
     wire = msgpack.unpackb(encode(msg))
-    assert wire == {"v": 1, "c": "lut-change", "move": 3, "flags": 0x81, "joint": 2, "gain": 0.5, "creep": 0.0}
+    assert wire == {
+        "v": 1,
+        "c": "lut-change",
+        "move": 3,
+        "flags": 0x81,
+        "joint": 2,
+        "gain": 0.5,
+        "creep": 0.0,
+    }
 
 
 def test_encode_coerces_numpy_at_the_boundary() -> None:
-    msg = State(t=1.0, q_deg=np.array([1.0, 2.0, 3.0]), target_deg=(0, 0, 180), dacs=tuple(np.full(3, 128)),  # type: ignore[arg-type]
-                mode="idle-task", path_id=0, move=0)
+    msg = State(
+        t=1.0,
+        q_deg=np.array([1.0, 2.0, 3.0]),
+        target_deg=(0, 0, 180),
+        dacs=tuple(np.full(3, 128)),  # type: ignore[arg-type]
+        mode="idle-task",
+        path_id=0,
+        move=0,
+    )
     back = decode(encode(msg))
     assert isinstance(back, State)
     assert back.q_deg == (1.0, 2.0, 3.0) and back.dacs == (128, 128, 128)

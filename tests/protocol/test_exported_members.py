@@ -1,4 +1,4 @@
-"""The public surface of `protocol`: sorted, complete, and every name importable (httpx-style guard)."""
+"""The public surface of `protocol`: sorted, complete, every name importable (httpx-style)."""
 
 from __future__ import annotations
 

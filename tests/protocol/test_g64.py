@@ -27,12 +27,14 @@ from protocol.g64.registers import DAC_ZERO, ENCODER_ADDRESSES, LIMIT_SWITCH_ADD
 from protocol.messages import G64Reply, G64Request
 from protocol.transport.memory import MemoryTransport
 
-# Golden vectors (msgpack spec, checkable by hand): a hardware bridge must produce/accept exactly these.
+# Golden vectors (msgpack spec, checkable by hand): a hardware bridge must produce/accept these.
 GOLDEN_REQUEST = bytes.fromhex(
     "85a17601a163ab6736342d72657175657374a67265715f696401a67772697465739192ce000af404cc90"
     "a5726561647393ce000af400ce000af401ce000af408"
 )
-GOLDEN_REPLY = bytes.fromhex("85a17601a163a96736342d7265706c79a67265715f696401a464617461c4031f4005a56572726f72a0")
+GOLDEN_REPLY = bytes.fromhex(
+    "85a17601a163a96736342d7265706c79a67265715f696401a464617461c4031f4005a56572726f72a0"
+)
 
 
 def test_golden_request_and_reply_bytes() -> None:
@@ -47,7 +49,11 @@ async def test_memory_map_cycles_are_atomic_and_checked() -> None:
     assert await regmap.read([0xAF404, 0xAF406, 0xAF504]) == bytes([DAC_ZERO] * 3)
     await regmap.write({0xAF404: 0xFF, 0xAF504: 0x00})
     assert await regmap.read([0xAF404, 0xAF504]) == b"\xff\x00"
-    for bad, match in [({0xAF400: 1}, "not writable"), ({0xAF406: 256}, "not a byte"), ({0xAF406: 1.5}, "not an integer")]:
+    for bad, match in [
+        ({0xAF400: 1}, "not writable"),
+        ({0xAF406: 256}, "not a byte"),
+        ({0xAF406: 1.5}, "not an integer"),
+    ]:
         with pytest.raises(RegisterError, match=match):
             await regmap.write({0xAF404: 0x10, **bad})
     assert (await regmap.read([0xAF404]))[0] == 0xFF  # the good half of a bad cycle was not applied
@@ -57,9 +63,15 @@ async def test_memory_map_cycles_are_atomic_and_checked() -> None:
 
 async def test_arm_cycle_reads_counts_and_limits() -> None:
     regmap = MemoryRegisterMap()
-    regmap.poke({ENCODER_ADDRESSES[0][0]: 0x1F, ENCODER_ADDRESSES[0][1]: 0x40,  # 8000 = 100° base
-                 ENCODER_ADDRESSES[2][0]: 0x38, ENCODER_ADDRESSES[2][1]: 0x40,  # 14400 = 180° elbow
-                 LIMIT_SWITCH_ADDRESS: 0b101})
+    regmap.poke(
+        {
+            ENCODER_ADDRESSES[0][0]: 0x1F,
+            ENCODER_ADDRESSES[0][1]: 0x40,  # 8000 = 100° base
+            ENCODER_ADDRESSES[2][0]: 0x38,
+            ENCODER_ADDRESSES[2][1]: 0x40,  # 14400 = 180° elbow
+            LIMIT_SWITCH_ADDRESS: 0b101,
+        }
+    )
     reading = await G64Arm(regmap).cycle((0x90, 0x80, 0x70))
     assert reading.counts == (8000, 0, 14400)
     assert reading.limits == (True, False, True)
@@ -75,9 +87,13 @@ def test_degree_helpers_round_trip() -> None:
     assert counts_to_raw(counts)[0].tolist() == [65536 - 12000, 65536 - 2490, 7200]
 
 
-@given(st.lists(st.tuples(*(st.integers(-3000, 3000) for _ in range(3))), min_size=1, max_size=50),
-       st.tuples(*(st.integers(-12000, 12000) for _ in range(3))))
-def test_unwrapper_follows_motion_across_the_wrap(steps: list[tuple[int, int, int]], start: tuple[int, int, int]) -> None:
+@given(
+    st.lists(st.tuples(*(st.integers(-3000, 3000) for _ in range(3))), min_size=1, max_size=50),
+    st.tuples(*(st.integers(-12000, 12000) for _ in range(3))),
+)
+def test_unwrapper_follows_motion_across_the_wrap(
+    steps: list[tuple[int, int, int]], start: tuple[int, int, int]
+) -> None:
     true = np.asarray(start, dtype=np.int64)
     unwrap = EncoderUnwrapper()
     assert unwrap.update(counts_to_raw(true)) == tuple(true)
@@ -89,7 +105,9 @@ def test_unwrapper_follows_motion_across_the_wrap(steps: list[tuple[int, int, in
 async def test_remote_map_over_a_bus_with_errors_and_concurrency() -> None:
     async with MemoryTransport("g64") as t:
         backend = MemoryRegisterMap()
-        server = asyncio.create_task(serve_register_map(Bus(t, party="sim"), backend), name="test.g64.server")
+        server = asyncio.create_task(
+            serve_register_map(Bus(t, party="sim"), backend), name="test.g64.server"
+        )
         await asyncio.sleep(0)
         try:
             async with RemoteRegisterMap(t, server_party="sim") as remote:
@@ -122,7 +140,9 @@ async def test_open_register_map_urls() -> None:
     assert isinstance(remote, RemoteRegisterMap) and remote.server_party == "bridge"
     backend = MemoryRegisterMap()
     async with MemoryTransport("g64-url") as t:
-        server = asyncio.create_task(serve_register_map(Bus(t, party="bridge"), backend), name="test.g64.bridge")
+        server = asyncio.create_task(
+            serve_register_map(Bus(t, party="bridge"), backend), name="test.g64.bridge"
+        )
         await asyncio.sleep(0)
         try:
             async with remote:

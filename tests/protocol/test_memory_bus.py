@@ -1,4 +1,4 @@
-"""The in-memory transport and the Bus on top of it: routing, links, drops, bad input, liveliness."""
+"""The in-memory transport and the Bus on it: routing, links, drops, bad input, liveliness."""
 
 from __future__ import annotations
 
@@ -50,7 +50,10 @@ def test_open_transport_urls() -> None:
 async def test_send_reaches_only_the_addressed_party() -> None:
     async with MemoryTransport("route") as t:
         vision, planner, controller = (Bus(t, party=p) for p in ("vision", "planner", "controller"))
-        async with planner.subscribe(Code.ENVIRONMENT_CHANGED) as p_in, controller.subscribe() as c_in:
+        async with (
+            planner.subscribe(Code.ENVIRONMENT_CHANGED) as p_in,
+            controller.subscribe() as c_in,
+        ):
             await vision.send("planner", EnvironmentChanged(1, "appeared", 10.0))
             await vision.send("controller", AllClear(11.0))
             got = await _next(p_in)
@@ -69,7 +72,9 @@ async def test_transfer_over_the_bus() -> None:
         rx = TransferReceiver(CONTENT_BLOCKED)
         codes = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE)
         async with planner.subscribe(*codes, maxsize=1024) as inbox:
-            await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, blocked), chunk_bytes=64)
+            await vision.send_transfer(
+                "planner", CONTENT_BLOCKED, encode_blocked(5.0, blocked), chunk_bytes=64
+            )
             body = None
             while body is None:
                 body = rx.offer((await _next(inbox)).message)
@@ -88,8 +93,11 @@ async def test_bad_payload_is_counted_and_the_subscriber_keeps_running() -> None
 
 
 async def test_links_carry_sends_to_their_peer_and_subscriptions_hear_all() -> None:
-    async with MemoryTransport("zen") as main, MemoryTransport("cable-v") as cable_v, \
-            MemoryTransport("cable-p") as cable_p:
+    async with (
+        MemoryTransport("zen") as main,
+        MemoryTransport("cable-v") as cable_v,
+        MemoryTransport("cable-p") as cable_p,
+    ):
         vision = Bus(main, party="vision", links={"planner": cable_v})
         planner = Bus(main, party="planner", links={"vision": cable_p})
         # cable_v and cable_p are two different hubs here; join them as one cable:
@@ -108,8 +116,10 @@ async def test_links_carry_sends_to_their_peer_and_subscriptions_hear_all() -> N
 async def test_latest_only_keeps_the_newest_and_fifo_counts_drops() -> None:
     async with MemoryTransport("drops") as t:
         sim, vision = Bus(t, party="sim"), Bus(t, party="vision")
-        async with vision.subscribe(Code.ALL_CLEAR, maxsize=2, latest_only=True) as latest, \
-                vision.subscribe(Code.ALL_CLEAR, maxsize=2) as fifo:
+        async with (
+            vision.subscribe(Code.ALL_CLEAR, maxsize=2, latest_only=True) as latest,
+            vision.subscribe(Code.ALL_CLEAR, maxsize=2) as fifo,
+        ):
             for i in range(5):
                 await sim.send("vision", AllClear(float(i)))
             await asyncio.sleep(0.01)

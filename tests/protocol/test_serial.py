@@ -1,4 +1,4 @@
-"""Serial: COBS + CRC framing properties, and the transport over real pty pairs in both directions."""
+"""Serial: COBS + CRC framing properties, and the transport over real pty pairs both ways."""
 
 from __future__ import annotations
 
@@ -35,11 +35,16 @@ TIMEOUT_S = 5.0
 KEY = "workcell/rm501/planner/controller/stop"
 PAYLOAD = encode(Stop("collision"))
 GOOD = frame(message_content(KEY, PAYLOAD))
-# Golden frame: a hardware engineer's implementation must emit exactly these bytes for STOP("collision").
+# Golden frame: a hardware implementation must emit exactly these bytes for STOP("collision").
 GOLDEN_STOP_FRAME = bytes.fromhex(
-    "00" "29" "0102030a05" "726d353031"  # delimiter, COBS code (40 bytes follow), type, parties, code, cell
-    "83a17601a163a473746f70a6726561736f6ea9636f6c6c6973696f6e"  # msgpack {"v":1,"c":"stop","reason":"collision"}
-    "72b9" "00"  # CRC-16/CCITT-FALSE, delimiter
+    "00"
+    "29"
+    "0102030a05"
+    "726d353031"  # delimiter, COBS code (40 bytes follow), type, parties, code, cell
+    # msgpack {"v": 1, "c": "stop", "reason": "collision"}
+    "83a17601a163a473746f70a6726561736f6ea9636f6c6c6973696f6e"
+    "72b9"
+    "00"  # CRC-16/CCITT-FALSE, delimiter
 )
 
 
@@ -71,7 +76,9 @@ def test_cobs_round_trip_has_no_zeros(data: bytes) -> None:
 def test_garbage_never_raises_and_the_next_good_frame_gets_through(garbage: bytes) -> None:
     decoder = _decoder()
     junk = decoder.feed(garbage)
-    for content in junk:  # only frames that passed their CRC may come out (astronomically unlikely here)
+    for (
+        content
+    ) in junk:  # only frames that passed their CRC may come out (astronomically unlikely here)
         with pytest.raises(DecodeError):
             parse_content(content)
     assert decoder.feed(GOOD) == [message_content(KEY, PAYLOAD)]
@@ -95,7 +102,9 @@ def test_bit_flipped_frame_is_never_delivered(bit: int) -> None:
 
 
 @given(st.lists(st.binary(min_size=1, max_size=300), min_size=1, max_size=10), st.data())
-def test_any_split_of_a_stream_delivers_every_frame(payloads: list[bytes], data: st.DataObject) -> None:
+def test_any_split_of_a_stream_delivers_every_frame(
+    payloads: list[bytes], data: st.DataObject
+) -> None:
     stream = b"".join(frame(message_content(KEY, p)) for p in payloads)
     cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=8)))
     decoder, out = _decoder(), []
@@ -116,8 +125,12 @@ def test_content_layouts() -> None:
     assert isinstance(parsed, MessageFrame) and str(parsed.key) == KEY and parsed.payload == PAYLOAD
     beat = parse_content(liveliness_content(alive("rm501", "vision"), True))
     assert beat == LivelinessFrame("workcell/rm501/alive/vision", True)
-    for bad, match in [(b"\x09\x01\x01\x01", "unknown frame type"), (b"\x01\x63\x01\x01\x01a", "unknown party"),
-                       (b"\x01\x01\x01\xee\x01a", "unknown code"), (b"\x01\x01\x01\x01\x09a", "cell name length")]:
+    for bad, match in [
+        (b"\x09\x01\x01\x01", "unknown frame type"),
+        (b"\x01\x63\x01\x01\x01a", "unknown party"),
+        (b"\x01\x01\x01\xee\x01a", "unknown code"),
+        (b"\x01\x01\x01\x01\x09a", "cell name length"),
+    ]:
         with pytest.raises(DecodeError, match=match):
             parse_content(bad)
     with pytest.raises(ValueError, match="workcell message keys only"):
@@ -134,11 +147,16 @@ def test_serial_urls() -> None:
 async def test_messages_both_directions_over_ptys_with_noise(pty_cable: PtyCable) -> None:
     async with SerialTransport(pty_cable.a_path) as a, SerialTransport(pty_cable.b_path) as b:
         planner, controller = Bus(a, party="planner"), Bus(b, party="controller")
-        async with controller.subscribe(Code.STOP) as c_in, planner.subscribe(Code.ALL_CLEAR, sender="controller") as p_in:
+        async with (
+            controller.subscribe(Code.STOP) as c_in,
+            planner.subscribe(Code.ALL_CLEAR, sender="controller") as p_in,
+        ):
             await planner.send("controller", Stop("one"))
             async with asyncio.timeout(TIMEOUT_S):
                 assert (await anext(c_in)).message == Stop("one")
-            pty_cable.inject_to_b(b"\x13\x37\x00\xde\xad\xbe\xef" + GOOD[1:20])  # noise and a torn frame
+            pty_cable.inject_to_b(
+                b"\x13\x37\x00\xde\xad\xbe\xef" + GOOD[1:20]
+            )  # noise and a torn frame
             await planner.send("controller", Stop("two"))
             await controller.send("planner", AllClear(3.0))
             async with asyncio.timeout(TIMEOUT_S):
@@ -148,11 +166,15 @@ async def test_messages_both_directions_over_ptys_with_noise(pty_cable: PtyCable
 
 
 async def test_transfer_over_ptys_in_small_chunks(pty_cable: PtyCable) -> None:
-    locus = Locus(9, tuple(LocusMove((float(i), 10.0, 170.0), MoveFlags(i % 4)) for i in range(300)))
+    locus = Locus(
+        9, tuple(LocusMove((float(i), 10.0, 170.0), MoveFlags(i % 4)) for i in range(300))
+    )
     async with SerialTransport(pty_cable.a_path) as a, SerialTransport(pty_cable.b_path) as b:
         planner, controller = Bus(a, party="planner"), Bus(b, party="controller")
         rx = TransferReceiver(CONTENT_TRAJECTORY)
-        async with controller.subscribe(Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, maxsize=1024) as inbox:
+        async with controller.subscribe(
+            Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, maxsize=1024
+        ) as inbox:
             await planner.send_transfer("controller", CONTENT_TRAJECTORY, encode_locus(locus))
             body = None
             async with asyncio.timeout(TIMEOUT_S):
@@ -163,8 +185,10 @@ async def test_transfer_over_ptys_in_small_chunks(pty_cable: PtyCable) -> None:
 
 
 async def test_heartbeat_liveliness_over_ptys(pty_cable: PtyCable) -> None:
-    async with SerialTransport(pty_cable.a_path, heartbeat_s=0.05) as a, \
-            SerialTransport(pty_cable.b_path, heartbeat_s=0.05) as b:
+    async with (
+        SerialTransport(pty_cable.a_path, heartbeat_s=0.05) as a,
+        SerialTransport(pty_cable.b_path, heartbeat_s=0.05) as b,
+    ):
         vision, controller = Bus(a, party="vision"), Bus(b, party="controller")
         async with controller.watch_alive("vision") as states:
             async with vision.announce():
@@ -186,4 +210,7 @@ async def test_robot_entering_round_trip_over_pty(pty_cable: PtyCable) -> None:
             await Bus(a, party="controller").send("vision", RobotEntering((30.0, 10.0, 150.0)))
             async with asyncio.timeout(TIMEOUT_S):
                 got = await anext(inbox)
-        assert got.message == RobotEntering((30.0, 10.0, 150.0)) and got.key.code is Code.ROBOT_ENTERING
+        assert (
+            got.message == RobotEntering((30.0, 10.0, 150.0))
+            and got.key.code is Code.ROBOT_ENTERING
+        )

@@ -70,7 +70,9 @@ def test_one_degree_grid_is_compact() -> None:
     density=st.floats(0, 1),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_blocked_round_trips_for_any_grid(shape: tuple[int, int, int], density: float, seed: int) -> None:
+def test_blocked_round_trips_for_any_grid(
+    shape: tuple[int, int, int], density: float, seed: int
+) -> None:
     blocked = np.random.default_rng(seed).random(shape) < density
     step, back = decode_blocked(encode_blocked(2.5, blocked))
     assert step == 2.5 and np.array_equal(back, blocked)
@@ -97,10 +99,14 @@ def test_blocked_bad_bodies() -> None:
 
 
 def test_locus_round_trip_and_errors() -> None:
-    locus = Locus(path_id=7, task_id=3, moves=(
-        LocusMove((0.0, 0.0, 180.0)),
-        LocusMove((30.0, 20.0, 150.0), MoveFlags.IRRELEVANT | MoveFlags.CHANGE_LUT, 0.5),
-    ))
+    locus = Locus(
+        path_id=7,
+        task_id=3,
+        moves=(
+            LocusMove((0.0, 0.0, 180.0)),
+            LocusMove((30.0, 20.0, 150.0), MoveFlags.IRRELEVANT | MoveFlags.CHANGE_LUT, 0.5),
+        ),
+    )
     assert decode_locus(encode_locus(locus)) == locus
     with pytest.raises(DecodeError, match="number rows"):
         decode_locus(b"\x84\xa1v\x01\xa7path_id\x01\xa7task_id\x00\xa5moves\x91\x92\x01\x02")
@@ -108,7 +114,9 @@ def test_locus_round_trip_and_errors() -> None:
         decode_locus(b"\xc1")
 
 
-def _transfer(sender: TransferSender, body: bytes, chunk: int = 100, content: str = CONTENT_BLOCKED) -> list[Message]:
+def _transfer(
+    sender: TransferSender, body: bytes, chunk: int = 100, content: str = CONTENT_BLOCKED
+) -> list[Message]:
     return sender.messages(content, body, chunk_bytes=chunk)
 
 
@@ -152,7 +160,9 @@ def _faults(msgs: list[Message]) -> dict[str, list[Message]]:
     }
 
 
-@pytest.mark.parametrize("fault", ["lost", "duplicated", "reordered", "corrupt", "no-eof-then-new-sof", "eof-of-another"])
+@pytest.mark.parametrize(
+    "fault", ["lost", "duplicated", "reordered", "corrupt", "no-eof-then-new-sof", "eof-of-another"]
+)
 def test_faulty_transfer_is_dropped_with_a_reason(fault: str) -> None:
     body = _blob(np.random.default_rng(2), 700)
     rx = TransferReceiver(CONTENT_BLOCKED)

@@ -57,7 +57,9 @@ async def test_messages_and_transfers_through_a_router(tcp_port: int) -> None:
             for code in codes:
                 await vision.wait_matched("planner", code, TIMEOUT_S)
             await vision.send("planner", Stop("first"))
-            await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, blocked), chunk_bytes=512)
+            await vision.send_transfer(
+                "planner", CONTENT_BLOCKED, encode_blocked(5.0, blocked), chunk_bytes=512
+            )
             rx = TransferReceiver(CONTENT_BLOCKED)
             async with asyncio.timeout(TIMEOUT_S):
                 first = await anext(inbox)
@@ -105,12 +107,16 @@ async def test_liveliness_across_sessions(tcp_port: int) -> None:
                     assert await anext(states) is False
 
 
-async def test_open_retrying_waits_for_the_router_and_gives_up_at_the_deadline(tcp_port: int) -> None:
+async def test_open_retrying_waits_for_the_router_and_gives_up_at_the_deadline(
+    tcp_port: int,
+) -> None:
     with pytest.raises(LinkClosed, match="gave up"):
         await open_retrying(client(tcp_port), timeout_s=0.5, retry_s=0.1)
 
     late = client(tcp_port)
-    opening = asyncio.create_task(open_retrying(late, timeout_s=TIMEOUT_S, retry_s=0.1), name="test.open")
+    opening = asyncio.create_task(
+        open_retrying(late, timeout_s=TIMEOUT_S, retry_s=0.1), name="test.open"
+    )
     await asyncio.sleep(0.3)  # let the first attempts fail
     assert not opening.done()
     async with router(tcp_port):
@@ -121,8 +127,18 @@ async def test_open_retrying_waits_for_the_router_and_gives_up_at_the_deadline(t
 async def test_open_bus_from_arguments(tcp_port: int) -> None:
     parser = argparse.ArgumentParser()
     add_bus_arguments(parser)
-    args = parser.parse_args(["--connect", f"tcp/127.0.0.1:{tcp_port}", "--mode", "client", "--cell", "cell2",
-                              "--link", "sim=memory://sim-cable"])
+    args = parser.parse_args(
+        [
+            "--connect",
+            f"tcp/127.0.0.1:{tcp_port}",
+            "--mode",
+            "client",
+            "--cell",
+            "cell2",
+            "--link",
+            "sim=memory://sim-cable",
+        ]
+    )
     async with router(tcp_port), open_bus(args, "controller") as bus:
         assert bus.cell == "cell2" and bus.party == "controller"
         assert isinstance(bus.transport, ZenohTransport) and bus.transport.lease_s == 3.0
@@ -148,7 +164,9 @@ async def test_remote_register_map_over_zenoh(tcp_port: int) -> None:
 
     backend = MemoryRegisterMap()
     async with router(tcp_port), client(tcp_port) as sim_side:
-        server = asyncio.create_task(serve_register_map(Bus(sim_side, party="sim"), backend), name="test.g64")
+        server = asyncio.create_task(
+            serve_register_map(Bus(sim_side, party="sim"), backend), name="test.g64"
+        )
         try:
             url = f"zenoh:?mode=client&connect=tcp/127.0.0.1:{tcp_port}&server=sim"
             async with open_register_map(url, timeout_s=1.0) as regmap:
