@@ -41,27 +41,91 @@ def radii_mm(model: RobotModel) -> FloatArray:
     return np.array([model.upper_arm_radius_mm, model.forearm_radius_mm, model.gripper_radius_mm])
 
 
-def _golden(obstacle: Obstacle, a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Bounds (lower, upper) of min over the segment a→b of a convex signed distance."""
+def _golden(
+    obstacle: Obstacle,
+    a: FloatArray,
+    b: FloatArray,
+    g0: FloatArray | None = None,
+    g1: FloatArray | None = None,
+    iterations: int = GOLDEN_ITERATIONS,
+) -> tuple[FloatArray, FloatArray]:
+    """Bounds of min over t in [0, 1] of sd(a + t(b − a)) − g(t), g linear from g0 to g1.
+
+    Both terms are convex in t, so a golden-section search brackets the minimiser.
+    Returns (lower bound of that minimum, sd at the best point found, g there): with g
+    the motion bound of each point of a link, the first is the link's worst-case gap
+    over a box of configurations; sd + g is a depth every configuration reaches.
+    """
     d = b - a
-    length = np.linalg.norm(d, axis=-1)
-    lo = np.zeros(a.shape[0])
-    hi = np.ones(a.shape[0])
+    n = a.shape[0]
+    g0 = np.zeros(n) if g0 is None else g0
+    slope = np.zeros(n) if g1 is None else g1 - g0
+
+    def f(t: FloatArray) -> FloatArray:
+        return obstacle.signed_distance(a + t[:, None] * d) - g0 - slope * t
+
+    lipschitz = np.linalg.norm(d, axis=-1) + np.abs(slope)
+    lo = np.zeros(n)
+    hi = np.ones(n)
     x1 = hi - _INV_PHI
     x2 = lo + _INV_PHI
-    f1 = obstacle.signed_distance(a + x1[:, None] * d)
-    f2 = obstacle.signed_distance(a + x2[:, None] * d)
-    for _ in range(GOLDEN_ITERATIONS):
+    f1 = f(x1)
+    f2 = f(x2)
+    for _ in range(iterations):
         left = f1 < f2  # the minimum lies in [lo, x2]
         hi = np.where(left, x2, hi)
         lo = np.where(left, lo, x1)
         x_new = np.where(left, hi - _INV_PHI * (hi - lo), lo + _INV_PHI * (hi - lo))
-        f_new = obstacle.signed_distance(a + x_new[:, None] * d)
+        f_new = f(x_new)
         x1, x2 = np.where(left, x_new, x2), np.where(left, x1, x_new)
         f1, f2 = np.where(left, f_new, f2), np.where(left, f1, f_new)
-    ends = np.minimum(obstacle.signed_distance(a), obstacle.signed_distance(b))
-    best = np.minimum(np.minimum(f1, f2), ends)
-    return best - length * (hi - lo), best
+    f_a, f_b = f(np.zeros(n)), f(np.ones(n))
+    candidates = np.stack([f1, f2, f_a, f_b])
+    pick = np.argmin(candidates, axis=0)
+    best = np.take_along_axis(candidates, pick[None], axis=0)[0]
+    t_best = np.choose(pick, [x1, x2, np.zeros(n), np.ones(n)])
+    g_best = g0 + slope * t_best
+    return best - lipschitz * (hi - lo), best + g_best, g_best
+
+
+def moving_segment_bounds(
+    obstacle: Obstacle,
+    a: FloatArray,
+    b: FloatArray,
+    g0: FloatArray,
+    g1: FloatArray,
+    iterations: int = GOLDEN_ITERATIONS,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed-distance bounds for a link whose points may each move by up to g (linear a→b).
+
+    Args:
+        obstacle: any obstacle model.
+        a: link starts. Shape (n, 3).
+        b: link ends. Shape (n, 3).
+        g0: largest displacement of the start point. Shape (n,).
+        g1: largest displacement of the end point. Shape (n,).
+        iterations: golden-section steps (fewer: faster, a looser lower bound).
+
+    Returns:
+        (lower, upper, g_at): lower <= sd of every point of the link at every displaced
+        position; upper is the sd of one point of the undisplaced link (so >= its
+        minimum), and g_at that point's displacement bound (upper + g_at: a depth the
+        point keeps at every displaced position).
+    """
+    if isinstance(obstacle, HalfSpace):  # linear in t: the minimum is at an end
+        lower = np.minimum(a[:, 2] - g0, b[:, 2] - g1) - obstacle.z_mm
+        first = a[:, 2] <= b[:, 2]
+        upper = np.where(first, a[:, 2], b[:, 2]) - obstacle.z_mm
+        return lower, upper, np.where(first, g0, g1)
+    if isinstance(obstacle, Slice):
+        pieces = [_golden(piece, a, b, g0, g1, iterations)[0] for piece in obstacle.convex_pieces()]
+        samples = ((a, g0), ((a + b) / 2, (g0 + g1) / 2), (b, g1))
+        sd = np.stack([obstacle.signed_distance(p) for p, _ in samples])
+        pick = np.argmin(sd, axis=0)
+        upper = np.take_along_axis(sd, pick[None], axis=0)[0]
+        g_at = np.choose(pick, [g for _, g in samples])
+        return np.minimum(np.minimum.reduce(pieces), upper - g_at), upper, g_at
+    return _golden(obstacle, a, b, g0, g1, iterations)
 
 
 def segment_distance_bounds(
@@ -86,16 +150,9 @@ def segment_distance_bounds(
         t = np.clip(np.sum((c - a) * d, axis=1) / dd, 0.0, 1.0)
         exact = np.linalg.norm(a + t[:, None] * d - c, axis=1) - obstacle.radius_mm
         return exact, exact
-    if isinstance(obstacle, HalfSpace):
-        exact = np.minimum(a[:, 2], b[:, 2]) - obstacle.z_mm
-        return exact, exact
-    if isinstance(obstacle, Slice):
-        pieces = [_golden(piece, a, b)[0] for piece in obstacle.convex_pieces()]
-        mid = (a + b) / 2.0
-        upper = np.minimum.reduce([obstacle.signed_distance(p) for p in (a, mid, b)])
-        # a gap to the cover is a lower bound; inside, the cover under-states the depth
-        return np.minimum(np.minimum.reduce(pieces), upper), np.asarray(upper)
-    return _golden(obstacle, a, b)
+    zero = np.zeros(a.shape[0])
+    lower, upper, _ = moving_segment_bounds(obstacle, a, b, zero, zero)
+    return lower, upper
 
 
 def point_distance(obstacle: Obstacle, p: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -59,11 +59,24 @@ def _positive(name: str, value: float) -> None:
 
 
 def _box_sd(local: FloatArray, half: FloatArray) -> FloatArray:
-    """Signed distance to an origin-centred axis-aligned box of half-sizes `half`."""
-    q = np.abs(local) - half
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-    inside = np.minimum(np.max(q, axis=-1), 0.0)
-    return np.asarray(outside + inside)
+    """Signed distance to an origin-centred axis-aligned box of half-sizes `half` (..., 3).
+
+    Written per component: numpy reductions over a length-3 axis are slow.
+    """
+    qx = np.abs(local[..., 0]) - half[0]
+    qy = np.abs(local[..., 1]) - half[1]
+    qz = np.abs(local[..., 2]) - half[2]
+    ox, oy, oz = np.maximum(qx, 0.0), np.maximum(qy, 0.0), np.maximum(qz, 0.0)
+    inside = np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
+    return np.asarray(np.sqrt(ox * ox + oy * oy + oz * oz) + inside)
+
+
+def _rect_sd(u: FloatArray, v: FloatArray, half_u: float, half_v: float) -> FloatArray:
+    """Signed distance to the 2-D rectangle |u| <= half_u, |v| <= half_v."""
+    qu = np.abs(u) - half_u
+    qv = np.abs(v) - half_v
+    ou, ov = np.maximum(qu, 0.0), np.maximum(qv, 0.0)
+    return np.asarray(np.sqrt(ou * ou + ov * ov) + np.minimum(np.maximum(qu, qv), 0.0))
 
 
 def _circle(radius_mm: float, n: int) -> FloatArray:
@@ -95,7 +108,9 @@ class Sphere:
     def signed_distance(self, points: npt.ArrayLike) -> FloatArray:
         """Distance to the surface, negative inside."""
         p = _points(points)
-        return np.asarray(np.linalg.norm(p - np.asarray(self.centre_mm), axis=-1) - self.radius_mm)
+        x, y, z = self.centre_mm
+        dx, dy, dz = p[..., 0] - x, p[..., 1] - y, p[..., 2] - z
+        return np.asarray(np.sqrt(dx * dx + dy * dy + dz * dz) - self.radius_mm)
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Axis-aligned bounding box."""
@@ -150,14 +165,10 @@ class Cylinder:
     def signed_distance(self, points: npt.ArrayLike) -> FloatArray:
         """Exact signed distance: radial and axial excess combined as for a 2-D box."""
         centre, k, r, half = self._frame
-        d = _points(points) - centre
-        along = d[..., k]
-        radial = np.sqrt(np.sum(d * d, axis=-1) - along * along)
-        local = np.stack([radial, along], axis=-1)
-        q = np.abs(local) - np.array([r, half])
-        return np.asarray(
-            np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(np.max(q, axis=-1), 0.0)
-        )
+        p = _points(points)
+        i, j = [m for m in range(3) if m != k]
+        di, dj = p[..., i] - centre[i], p[..., j] - centre[j]
+        return _rect_sd(np.sqrt(di * di + dj * dj), p[..., k] - centre[k], r, half)
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Axis-aligned bounding box."""

@@ -1,0 +1,385 @@
+"""The transform of obstacles into BLOCKED units of joint space (§4.5–4.8).
+
+A unit (node ± step/2, clipped to the limits; cell/grid.py) is BLOCKED if the robot
+model meets an obstacle at *any* configuration inside it (§4.5).  Three methods:
+
+``exact`` (default) — conservative and gap-free.  Joint space is cut into boxes of
+units, coarse first.  For a box with centre c and half-widths h the clearance of
+each part of the robot at c (cell/collision.py, never over-estimated) is compared
+with a bound D(c, h) of how far any point of that part can move inside the box:
+each joint turns the points beyond it about its axis, a point at distance R from
+the axis moves at most 2R·sin(h/2).  If clearance − D > 0 for every part the whole
+box is CLEAR; if a point of a part stays inside the obstacle (signed distance + D ≤
+0) the whole box is BLOCKED; otherwise the box is halved.  Below one unit the
+halving goes on `MAX_REFINE_DEPTH` times inside the unit; a unit still undecided
+then is BLOCKED.  So no unit is CLEAR in which the robot can touch the obstacle,
+and only a thin shell of units near the C-obstacle surface may be over-blocked.
+Work is restricted to the base angles whose vertical arm plane comes within the
+robot's radius of the obstacle.
+
+``slices`` — the dissertation's similar 2-D slices (§4.4, §4.7): the obstacle is
+replaced by the rectangle [Dmin, Dmax] × [bench, top] of its footprint's bounding
+box in the arm's plane (and its mirror image behind the base axis, for the arm
+reaching backwards); one (θ2, θ3) slice is computed (with the exact method) and
+copied to every θ1 unit whose plane comes within the robot's radius of the
+footprint's angular range.  Conservative, much coarser.
+
+``spheres`` — the §4.6 model: each obstacle is replaced by its enclosing sphere,
+transformed with the exact method.  Conservative, coarser still for long objects.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.collision import moving_segment_bounds, radii_mm, segment_distance_bounds
+from cell.grid import JointGrid
+from cell.obstacles import BENCH_Z_MM, Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
+from cell.robot import FOREARM_MM, UPPER_ARM_MM, RobotModel, elbow_and_foretip
+
+log = logging.getLogger(__name__)
+
+BoolArray = npt.NDArray[np.bool_]
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+Method = Literal["exact", "slices", "spheres"]
+METHODS: tuple[str, ...] = ("exact", "slices", "spheres")
+
+MAX_REFINE_DEPTH = 9
+"""Halvings inside one unit (one joint at a time) before an undecided unit is BLOCKED."""
+
+CSPACE_GOLDEN_ITERATIONS = 12
+"""Golden-section steps per link and box: the lower bound is at most ~0.5 mm loose."""
+
+ROOT_UNITS = 8
+"""Edge of the first boxes, in units."""
+
+_SPLITS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)
+
+
+def _unit_edges(grid: JointGrid) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Unit boundaries per joint in degrees (n_k + 1 values, clipped to the limits)."""
+    edges = []
+    for k in range(3):
+        e = grid.lower_deg[k] + grid.step_deg * (np.arange(grid.shape[k] + 1) - 0.5)
+        edges.append(np.clip(e, grid.lower_deg[k], grid.upper_deg[k]))
+    return edges[0], edges[1], edges[2]
+
+
+def _foretip_reach_mm(t3_deg: FloatArray) -> FloatArray:
+    """Distance origin → fore-tip as a function of the elbow angle (law of cosines)."""
+    c = np.cos(np.radians(t3_deg))
+    return np.asarray(np.sqrt(UPPER_ARM_MM**2 + FOREARM_MM**2 - 2.0 * UPPER_ARM_MM * FOREARM_MM * c))
+
+
+def part_motion_mm(lo_deg: FloatArray, hi_deg: FloatArray) -> FloatArray:
+    """Largest displacement of points of the robot over the joint boxes [lo, hi], from the centre.
+
+    Joints are undone elbow → shoulder → base, each a rotation of everything beyond
+    it; a point at distance R from the axis moves at most 2R·sin(h/2) (h = half-width).
+    Along a link the bound is linear between the values at its ends (the distance of
+    a forearm point from the origin is at most the chord of the elbow and fore-tip
+    distances), which `cell.collision.moving_segment_bounds` exploits.
+
+    Args:
+        lo_deg: lower corners. Shape (n, 3).
+        hi_deg: upper corners. Shape (n, 3).
+
+    Returns:
+        Shape (n, 3): at the elbow as the end of the upper arm (the upper arm's start,
+        the origin, does not move), at the elbow as the start of the forearm, and at
+        the fore-tip (the forearm's end and the gripper centre).
+    """
+    half = np.radians(hi_deg - lo_deg) / 2.0
+    chord = 2.0 * np.sin(half / 2.0)
+    sin1, vers1 = np.sin(half[:, 0]), 1.0 - np.cos(half[:, 0])
+    t2_lo, t2_hi = np.radians(lo_deg[:, 1]), np.radians(hi_deg[:, 1])
+    spans_zero = (t2_lo <= 0.0) & (t2_hi >= 0.0)
+    cos_max = np.where(spans_zero, 1.0, np.maximum(np.abs(np.cos(t2_lo)), np.abs(np.cos(t2_hi))))
+
+    def combined(in_plane: FloatArray, r_xy: FloatArray) -> FloatArray:
+        # the base turn moves a point r_xy from the Z axis by r_xy·sin(h1) across the arm's
+        # plane and r_xy·(1 − cos h1) within it; the other joints move it within the plane
+        return np.asarray(np.hypot(r_xy * sin1, in_plane + r_xy * vers1))
+
+    elbow_upper = combined(UPPER_ARM_MM * chord[:, 1], UPPER_ARM_MM * cos_max)
+    elbow_fore = combined(UPPER_ARM_MM * chord[:, 1], np.full(half.shape[0], UPPER_ARM_MM))
+    reach = _foretip_reach_mm(hi_deg[:, 2])
+    tip = combined(FOREARM_MM * chord[:, 2] + reach * chord[:, 1], reach)
+    return np.stack([elbow_upper, elbow_fore, tip], axis=1)
+
+
+def box_bounds(
+    obstacle: Obstacle, lo_deg: FloatArray, hi_deg: FloatArray, model: RobotModel,
+    bounding: Sphere | None = None,
+) -> tuple[BoolArray, BoolArray, BoolArray]:
+    """Classify joint boxes, each result shape (n,).
+
+    Args:
+        obstacle: the obstacle.
+        lo_deg: lower corners. Shape (n, 3).
+        hi_deg: upper corners. Shape (n, 3).
+        model: the robot's radii.
+        bounding: a sphere containing the obstacle, for a cheap first test.
+
+    Returns:
+        (clear: no configuration of the box touches, touching: every configuration
+        touches, centre: the box's centre configuration touches).
+    """
+    centre = (lo_deg + hi_deg) / 2.0
+    elbow, tip = elbow_and_foretip(centre)
+    g = part_motion_mm(lo_deg, hi_deg)
+    n = centre.shape[0]
+    radii = radii_mm(model)
+    origin = np.zeros_like(elbow)
+    zero = np.zeros(n)
+    links = ((origin, elbow, zero, g[:, 0]), (elbow, tip, g[:, 1], g[:, 2]), (tip, tip, g[:, 2], g[:, 2]))
+    clear = np.ones(n, dtype=np.bool_)
+    touching = np.zeros(n, dtype=np.bool_)
+    at_centre = np.zeros(n, dtype=np.bool_)
+    for k, (a, b, g0, g1) in enumerate(links):
+        todo = np.ones(n, dtype=np.bool_)
+        if bounding is not None:  # far from the bounding sphere: clear without the search
+            far, _ = segment_distance_bounds(bounding, a, b)
+            todo = far - np.maximum(g0, g1) - radii[k] <= 0.0
+        idx = np.flatnonzero(todo)
+        if idx.size == 0:
+            continue
+        lower, upper, g_at = moving_segment_bounds(
+            obstacle, a[idx], b[idx], g0[idx], g1[idx], CSPACE_GOLDEN_ITERATIONS
+        )
+        clear[idx] &= lower - radii[k] > 0.0
+        touching[idx] |= upper + g_at - radii[k] <= 0.0
+        at_centre[idx] |= upper - radii[k] <= 0.0
+    return clear, touching & ~clear, at_centre & ~clear
+
+
+def _xy_disc(obstacle: Obstacle) -> tuple[FloatArray, float] | None:
+    """A disc (centre, radius) containing the obstacle seen from above; None if unbounded."""
+    lo, hi = obstacle.bounds()
+    if not np.all(np.isfinite(lo[:2])) or not np.all(np.isfinite(hi[:2])):
+        return None
+    centre = (lo[:2] + hi[:2]) / 2.0
+    return centre, float(np.linalg.norm(hi[:2] - centre))
+
+
+def _near_plane(edges1: FloatArray, centre_xy: FloatArray, reach_mm: float) -> BoolArray:
+    """θ1 units whose vertical arm plane comes within reach_mm of the point centre_xy."""
+    a, b = np.radians(edges1[:-1]), np.radians(edges1[1:])
+    phi = math.atan2(centre_xy[1], centre_xy[0])
+    dist = float(np.linalg.norm(centre_xy))
+    contains = np.mod(phi - a, np.pi) <= (b - a)
+    perp = dist * np.minimum(np.abs(np.sin(phi - a)), np.abs(np.sin(phi - b)))
+    return np.asarray(contains | (perp <= reach_mm + 1e-9))
+
+
+def _root_boxes(shape: tuple[int, int, int], t1_units: BoolArray) -> tuple[IntArray, IntArray]:
+    """Boxes of ROOT_UNITS³ units tiling the runs of relevant θ1 units."""
+    idx = np.flatnonzero(t1_units)
+    if idx.size == 0:
+        return np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    starts = np.concatenate([[idx[0]], idx[breaks + 1]])
+    stops = np.concatenate([idx[breaks], [idx[-1]]]) + 1
+    t1 = [(s, min(s + ROOT_UNITS, e)) for s, e in zip(starts, stops, strict=True)
+          for s in range(s, e, ROOT_UNITS)]
+    t2 = [(s, min(s + ROOT_UNITS, shape[1])) for s in range(0, shape[1], ROOT_UNITS)]
+    t3 = [(s, min(s + ROOT_UNITS, shape[2])) for s in range(0, shape[2], ROOT_UNITS)]
+    boxes = np.array([[i, j, k] for i in t1 for j in t2 for k in t3], dtype=np.int64)  # (n, 3, 2)
+    return boxes[:, :, 0], boxes[:, :, 1]
+
+
+def _transform(
+    obstacle: Obstacle,
+    edges: tuple[FloatArray, FloatArray, FloatArray],
+    model: RobotModel,
+    t1_units: BoolArray,
+) -> tuple[BoolArray, dict[str, int]]:
+    """The exact method for one obstacle on the units given by their edges."""
+    shape = (edges[0].size - 1, edges[1].size - 1, edges[2].size - 1)
+    blocked = np.zeros(shape, dtype=np.bool_)
+    a, b = _root_boxes(shape, t1_units)
+    lo = np.stack([edges[k][a[:, k]] for k in range(3)], axis=1)
+    hi = np.stack([edges[k][b[:, k]] for k in range(3)], axis=1)
+    depth = np.zeros(a.shape[0], dtype=np.int64)
+    stats = {"evaluated": 0, "undecided": 0}
+    bounding = None if isinstance(obstacle, HalfSpace) else enclosing_sphere(obstacle)
+    while a.shape[0]:
+        single = np.all(b - a == 1, axis=1)
+        if np.any(single):  # drop sub-boxes of units already known to be BLOCKED
+            keep = ~single | ~blocked[a[:, 0], a[:, 1], a[:, 2]]
+            a, b, lo, hi, depth, single = a[keep], b[keep], lo[keep], hi[keep], depth[keep], single[keep]
+        stats["evaluated"] += a.shape[0]
+        clear, touching, at_centre = box_bounds(obstacle, lo, hi, model, bounding)
+        # a box of several units must touch everywhere; within one unit one contact is enough
+        inside = np.where(single, at_centre, touching)
+        undecided = ~clear & ~inside & single & (depth >= MAX_REFINE_DEPTH)
+        stats["undecided"] += int(np.count_nonzero(undecided))
+        full = inside | undecided
+        for i in np.flatnonzero(full & ~single):
+            blocked[a[i, 0]:b[i, 0], a[i, 1]:b[i, 1], a[i, 2]:b[i, 2]] = True
+        unit = full & single
+        blocked[a[unit, 0], a[unit, 1], a[unit, 2]] = True
+        split = ~clear & ~full
+        a, b, lo, hi, depth = _children(a[split], b[split], lo[split], hi[split], depth[split], edges)
+    return blocked, stats
+
+
+def _children(
+    a: IntArray, b: IntArray, lo: FloatArray, hi: FloatArray, depth: IntArray,
+    edges: tuple[FloatArray, FloatArray, FloatArray],
+) -> tuple[IntArray, IntArray, FloatArray, FloatArray, IntArray]:
+    """Halve boxes: along every axis wider than one unit, or, for one unit, in angle."""
+    single = np.all(b - a == 1, axis=1)
+    # boxes of several units: split at the middle unit
+    mid = np.where(b - a > 1, (a + b) // 2, b)
+    ca = np.where(_SPLITS[None, :, :] == 1, mid[:, None, :], a[:, None, :])
+    cb = np.where(_SPLITS[None, :, :] == 1, b[:, None, :], mid[:, None, :])
+    multi_ok = (ca < cb).all(axis=2) & ~single[:, None]
+    # one unit: halve the angle interval of the joint that moves the fore-tip most
+    width = np.radians(hi - lo)
+    weight = width * np.stack(
+        [_foretip_reach_mm(hi[:, 2]), _foretip_reach_mm(hi[:, 2]), np.full(lo.shape[0], FOREARM_MM)], axis=1
+    )
+    halve = np.arange(3)[None, :] == np.argmax(weight, axis=1)[:, None]
+    half = (lo + hi) / 2.0
+    cl = np.where(_SPLITS[None, :, :] == 1, half[:, None, :], lo[:, None, :])
+    ch = np.where(_SPLITS[None, :, :] == 1, hi[:, None, :], np.where(halve, half, hi)[:, None, :])
+    single_ok = ((_SPLITS[None, :, :] == 0) | halve[:, None, :]).all(axis=2) & single[:, None]
+    ml = np.stack([edges[k][ca[..., k]] for k in range(3)], axis=2)
+    mh = np.stack([edges[k][cb[..., k]] for k in range(3)], axis=2)
+    s = single[:, None, None]
+    out_lo = np.where(s, cl, ml)
+    out_hi = np.where(s, ch, mh)
+    ok = multi_ok | single_ok
+    out_depth = np.broadcast_to((depth + single)[:, None], ok.shape)
+    out_a = np.where(s, a[:, None, :], ca)
+    out_b = np.where(s, b[:, None, :], cb)
+    return out_a[ok], out_b[ok], out_lo[ok], out_hi[ok], out_depth[ok]
+
+
+def _exact(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
+    edges = _unit_edges(grid)
+    reach = float(radii_mm(model).max())
+    blocked = grid.empty()
+    for obstacle in obstacles:
+        disc = _xy_disc(obstacle)
+        if disc is None:
+            t1_units = np.ones(grid.shape[0], dtype=np.bool_)
+        else:
+            t1_units = _near_plane(edges[0], disc[0], disc[1] + reach)
+        one, stats = _transform(obstacle, edges, model, t1_units)
+        log.debug("exact %s: %d blocked, %s", obstacle, int(one.sum()), stats)
+        blocked |= one
+    return blocked
+
+
+def enclosing_sphere(obstacle: Obstacle) -> Sphere:
+    """A sphere containing the obstacle (§4.6): the smallest one for the symmetric shapes."""
+    if isinstance(obstacle, Sphere):
+        return obstacle
+    if isinstance(obstacle, HalfSpace):
+        raise ValueError("the sphere model needs a bounded obstacle, not the bench half-space")
+    if isinstance(obstacle, Cylinder):
+        centre, _, r, half = obstacle._frame
+        return Sphere((centre[0], centre[1], centre[2]), math.hypot(r, half), name=obstacle.name)
+    if isinstance(obstacle, Box):
+        centre, _, half3 = obstacle._frame
+        return Sphere((centre[0], centre[1], centre[2]), float(np.linalg.norm(half3)), name=obstacle.name)
+    verts = (
+        np.asarray(obstacle.vertices_mm)
+        if isinstance(obstacle, Polyhedron)
+        else np.concatenate([np.asarray(p.vertices_mm) for p in obstacle.convex_pieces()])
+    )
+    centre = (verts.min(axis=0) + verts.max(axis=0)) / 2.0
+    radius = float(np.linalg.norm(verts - centre, axis=1).max())
+    return Sphere((float(centre[0]), float(centre[1]), float(centre[2])), radius, name=obstacle.name)
+
+
+def slice_model(obstacle: Obstacle) -> Slice:
+    """The §4.7 five-number model from the footprint's bounding rectangle and the height."""
+    if isinstance(obstacle, Slice):
+        return obstacle
+    lo, hi = obstacle.bounds()
+    if not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi[:2])):
+        raise ValueError("the slice model needs a bounded obstacle, not the bench half-space")
+    corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    d_max = float(np.linalg.norm(corners, axis=1).max())
+    nearest = np.clip(np.zeros(2), lo[:2], hi[:2])
+    d_min = float(np.linalg.norm(nearest))
+    height = float(hi[2] - BENCH_Z_MM)
+    if d_min == 0.0:  # the base axis is under the footprint: every base angle
+        return Slice(-180.0, 0.0, 0.0, d_max, height, name=obstacle.name)
+    centre = (lo[:2] + hi[:2]) / 2.0
+    phi = math.atan2(centre[1], centre[0])
+    rel = np.mod(np.arctan2(corners[:, 1], corners[:, 0]) - phi + np.pi, 2 * np.pi) - np.pi
+    t1 = np.degrees(phi + rel)
+    return Slice(float(t1.min()), float(t1.max()), d_min, d_max, height, name=obstacle.name)
+
+
+def _slices(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
+    edges = _unit_edges(grid)
+    reach = float(radii_mm(model).max())
+    blocked = grid.empty()
+    plane_edges = (np.zeros(2), edges[1], edges[2])
+    for obstacle in obstacles:
+        s = slice_model(obstacle)
+        height = s.top_z_mm - BENCH_Z_MM
+        mid = (s.d_min_mm + s.d_max_mm) / 2.0
+        size = (s.d_max_mm - s.d_min_mm, 1.0, height)
+        rectangles = [Box((mid, 0.0), size), Box((-mid, 0.0), size)]  # in the plane θ1 = 0
+        plane = np.zeros((1, *grid.shape[1:]), dtype=np.bool_)
+        for rect in rectangles:
+            plane |= _transform(rect, plane_edges, model, np.ones(1, np.bool_))[0]
+        if s.d_min_mm <= reach:
+            t1_units = np.ones(grid.shape[0], dtype=np.bool_)
+        else:
+            grow = math.degrees(math.asin(reach / s.d_min_mm))
+            lo_e, hi_e = edges[0][:-1], edges[0][1:]
+            # angular distance (mod 180°) of each θ1 unit from [t1_min, t1_max]
+            centre, half = (s.t1_min_deg + s.t1_max_deg) / 2.0, (s.t1_max_deg - s.t1_min_deg) / 2.0
+            mid_e, half_e = (lo_e + hi_e) / 2.0, (hi_e - lo_e) / 2.0
+            gap = np.abs(np.mod(mid_e - centre + 90.0, 180.0) - 90.0) - half - half_e
+            t1_units = gap <= grow
+        blocked[t1_units] |= plane[0]
+    return blocked
+
+
+def _spheres(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
+    return _exact([enclosing_sphere(o) for o in obstacles], grid, model)
+
+
+def blocked_units(
+    obstacles: Sequence[Obstacle],
+    grid: JointGrid = JointGrid(),
+    model: RobotModel = RobotModel(),
+    method: Method | str = "exact",
+) -> BoolArray:
+    """BLOCKED units of the grid for the obstacles.
+
+    Args:
+        obstacles: obstacle models (empty: nothing blocked).
+        grid: the joint grid.
+        model: the robot's radii (margin included).
+        method: "exact" (conservative, gap-free, default), "slices" (§4.7) or "spheres" (§4.6).
+
+    Returns:
+        Boolean array of `grid.shape`, axes (θ1, θ2, θ3); True = BLOCKED.
+
+    Raises:
+        ValueError: unknown method, or a model that cannot represent an obstacle.
+    """
+    if method == "exact":
+        return _exact(obstacles, grid, model)
+    if method == "slices":
+        return _slices(obstacles, grid, model)
+    if method == "spheres":
+        return _spheres(obstacles, grid, model)
+    raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")

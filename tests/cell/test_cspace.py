@@ -1,0 +1,137 @@
+"""The C-space transform against a brute-force reference: dense sampling inside units."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cell.cspace import METHODS, blocked_units, enclosing_sphere, slice_model
+from cell.grid import JointGrid
+from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Sphere
+from cell.robot import RobotModel, link_points
+from cell.scene import load_scene
+
+log = logging.getLogger(__name__)
+
+MODEL = RobotModel()
+ROOT = Path(__file__).resolve().parents[2] / "scenes"
+SCENES = sorted(ROOT.rglob("*.toml"))
+RADII = np.array([MODEL.upper_arm_radius_mm] * 16 + [MODEL.forearm_radius_mm] * 17)
+
+
+def _reference_clearance(q: np.ndarray, obstacles: list[Obstacle]) -> np.ndarray:
+    """Independent of cell.collision: 33 points along the links plus the gripper sphere."""
+    pts = link_points(q, per_link=16)  # (n, 33, 3), origin .. fore-tip
+    out = np.full(q.shape[0], np.inf)
+    for o in obstacles:
+        sd = o.signed_distance(pts)
+        out = np.minimum(out, (sd - RADII).min(axis=1))
+        out = np.minimum(out, sd[:, -1] - MODEL.gripper_radius_mm)
+    return out
+
+
+def _reference_blocked(obstacles: list[Obstacle], grid: JointGrid, per_axis: int) -> np.ndarray:
+    """Units in which one of per_axis³ sampled configurations (corners included) touches.
+
+    Only units whose node clearance is below 45 mm are sampled: in a unit of at most 5°
+    no point of the arm moves more than 2.5° × (380 + 380 + 160) mm ≈ 40 mm.
+    """
+    assert grid.step_deg <= 5.0 or per_axis >= 2
+    idx = np.indices(grid.shape).reshape(3, -1).T
+    nodes = grid.angles(idx)
+    reach = np.radians(grid.step_deg / 2) * (380 + 380 + 160)
+    near = _reference_clearance(nodes, obstacles) <= reach + 5.0
+    lo, hi = grid.unit_bounds(idx[near])
+    s = np.linspace(0.0, 1.0, per_axis)
+    frac = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)
+    blocked = np.zeros(grid.size, dtype=bool)
+    chunk = max(1, 200_000 // frac.shape[0])
+    near_idx = np.flatnonzero(near)
+    for i in range(0, near_idx.size, chunk):
+        sl = slice(i, i + chunk)
+        q = lo[sl, None, :] + frac[None] * (hi[sl] - lo[sl])[:, None, :]
+        c = _reference_clearance(q.reshape(-1, 3), obstacles).reshape(q.shape[0], -1)
+        blocked[near_idx[sl]] = (c <= 0.0).any(axis=1)
+    return blocked.reshape(grid.shape)
+
+
+def _check(obstacles: list[Obstacle], grid: JointGrid, per_axis: int, method: str = "exact") -> float:
+    ours = blocked_units(obstacles, grid, MODEL, method)
+    ref = _reference_blocked(obstacles, grid, per_axis)
+    false_clear = ref & ~ours
+    assert not false_clear.any(), f"{method}: {false_clear.sum()} false-CLEAR units, e.g. {np.argwhere(false_clear)[:3]}"
+    over = float((ours & ~ref).sum() / max(1, ours.sum()))
+    log.info("%s %s: %d blocked, reference %d, over-blocked %.1f %%", method, obstacles, ours.sum(), ref.sum(), 100 * over)
+    return over
+
+
+COARSE = JointGrid(10.0)
+
+
+@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+def test_shipped_scene_has_no_false_clear(path: Path) -> None:
+    over = _check(list(load_scene(path).obstacles), COARSE, per_axis=5)
+    assert over < 0.25
+
+
+def test_fig4_5_at_5_degrees_all_methods() -> None:
+    obstacles = list(load_scene(ROOT / "fig4_5_upright_cylinder.toml").obstacles)
+    grid = JointGrid(5.0)
+    overs = {m: _check(obstacles, grid, per_axis=5, method=m) for m in METHODS}
+    assert overs["exact"] < 0.08  # 125 samples per unit miss contacts: an upper estimate
+    assert overs["exact"] < overs["spheres"] and overs["exact"] < overs["slices"]
+
+
+def _random_obstacle(rng: np.random.Generator) -> Obstacle:
+    x, y = rng.uniform(-200, 200), rng.uniform(190, 390)
+    kind = rng.integers(4)
+    if kind == 0:
+        return Cylinder((x, y), rng.uniform(20, 90), rng.uniform(30, 250))
+    if kind == 1:
+        return Cylinder((x, y), rng.uniform(20, 60), rng.uniform(60, 160), axis=str(rng.choice(["x", "y"])))  # type: ignore[arg-type]
+    if kind == 2:
+        return Box((x, y), tuple(rng.uniform(20, 120, size=3)), yaw_deg=rng.uniform(-90, 90))  # type: ignore[arg-type]
+    return Sphere((x, y, rng.uniform(-200, 250)), rng.uniform(0, 60))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_scenes_have_no_false_clear(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    obstacles = [_random_obstacle(rng) for _ in range(rng.integers(1, 4))]
+    for method in METHODS:
+        _check(obstacles, COARSE, per_axis=4, method=method)
+
+
+def test_bench_half_space() -> None:
+    _check([HalfSpace()], COARSE, per_axis=4)
+
+
+def test_no_obstacles_and_bad_method() -> None:
+    assert not blocked_units([], COARSE).any()
+    with pytest.raises(ValueError, match="unknown method"):
+        blocked_units([Sphere((0, 300, 0), 10)], COARSE, method="octree")
+    with pytest.raises(ValueError, match="bounded obstacle"):
+        blocked_units([HalfSpace()], COARSE, method="slices")
+
+
+def test_models_contain_the_obstacle() -> None:
+    can = Cylinder((0.0, 310.0), 60.0, 140.0)
+    s = enclosing_sphere(can)
+    assert s.radius_mm == pytest.approx(np.hypot(30, 70))
+    sl = slice_model(can)
+    assert sl.d_min_mm == pytest.approx(280.0) and sl.d_max_mm == pytest.approx(np.hypot(30, 340))
+    assert sl.t1_min_deg < 90 < sl.t1_max_deg
+
+
+def test_rotating_an_obstacle_about_z_shifts_the_units() -> None:
+    """An upright cylinder turned by one step about the base axis blocks the same units, shifted."""
+    grid = JointGrid(10.0)
+    r = 300.0
+    a = np.radians([60.0, 70.0])
+    one = blocked_units([Cylinder((r * np.cos(a[0]), r * np.sin(a[0])), 60, 140)], grid)
+    two = blocked_units([Cylinder((r * np.cos(a[1]), r * np.sin(a[1])), 60, 140)], grid)
+    assert one.sum() > 0
+    np.testing.assert_array_equal(one[:-1], two[1:])
