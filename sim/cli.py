@@ -139,7 +139,6 @@ def sim_main(argv: list[str]) -> int:
     try:
         scenario = load_scenario(args.scenario)
         cfg = SimConfig(
-            scenario_path=args.scenario,
             rate_hz=args.rate_hz,
             speed=args.speed,
             lockstep_dt_s=args.lockstep_dt_s if args.lockstep else None,

@@ -31,12 +31,12 @@ import time
 from collections.abc import Sequence
 from contextlib import AsyncExitStack
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from cell.obstacles import Obstacle
 from protocol.bus import Bus
+from protocol.errors import TransportError
 from protocol.g64 import serve_register_map
 from protocol.g64.registers import ENCODER_ADDRESSES, READABLE
 from protocol.messages import Frame, Message, MotorCurrents, SimEvent
@@ -278,7 +278,6 @@ class SimConfig:
     """What `workcell sim` was asked to do.
 
     Args:
-        scenario_path: the scenario file.
         rate_hz: physics rate.
         speed: simulated seconds per wall second (1 = real time); ignored in lock-step.
         lockstep_dt_s: if set, lock-step: each controller cycle advances the world this much.
@@ -288,7 +287,6 @@ class SimConfig:
         chunk_s: simulated time stepped between two yields to the event loop.
     """
 
-    scenario_path: Path
     rate_hz: float = 1000.0
     speed: float = 1.0
     lockstep_dt_s: float | None = None
@@ -325,6 +323,7 @@ class Publisher:
         self.real_time = real_time
         self.epoch_s = epoch_s
         self.sent: dict[str, int] = {"frame": 0, "motor-currents": 0, "sim-event": 0}
+        self.failed = 0
 
     def stamp(self, t_sim_s: float) -> float:
         """The wall-clock time a message carries for simulated instant `t_sim_s`."""
@@ -370,12 +369,23 @@ async def _physics(cfg: SimConfig, world: SimWorld, sink: OutputSink) -> None:
             start -= delay  # do not sprint to catch up; keep the pace from here
         await asyncio.sleep(max(delay, 0.0))
     log.info("reached the duration %.3f s of simulated time", world.t_s)
+    await _drain(sink)
     raise Shutdown()
+
+
+async def _drain(sink: OutputSink, timeout_s: float = 5.0) -> None:
+    """Let the publisher send what is queued (the last frame too) before a planned stop."""
+    try:
+        async with asyncio.timeout(timeout_s):
+            await sink.queue.join()
+    except TimeoutError:
+        log.warning("stopping with %d outputs unsent", sink.queue.qsize())
 
 
 async def _until_duration(regmap: WorldRegisterMap) -> None:
     """Lock-step: the controller moves time; stop once it has moved it past the duration."""
     await regmap.finished.wait()
+    await _drain(regmap.offer)
     raise Shutdown()
 
 
@@ -386,7 +396,16 @@ def _print_device(path: str) -> None:
 
 async def _publish(publisher: Publisher, sink: OutputSink) -> None:
     while True:
-        await publisher.publish(await sink.queue.get())
+        item = await sink.queue.get()
+        try:
+            await publisher.publish(item)
+        except TransportError as err:  # a failed send loses that message, not the daemon
+            publisher.failed += 1
+            log.warning(
+                "could not send a %s: %s (%d lost)", type(item).__name__, err, publisher.failed
+            )
+        finally:
+            sink.queue.task_done()
 
 
 async def run(cfg: SimConfig, scenario: Scenario) -> None:

@@ -218,3 +218,10 @@ def test_every_scenario_renders_its_obstacles_where_they_are(path: Path) -> None
 
 def test_scenes_ship() -> None:
     assert len(SCENES) >= 5 and len(SCENARIOS) >= 5
+
+
+def test_the_bench_casts_no_silhouette() -> None:
+    from cell.obstacles import HalfSpace
+
+    cov = Camera(CAL, CameraNoise.clean()).coverage([HalfSpace()])
+    assert cov.max() == 0.0

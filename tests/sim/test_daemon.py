@@ -306,3 +306,46 @@ async def test_serial_g64_bridge_on_a_pty(tcp_port: int, tmp_path: Path) -> None
         assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0, (
             tmp_path / "sim.log"
         ).read_text()
+
+
+async def test_faster_than_real_time_stops_at_the_duration(tcp_port: int, tmp_path: Path) -> None:
+    """--speed 10 --duration 2: 2 simulated s in ~0.2 s, stamps on simulated time, exit 0 alone."""
+    path = tmp_path / "sc.toml"
+    path.write_text("seed = 4\n[camera]\nfps = 10\n")
+    bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
+    args = ["--scenario", str(path), "--speed", "10", "--duration", "2", *bus_args]
+    async with (
+        router(tcp_port),
+        ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t,
+    ):
+        vision = Bus(t, party="vision")
+        async with (
+            vision.subscribe(Code.FRAME, sender="sim", maxsize=64) as frames,
+            sim_process(args, tmp_path / "sim.log") as proc,
+        ):
+            got: list[Frame] = []
+            async with asyncio.timeout(TIMEOUT_S):
+                async for envelope in frames:
+                    assert isinstance(envelope.message, Frame)
+                    got.append(envelope.message)
+                    if envelope.message.seq == 21:  # the frame at t = 2.0 s
+                        break
+            assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == 0
+    seqs = [f.seq for f in got]
+    assert seqs == sorted(seqs) and seqs[-1] == 21
+    gaps = np.diff([f.t for f in got]) / np.diff(seqs)
+    np.testing.assert_allclose(gaps, 0.1, atol=1e-6)
+
+
+def test_sim_cli_refuses_bad_input_clearly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sim.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[event]]\nt_s = 1.0\nremove = "ghost"\n')
+    assert main(["sim", "--scenario", str(bad)]) == 2
+    assert "no obstacle named 'ghost'" in capsys.readouterr().err
+    assert main(["sim", "--scenario", str(tmp_path / "missing.toml")]) == 2
+    with pytest.raises(SystemExit):
+        main(["sim", "--scenario", str(bad), "--speed", "0"])

@@ -191,3 +191,29 @@ def test_bad_files(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"bad\.toml"):
         bad.write_text("seed = -3\n")
         load_scenario(bad)
+
+
+def test_a_scenario_can_start_from_a_scene_file(tmp_path: Path) -> None:
+    scene = ROOT / "scenes" / "two_obstacles.toml"
+    doc = tmp_path / "sc.toml"
+    doc.write_text(
+        f'scene = "{scene}"\n[[event]]\nt_s = 2.0\nmove = "beer can upright"\nby_mm = [10.0, 0.0]\n'
+    )
+    sc = load_scenario(doc)
+    names = [o.name for o in sc.obstacles_at(0.0)]
+    assert names == ["matchbox flat", "beer can upright"]
+    assert sc.obstacles_at(3.0)[1].centre_mm == (-140.0, 230.0)  # type: ignore[union-attr]
+    # A relative path is looked up next to the scenario.
+    (tmp_path / "scene.toml").write_text(scene.read_text())
+    doc.write_text('scene = "scene.toml"\n')
+    assert len(load_scenario(doc).initial) == 2
+
+
+def test_bench_and_slices_cannot_move() -> None:
+    from cell.obstacles import HalfSpace, Slice
+    from sim.scenario import translate_xy
+
+    with pytest.raises(ValueError, match="cannot be moved"):
+        translate_xy(Slice(60.0, 100.0, 200.0, 300.0, 100.0, name="s"), (1.0, 0.0))
+    with pytest.raises(ValueError, match="cannot be moved"):
+        translate_xy(HalfSpace(), (1.0, 0.0))
