@@ -1,0 +1,50 @@
+"""The planner daemon: one TaskGroup around the Overseer's loops (STYLE.md "Async structure")."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+from cell.grid import JointGrid
+from cell.obstacles import HalfSpace
+from cell.static_env import static_blocked
+from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from services.planner.config import PlannerConfig
+from services.planner.overseer import Overseer
+from services.planner.world import WorldModel
+
+log = logging.getLogger(__name__)
+
+
+def static_world(cfg: PlannerConfig) -> WorldModel:
+    """The world before vision has spoken: the cached static environment (§6.6)."""
+    grid = JointGrid(cfg.step_deg)
+    t0 = time.perf_counter()
+    units = static_blocked(grid, cfg.robot, cfg.static_file, cfg.cache_dir)
+    log.info("static environment: %d BLOCKED units of %d at %g° (%.0f ms)",
+             int(units.sum()), grid.size, grid.step_deg, 1e3 * (time.perf_counter() - t0))
+    return WorldModel.static_only(grid, units, (HalfSpace(),), cfg.robot)
+
+
+async def run(cfg: PlannerConfig, world: WorldModel | None = None) -> None:
+    """Run until SIGINT/SIGTERM.
+
+    Args:
+        cfg: the configuration (cfg.bus: the bus settings).
+        world: a prepared static world (default: built from cfg, off the loop).
+    """
+    base = world if world is not None else await asyncio.to_thread(static_world, cfg)
+    async with open_bus(cfg.bus, "planner") as bus, bus.announce():
+        overseer = Overseer(cfg, bus, base)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(wait_for_signals(), name="planner.signals")
+                tg.create_task(overseer.run_vision(), name="planner.vision")
+                tg.create_task(overseer.run_tasks(), name="planner.tasks")
+                tg.create_task(overseer.run_controller(), name="planner.controller")
+                tg.create_task(overseer.run_currents(), name="planner.currents")
+                tg.create_task(overseer.run_replan(), name="planner.replan")
+                log.info("planner ready (%s planner, %s metric, %g° grid)", cfg.planner, cfg.metric.value, cfg.step_deg)
+        except* Shutdown:
+            log.info("planner stopped: %s", overseer.stats)

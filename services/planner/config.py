@@ -1,0 +1,127 @@
+"""The planner's configuration: frozen dataclasses, read from TOML, checked on load.
+
+    [planner]    grid step, static environment, planner family and metric, §6.5 spacing,
+                 approach speed, timeouts, collision policy
+    [robot]      the collision model's radii (margin included, §3.6)
+    [timing]     the time model (services.planner.timing)
+    [peaks]      the Peak Detector's thresholds (§7.3–7.4)
+    [adaption]   how far each repetition changes the look-up tables (§7.3)
+
+Every field has a default, so an empty file (or none) is valid.  Unknown sections or keys
+are errors naming the table and key, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cell.robot import RobotModel
+from services.planner.adapter import CurrentAdaptionConfig
+from services.planner.peaks import PeakConfig
+from services.planner.search import Metric
+from services.planner.timing import TimingConfig
+
+PLANNERS = ("global", "local")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Everything the planner daemon and `workcell plan` need.
+
+    Args:
+        step_deg: joint grid spacing (§6.4: 5°).
+        static_file: polyhedra of the static environment (None: the bench top alone, §6.6).
+        cache_dir: where the static environment's BLOCKED units are cached.
+        planner: "global" (grid search, §6.4) or "local" (heuristic, §6.3).
+        metric: "l1" (total joint movement) or "time" (largest joint move / joint speed).
+        intermediate_step_deg: §6.5 spacing of the configurations sent to the controller.
+        approach_speed: speed scale of the last approach / first retreat move (§6.2: 1/3).
+        adapt_rules: apply the §8.6 rules to every planned path.
+        stop_on_unexpected_transient: also STOP on a transient no NEW-DEMAND explains (§7.4c);
+            off by default because noise caused false stops (§7.5).
+        reply_timeout_s: deadline of every bus wait (task CLI, sends).
+        robot: the collision model.
+        timing: the time model.
+        peaks: Peak Detector thresholds.
+        adaption: §7.3 LUT adaption steps.
+        bus: the bus settings (`protocol.runtime.add_bus_arguments` names).
+    """
+
+    step_deg: float = 5.0
+    static_file: Path | None = None
+    cache_dir: Path | None = None
+    planner: str = "global"
+    metric: Metric = Metric.L1
+    intermediate_step_deg: float = 5.0
+    approach_speed: float = 1.0 / 3.0
+    adapt_rules: bool = True
+    stop_on_unexpected_transient: bool = False
+    reply_timeout_s: float = 5.0
+    robot: RobotModel = field(default_factory=RobotModel)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    peaks: PeakConfig = field(default_factory=PeakConfig)
+    adaption: CurrentAdaptionConfig = field(default_factory=CurrentAdaptionConfig)
+    bus: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner.planner must be one of {PLANNERS}, got {self.planner!r}")
+        for name in ("step_deg", "intermediate_step_deg", "reply_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"planner.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 < self.approach_speed <= 1:
+            raise ValueError(f"planner.approach_speed must be in (0, 1], got {self.approach_speed!r}")
+
+
+_SECTIONS: dict[str, type[Any]] = {
+    "robot": RobotModel,
+    "timing": TimingConfig,
+    "peaks": PeakConfig,
+    "adaption": CurrentAdaptionConfig,
+}
+
+
+def _build(cls: type[Any], table: dict[str, Any], where: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ValueError(f"[{where}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"[{where}]: {err}") from err
+
+
+def parse_config(data: dict[str, Any]) -> PlannerConfig:
+    """A config from a parsed TOML document; ValueError names the table and key on bad input."""
+    unknown = sorted(set(data) - {"planner", *_SECTIONS})
+    if unknown:
+        raise ValueError(f"unknown table(s) {', '.join(unknown)}; known: planner, {', '.join(_SECTIONS)}")
+    top = dict(data.get("planner", {}))
+    for key in ("static_file", "cache_dir"):
+        if top.get(key) is not None:
+            top[key] = Path(top[key])
+    if "metric" in top:
+        try:
+            top["metric"] = Metric(top["metric"])
+        except ValueError:
+            raise ValueError(f"[planner]: metric must be one of {[m.value for m in Metric]}") from None
+    sections = {name: _build(cls, dict(data.get(name, {})), name) for name, cls in _SECTIONS.items()}
+    return _build(PlannerConfig, {**top, **sections}, "planner")  # type: ignore[no-any-return]
+
+
+def load_config(path: str | Path | None) -> PlannerConfig:
+    """Read a TOML file (None: all defaults)."""
+    if path is None:
+        return PlannerConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ValueError(f"cannot read planner config {p}: {err}") from err
+    return parse_config(data)

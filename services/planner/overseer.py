@@ -1,0 +1,322 @@
+"""The Overseer (§3.3, fig 3.11): hands paths to the controller and watches them being followed.
+
+It owns the planner daemon's state and reacts to five streams:
+
+* vision: SOF / BLOCKED… / EOF transfers build a new `WorldModel` (swapped atomically —
+  one reference assignment on the loop); ENVIRONMENT-CHANGED and every new world model
+  trigger a re-plan of the active task from the arm's current configuration;
+* operator: TASK → feasibility → plan → TASK-RESULT to the sender and a locus to the
+  controller (SOF / TRAJECTORY… / EOF);
+* controller: STATE (the arm's configuration), NEW-DEMAND (markers for the Peak Detector),
+  VIA-POINT (the end of a repetition: §7.3 adaption and the next repetition), COLLISION;
+* motor currents: the Peak Detector; a collision sends STOP (§7.4 a).
+
+Planning runs in a worker thread (`asyncio.to_thread`) so the loop keeps serving the bus.
+Bad input is logged, counted in `stats` and changes nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import Counter
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from protocol.bus import Bus, Envelope
+from protocol.codes import Code
+from protocol.errors import DecodeError, WorkcellError
+from protocol.messages import (
+    CONTENT_BLOCKED,
+    CONTENT_TRAJECTORY,
+    Collision,
+    EnvironmentChanged,
+    LutChange,
+    MoveFlags,
+    MotorCurrents,
+    NewDemand,
+    Q,
+    State,
+    Stop,
+    Task,
+    TaskResult,
+    ViaPoint,
+)
+from protocol.transfer import TransferReceiver, decode_blocked, encode_locus
+from services.planner.adapter import CurrentAdapter
+from services.planner.config import PlannerConfig
+from services.planner.peaks import PeakDetector
+from services.planner.search import NoPath
+from services.planner.tasks import TaskPlan, TaskPlanner
+from services.planner.world import Infeasible, WorldModel
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ActiveTask:
+    """The task being executed: what was asked, the plan in force, and what is learned."""
+
+    task: Task
+    sender: str
+    plan: TaskPlan
+    path_id: int
+    locus_moves: int
+    task_moves: tuple[int, ...]  # locus move number that ends at each task point (after the first)
+    adapter: CurrentAdapter
+    repetitions_done: int = 0
+    start_deg: Q | None = None
+    passed: int = 0  # task points (via points, GOAL) the arm has passed
+    passed_base: int = 0  # ... before the current locus began
+
+
+@dataclass
+class OverseerStats:
+    """Counters the daemon logs and tests read."""
+
+    worlds: int = 0
+    plans: int = 0
+    loci: int = 0
+    refused: int = 0
+    stops: int = 0
+    lut_changes: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+
+
+class Overseer:
+    """The planner daemon's brain; `run_*` coroutines are the TaskGroup's tasks."""
+
+    def __init__(self, cfg: PlannerConfig, bus: Bus, world: WorldModel) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.world = world
+        self.stats = OverseerStats()
+        self.current_deg: Q | None = None
+        self.active: ActiveTask | None = None
+        self.detector = PeakDetector(cfg.peaks)
+        self._receiver = TransferReceiver(CONTENT_BLOCKED)
+        self._replan = asyncio.Event()
+        self._path_ids = 0
+        self._demand_move = -1
+        self.world_changed = asyncio.Condition()
+
+    def _reject(self, reason: str, detail: object) -> None:
+        self.stats.rejected[reason] += 1
+        log.warning("rejected input (%s): %s", reason, detail)
+
+    # ----------------------------------------------------------------- vision
+
+    async def run_vision(self) -> None:
+        """Transfers of BLOCKED units and ENVIRONMENT-CHANGED from vision."""
+        codes = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE, Code.ENVIRONMENT_CHANGED)
+        async with self.bus.subscribe(*codes, sender="vision", maxsize=4096) as inbox:
+            async for env in inbox:
+                if isinstance(env.message, EnvironmentChanged):
+                    log.info("environment changed (%s): re-planning", env.message.reason)
+                    self._replan.set()
+                    continue
+                body = self._receiver.offer(env.message)
+                if body is not None:
+                    await self._apply_transfer(body)
+
+    async def _apply_transfer(self, body: bytes) -> None:
+        grid = self.world.grid
+        if body == b"":
+            units = grid.empty()  # SOF then EOF: no obstacles, all clear (§3.4)
+        else:
+            try:
+                step_deg, units = decode_blocked(body)
+            except DecodeError as err:
+                self._reject("bad blocked body", err)
+                return
+            if abs(step_deg - grid.step_deg) > 1e-9 or units.shape != grid.shape:
+                self._reject("grid mismatch", f"transfer at {step_deg}° {units.shape}, planner grid {grid.step_deg}° {grid.shape}")
+                return
+        self.world = self.world.with_vision(units, self.world.version + 1)
+        self.stats.worlds += 1
+        log.info("world model %d: %d dynamic BLOCKED units", self.world.version, int(units.sum()))
+        async with self.world_changed:
+            self.world_changed.notify_all()
+        self._replan.set()
+
+    # ----------------------------------------------------------------- tasks
+
+    async def run_tasks(self) -> None:
+        """TASK messages from anyone (the operator's `workcell task`)."""
+        async with self.bus.subscribe(Code.TASK, maxsize=64) as inbox:
+            async for env in inbox:
+                await self._on_task(env)
+
+    async def _on_task(self, env: Envelope) -> None:
+        task = env.message
+        assert isinstance(task, Task)
+        sender = env.key.sender
+        planner = TaskPlanner(self.cfg, self.world)
+        try:
+            plan = await asyncio.to_thread(planner.plan, task, self.current_deg)
+        except (Infeasible, NoPath) as err:
+            self.stats.refused += 1
+            log.info("task %d refused: %s", task.task_id, err)
+            await self._send(sender, TaskResult(task.task_id, False, str(err)))
+            return
+        start = self.current_deg if task.start_deg is None else task.start_deg
+        vital = tuple(task.vital) if task.vital else (True,) * (len(task.via_deg) + 1)
+        self.active = ActiveTask(task, sender, plan, 0, 0, (), CurrentAdapter(vital, self.cfg.adaption), 0, start)
+        await self._send_plan(plan)
+        await self._send(
+            sender,
+            TaskResult(
+                task.task_id, True, "", tuple(_q(p) for p in plan.path_deg), plan.motion_time_s, plan.plan_ms
+            ),
+        )
+
+    async def _send_plan(self, plan: TaskPlan, passed: int = 0) -> None:
+        """Send a plan as the controller's next locus, with the flag bytes the adapter learned.
+
+        Args:
+            passed: task points already behind the arm (a re-plan covers only the rest).
+        """
+        active = self.active
+        assert active is not None
+        self._path_ids += 1
+        locus = plan.locus(self._path_ids, self.cfg.intermediate_step_deg)
+        ends = plan.task_moves(self.cfg.intermediate_step_deg)[plan.lead:]
+        learned = {move: active.adapter.flags(passed + k) for k, move in enumerate(ends)}
+        locus = replace(
+            locus,
+            moves=tuple(
+                replace(m, flags=learned[i]) if learned.get(i, MoveFlags.VITAL) != MoveFlags.VITAL
+                and not m.flags & MoveFlags.VITAL else m
+                for i, m in enumerate(locus.moves)
+            ),
+        )
+        active.plan, active.path_id, active.locus_moves = plan, locus.path_id, len(locus.moves)
+        active.task_moves, active.passed, active.passed_base = ends, passed, passed
+        await self.bus.send_transfer("controller", CONTENT_TRAJECTORY, encode_locus(locus))
+        self.stats.plans += 1
+        self.stats.loci += 1
+        log.info("locus %d: %d moves, %.2f s of motion, planned in %.1f ms",
+                 locus.path_id, len(locus.moves), plan.motion_time_s, plan.plan_ms)
+
+    async def run_replan(self) -> None:
+        """Re-plan the active task whenever the world changes (coalescing bursts)."""
+        while True:
+            await self._replan.wait()
+            self._replan.clear()
+            active = self.active
+            if active is None or self.current_deg is None:
+                continue
+            remaining = _remaining(active)
+            if remaining is None:
+                continue  # the GOAL is reached; nothing left to re-plan
+            planner = TaskPlanner(self.cfg, self.world)
+            try:
+                plan = await asyncio.to_thread(planner.plan, remaining, self.current_deg)
+            except (Infeasible, NoPath) as err:
+                log.warning("re-plan of task %d failed: %s", active.task.task_id, err)
+                await self._send(active.sender, TaskResult(active.task.task_id, False, f"re-plan failed: {err}"))
+                self.active = None
+                continue
+            await self._send_plan(plan, active.passed)
+
+    # ----------------------------------------------------------------- controller
+
+    async def run_controller(self) -> None:
+        """STATE, NEW-DEMAND, VIA-POINT and COLLISION from the controller."""
+        codes = (Code.STATE, Code.NEW_DEMAND, Code.VIA_POINT, Code.COLLISION)
+        async with self.bus.subscribe(*codes, sender="controller", maxsize=1024) as inbox:
+            async for env in inbox:
+                msg = env.message
+                if isinstance(msg, State):
+                    self.current_deg = msg.q_deg
+                elif isinstance(msg, NewDemand):
+                    self.detector.new_demand(msg.move, msg.t)
+                    self._demand_move = msg.move if self.active and msg.path_id == self.active.path_id else -1
+                elif isinstance(msg, ViaPoint):
+                    self.current_deg = msg.q_deg
+                    await self._on_via_point(msg)
+                elif isinstance(msg, Collision):
+                    await self._on_collision(msg)
+
+    async def _on_via_point(self, msg: ViaPoint) -> None:
+        active = self.active
+        if active is None or msg.path_id != active.path_id:
+            return
+        active.passed = max(active.passed, sum(1 for m in active.task_moves if m <= msg.move) + active.passed_base)
+        if msg.move != active.locus_moves - 1:
+            return
+        active.repetitions_done += 1
+        changes = active.adapter.end_repetition()
+        if active.repetitions_done >= active.task.repeat:
+            log.info("task %d done after %d repetition(s)", active.task.task_id, active.repetitions_done)
+            self.active = None
+            return
+        again = replace(active.task, start_deg=active.start_deg)
+        planner = TaskPlanner(self.cfg, self.world)
+        try:
+            plan = await asyncio.to_thread(planner.plan, again, self.current_deg)
+        except (Infeasible, NoPath) as err:
+            await self._send(active.sender, TaskResult(active.task.task_id, False, f"repetition failed: {err}"))
+            self.active = None
+            return
+        await self._send_plan(plan)
+        for change in changes:  # move numbers of the new locus
+            if change.move < len(active.task_moves):
+                await self._send("controller", replace(change, move=active.task_moves[change.move]))
+                self.stats.lut_changes += 1
+
+    async def _on_collision(self, msg: Collision) -> None:
+        log.warning("collision reported by %s on joint %d: %s", msg.detector, msg.joint, msg.reason)
+        if self.active is not None:
+            await self._send(self.active.sender, TaskResult(self.active.task.task_id, False, f"collision: {msg.reason}"))
+            self.active = None
+
+    # ----------------------------------------------------------------- currents
+
+    async def run_currents(self) -> None:
+        """Motor currents → Peak Detector → transient markers and collision STOPs."""
+        async with self.bus.subscribe(Code.MOTOR_CURRENTS, maxsize=256) as inbox:
+            async for env in inbox:
+                msg = env.message
+                assert isinstance(msg, MotorCurrents)
+                try:
+                    events = self.detector.feed(msg.t0, msg.rate_hz, msg.samples)
+                except ValueError as err:
+                    self._reject("bad motor currents", err)
+                    continue
+                for e in events:
+                    if e.kind == "transient" and self.active is not None and self._demand_move >= 0:
+                        self.active.adapter.marker(_task_move(self.active, self._demand_move), e.joint, e.marker)
+                    elif e.kind == "collision" and (e.reason == "level" or self.cfg.stop_on_unexpected_transient):
+                        self.stats.stops += 1
+                        await self._send("controller", Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"))
+
+    async def _send(self, recipient: str, msg: TaskResult | Stop | LutChange) -> None:
+        try:
+            async with asyncio.timeout(self.cfg.reply_timeout_s):
+                await self.bus.send(recipient, msg)
+        except (TimeoutError, WorkcellError) as err:
+            log.error("could not send %s to %s: %s", msg.code.value, recipient, err)
+
+
+def _q(p: np.ndarray) -> Q:
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def _task_move(active: ActiveTask, locus_move: int) -> int:
+    """The task move (0 = to the first task point) a locus move belongs to."""
+    for k, end in enumerate(active.task_moves):
+        if locus_move <= end:
+            return k
+    return len(active.task_moves)
+
+
+def _remaining(active: ActiveTask) -> Task | None:
+    """The active task from where the arm is now: its via points not yet passed, then GOAL."""
+    task = active.task
+    n_via = len(task.via_deg)
+    if active.passed > n_via:
+        return None
+    vital = task.vital[active.passed:] if task.vital else ()
+    return replace(task, start_deg=None, via_deg=task.via_deg[active.passed:], vital=vital, repeat=1)

@@ -1,0 +1,172 @@
+"""The Peak Detector (§7.3–7.4): current transients and collisions from joint motor currents.
+
+Transients (§7.3): four consecutive samples varying monotonically (the three forward
+differences ∇i1, ∇i2, ∇i3 of one sign) with the gradient over the four samples
+|∇T| = |Σ∇in| above the gradient constant kg.  The sign of ∇T is the transient marker
+Tm = ±1 of the move in progress (the direction of the actuator drive).  A run of
+overlapping windows counts as one transient.  Noise that flips the sign of a difference
+breaks the run, so the window is re-tried on the next samples (§7.3: "a recalculation
+took place in the next pass").
+
+Collisions (§7.4):
+
+* (a) by level: a counter of consecutive samples with |i| above the set level, reset by a
+  reading below it; reaching the set number of readings is a collision.  Within the
+  demand window after a NEW-DEMAND the level is raised by `demand_level_factor`, because
+  starting and reversing joints draw large currents;
+* (c) as the Overseer did: a transient that follows no NEW-DEMAND marker within the window
+  is unexpected — a collision.
+
+Samples arrive in batches (MOTOR-CURRENTS); the last three samples and the counters are
+carried across batches so that a transient or a level run split between batches is found.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class PeakConfig:
+    """Thresholds of the Peak Detector (all configuration, §7.3–7.4).
+
+    Args:
+        gradient_a: kg, the gradient constant over four samples, amperes.
+        level_a: |VLevel|, the set current level for collisions, amperes.
+        level_count: Rtotalcount, readings above the level before a collision is assumed.
+        demand_window_s: how long after a NEW-DEMAND transients are expected.
+        demand_level_factor: the level is this much higher inside the demand window.
+        demand_lead_s: the window opens this long before the marker's time stamp (the
+            marker and the currents travel separately).
+    """
+
+    gradient_a: float = 0.25
+    level_a: float = 1.5
+    level_count: int = 5
+    demand_window_s: float = 0.25
+    demand_level_factor: float = 2.0
+    demand_lead_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.gradient_a <= 0 or self.level_a <= 0 or self.level_count < 1:
+            raise ValueError("gradient_a and level_a must be > 0 and level_count >= 1")
+        if self.demand_window_s < 0 or self.demand_level_factor < 1:
+            raise ValueError("demand_window_s must be >= 0 and demand_level_factor >= 1")
+
+
+@dataclass(frozen=True, slots=True)
+class PeakEvent:
+    """What the detector found.
+
+    Args:
+        kind: "transient" (expected: follows a NEW-DEMAND) or "collision".
+        joint: 0 base, 1 shoulder, 2 elbow.
+        t: time of the sample that completed the detection.
+        marker: the transient marker Tm (+1 / −1), 0 for level collisions.
+        move: the move of the latest NEW-DEMAND (−1 if none).
+        reason: for collisions, "level" or "unexpected transient".
+    """
+
+    kind: str
+    joint: int
+    t: float
+    marker: int
+    move: int
+    reason: str = ""
+
+
+def _run_lengths(over: npt.NDArray[np.bool_], carry: int) -> npt.NDArray[np.int64]:
+    """Length of the run of True ending at each sample; the run before the batch was `carry` long."""
+    idx = np.arange(1, len(over) + 1)
+    last_false = np.maximum.accumulate(np.where(~over, idx, 0))
+    runs = idx - last_false
+    runs[last_false == 0] += carry
+    return runs
+
+
+class PeakDetector:
+    """Streaming detector over the three joint currents."""
+
+    def __init__(self, cfg: PeakConfig, joints: int = 3) -> None:
+        self.cfg = cfg
+        self.joints = joints
+        self._tail = np.zeros((0, joints))
+        self._tail_t = np.zeros(0)
+        self._in_run = np.zeros(joints, dtype=np.int64)  # sign of the transient run in progress
+        self._level_run = np.zeros(joints, dtype=np.int64)
+        self._demand_t = -np.inf
+        self._move = -1
+        self.counts = {"transient": 0, "collision": 0}
+
+    def new_demand(self, move: int, t: float) -> None:
+        """The controller generated a new destination (NEW-DEMAND marker)."""
+        self._demand_t = t
+        self._move = move
+
+    def _expected(self, t: FloatArray) -> npt.NDArray[np.bool_]:
+        return (t >= self._demand_t - self.cfg.demand_lead_s) & (t <= self._demand_t + self.cfg.demand_window_s)
+
+    def feed(self, t0: float, rate_hz: float, samples: npt.ArrayLike) -> list[PeakEvent]:
+        """Process one batch of samples (rows t0 + i / rate_hz, one column per joint)."""
+        s = np.asarray(samples, dtype=np.float64).reshape(-1, self.joints)
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if not np.all(np.isfinite(s)):
+            raise ValueError("motor currents must be finite")
+        t_new = t0 + np.arange(len(s)) / rate_hz
+        events = self._levels(t_new, s) + self._transients(t_new, s)
+        keep = min(3, len(self._tail) + len(s))
+        self._tail = np.vstack([self._tail, s])[-keep:] if keep else self._tail
+        self._tail_t = np.concatenate([self._tail_t, t_new])[-keep:] if keep else self._tail_t
+        for e in events:
+            self.counts[e.kind] += 1
+            if e.kind == "collision":
+                log.warning("collision on joint %d at t=%.3f: %s", e.joint, e.t, e.reason)
+        return sorted(events, key=lambda e: e.t)
+
+    def _levels(self, t: FloatArray, s: FloatArray) -> list[PeakEvent]:
+        level = np.where(self._expected(t), self.cfg.level_a * self.cfg.demand_level_factor, self.cfg.level_a)
+        over = np.abs(s) > level[:, np.newaxis]
+        events: list[PeakEvent] = []
+        for j in range(self.joints):
+            runs = _run_lengths(over[:, j], int(self._level_run[j]))
+            for i in np.flatnonzero(runs == self.cfg.level_count):
+                events.append(PeakEvent("collision", j, float(t[i]), 0, self._move, "level"))
+            if len(runs):
+                self._level_run[j] = int(runs[-1])
+        return events
+
+    def _transients(self, t_new: FloatArray, s_new: FloatArray) -> list[PeakEvent]:
+        s = np.vstack([self._tail, s_new])
+        t = np.concatenate([self._tail_t, t_new])
+        if len(s) < 4:
+            return []
+        d = np.diff(s, axis=0)
+        sign = np.sign(d)
+        mono = (sign[:-2] == sign[1:-1]) & (sign[1:-1] == sign[2:]) & (sign[2:] != 0)
+        grad = s[3:] - s[:-3]  # ∇T = Σ of the three differences
+        hit = mono & (np.abs(grad) > self.cfg.gradient_a)
+        marker = np.where(hit, np.sign(grad), 0).astype(np.int64)
+        t_end = t[3:]
+        events: list[PeakEvent] = []
+        for j in range(self.joints):
+            # One event per run of windows with the same marker; a run may continue from the last batch.
+            prev = np.concatenate([[self._in_run[j]], marker[:-1, j]])
+            starts = np.flatnonzero((marker[:, j] != 0) & (marker[:, j] != prev))
+            for i in starts:
+                te = float(t_end[i])
+                m = int(marker[i, j])
+                if self._expected(np.array([te]))[0]:
+                    events.append(PeakEvent("transient", j, te, m, self._move))
+                else:
+                    events.append(PeakEvent("collision", j, te, m, self._move, "unexpected transient"))
+            self._in_run[j] = int(marker[-1, j])
+        return events
