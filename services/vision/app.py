@@ -36,7 +36,7 @@ from protocol.runtime import Shutdown, open_bus, wait_for_signals
 from services.vision.config import VisionConfig
 from services.vision.core import FrameResult, VisionCore, build_recogniser, default_calibration
 from services.vision.dataproc import DataProcessor
-from services.vision.pipeline import FrameError, calibration_scan
+from services.vision.pipeline import FrameError, bench_window_px, calibration_scan
 from services.vision.sources import CameraImage, Source, open_source, read_image
 
 log = logging.getLogger(__name__)
@@ -50,7 +50,9 @@ def build_core(cfg: VisionConfig) -> VisionCore:
     calibration = default_calibration(cfg.camera.width_px, cfg.camera.height_px)
     reference = None
     if cfg.camera.reference_file is not None:
-        reference = calibration_scan([read_image(cfg.camera.reference_file)], cfg.pipeline)
+        window = bench_window_px(calibration, cfg.pipeline)
+        empty = read_image(cfg.camera.reference_file)
+        reference = calibration_scan([empty], cfg.pipeline, window)
     return VisionCore(cfg, calibration, build_recogniser(cfg), reference=reference)
 
 

@@ -74,15 +74,17 @@ class PipelineConfig:
         min_area_px: connected regions smaller than this are noise, not objects.
         black_level: Imin of the §5.2 stretch: the grey of a pixel whose back light is fully
             blocked (0 = an ideal camera; the threshold then sits a little past half cover).
-        bench_percentile: with no empty-bench reference (`detect` on a lone image), the
-            bench level is this percentile of the image itself.
+        bench_window_mm: the bench level around a pixel is the grey closing of the scan over
+            this window (wider than any obstacle); where the scan was darker than that (an
+            obstacle or the arm was already there), the reference takes the bench level,
+            so what stood there is seen.  The same gives `detect` its lone-image reference.
     """
 
     median_ksize: int = 3
     threshold: int = 128
     min_area_px: int = 12
     black_level: int = 0
-    bench_percentile: float = 99.0
+    bench_window_mm: float = 200.0
 
     def __post_init__(self) -> None:
         if self.median_ksize < 1 or self.median_ksize % 2 == 0:
@@ -93,8 +95,8 @@ class PipelineConfig:
             raise ValueError("min_area_px must be >= 1")
         if not 0 <= self.black_level < 250:
             raise ValueError(f"black_level must be in 0..249, got {self.black_level}")
-        if not 50.0 <= self.bench_percentile <= 100.0:
-            raise ValueError(f"bench_percentile must be in [50, 100], got {self.bench_percentile}")
+        if not self.bench_window_mm > 0.0:
+            raise ValueError(f"bench_window_mm must be > 0, got {self.bench_window_mm}")
 
 
 @dataclass(frozen=True, slots=True)

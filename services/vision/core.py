@@ -30,10 +30,10 @@ from services.vision.pipeline import (
     Reference,
     RegionFinder,
     as_gray,
+    bench_window_px,
     calibration_scan,
     check_size,
     segment,
-    self_reference,
 )
 from services.vision.templates import Recogniser, load_templates
 from services.vision.tracker import Change, ChangeDetector, Detection
@@ -109,6 +109,7 @@ class VisionCore:
         self.cfg = cfg
         self.calibration = calibration
         self.finder = RegionFinder(calibration, cfg.pipeline)
+        self.window_px = bench_window_px(calibration, cfg.pipeline)
         self.recogniser = recogniser
         self.masker = ArmMasker(calibration, model or RobotModel(), cfg.events.arm_margin_mm)
         self.detector = ChangeDetector(cfg.events)
@@ -170,7 +171,7 @@ class VisionCore:
         if self.reference is None:
             self._scan.append(img)
             if len(self._scan) >= self.cfg.camera.calibration_frames:
-                self._set_reference(calibration_scan(self._scan, self.cfg.pipeline))
+                self._set_reference(calibration_scan(self._scan, self.cfg.pipeline, self.window_px))
                 self._scan = []
             return None
         start = time.perf_counter()
@@ -210,18 +211,15 @@ def detect_image(
     Args:
         image: the frame.
         cfg: pipeline and recognition settings.
-        reference: the empty bench; None = a uniformly lit bench (`self_reference`).
+        reference: the empty bench; None = the bench level estimated from the image itself.
         recogniser: None = the configured template file.
     """
     rec = build_recogniser(cfg) if recogniser is None else recogniser
     start = time.perf_counter()
     img = as_gray(image)
     calibration = default_calibration(img.shape[1], img.shape[0])
-    ref = (
-        self_reference(img, cfg.pipeline)
-        if reference is None
-        else calibration_scan([reference], cfg.pipeline)
-    )
+    window = bench_window_px(calibration, cfg.pipeline)
+    ref = calibration_scan([img if reference is None else reference], cfg.pipeline, window)
     finder = RegionFinder(calibration, cfg.pipeline)
     detections = describe(segment(img, ref, cfg.pipeline), finder, rec)
     return detections, time.perf_counter() - start

@@ -220,12 +220,25 @@ def check_size(img: Image, shape: tuple[int, int]) -> Image:
     return img
 
 
-def calibration_scan(frames: Sequence[npt.ArrayLike], cfg: PipelineConfig) -> Reference:
-    """§5.2: an initial scan free of obstacles gives the reference and the noise level.
+def bench_window_px(calibration: PixelMapping, cfg: PipelineConfig) -> int:
+    """`bench_window_mm` in pixels of this camera (odd, at least 3)."""
+    pts = calibration.px_to_mm(np.array([[0.0, 0.0], [1.0, 1.0]]))
+    pitch_mm = float(np.min(np.abs(pts[1] - pts[0])))
+    return int(cfg.bench_window_mm / pitch_mm) // 2 * 2 + 1
+
+
+def calibration_scan(
+    frames: Sequence[npt.ArrayLike], cfg: PipelineConfig, window_px: int
+) -> Reference:
+    """§5.2: an initial scan gives the reference (the empty bench) and the noise level.
 
     The reference is the per-pixel median of the scan frames, median-filtered, so spot
-    noise in any one frame does not enter it.  The noise level is the largest dark-pixel
-    count any scan frame still shows against it (the §3.4 background noise).
+    noise in any one frame does not enter it.  The scan should show an empty bench; where
+    it did not (something already stood there, or the arm passed), the pixels darker than
+    the bench level around them (a grey closing over `window_px`) are replaced by that
+    level, so the object is seen from the first frame instead of becoming part of the
+    bench.  The noise level is the largest dark-pixel count any scan frame still shows on
+    the rest (the §3.4 background noise).
 
     Raises:
         ValueError: no frames, or frames of different sizes.
@@ -236,8 +249,18 @@ def calibration_scan(frames: Sequence[npt.ArrayLike], cfg: PipelineConfig) -> Re
     image = np.median(stack, axis=0).astype(np.uint8)
     if cfg.median_ksize > 1:
         image = cv2.medianBlur(image, cfg.median_ksize)
+    kernel = np.ones((window_px, window_px), np.uint8)
+    bench = cv2.morphologyEx(image, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_REPLICATE)
+    occupied = segment(image, Reference(image=bench, black_level=cfg.black_level), cfg)
+    occupied = cv2.dilate(occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    if occupied.any():
+        log.warning(
+            "calibration scan: %d px were not empty bench; the bench level around them is used",
+            int(np.count_nonzero(occupied)),
+        )
+        image = np.where(occupied, bench, image)
     partial = Reference(image=image, black_level=cfg.black_level)
-    noise = max(int(np.count_nonzero(segment(f, partial, cfg))) for f in stack)
+    noise = max(int(np.count_nonzero(segment(f, partial, cfg) & ~occupied)) for f in stack)
     i_min, i_max = int(stack.min()), int(stack.max())
     log.info(
         "calibration scan: %d frame(s), grey %d..%d, noise %d px", len(stack), i_min, i_max, noise
@@ -245,17 +268,6 @@ def calibration_scan(frames: Sequence[npt.ArrayLike], cfg: PipelineConfig) -> Re
     return Reference(
         image=image, black_level=cfg.black_level, noise_px=noise, i_min=i_min, i_max=i_max
     )
-
-
-def self_reference(frame: npt.ArrayLike, cfg: PipelineConfig) -> Reference:
-    """A reference for a lone image with no empty-bench view: a uniformly lit bench.
-
-    The bench level is a high percentile of the image itself (the back-lit bench is the
-    bright majority of the picture).
-    """
-    img = as_gray(frame)
-    level = int(np.percentile(img, cfg.bench_percentile))
-    return Reference(image=np.full(img.shape, level, dtype=np.uint8), black_level=cfg.black_level)
 
 
 def segment(frame: npt.ArrayLike, ref: Reference, cfg: PipelineConfig) -> Mask:

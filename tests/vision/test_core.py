@@ -105,3 +105,24 @@ def test_wrong_size_during_the_scan_is_rejected(cfg: VisionConfig, camera: Camer
     with pytest.raises(FrameError):
         core.process(np.zeros((10, 10), np.uint8), frame_t=0.0)
     assert core.reference is None
+
+
+def test_obstacles_already_there_at_start_up_are_reported(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    """The scenario may start with the bench occupied (scenarios/two_obstacles.toml)."""
+    from services.vision.core import VisionCore, build_recogniser
+
+    core = VisionCore(cfg, camera.calibration, build_recogniser(cfg))
+    for i in range(cfg.camera.calibration_frames):
+        assert core.process(camera.render([CAN, BOX]), frame_t=float(i)) is None
+    results = feed(core, camera, [CAN, BOX], cfg.events.debounce_frames, t0=10.0)
+    change = results[-1].change
+    assert change is not None and change.reason == "appeared"
+    assert sorted(d.name for d in change.detections) == ["beer can upright", "matchbox flat"]
+    for d in change.detections:
+        truth = CAN if d.name == CAN.name else BOX
+        assert np.hypot(*(np.asarray(d.centre_mm) - truth.centre_mm)) < 5.0
+    gone = feed(core, camera, [], cfg.events.debounce_frames, t0=20.0)
+    assert gone[-1].change is not None and gone[-1].change.reason == "removed"
+    assert gone[-1].all_clear

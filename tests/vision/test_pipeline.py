@@ -14,16 +14,17 @@ from services.vision.pipeline import (
     FrameError,
     RegionFinder,
     as_gray,
+    bench_window_px,
     calibration_scan,
     min_area_rect,
     segment,
-    self_reference,
 )
 from tests.vision.helpers import drawn_bench
 
 SQUARE = CameraCalibration(mm_per_px_x=1.5, mm_per_px_y=1.5)
 """Square pixels, so that circles drawn in pixels are circles in mm."""
 DARK = 30
+WINDOW = bench_window_px(CameraCalibration(), PipelineConfig())
 
 
 @pytest.fixture
@@ -33,7 +34,7 @@ def pcfg() -> PipelineConfig:
 
 def test_calibration_scan_flattens_uneven_light(pcfg: PipelineConfig) -> None:
     bench = drawn_bench()
-    ref = calibration_scan([bench, bench], pcfg)
+    ref = calibration_scan([bench, bench], pcfg, WINDOW)
     assert ref.shape == bench.shape
     assert not segment(bench, ref, pcfg).any()
     # The stretch maps every pixel of the empty bench to (nearly) white, however lit.
@@ -44,7 +45,7 @@ def test_calibration_scan_flattens_uneven_light(pcfg: PipelineConfig) -> None:
 
 def test_median_filter_removes_spot_noise(pcfg: PipelineConfig) -> None:
     bench = drawn_bench()
-    ref = calibration_scan([bench], pcfg)
+    ref = calibration_scan([bench], pcfg, WINDOW)
     spotted = bench.copy()
     rng = np.random.default_rng(1)
     spotted.reshape(-1)[rng.integers(0, spotted.size, 60)] = 0
@@ -55,7 +56,7 @@ def test_median_filter_removes_spot_noise(pcfg: PipelineConfig) -> None:
 
 def test_rectangle_features_in_mm(calibration: CameraCalibration, pcfg: PipelineConfig) -> None:
     bench = drawn_bench()
-    ref = calibration_scan([bench], pcfg)
+    ref = calibration_scan([bench], pcfg, WINDOW)
     frame = bench.copy()
     u0, v0, w, h = 100, 40, 40, 25  # pixels
     cv2.rectangle(frame, (u0, v0), (u0 + w - 1, v0 + h - 1), DARK, thickness=-1)
@@ -82,7 +83,7 @@ def test_rectangle_features_in_mm(calibration: CameraCalibration, pcfg: Pipeline
 def test_disc_and_ring_perimeters(pcfg: PipelineConfig) -> None:
     """A ring's perimeter counts its hole's edge too (§5.7: compactness tells toroids)."""
     bench = drawn_bench()
-    ref = calibration_scan([bench], pcfg)
+    ref = calibration_scan([bench], pcfg, WINDOW)
     finder = RegionFinder(SQUARE, pcfg)
     outer_px, inner_px = 30, 12
     disc = bench.copy()
@@ -109,7 +110,7 @@ def test_several_objects_largest_first(
     calibration: CameraCalibration, pcfg: PipelineConfig
 ) -> None:
     bench = drawn_bench()
-    ref = calibration_scan([bench], pcfg)
+    ref = calibration_scan([bench], pcfg, WINDOW)
     frame = bench.copy()
     cv2.rectangle(frame, (20, 20), (60, 50), DARK, -1)
     cv2.circle(frame, (150, 100), 15, DARK, -1)
@@ -125,7 +126,9 @@ def test_rotated_rectangle_orientation(pcfg: PipelineConfig) -> None:
     frame = bench.copy()
     box = cv2.boxPoints(((128.0, 80.0), (60.0, 20.0), 30.0))
     cv2.fillPoly(frame, [np.rint(box).astype(np.int32)], DARK)
-    (r,) = RegionFinder(SQUARE, pcfg).find(segment(frame, calibration_scan([bench], pcfg), pcfg))
+    (r,) = RegionFinder(SQUARE, pcfg).find(
+        segment(frame, calibration_scan([bench], pcfg, WINDOW), pcfg)
+    )
     _, _, long_side, short_side, yaw = r.rect_mm
     # v runs along −Y, so +30° in the image (v down) is −30° on the bench.
     assert yaw == pytest.approx(-30.0, abs=2.0)
@@ -142,20 +145,20 @@ def test_min_area_rect_yaw_range() -> None:
     assert long_side > short_side
 
 
-def test_self_reference_for_a_lone_image(
+def test_a_lone_image_is_its_own_reference(
     calibration: CameraCalibration, pcfg: PipelineConfig
 ) -> None:
     frame = drawn_bench()
     cv2.circle(frame, (60, 60), 20, DARK, -1)
     regions = RegionFinder(calibration, pcfg).find(
-        segment(frame, self_reference(frame, pcfg), pcfg)
+        segment(frame, calibration_scan([frame], pcfg, WINDOW), pcfg)
     )
     assert len(regions) == 1
 
 
 def test_bad_frames_raise_frame_error(pcfg: PipelineConfig) -> None:
     bench = drawn_bench()
-    ref = calibration_scan([bench], pcfg)
+    ref = calibration_scan([bench], pcfg, WINDOW)
     with pytest.raises(FrameError, match="wrong-size") as err:
         segment(np.zeros((100, 100), np.uint8), ref, pcfg)
     assert err.value.reason == "wrong-size"
@@ -164,10 +167,24 @@ def test_bad_frames_raise_frame_error(pcfg: PipelineConfig) -> None:
     with pytest.raises(FrameError, match="bad-shape"):
         as_gray(np.zeros((160, 256, 2), np.uint8))
     with pytest.raises(ValueError, match="at least one"):
-        calibration_scan([], pcfg)
+        calibration_scan([], pcfg, WINDOW)
 
 
 def test_colour_frames_are_converted(pcfg: PipelineConfig) -> None:
     bench = drawn_bench()
     colour = cv2.cvtColor(bench, cv2.COLOR_GRAY2BGR)
     assert np.array_equal(as_gray(colour), bench)
+
+
+def test_a_scan_with_an_object_already_there_still_sees_it(
+    calibration: CameraCalibration, pcfg: PipelineConfig
+) -> None:
+    bench = drawn_bench()
+    occupied = bench.copy()
+    cv2.rectangle(occupied, (100, 40), (139, 79), DARK, -1)
+    ref = calibration_scan([occupied, occupied], pcfg, WINDOW)
+    assert ref.noise_px == 0
+    finder = RegionFinder(calibration, pcfg)
+    (r,) = finder.find(segment(occupied, ref, pcfg))
+    assert r.area_px == pytest.approx(40 * 40, abs=8)
+    assert not segment(bench, ref, pcfg).any()  # taken away: the bench there is bench again
