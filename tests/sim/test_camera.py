@@ -225,3 +225,14 @@ def test_the_bench_casts_no_silhouette() -> None:
 
     cov = Camera(CAL, CameraNoise.clean()).coverage([HalfSpace()])
     assert cov.max() == 0.0
+
+
+def test_the_arm_is_never_in_the_picture_unless_work_area_contains_says_so() -> None:
+    """The contract between the controller (ROBOT-ENTERING) and vision: no unannounced arm."""
+    rng = np.random.default_rng(42)
+    q = rng.uniform([-150, -30, 90], [150, 110, 180], size=(400, 3))
+    cam = Camera(CAL, CameraNoise.clean(), supersample=1)
+    seen = np.array([cam.coverage([], qi).max() > 0.0 for qi in q])
+    announced = CAL.work_area_contains(q)
+    assert not np.any(seen & ~announced)
+    assert seen.sum() > 50  # the sample does put the arm under the camera
