@@ -59,9 +59,14 @@ async def wait_for_signals(signals: Sequence[int] = (signal.SIGINT, signal.SIGTE
     The handlers are removed first, so a second signal kills the process.
     """
     loop = asyncio.get_running_loop()
-    received: asyncio.Queue[int] = asyncio.Queue(maxsize=len(signals))
+    received: asyncio.Queue[int] = asyncio.Queue(maxsize=1)
+
+    def on_signal(signum: int) -> None:
+        if received.empty():  # a burst before the handlers are removed counts once
+            received.put_nowait(signum)
+
     for signum in signals:
-        loop.add_signal_handler(signum, received.put_nowait, signum)
+        loop.add_signal_handler(signum, on_signal, signum)
     try:
         signum = await received.get()
     finally:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from protocol.bus import Bus, Envelope
+from protocol.codec import MAX_PAYLOAD_BYTES, encode
 from protocol.codes import Code
 from protocol.messages import CONTENT_BLOCKED, AllClear, EnvironmentChanged, Stop
 from protocol.transfer import TransferReceiver, decode_blocked, encode_blocked
@@ -81,15 +82,30 @@ async def test_transfer_over_the_bus() -> None:
         assert np.array_equal(decode_blocked(body)[1], blocked)
 
 
-async def test_bad_payload_is_counted_and_the_subscriber_keeps_running() -> None:
+async def test_bad_payload_is_counted_and_the_subscriber_keeps_running(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     async with MemoryTransport("bad") as t:
         controller, planner = Bus(t, party="controller"), Bus(t, party="planner")
         async with controller.subscribe(Code.STOP) as inbox:
             await t.publish("workcell/rm501/planner/controller/stop", b"\x81\xa1v\x02")
             await t.publish("workcell/rm501/planner/controller/stop", b"\x82\xa1v\x01\xa1c\xa3all")
+            await t.publish(
+                "workcell/rm501/toaster/controller/stop", encode(Stop("x"))
+            )  # unknown key
+            await t.publish("workcell/rm501/planner/controller/stop", bytes(MAX_PAYLOAD_BYTES + 1))
             await planner.send("controller", Stop("collision"))
             assert (await _next(inbox)).message == Stop("collision")
-        assert controller.stats.rejected == 2 and controller.stats.reasons == {"undecodable": 2}
+        assert controller.stats.rejected == 4 and controller.stats.reasons == {"undecodable": 4}
+        assert controller.stats.received == 1
+        logged = caplog.text
+        for reason in (
+            "schema version 2",
+            "unknown message code 'all'",
+            "unknown party",
+            "exceeds",
+        ):
+            assert reason in logged
 
 
 async def test_links_carry_sends_to_their_peer_and_subscriptions_hear_all() -> None:
