@@ -1,4 +1,4 @@
-"""The controller daemon: one TaskGroup owning the servo loop, the inbox, the outbox and the watchdog.
+"""The controller daemon: one TaskGroup owning servo loop, inbox, outbox and watchdog.
 
     servo     fixed-rate loop: G64 bus cycle → Supervisor.cycle → DACs (calibration first)
     inbox     messages addressed to the controller → the supervisor (trajectory transfers
@@ -130,10 +130,12 @@ class ControllerApp:
     # ------------------------------------------------------------------ run
 
     async def run(self, *, signals: bool = False) -> None:
-        """Run until cancelled (or, with `signals`, SIGINT/SIGTERM raise Shutdown); DACs to zero on the way out."""
+        """Run until cancelled (or SIGINT/SIGTERM, with `signals`); DACs to zero on the way out."""
         try:
             async with AsyncExitStack() as stack:
-                inbox = await stack.enter_async_context(self.bus.subscribe(*INBOX_CODES, maxsize=1024))
+                inbox = await stack.enter_async_context(
+                    self.bus.subscribe(*INBOX_CODES, maxsize=1024)
+                )
                 await stack.enter_async_context(self.bus.announce())
                 async with asyncio.TaskGroup() as tg:
                     tg.create_task(self._outbox_loop(), name="controller.outbox")
@@ -180,7 +182,7 @@ class ControllerApp:
         return counts, limits, dt
 
     async def _first_reading(self) -> tuple[IntArray, Switches]:
-        """The first bus cycle, retried while the arm's server is not up yet (the sim may start later)."""
+        """The first bus cycle, retried while the arm's server is not up yet."""
         attempts = 0
         while True:
             try:
@@ -256,7 +258,7 @@ class ControllerApp:
             self.handle(envelope.message)
 
     def handle(self, msg: Message) -> None:
-        """Apply one message addressed to the controller; bad input is logged, counted and ignored."""
+        """Apply one message to the controller; bad input is logged, counted and ignored."""
         sup = self.supervisor
         if isinstance(msg, StartOfFile | Trajectory | EndOfFile):
             body = self.receiver.offer(msg)

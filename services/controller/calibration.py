@@ -1,4 +1,4 @@
-"""Limit-switch calibration (§3.6): find each joint's switch in the safe order, set the encoder zero.
+"""Limit-switch calibration (§3.6): each joint's switch in the safe order sets its encoder zero.
 
 "The joints were calibrated before use by driving each of the joints slowly to a set
 of limit switches ... Once the limit switch for the shoulder joint was detected the
@@ -91,12 +91,18 @@ class Calibrator:
         cfg = self._cfg
         sign = cfg.direction[joint]
         if self.switches[joint]:
-            await self._seek(joint, -sign, cfg.speed_deg_s, until_made=False, travel_deg=_RELEASE_DEG)
+            await self._seek(
+                joint, -sign, cfg.speed_deg_s, until_made=False, travel_deg=_RELEASE_DEG
+            )
         await self._seek(joint, sign, cfg.speed_deg_s, until_made=True, travel_deg=cfg.travel_deg)
         await self._seek(joint, -sign, cfg.speed_deg_s, until_made=False, travel_deg=_RELEASE_DEG)
         await self._travel(joint, -sign, cfg.speed_deg_s, cfg.backoff_deg)
         await self._seek(
-            joint, sign, cfg.slow_speed_deg_s, until_made=True, travel_deg=cfg.backoff_deg + _RELEASE_DEG
+            joint,
+            sign,
+            cfg.slow_speed_deg_s,
+            until_made=True,
+            travel_deg=cfg.backoff_deg + _RELEASE_DEG,
         )
         offset = int(round(cfg.switch_deg[joint] * CPD[joint])) - int(self.counts[joint])
         log.info("%s switch at relative count %d", JOINT_NAMES[joint], self.counts[joint])
@@ -109,7 +115,9 @@ class Calibrator:
         self.dacs = out.dacs
         self.counts, self.switches, self._dt_s = await self._cycle(out.dacs)
 
-    async def _seek(self, joint: int, sign: int, speed_deg_s: float, *, until_made: bool, travel_deg: float) -> None:
+    async def _seek(
+        self, joint: int, sign: int, speed_deg_s: float, *, until_made: bool, travel_deg: float
+    ) -> None:
         """Move the joint's target at `speed_deg_s` until its switch is (un)made; hold there."""
         travelled = 0.0
         while self.switches[joint] != until_made:
@@ -132,6 +140,8 @@ class Calibrator:
         waited_s = 0.0
         while abs(self.counts[joint] - goal) > _BACKOFF_TOL_COUNTS:
             if waited_s > _BACKOFF_WAIT_S:
-                raise CalibrationError(joint, f"did not back off {distance_deg:g}° within {_BACKOFF_WAIT_S:g} s")
+                raise CalibrationError(
+                    joint, f"did not back off {distance_deg:g}° within {_BACKOFF_WAIT_S:g} s"
+                )
             await self._step()
             waited_s += self._dt_s

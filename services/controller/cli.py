@@ -19,24 +19,34 @@ def build_parser() -> argparse.ArgumentParser:
     """The command's options."""
     parser = argparse.ArgumentParser(
         prog="workcell controller",
-        description="The controller daemon: supervisory, strategic and joint servo levels over a G64 register map.",
+        description="The controller daemon: supervisory, strategic and joint servo levels "
+        "over a G64 register map.",
     )
     parser.add_argument(
         "--g64",
         required=True,
         metavar="URL",
-        help="the arm's register map: zenoh[:?connect=…] (the sim daemon), serial:///dev/ttyX?baud=… "
+        help="the arm's register map: zenoh[:?connect=…] (the sim daemon), "
+        "serial:///dev/ttyX?baud=… "
         "(the serial bridge), memory:// (an inert in-process map)",
     )
-    parser.add_argument("--config", type=Path, default=None, help="controller TOML (default: built-in)")
-    parser.add_argument("--no-calibrate", action="store_true", help="skip the limit-switch calibration")
-    parser.add_argument("--no-idle", action="store_true", help="no simulated task while no path is pending")
+    parser.add_argument(
+        "--config", type=Path, default=None, help="controller TOML (default: built-in)"
+    )
+    parser.add_argument(
+        "--no-calibrate", action="store_true", help="skip the limit-switch calibration"
+    )
+    parser.add_argument(
+        "--no-idle", action="store_true", help="no simulated task while no path is pending"
+    )
     parser.add_argument(
         "--unthrottled",
         action="store_true",
         help="run cycles back to back (time = cycles × period): only against a lock-step sim",
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv debug)")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more logging (-vv debug)"
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings only")
     add_bus_arguments(parser)
     return parser
@@ -52,7 +62,9 @@ def main(argv: list[str]) -> int:
         log.error("bad configuration: %s", err)
         return 2
     if args.no_calibrate:
-        cfg = dataclasses.replace(cfg, calibration=dataclasses.replace(cfg.calibration, enabled=False))
+        cfg = dataclasses.replace(
+            cfg, calibration=dataclasses.replace(cfg.calibration, enabled=False)
+        )
     if args.no_idle:
         cfg = dataclasses.replace(cfg, idle=dataclasses.replace(cfg.idle, enabled=False))
     asyncio.run(run(cfg, RunOptions(g64_url=args.g64, bus=args, throttled=not args.unthrottled)))

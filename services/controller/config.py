@@ -113,7 +113,9 @@ class ServoConfig:
         if not 0 < self.goal_tol_counts <= self.via_tol_counts:
             raise ValueError("need 0 < goal_tol_counts <= via_tol_counts")
         if len(self.joints) != 3:
-            raise ValueError(f"servo.joints needs 3 tables (base, shoulder, elbow), got {len(self.joints)}")
+            raise ValueError(
+                f"servo.joints needs 3 tables (base, shoulder, elbow), got {len(self.joints)}"
+            )
 
     @property
     def period_s(self) -> float:
@@ -123,6 +125,14 @@ class ServoConfig:
     def joint_values(self, name: str) -> tuple[float, float, float]:
         """One JointConfig field for the three joints."""
         b, s, e = (float(getattr(j, name)) for j in self.joints)
+        return (b, s, e)
+
+    def full_speed_cpp(self) -> tuple[float, float, float]:
+        """Per joint, the speed at full drive in counts per period."""
+        b, s, e = (
+            j.max_speed_deg_s * c * self.period_s
+            for j, c in zip(self.joints, COUNTS_PER_DEG, strict=True)
+        )
         return (b, s, e)
 
     def laws(self) -> tuple[LawParams, LawParams, LawParams]:
@@ -229,7 +239,9 @@ class CalibrationConfig:
 
     def __post_init__(self) -> None:
         if sorted(self.order) != [0, 1, 2]:
-            raise ValueError(f"calibration.order must be a permutation of 0, 1, 2, got {self.order}")
+            raise ValueError(
+                f"calibration.order must be a permutation of 0, 1, 2, got {self.order}"
+            )
         if any(d not in (1, -1) for d in self.direction):
             raise ValueError("calibration.direction entries must be +1 or -1")
         for name in ("speed_deg_s", "slow_speed_deg_s", "backoff_deg", "travel_deg"):
@@ -296,7 +308,10 @@ def _convert(hint: Any, value: Any, where: str) -> Any:
         args = get_args(hint)
         if not isinstance(value, list) or len(value) != len(args):
             raise ValueError(f"{where} must be a list of {len(args)}, got {value!r}")
-        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+        return tuple(
+            _convert(a, v, f"{where}[{i}]")
+            for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"{where} must be a number, got {value!r}")

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 
-class TableKind(str, Enum):
+class TableKind(StrEnum):
     """The strategic level's three families of table (§7.3)."""
 
     OPTIMUM = "optimum"
@@ -94,7 +94,7 @@ class LawParams:
 
 
 def law(params: LawParams, e: FloatArray, de: FloatArray) -> FloatArray:
-    """The drive for errors `e` and changes of error `de` (same shape), target direction positive."""
+    """The drive for errors `e` and changes of error `de` (same shape); the target lies at +e."""
     sign = np.where(e >= 0.0, 1.0, -1.0)
     ae = np.abs(e)
     approach = -de * sign  # speed towards the target, counts per period
@@ -158,7 +158,9 @@ def build_table(
     return PhasePlaneTable(kind, params, e_axis, de_axis, law(params, e, de))
 
 
-def variant(optimum: LawParams, kind: TableKind, gain: float = 1.0, creep: float = 0.0) -> LawParams:
+def variant(
+    optimum: LawParams, kind: TableKind, gain: float = 1.0, creep: float = 0.0
+) -> LawParams:
     """The parameters of a strategic variant of the optimum law.
 
     Args:
@@ -191,7 +193,9 @@ class TableStack:
 
     def __init__(self, tables: tuple[PhasePlaneTable, PhasePlaneTable, PhasePlaneTable]) -> None:
         for t in tables[1:]:
-            if t.e_axis.shape != tables[0].e_axis.shape or not np.array_equal(t.e_axis, tables[0].e_axis):
+            if t.e_axis.shape != tables[0].e_axis.shape or not np.array_equal(
+                t.e_axis, tables[0].e_axis
+            ):
                 raise ValueError("all tables in a stack must share their axes")
         self.tables = tables
         self._e_axis = tables[0].e_axis
@@ -269,7 +273,7 @@ class StrategicLevel:
         self._default_gain = default_gain
         self._changes: dict[tuple[int, int], tuple[int, float, float]] = {}
         self._cache: dict[tuple[int, TableKind, float, float], PhasePlaneTable] = {}
-        self.optimum = TableStack(tuple(self._table(j, TableKind.OPTIMUM, 1.0, 0.0) for j in range(3)))  # type: ignore[arg-type]
+        self.optimum = self._stack([(TableKind.OPTIMUM, 1.0, 0.0)] * 3)
 
     @property
     def changes(self) -> dict[tuple[int, int], tuple[int, float, float]]:
@@ -297,10 +301,14 @@ class StrategicLevel:
         for joint in range(3):
             f, gain, creep = self._changes.get((move, joint), (flags, 1.0, 0.0))
             chosen.append((TableKind.OPTIMUM, 1.0, 0.0) if final else self._resolve(f, gain, creep))
-        tables = tuple(self._table(j, *c) for j, c in enumerate(chosen))
-        kinds = tuple(c[0] for c in chosen)
+        kinds = (chosen[0][0], chosen[1][0], chosen[2][0])
         latch = np.array([k is TableKind.IRREGULAR for k in kinds])
-        return Selection(kinds, TableStack(tables), latch)  # type: ignore[arg-type]
+        return Selection(kinds, self._stack(chosen), latch)
+
+    def _stack(self, chosen: list[tuple[TableKind, float, float]]) -> TableStack:
+        return TableStack(
+            (self._table(0, *chosen[0]), self._table(1, *chosen[1]), self._table(2, *chosen[2]))
+        )
 
     def _resolve(self, flags: int, gain: float, creep: float) -> tuple[TableKind, float, float]:
         if not flags & 0x80 or flags & 0x01:

@@ -77,7 +77,7 @@ class CycleClock:
         return self._epoch_s + (asyncio.get_running_loop().time() - self._start)
 
     async def tick(self) -> float:
-        """Wait for the next cycle; return the time since the previous one (the period unthrottled)."""
+        """Wait for the next cycle; return the time since the previous one."""
         self.cycles += 1
         if not self.throttled:
             await asyncio.sleep(0)
@@ -169,7 +169,7 @@ class JointServo:
         if self._last_counts is None:
             return np.zeros(3)
         scale = self._period_s / min(max(dt_s, 0.5 * self._period_s), 2.0 * self._period_s)
-        rate: FloatArray = (counts - self._last_counts) * scale
+        rate: FloatArray = (counts - self._last_counts).astype(np.float64) * scale
         return rate
 
     def step(
@@ -197,7 +197,9 @@ class JointServo:
         ae = np.abs(error)
         learn = (ae <= self._learn_band) & (ae > self._dead) & (np.abs(de) < STALL_CPP)
         self.bias = np.clip(
-            self.bias + np.where(learn, self._ki * error * dt_s, 0.0), -self._bias_max, self._bias_max
+            self.bias + np.where(learn, self._ki * error * dt_s, 0.0),
+            -self._bias_max,
+            self._bias_max,
         )
         drive = stack.lookup(error * direction, de * direction) * direction + self.bias
         drive = np.clip(drive, -drive_limit, drive_limit)

@@ -28,7 +28,7 @@ import logging
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -63,7 +63,7 @@ CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 _LOOKAHEAD_SAMPLES = 6
 
 
-class Mode(str, Enum):
+class Mode(StrEnum):
     """The STATE message's `mode`."""
 
     CALIBRATING = "calibrating"
@@ -75,7 +75,7 @@ class Mode(str, Enum):
     FAULT = "fault"
 
 
-class Purpose(str, Enum):
+class Purpose(StrEnum):
     """Why a move is made."""
 
     PARK = "park"
@@ -166,15 +166,19 @@ class Supervisor:
         self._now = now
         servo = cfg.servo
         self._laws = servo.laws()
-        full_speed = tuple(
-            j.max_speed_deg_s * c * servo.period_s for j, c in zip(servo.joints, COUNTS_PER_DEG, strict=True)
+        self.strategic = StrategicLevel(
+            self._laws, servo.full_speed_cpp(), cfg.strategy.creep, cfg.strategy.low_gain
         )
-        self.strategic = StrategicLevel(self._laws, full_speed, cfg.strategy.creep, cfg.strategy.low_gain)  # type: ignore[arg-type]
+        signs = servo.joint_values("dac_sign")
         self.servo = JointServo(
-            tuple(j.dac_sign for j in servo.joints),  # type: ignore[arg-type]
+            (int(signs[0]), int(signs[1]), int(signs[2])),
             servo.period_s,
             servo.joint_values("prop_band_counts"),
-            tuple(law.dead_band_counts for law in self._laws),  # type: ignore[arg-type]
+            (
+                self._laws[0].dead_band_counts,
+                self._laws[1].dead_band_counts,
+                self._laws[2].dead_band_counts,
+            ),
             servo.joint_values("ki_per_count_s"),
             servo.joint_values("bias_max"),
         )
@@ -254,7 +258,15 @@ class Supervisor:
         self.detector.reset()
         n = len(locus.moves)
         self._plan = deque(
-            Move(to_counts(m.q_deg), MoveFlags(m.flags), m.speed, i, locus.path_id, i == n - 1, Purpose.PATH)
+            Move(
+                to_counts(m.q_deg),
+                MoveFlags(m.flags),
+                m.speed,
+                i,
+                locus.path_id,
+                i == n - 1,
+                Purpose.PATH,
+            )
             for i, m in enumerate(locus.moves)
         )
         self._move = None
@@ -299,10 +311,12 @@ class Supervisor:
         self._stop(f"stop: {reason}")
 
     def planner_alive(self, alive: bool) -> None:
-        """The planner's liveliness changed; losing it mid-path means finish this move, then hold."""
+        """The planner's liveliness changed; lost mid-path: finish this move, then hold."""
         if not alive and self._cfg.safety.watch_planner and self._move is not None:
             if self._move.purpose is Purpose.PATH:
-                log.warning("planner lost mid-path: finishing move %d, then holding", self._move.number)
+                log.warning(
+                    "planner lost mid-path: finishing move %d, then holding", self._move.number
+                )
                 self._finish_then_hold = True
 
     def fault(self, reason: str) -> None:
@@ -335,7 +349,12 @@ class Supervisor:
             target = self._hold_counts if self._hold_counts is not None else counts
             stack, direction, limit = self.strategic.optimum, np.ones(3), 1.0
         else:
-            target, stack, direction, limit = move.target_counts, self._selection.stack, self._direction, move.speed
+            target, stack, direction, limit = (
+                move.target_counts,
+                self._selection.stack,
+                self._direction,
+                move.speed,
+            )
         out = self.servo.step(counts, target, direction, stack, dt_s, limit)
         joint = self.detector.update(self._now(), counts, out.error_counts)
         if joint is not None:
@@ -390,8 +409,14 @@ class Supervisor:
             self._finish_then_hold = False
             self._hold_at(move.target_counts, "planner lost: move finished, holding")
             return
-        if self._env_hold and self._in_area and move.purpose in (Purpose.PATH, Purpose.RETRACE, Purpose.IDLE):
-            self._hold_at(move.target_counts, "environment changed: move finished inside the area, holding")
+        if (
+            self._env_hold
+            and self._in_area
+            and move.purpose in (Purpose.PATH, Purpose.RETRACE, Purpose.IDLE)
+        ):
+            self._hold_at(
+                move.target_counts, "environment changed: move finished inside the area, holding"
+            )
             return
         if move.purpose is Purpose.PATH and move.final:
             self._plan_retrace()
@@ -401,7 +426,13 @@ class Supervisor:
         if not self._plan:
             self._plan_idle()
         if not self._plan:
-            self.mode = Mode.PARKED if np.all(np.abs(self.counts - to_counts(PARK_DEG)) <= self._cfg.servo.via_tol_counts) else Mode.HOLDING
+            self.mode = (
+                Mode.PARKED
+                if np.all(
+                    np.abs(self.counts - to_counts(PARK_DEG)) <= self._cfg.servo.via_tol_counts
+                )
+                else Mode.HOLDING
+            )
             self._hold_counts = self.counts.copy()
             return
         move = self._plan.popleft()
@@ -434,7 +465,8 @@ class Supervisor:
             return
         back = [m.q_deg for m in reversed(self._locus.moves[:-1])]
         self._plan.extend(
-            Move(to_counts(q), MoveFlags.VITAL, 1.0, i, 0, False, Purpose.RETRACE) for i, q in enumerate(back)
+            Move(to_counts(q), MoveFlags.VITAL, 1.0, i, 0, False, Purpose.RETRACE)
+            for i, q in enumerate(back)
         )
         self.path_id = 0
 
@@ -446,7 +478,9 @@ class Supervisor:
         waist = idle.waist_deg[0] if self._idle_side < 0 else idle.waist_deg[1]
         self._idle_number += 1
         q = (waist, *idle.pose_deg)
-        self._plan.append(Move(to_counts(q), MoveFlags.VITAL, 1.0, self._idle_number, 0, False, Purpose.IDLE))
+        self._plan.append(
+            Move(to_counts(q), MoveFlags.VITAL, 1.0, self._idle_number, 0, False, Purpose.IDLE)
+        )
 
     def _hold_here(self, why: str) -> None:
         self._hold_at(self.counts, why)
@@ -473,14 +507,17 @@ class Supervisor:
     def _collision(self, joint: int, error: IntArray) -> None:
         self.stats.collisions += 1
         speed = float(self.detector.last_speed_deg_s[joint])
-        reason = f"joint {joint}: {speed:.2f} deg/s with error {int(error[joint])} counts for {self._cfg.safety.readings} readings"
+        n = self._cfg.safety.readings
+        reason = f"joint {joint}: {speed:.2f} deg/s, error {int(error[joint])} counts, {n} readings"
         self._emit(Collision("controller", joint, self.q_deg, self._now(), reason))
         self._stop(f"collision, {reason}")
 
     def send_state(self) -> None:
         """Emit one STATE (telemetry, and at once on accepting a locus)."""
-        target = self._move.target_deg if self._move is not None else (
-            _q(self._hold_counts / CPD) if self._hold_counts is not None else self.q_deg
+        target = (
+            self._move.target_deg
+            if self._move is not None
+            else (_q(self._hold_counts / CPD) if self._hold_counts is not None else self.q_deg)
         )
         self._emit(
             State(

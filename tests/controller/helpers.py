@@ -51,7 +51,9 @@ def plant_params(start_deg: Q = (0.0, 0.0, 180.0), random_zero: bool = False) ->
     )
 
 
-def make_config(idle: bool = False, calibrate: bool = False, park: bool = False) -> ControllerConfig:
+def make_config(
+    idle: bool = False, calibrate: bool = False, park: bool = False
+) -> ControllerConfig:
     """Defaults with the idle task, calibration and park switched as asked (off by default)."""
     base = ControllerConfig()
     return dataclasses.replace(
@@ -190,11 +192,14 @@ async def open_rig(
                     inbox.append(envelope)
 
         collectors = [
-            asyncio.create_task(collect(b), name=f"test.collect.{b.party}") for b in (planner, vision)
+            asyncio.create_task(collect(b), name=f"test.collect.{b.party}")
+            for b in (planner, vision)
         ]
         await asyncio.sleep(0)
         rig_box: list[Rig] = []
-        app = ControllerApp(cfg, bus, regmap, throttled=False, on_cycle=lambda s: rig_box[0].record(s))
+        app = ControllerApp(
+            cfg, bus, regmap, throttled=False, on_cycle=lambda s: rig_box[0].record(s)
+        )
         rig = Rig(plant, app, planner, vision, inbox)
         rig_box.append(rig)
         task = asyncio.create_task(app.run(), name="test.controller")
@@ -208,4 +213,3 @@ async def open_rig(
             for c in collectors:
                 c.cancel()
             await asyncio.gather(*collectors, return_exceptions=True)
-

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+
 import numpy as np
 import pytest
 
@@ -10,7 +11,6 @@ from cell.camera import CameraCalibration
 from protocol.errors import RegisterError
 from protocol.messages import (
     CONTENT_TRAJECTORY,
-    Collision,
     EnvironmentChanged,
     LutChange,
     MoveFlags,
@@ -22,7 +22,6 @@ from protocol.messages import (
     ViaPoint,
 )
 from protocol.transfer import TransferSender, encode_locus
-from services.controller.app import ControllerApp
 from tests.controller.helpers import CPD, FIG_7_6, locus, make_config, open_rig
 
 ZERO = (0x80, 0x80, 0x80)
@@ -49,7 +48,9 @@ async def test_locus_by_transfer_is_followed_with_markers_and_state() -> None:
 async def test_broken_transfer_changes_nothing() -> None:
     async with open_rig() as rig:
         await rig.sim_sleep(0.1)
-        msgs = TransferSender(first_id=50).messages(CONTENT_TRAJECTORY, encode_locus(locus(7, FIG_7_6)), 16)
+        msgs = TransferSender(first_id=50).messages(
+            CONTENT_TRAJECTORY, encode_locus(locus(7, FIG_7_6)), 16
+        )
         assert len(msgs) > 3
         for m in msgs[:-2] + msgs[-1:]:  # one chunk lost
             await rig.planner.send("controller", m)
@@ -114,7 +115,9 @@ async def test_register_errors_stop_the_arm_and_the_daemon_keeps_running() -> No
         await rig.send_locus(locus(1, ((120.0, 0.0, 180.0),)))
         await rig.sim_sleep(0.3)
         rig.app.arm.regmap = Refusing(rig.app.arm.regmap, after=5)  # type: ignore[assignment]
-        await rig.until(lambda: rig.app.stats.link_failures == 5 and rig.plant.dacs == ZERO, wall_s=10)
+        await rig.until(
+            lambda: rig.app.stats.link_failures == 5 and rig.plant.dacs == ZERO, wall_s=10
+        )
         assert rig.app.supervisor.mode.value == "stopped"
         await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
         await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
@@ -155,9 +158,15 @@ async def test_robot_entering_before_and_leaving_after_the_area() -> None:
         await rig.send_locus(locus(1, ((90.0, 0.0, 180.0), (-20.0, 0.0, 180.0))))
         await rig.until(lambda: len(rig.received(ViaPoint)) == 2)
         await rig.sim_sleep(0.1)
-        kinds = [type(e.message) for e in rig.inbox if isinstance(e.message, RobotEntering | RobotLeaving)]
+        kinds = [
+            type(e.message)
+            for e in rig.inbox
+            if isinstance(e.message, RobotEntering | RobotLeaving)
+        ]
         assert kinds == [RobotEntering, RobotLeaving]
-        assert all(e.key.recipient == "vision" for e in rig.inbox if isinstance(e.message, RobotEntering))
+        assert all(
+            e.key.recipient == "vision" for e in rig.inbox if isinstance(e.message, RobotEntering)
+        )
         inside = AREA(np.array(rig.q_trace))
         assert inside.any() and not inside[-1]
 
@@ -180,7 +189,9 @@ async def test_planner_lost_mid_path_finishes_the_move_and_holds() -> None:
 async def test_bad_lut_change_is_counted_and_ignored() -> None:
     async with open_rig() as rig:
         await rig.planner.send("controller", LutChange(move=0, flags=MoveFlags.CHANGE_LUT, joint=7))
-        await rig.planner.send("controller", LutChange(move=0, flags=MoveFlags.CHANGE_LUT, joint=0, gain=0.5))
+        await rig.planner.send(
+            "controller", LutChange(move=0, flags=MoveFlags.CHANGE_LUT, joint=0, gain=0.5)
+        )
         await rig.until(lambda: rig.app.supervisor.stats.lut_changes == 1)
         assert rig.app.supervisor.stats.lut_changes_rejected == 1
         assert rig.app.supervisor.strategic.changes == {(0, 0): (0x80, 0.5, 0.0)}
@@ -213,5 +224,7 @@ async def test_calibration_against_the_limit_switches_then_park() -> None:
         assert np.max(np.abs(np.subtract(rig.plant.q_deg, (0.0, 0.0, 180.0))) * CPD) <= 6
         q = np.array(rig.q_trace)
         # the safe order: shoulder up first, then the elbow, then the base (§3.6)
-        first_up = [int(np.argmax(q[:, j] > lim - 0.5)) for j, lim in enumerate((150.0, 110.0, 180.0))]
+        first_up = [
+            int(np.argmax(q[:, j] > lim - 0.5)) for j, lim in enumerate((150.0, 110.0, 180.0))
+        ]
         assert 0 < first_up[1] < first_up[2] < first_up[0]

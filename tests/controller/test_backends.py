@@ -1,4 +1,4 @@
-"""The controller daemon as a process, through the sim daemon over Zenoh and through the serial bridge on a pty.
+"""The controller daemon as a process, through the sim daemon (Zenoh) and the serial bridge (pty).
 
 Real processes, real zenoh sessions on loopback, a real pseudo-terminal: the test is
 the planner (it sends the fig 7.6 locus as a transfer) and checks the path ends within
@@ -30,12 +30,20 @@ SCENARIO = "seed = 5\n[camera]\nfps = 2\n[plant.joints]\nrandom_zero = false\n"
 
 
 @asynccontextmanager
-async def daemon(command: str, args: list[str], log_path: Path) -> AsyncIterator[asyncio.subprocess.Process]:
-    """`workcell COMMAND ARGS` as a subprocess, stderr to `log_path`; killed if still running at exit."""
+async def daemon(
+    command: str, args: list[str], log_path: Path
+) -> AsyncIterator[asyncio.subprocess.Process]:
+    """`workcell COMMAND ARGS` as a subprocess, stderr to `log_path`; killed if still running."""
     with log_path.open("wb") as log_file:
         proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "services.cli", command, *args,
-            stdout=asyncio.subprocess.PIPE, stderr=log_file, cwd=ROOT,
+            sys.executable,
+            "-m",
+            "services.cli",
+            command,
+            *args,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=log_file,
+            cwd=ROOT,
         )
         try:
             yield proc
@@ -55,8 +63,12 @@ async def follow_fig_7_6(tcp_port: int, tmp_path: Path, serial: bool) -> None:
         await stack.enter_async_context(ZenohTransport("router", listen=[endpoint]))
         t = await stack.enter_async_context(ZenohTransport("client", connect=[endpoint]))
         planner = Bus(t, party="planner")
-        states = await stack.enter_async_context(planner.subscribe(Code.STATE, sender="controller", latest_only=True, maxsize=4))
-        vias = await stack.enter_async_context(planner.subscribe(Code.VIA_POINT, sender="controller"))
+        states = await stack.enter_async_context(
+            planner.subscribe(Code.STATE, sender="controller", latest_only=True, maxsize=4)
+        )
+        vias = await stack.enter_async_context(
+            planner.subscribe(Code.VIA_POINT, sender="controller")
+        )
         sim = await stack.enter_async_context(
             daemon("sim", sim_args + (["--serial-g64"] if serial else []), tmp_path / "sim.log")
         )
@@ -69,16 +81,22 @@ async def follow_fig_7_6(tcp_port: int, tmp_path: Path, serial: bool) -> None:
         else:
             g64 = f"zenoh:?mode=client&connect={endpoint}"
         ctl_args = ["--g64", g64, "--no-calibrate", "--no-idle", "--unthrottled", *bus_args]
-        ctl = await stack.enter_async_context(daemon("controller", ctl_args, tmp_path / "controller.log"))
+        ctl = await stack.enter_async_context(
+            daemon("controller", ctl_args, tmp_path / "controller.log")
+        )
         async with asyncio.timeout(TIMEOUT_S):
             first = (await anext(states)).message  # the controller is up and cycling
             assert isinstance(first, State)
-            await planner.send_transfer("controller", CONTENT_TRAJECTORY, encode_locus(locus(21, FIG_7_6)))
+            await planner.send_transfer(
+                "controller", CONTENT_TRAJECTORY, encode_locus(locus(21, FIG_7_6))
+            )
             passed = [(await anext(vias)).message for _ in range(3)]
         assert [v.move for v in passed] == [0, 1, 2]  # type: ignore[attr-defined]
         final = passed[-1]
         assert isinstance(final, ViaPoint) and final.path_id == 21
-        error_counts = np.rint(np.multiply(final.q_deg, CPD)) - np.rint(np.multiply(FIG_7_6[-1], CPD))
+        error_counts = np.rint(np.multiply(final.q_deg, CPD)) - np.rint(
+            np.multiply(FIG_7_6[-1], CPD)
+        )
         assert np.max(np.abs(error_counts)) <= 4
         for name, proc in (("controller", ctl), ("sim", sim)):
             proc.send_signal(signal.SIGTERM)
@@ -89,10 +107,14 @@ async def follow_fig_7_6(tcp_port: int, tmp_path: Path, serial: bool) -> None:
 
 
 @pytest.mark.slow
-async def test_fig_7_6_path_through_the_sim_daemon_over_zenoh(tcp_port: int, tmp_path: Path) -> None:
+async def test_fig_7_6_path_through_the_sim_daemon_over_zenoh(
+    tcp_port: int, tmp_path: Path
+) -> None:
     await follow_fig_7_6(tcp_port, tmp_path, serial=False)
 
 
 @pytest.mark.slow
-async def test_fig_7_6_path_through_the_serial_bridge_on_a_pty(tcp_port: int, tmp_path: Path) -> None:
+async def test_fig_7_6_path_through_the_serial_bridge_on_a_pty(
+    tcp_port: int, tmp_path: Path
+) -> None:
     await follow_fig_7_6(tcp_port, tmp_path, serial=True)

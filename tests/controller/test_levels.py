@@ -1,4 +1,4 @@
-"""Unit tests of the levels' logic: the phase-plane law and tables, the strategic choice, the clock, the collision rule, config."""
+"""Unit tests of the levels: law and tables, strategic choice, clock, collision rule, config."""
 
 from __future__ import annotations
 
@@ -25,7 +25,9 @@ from services.controller.luts import (
 from services.controller.safety import CollisionDetector
 from services.controller.servo import CycleClock, drive_to_dacs
 
-PARAMS = LawParams(decel_cpp2=2.4, prop_band_counts=40.0, kp=0.01, kd=0.05, switch_band_counts=20.0, min_drive=0.03)
+PARAMS = LawParams(
+    decel_cpp2=2.4, prop_band_counts=40.0, kp=0.01, kd=0.05, switch_band_counts=20.0, min_drive=0.03
+)
 
 
 def drive(e: float, de: float, params: LawParams = PARAMS) -> float:
@@ -36,7 +38,7 @@ def test_fig_3_17_regions() -> None:
     # Far from the target, at rest or slow: full drive towards it.
     assert drive(5000.0, 0.0) == 1.0
     assert drive(-5000.0, 0.0) == -1.0
-    # Approaching fast, inside the switching region (stopping distance > remaining distance): full reverse.
+    # Approaching fast inside the switching region (stopping distance > distance left): reverse.
     speed = 60.0  # counts per period; stops in 60²/(2·2.4) = 750 counts
     assert drive(700.0, -speed) == -1.0
     assert drive(-700.0, speed) == 1.0
@@ -104,7 +106,10 @@ def test_strategic_level_resolves_flags_and_lut_changes() -> None:
     sel = level.select(1, change, final=False)
     assert sel.kinds == (TableKind.IRREGULAR,) * 3 and sel.latch_at_start.all()
     # Vital moves are never changed; the goal is always vital.
-    assert level.select(1, change | int(MoveFlags.VITAL), final=False).kinds == (TableKind.OPTIMUM,) * 3
+    assert (
+        level.select(1, change | int(MoveFlags.VITAL), final=False).kinds
+        == (TableKind.OPTIMUM,) * 3
+    )
     assert level.select(2, change, final=True).kinds == (TableKind.OPTIMUM,) * 3
     # Per-joint LUT-CHANGE overrides the locus flags; without the change bit it reverts.
     level.note_change(1, 2, change | int(MoveFlags.IRRELEVANT), 1.0, 0.1)
@@ -123,12 +128,16 @@ def test_strategic_level_resolves_flags_and_lut_changes() -> None:
 
 def test_drive_to_dacs_is_offset_binary() -> None:
     assert drive_to_dacs(np.zeros(3), np.ones(3)) == (0x80, 0x80, 0x80)
-    assert drive_to_dacs(np.array([1.0, -1.0, 0.5]), np.array([1.0, 1.0, -1.0])) == (0xFF, 0x01, 0x40)
+    assert drive_to_dacs(np.array([1.0, -1.0, 0.5]), np.array([1.0, 1.0, -1.0])) == (
+        0xFF,
+        0x01,
+        0x40,
+    )
     assert drive_to_dacs(np.array([5.0, -5.0, 0.0]), np.ones(3)) == (0xFF, 0x01, 0x80)
 
 
 async def test_clock_keeps_a_fixed_rate_without_drift() -> None:
-    """Each cycle works 2 ms of its 5 ms: a sleep(period) loop would take 60 × 7 ms; deadlines keep 60 × 5."""
+    """Cycles busy 2 ms of 5: sleep(period) would take 60 × 7 ms; deadlines keep to 60 × 5."""
     clock = CycleClock(0.005)
     loop = asyncio.get_running_loop()
     await clock.tick()
@@ -160,7 +169,9 @@ async def test_unthrottled_clock_is_cycles_times_period() -> None:
 
 
 def test_collision_rule_needs_three_consecutive_readings() -> None:
-    cfg = SafetyConfig(reading_period_s=0.05, low_speed_deg_s=2.0, large_error_counts=400, readings=3)
+    cfg = SafetyConfig(
+        reading_period_s=0.05, low_speed_deg_s=2.0, large_error_counts=400, readings=3
+    )
     det = CollisionDetector(cfg, (80, 83, 80))
     big = np.array([1000, 0, 0])
     counts = np.zeros(3, dtype=np.int64)

@@ -12,6 +12,7 @@ from tests.controller.helpers import CPD, FIG_7_6, lockstep, locus, make_config
 GOAL_TOL = 4
 VIA_TOL_DEG = 1.0
 
+
 def goal_counts(q_deg: tuple[float, float, float]) -> np.ndarray:
     return np.rint(np.multiply(q_deg, CPD))
 
@@ -56,7 +57,10 @@ def test_via_point_path_followed_within_one_degree() -> None:
     assert [v.move for v in vias] == [0, 1, 2]
     for v, q in zip(vias, FIG_7_6, strict=True):
         assert np.max(np.abs(np.subtract(v.q_deg, q))) <= VIA_TOL_DEG
-    assert np.max(np.abs(np.rint(np.multiply(vias[-1].q_deg, CPD)) - goal_counts(FIG_7_6[-1]))) <= GOAL_TOL
+    assert (
+        np.max(np.abs(np.rint(np.multiply(vias[-1].q_deg, CPD)) - goal_counts(FIG_7_6[-1])))
+        <= GOAL_TOL
+    )
     demands = arm.of(NewDemand)
     assert [d.move for d in demands if d.path_id == 5] == [0, 1, 2]
     # Each next destination is generated as the previous via point is passed, never before.
