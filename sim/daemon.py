@@ -293,7 +293,7 @@ class SimConfig:
     duration_s: float | None = None
     serial_g64: bool = False
     bus: object = None
-    chunk_s: float = 0.005
+    chunk_s: float = 0.002
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and self.speed > 0):
