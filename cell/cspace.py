@@ -270,12 +270,14 @@ def _exact(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) ->
     reach = float(radii_mm(model).max())
     blocked = grid.empty()
     for obstacle in obstacles:
-        disc = _xy_disc(obstacle)
-        if disc is None:
-            t1_units = np.ones(grid.shape[0], dtype=np.bool_)
+        if isinstance(obstacle, HalfSpace):  # the same for every base angle: one plane, copied
+            plane, stats = _transform(obstacle, (np.zeros(2), edges[1], edges[2]), model, np.ones(1, np.bool_))
+            one = np.broadcast_to(plane, grid.shape)
         else:
+            disc = _xy_disc(obstacle)
+            assert disc is not None  # every other shape is bounded
             t1_units = _near_plane(edges[0], disc[0], disc[1] + reach)
-        one, stats = _transform(obstacle, edges, model, t1_units)
+            one, stats = _transform(obstacle, edges, model, t1_units)
         log.debug("exact %s: %d blocked, %s", obstacle, int(one.sum()), stats)
         blocked |= one
     return blocked
