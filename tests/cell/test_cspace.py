@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 MODEL = RobotModel()
 ROOT = Path(__file__).resolve().parents[2] / "scenes"
-SCENES = sorted(ROOT.rglob("*.toml"))
+SCENES = sorted(p for p in ROOT.rglob("*.toml") if "static" not in p.parts)  # static: not under the camera
 RADII = np.array([MODEL.upper_arm_radius_mm] * 16 + [MODEL.forearm_radius_mm] * 17)
 
 

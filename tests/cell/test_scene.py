@@ -11,7 +11,7 @@ from cell.camera import CameraCalibration
 from cell.obstacles import Box, Cylinder, Slice, Sphere
 from cell.scene import load_scene, parse_scene
 
-SCENES = sorted((Path(__file__).resolve().parents[2] / "scenes").rglob("*.toml"))
+SCENES = sorted(p for p in (Path(__file__).resolve().parents[2] / "scenes").rglob("*.toml") if "static" not in p.parts)
 
 
 def test_there_are_shipped_scenes() -> None:
