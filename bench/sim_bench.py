@@ -35,13 +35,17 @@ from sim.truth import CollisionTruth
 
 CAN = Cylinder((0.0, 310.0), 66.0, 120.0, name="beer-can")  # §6.6, on the bench under the camera
 QUIET = dataclasses.replace(
-    PlantParams(), current=CurrentSensorParams(noise_a=0.0), joints=JointRangeParams(random_zero=False)
+    PlantParams(),
+    current=CurrentSensorParams(noise_a=0.0),
+    joints=JointRangeParams(random_zero=False),
 )
 
 
 def sweep_plant(truth: CollisionTruth | None) -> Plant:
     """A plant sweeping the base back and forth over the camera's field with the shoulder moving."""
-    plant = Plant(dataclasses.replace(PlantParams(), start_deg=(20.0, 10.0, 150.0)), seed=1, truth=truth)
+    plant = Plant(
+        dataclasses.replace(PlantParams(), start_deg=(20.0, 10.0, 150.0)), seed=1, truth=truth
+    )
     plant.set_dacs((0xD0, 0x98, 0x80))
     return plant
 
@@ -84,11 +88,15 @@ def full_drive_speeds() -> list[float]:
     """Each joint alone at DAC 0xFF from mid-range, others held: °/s after 0.4 s."""
     out = []
     for joint in range(3):
-        out.append(steady_velocity(QUIET, (0.0, 30.0, 135.0), joint, 0xFF, run_s=0.6, window_s=0.2)[0])
+        out.append(
+            steady_velocity(QUIET, (0.0, 30.0, 135.0), joint, 0xFF, run_s=0.6, window_s=0.2)[0]
+        )
     return out
 
 
-def drive_path(params: PlantParams, path_deg: Sequence[Sequence[float]], period_s: float = 0.01) -> float:
+def drive_path(
+    params: PlantParams, path_deg: Sequence[Sequence[float]], period_s: float = 0.01
+) -> float:
     """Time for a simple servo to pass each via point (80 counts) and settle at the goal (4 counts).
 
     PD on encoder counts with a friction feed-forward of a few DAC bits, saturated at
@@ -108,9 +116,15 @@ def drive_path(params: PlantParams, path_deg: Sequence[Sequence[float]], period_
             if np.all(np.abs(error) <= tolerance) and (not final or np.all(np.abs(qd) < 2.0)):
                 break
             if final:
-                u = kp_per_count * error - kd_per_deg_s * qd + breakaway * np.sign(error) * (np.abs(error) > tolerance)
+                u = (
+                    kp_per_count * error
+                    - kd_per_deg_s * qd
+                    + breakaway * np.sign(error) * (np.abs(error) > tolerance)
+                )
             else:
-                u = np.sign(error) * 127.0 * (np.abs(error) > tolerance)  # full drive through via points
+                u = (
+                    np.sign(error) * 127.0 * (np.abs(error) > tolerance)
+                )  # full drive through via points
             drive = np.clip(np.rint(u), -128, 127).astype(int)
             plant.set_dacs(tuple(int(0x80 + d) for d in drive))
             plant.step(period_s)
@@ -122,7 +136,9 @@ def drive_path(params: PlantParams, path_deg: Sequence[Sequence[float]], period_
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer seconds and configurations")
-    parser.add_argument("--out", type=Path, default=None, help="also write the report (markdown) here")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="also write the report (markdown) here"
+    )
     args = parser.parse_args()
     seconds = 2.0 if args.quick else 10.0
     lines: list[str] = []
@@ -133,7 +149,10 @@ def main() -> int:
 
     emit("# sim-plant: figures")
     emit()
-    emit("`.venv/bin/python bench/sim_bench.py` on the shared 2-core machine (other engineers' tests running;")
+    emit(
+        "`.venv/bin/python bench/sim_bench.py` on the shared 2-core machine"
+        " (other engineers' tests running;"
+    )
     emit("speeds vary ~2x with load).")
     emit()
     emit("## Speed: simulated seconds per wall second (1 kHz physics)")
@@ -143,11 +162,17 @@ def main() -> int:
     ratio, _ = speed(seconds, truth=False, camera_fps=None)
     emit(f"| plant alone, base and shoulder driven | {ratio:.1f} | 1.0 (real time) |")
     ratio, exact = speed(seconds, truth=True, camera_fps=None)
-    emit(f"| + collision truth (beer can + bench, {exact} exact checks in {seconds:.0f} s) | {ratio:.1f} | 1.0 |")
+    emit(
+        f"| + collision truth (beer can + bench, {exact} exact checks in {seconds:.0f} s)"
+        f" | {ratio:.1f} | 1.0 |"
+    )
     ratio, _ = speed(seconds, truth=True, camera_fps=25.0)
     emit(f"| + camera 256 × 160 at 25 frames/s (sim.camera.Camera) | {ratio:.1f} | 1.0 |")
     cycles = asyncio.run(lockstep_cycles(200 if args.quick else 1000))
-    emit(f"| lock-step G64 cycles/s (10 ms each) via PlantRegisterMap | {cycles:.0f} cycles/s = {cycles * 0.01:.1f} sim s/s | — |")
+    emit(
+        f"| lock-step G64 cycles/s (10 ms each) via PlantRegisterMap"
+        f" | {cycles:.0f} cycles/s = {cycles * 0.01:.1f} sim s/s | — |"
+    )
     emit()
 
     emit("## Joint speeds at full drive (DAC 0xFF, other joints held)")
@@ -184,30 +209,54 @@ def main() -> int:
     emit("|---" * (len(shoulders) + 1) + "|")
     for e in (90.0, 180.0):
         row = [steady_velocity(QUIET, (-60.0, s, e), joint=0, code=0xB0)[0] for s in shoulders]
-        emit(f"| {e:.0f}° (fig {'8.26' if e == 90 else '8.27'}) | " + " | ".join(f"{x:.1f}" for x in row) + " |")
+        emit(
+            f"| {e:.0f}° (fig {'8.26' if e == 90 else '8.27'}) | "
+            + " | ".join(f"{x:.1f}" for x in row)
+            + " |"
+        )
     emit()
     emit("As in §8.6a(ii): the base slows as the arm goes vertical, most with the elbow straight,")
     emit("because the motor tail is no longer balanced and loads the base gearbox.")
     emit()
 
-    emit("## §8.7 path times with the §8.6 rules (simple PD servo at 100 Hz, full drive between via points)")
+    emit(
+        "## §8.7 path times with the §8.6 rules"
+        " (simple PD servo at 100 Hz, full drive between via points)"
+    )
     emit()
     emit("| test | path | ours s | dissertation s |")
     emit("|---|---|---|---|")
     t_a = drive_path(QUIET, [(140, 0, 180), (0, 90, 180), (-140, 0, 180)])
     t_b = drive_path(QUIET, [(140, 0, 180), (0, 0, 180), (-140, 0, 180)])
     emit(f"| (i) base friction | [140,0,180] → via [0,90,180] → [−140,0,180] | {t_a:.2f} | 4.44 |")
-    emit(f"| | same, via [0,0,180] (rule i) | {t_b:.2f} ({(t_a - t_b) / t_a:.1%} saved) | 4.14 (6.8 % saved) |")
+    emit(
+        f"| | same, via [0,0,180] (rule i) | {t_b:.2f} ({(t_a - t_b) / t_a:.1%} saved)"
+        " | 4.14 (6.8 % saved) |"
+    )
     t_c = drive_path(QUIET, [(0, -10, 180), (0, 90, 180)])
-    rule = (0.0, -10.0 + 100.0 / 2, 180.0 - 100.0 / 6)  # §8.7 code: shoulder + diff/2, elbow − diff/6
+    rule = (
+        0.0,
+        -10.0 + 100.0 / 2,
+        180.0 - 100.0 / 6,
+    )  # §8.7 code: shoulder + diff/2, elbow − diff/6
     t_d = drive_path(QUIET, [(0, -10, 180), rule, (0, 90, 180)])
     t_e = drive_path(QUIET, [(0, -10, 180), (0, 50, 90), (0, 90, 180)])
     emit(f"| (ii) gravity | shoulder −10° → 90°, elbow 180° | {t_c:.2f} | 1.94 |")
-    emit(f"| | via [0,40,163.3] (the §8.7 adaption code, rule ii) | {t_d:.2f} ({(t_c - t_d) / t_c:.1%} saved) | 1.74 (10 % saved) |")
-    emit(f"| | via [0,50,90] (elbow fully in: the text read literally) | {t_e:.2f} ({(t_e - t_c) / t_c:.0%} slower) | — |")
+    emit(
+        f"| | via [0,40,163.3] (the §8.7 adaption code, rule ii) | {t_d:.2f}"
+        f" ({(t_c - t_d) / t_c:.1%} saved) | 1.74 (10 % saved) |"
+    )
+    emit(
+        f"| | via [0,50,90] (elbow fully in: the text read literally) | {t_e:.2f}"
+        f" ({(t_e - t_c) / t_c:.0%} slower) | — |"
+    )
     emit()
-    emit("Rule (i) saves time here as in §8.7 (less base friction with the arm horizontal). For rule")
-    emit("(ii) the code's small elbow excursion saves a little; folding the elbow all the way to 90°")
+    emit(
+        "Rule (i) saves time here as in §8.7 (less base friction with the arm horizontal). For rule"
+    )
+    emit(
+        "(ii) the code's small elbow excursion saves a little; folding the elbow all the way to 90°"
+    )
     emit("costs more elbow travel than the lighter gravity load gains with these motors.")
     emit()
     if args.out is not None:

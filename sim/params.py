@@ -39,7 +39,8 @@ class MassParams:
     Args:
         upper_arm_kg: link L1, centre of mass at L1/2 (estimate for a cast-aluminium arm).
         forearm_kg: link L2 with the wrist motors, centre of mass at L2/2 (estimate).
-        gripper_kg: gripper plus the 2 lb (0.9 kg) end-effector load of the §8.4 tests, at the fore-tip.
+        gripper_kg: gripper plus the 2 lb (0.9 kg) end-effector load of the §8.4 tests,
+            at the fore-tip.
         tail_kg: the motor tail behind the base axis (§3.6 "heavy motors within a tail").
         tail_behind_mm: its distance behind the base axis.  With the defaults the tail
             balances the horizontal arm at park within 1 % (§8.6a(ii): "when the arm was
@@ -121,10 +122,12 @@ class MotorParams:
     """A permanent-magnet DC motor and its gearbox (one joint).
 
     Args:
-        torque_constant_nm_per_a: k_t, equal to the back-EMF constant in V·s/rad (estimate for a ~30 W motor).
+        torque_constant_nm_per_a: k_t, equal to the back-EMF constant in V·s/rad
+            (estimate for a ~30 W motor).
         resistance_ohm: armature resistance.
         inductance_h: armature inductance (current lags the voltage by L/R ≈ 0.4 ms).
-        rotor_inertia_kg_m2: rotor inertia (reflected to the joint as N²·J; it dominates the link inertia).
+        rotor_inertia_kg_m2: rotor inertia (reflected to the joint as N²·J; it dominates
+            the link inertia).
         gear_ratio: N, motor turns per joint turn.
     """
 
@@ -262,7 +265,9 @@ class PlantParams:
         hi = [a + self.joints.stop_beyond_deg for a in self.joints.upper_deg]
         for j, q in enumerate(self.start_deg):
             if not (math.isfinite(q) and lo[j] <= q <= hi[j]):
-                raise ValueError(f"start_deg[{j}] = {q} is outside the end stops [{lo[j]}, {hi[j]}]")
+                raise ValueError(
+                    f"start_deg[{j}] = {q} is outside the end stops [{lo[j]}, {hi[j]}]"
+                )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> Self:
@@ -271,7 +276,8 @@ class PlantParams:
         Per-joint tables are lists of three tables (``friction = [{...}, {...}, {...}]``);
         a missing entry keeps its default.  Unknown keys raise ValueError naming the key.
         """
-        return _override(cls(), data, "plant")
+        params: Self = _override(cls(), data, "plant")
+        return params
 
 
 def _override(obj: Any, data: Mapping[str, Any], where: str) -> Any:
@@ -290,7 +296,8 @@ def _override(obj: Any, data: Mapping[str, Any], where: str) -> Any:
             if not isinstance(value, list | tuple) or len(value) != len(current):
                 raise ValueError(f"{where}.{key}: expected {len(current)} tables")
             changes[key] = tuple(
-                _override(c, v, f"{where}.{key}[{i}]") for i, (c, v) in enumerate(zip(current, value))
+                _override(c, v, f"{where}.{key}[{i}]")
+                for i, (c, v) in enumerate(zip(current, value, strict=True))
             )
         elif isinstance(current, tuple):
             if not isinstance(value, list | tuple) or len(value) != len(current):

@@ -40,6 +40,7 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 Q = tuple[float, float, float]
 
+
 class ContactSensor(Protocol):
     """What the plant needs from collision truth (sim.truth.CollisionTruth implements it)."""
 
@@ -81,10 +82,10 @@ class Plant:
         self._r_ohm = np.array([mo.resistance_ohm for mo in p.motors])
         self._l_h = np.array([mo.inductance_h for mo in p.motors])
         with np.errstate(divide="ignore"):
-            self._r_per_l = self._r_ohm / self._l_h  # inf without inductance: current follows at once
-        self._reflected = tuple(
-            float(mo.gear_ratio**2 * mo.rotor_inertia_kg_m2) for mo in p.motors
-        )
+            self._r_per_l = (
+                self._r_ohm / self._l_h
+            )  # inf without inductance: current follows at once
+        self._reflected = tuple(float(mo.gear_ratio**2 * mo.rotor_inertia_kg_m2) for mo in p.motors)
         self._fs = np.array([f.static_nm for f in p.friction])
         self._fc = np.array([f.coulomb_nm for f in p.friction])
         self._visc = np.array([f.viscous_nm_s_per_rad for f in p.friction])
@@ -210,13 +211,15 @@ class Plant:
         return kinetic + potential + self._spring_energy(float(self._q[1])) + magnetic
 
     def mass_points_mm(self) -> FloatArray:
-        """The model's point masses (upper-arm centre, forearm centre, gripper), shape (3, 3), mm."""
+        """Point masses (upper-arm centre, forearm centre, gripper) in mm. Shape (3, 3)."""
         elbow, foretip = elbow_and_foretip(np.degrees(self._q))
         return np.stack([elbow[0] / 2.0, (elbow[0] + foretip[0]) / 2.0, foretip[0]])
 
     # --------------------------------------------------------------- dynamics
-    def _arm(self, q: FloatArray, qd: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, float, float]:
-        """Mass matrix (3, 3), velocity terms (3,), gravity torques (3,), tilt moment, potential energy.
+    def _arm(
+        self, q: FloatArray, qd: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, float, float]:
+        """Mass matrix (3, 3), velocity terms (3,), gravity (3,), tilt moment, potential energy.
 
         Each point mass moves in the arm's vertical plane at radius r, height z; the base
         turns that plane.  ∂(r, z)/∂θ2 = (−z, r) (rotation about the shoulder) and
@@ -306,7 +309,9 @@ class Plant:
         hard_pos = self._jammed | self._block_pos | (q >= self._stop_hi)
         hard_neg = self._jammed | self._block_neg | (q <= self._stop_lo)
         qd = qd.copy()
-        qd[(hard_pos & (qd > 0)) | (hard_neg & (qd < 0))] = 0.0  # inelastic: a stop absorbs the impact
+        qd[(hard_pos & (qd > 0)) | (hard_neg & (qd < 0))] = (
+            0.0  # inelastic: a stop absorbs the impact
+        )
         cap_pos = np.where(hard_pos, np.inf, static)
         cap_neg = np.where(hard_neg, np.inf, static)
         moving = np.abs(qd) > self._rest_rad_s
@@ -371,7 +376,7 @@ class Plant:
 
 # ------------------------------------------------------ §8.4 identification experiments
 def _test_plant(params: PlantParams, q_deg: Sequence[float], joint: int) -> Plant:
-    """A quiet plant at `q_deg` (no current noise, encoder zero at 0°) with every other joint jammed."""
+    """A quiet plant at `q_deg` (no current noise, encoder zero at 0°), other joints jammed."""
     import dataclasses  # local: only the experiments rebuild parameters
 
     quiet = dataclasses.replace(
@@ -386,7 +391,14 @@ def _test_plant(params: PlantParams, q_deg: Sequence[float], joint: int) -> Plan
     return plant
 
 
-def _moves(params: PlantParams, q_deg: Sequence[float], joint: int, code: int, direction: int, trial_s: float) -> bool:
+def _moves(
+    params: PlantParams,
+    q_deg: Sequence[float],
+    joint: int,
+    code: int,
+    direction: int,
+    trial_s: float,
+) -> bool:
     """Whether one DAC code, held for `trial_s`, moves `joint` by a count in `direction`."""
     plant = _test_plant(params, q_deg, joint)
     start = plant.encoder_counts[joint]
@@ -394,7 +406,9 @@ def _moves(params: PlantParams, q_deg: Sequence[float], joint: int, code: int, d
     dacs[joint] = code
     plant.set_dacs(dacs)
     plant.step(trial_s)
-    moved = (plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2) % COUNTER_MODULUS - COUNTER_MODULUS // 2
+    moved = (
+        plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2
+    ) % COUNTER_MODULUS - COUNTER_MODULUS // 2
     return moved * direction >= 1
 
 
@@ -456,6 +470,8 @@ def steady_velocity(
     for _ in range(n):
         plant.step(dt_s)
         current += plant.true_currents_a[joint]
-    counts = (plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2) % COUNTER_MODULUS - COUNTER_MODULUS // 2
+    counts = (
+        plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2
+    ) % COUNTER_MODULUS - COUNTER_MODULUS // 2
     cpd = params.joints.counts_per_deg[joint]
     return counts / cpd / (n * dt_s), current / n

@@ -1,11 +1,11 @@
-"""Emulate the serial G64 bridge on a pseudo-terminal, so the controller's serial hookup is exercised.
+"""Emulate the serial G64 bridge on a pseudo-terminal: the controller's serial hookup, exercised.
 
 The real cell would reach its G64 rack through a bridge on an RS-232 line; here the
 register map (normally the sim's `PlantRegisterMap`) is served with
 `protocol.g64.serve_register_map` over a `protocol` serial transport, and the
 controller opens the other end of a virtual null-modem cable:
 
-    controller ── /dev/pts/B ══ pump ══ /dev/pts/A ── SerialTransport ── serve_register_map ── regmap
+    controller ─ /dev/pts/B ══ pump ══ /dev/pts/A ─ SerialTransport ─ serve_register_map ─ regmap
 
 A single pty pair is not enough because the serial transport (pyserial) opens its
 port by path and a pty's master side has none, so the cable is two pty pairs whose
@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 PUMP_CHUNK_BYTES = 4096
 WRITE_STALL_S = 0.5
-"""A far end that has not drained the pty for this long loses the bytes (counted), like a line overrun."""
+"""A far end that has not drained the pty for this long loses the bytes (counted): an overrun."""
 
 
 class _PtyPair:
@@ -106,18 +106,22 @@ class SerialBridge:
         return self._device_path
 
     async def run(self, ready: Callable[[str], object] | None = None) -> None:
-        """Open the cable, call `ready(device_path)`, serve until cancelled, then close everything."""
+        """Open the cable, call `ready(device_path)`, serve until cancelled, then close it all."""
         bridge_end, controller_end = _PtyPair(), _PtyPair()
         try:
             async with SerialTransport(bridge_end.path) as line, asyncio.TaskGroup() as tg:
                 self.bus = Bus(line, cell=self.cell, party=self.party)
                 tg.create_task(
-                    self._pump(controller_end.master_fd, bridge_end.master_fd), name="sim.serial-g64.pump-in"
+                    self._pump(controller_end.master_fd, bridge_end.master_fd),
+                    name="sim.serial-g64.pump-in",
                 )
                 tg.create_task(
-                    self._pump(bridge_end.master_fd, controller_end.master_fd), name="sim.serial-g64.pump-out"
+                    self._pump(bridge_end.master_fd, controller_end.master_fd),
+                    name="sim.serial-g64.pump-out",
                 )
-                tg.create_task(serve_register_map(self.bus, self.regmap), name="sim.serial-g64.serve")
+                tg.create_task(
+                    serve_register_map(self.bus, self.regmap), name="sim.serial-g64.serve"
+                )
                 self._device_path = controller_end.path
                 log.info("serial G64 bridge on %s (party %s)", controller_end.path, self.party)
                 if ready is not None:
@@ -183,14 +187,19 @@ class SerialBridge:
             if not started.done():
                 started.set_result(path)
 
-        self._task = asyncio.create_task(self.run(ready), name="sim.serial-g64")
-        done, _ = await asyncio.wait({self._task, started}, return_when=asyncio.FIRST_COMPLETED)
-        if self._task in done:
-            self._task.result()  # raises why it failed to start
+        task = asyncio.create_task(self.run(ready), name="sim.serial-g64")
+        self._task = task
+        waiters: set[asyncio.Future[object]] = {task, started}  # type: ignore[arg-type]
+        await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        if task.done():
+            task.result()  # raises why it failed to start
         return self
 
     async def __aexit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         task, self._task = self._task, None
         if task is not None:

@@ -117,12 +117,16 @@ class CollisionTruth:
         """Replace the obstacle set (a scenario step); contacts with removed ones end."""
         self._obstacles = tuple(obstacles)
         self._names = tuple(ob.name or f"obstacle-{i}" for i, ob in enumerate(self._obstacles))
-        self._touching = {k: v for k, v in self._touching.items() if k in self._names or k == BENCH_NAME}
+        self._touching = {
+            k: v for k, v in self._touching.items() if k in self._names or k == BENCH_NAME
+        }
         self._cache.clear()
 
     def _parts(self) -> list[tuple[str, Obstacle | None]]:
         """(name, obstacle) pairs to check; None stands for the bench."""
-        parts: list[tuple[str, Obstacle | None]] = list(zip(self._names, self._obstacles, strict=True))
+        parts: list[tuple[str, Obstacle | None]] = list(
+            zip(self._names, self._obstacles, strict=True)
+        )
         if self.include_bench:
             parts.append((BENCH_NAME, None))
         return parts
@@ -140,7 +144,7 @@ class CollisionTruth:
         return {name: self._exact_mm(ob, q) for name, ob in self._parts()}
 
     def _lower_bounds_mm(self, q: np.ndarray) -> dict[str, float]:
-        """Per obstacle: a cached clearance minus the motion since, or a fresh exact one if that is <= 0."""
+        """Per obstacle: the cached clearance minus the motion since, or an exact one if <= 0."""
         gaps = {}
         for name, ob in self._parts():
             cached = self._cache.get(name)
@@ -161,13 +165,20 @@ class CollisionTruth:
         q = (float(q_deg[0]), float(q_deg[1]), float(q_deg[2]))
         gaps = self._lower_bounds_mm(np.asarray(q).reshape(1, 3))
         now = {name: -gap for name, gap in gaps.items() if gap <= 0.0}
-        onsets = [Contact(t_s, q, name, depth) for name, depth in now.items() if name not in self._touching]
+        onsets = [
+            Contact(t_s, q, name, depth)
+            for name, depth in now.items()
+            if name not in self._touching
+        ]
         for name, depth in now.items():
             self.max_depth_mm[name] = max(self.max_depth_mm.get(name, 0.0), depth)
         for contact in onsets:
             log.warning(
                 "contact with %s at t=%.3f s, q=%s, depth %.2f mm",
-                contact.obstacle, t_s, q, contact.depth_mm,
+                contact.obstacle,
+                t_s,
+                q,
+                contact.depth_mm,
             )
         self.contacts.extend(onsets)
         self._touching = now

@@ -43,7 +43,7 @@ def test_starts_at_park_and_mass_points_follow_cell_robot() -> None:
 
 @pytest.mark.parametrize("q_deg", [(0.0, 0.0, 180.0), (40.0, 60.0, 110.0), (-120.0, -20.0, 150.0)])
 def test_dynamics_agree_with_cell_robot_kinematics(q_deg: tuple[float, float, float]) -> None:
-    """Kinetic energy and gravity torques of the plant equal those computed from cell.robot by finite differences."""
+    """Kinetic energy and gravity torques equal finite differences of cell.robot's kinematics."""
     plant = Plant(quiet(start_deg=q_deg))
     qd_rad_s = np.array([0.3, -0.5, 0.7])
     q = np.radians(q_deg)
@@ -54,7 +54,9 @@ def test_dynamics_agree_with_cell_robot_kinematics(q_deg: tuple[float, float, fl
     qs = np.degrees(np.stack([q - qd_rad_s * h, q + qd_rad_s * h]))
     v = (points_m(qs)[1] - points_m(qs)[0]) / (2 * h)  # point velocities (3, 3)
     tail = plant.params.masses
-    base_only = plant.params.masses.base_inertia_kg_m2 + tail.tail_kg * (tail.tail_behind_mm / 1000) ** 2
+    base_only = (
+        plant.params.masses.base_inertia_kg_m2 + tail.tail_kg * (tail.tail_behind_mm / 1000) ** 2
+    )
     expected_kinetic = 0.5 * float(m @ np.sum(v**2, axis=1)) + 0.5 * base_only * qd_rad_s[0] ** 2
     reflected = plant._reflected
     kinetic = 0.5 * qd_rad_s @ (mass - np.diag(reflected)) @ qd_rad_s
@@ -111,7 +113,7 @@ def test_zero_drive_never_gains_energy_and_stays_finite(start: tuple[float, floa
     assert np.all(np.isfinite(e))
     assert np.all(np.diff(e) <= 1e-6), f"energy grew by {np.diff(e).max()} J"
     assert e[-1] < e[0]
-    # back-EMF braking: an unpowered arm only creeps (the shoulder sinks to where the spring holds it)
+    # back-EMF braking: an unpowered arm only creeps (the shoulder sinks to where the spring holds)
     assert max(abs(v) for v in plant.qd_deg_s) < 8.0
 
 
@@ -237,7 +239,9 @@ def test_jammed_joint_stops_while_its_current_climbs() -> None:
 
 def test_current_noise_and_low_pass() -> None:
     raw = Plant(PlantParams(), seed=1)
-    filtered = Plant(dataclasses.replace(PlantParams(), current=CurrentSensorParams(0.04, 0.01)), seed=1)
+    filtered = Plant(
+        dataclasses.replace(PlantParams(), current=CurrentSensorParams(0.04, 0.01)), seed=1
+    )
     samples = {"raw": [], "filtered": []}
     for _ in range(2000):
         raw.step(0.001)
@@ -249,7 +253,8 @@ def test_current_noise_and_low_pass() -> None:
 
 
 @pytest.mark.parametrize(
-    "dacs", [(0x80, 0x80), (0x80, 0x80, 256), (0x80, -1, 0x80), (0x80, 0x80, 1.5), (True, 0x80, 0x80)]
+    "dacs",
+    [(0x80, 0x80), (0x80, 0x80, 256), (0x80, -1, 0x80), (0x80, 0x80, 1.5), (True, 0x80, 0x80)],
 )
 def test_bad_dacs_raise_and_change_nothing(dacs: tuple[object, ...]) -> None:
     plant = Plant()
@@ -273,7 +278,11 @@ def test_bad_steps_joints_and_params_raise() -> None:
 
 def test_params_from_mapping_overrides_and_rejects_unknown_keys() -> None:
     params = PlantParams.from_mapping(
-        {"spring": {"peak_nm": 5}, "friction": [{}, {"static_nm": 2.0}, {}], "start_deg": [10, 20, 150]}
+        {
+            "spring": {"peak_nm": 5},
+            "friction": [{}, {"static_nm": 2.0}, {}],
+            "start_deg": [10, 20, 150],
+        }
     )
     assert params.spring.peak_nm == 5.0
     assert params.friction[1].static_nm == 2.0 and params.friction[0] == PlantParams().friction[0]

@@ -18,11 +18,13 @@ SHOULDER_DEG = (0.0, 10.0, 20.0, 30.0, 60.0, 80.0)
 
 
 def no_spring_gravity_a(q2_deg: float, q3_deg: float) -> float:
-    """The dissertation's expected D2g = B cos θ2 + A cos(θ2 + θ3 − 180°), as shoulder motor current."""
+    """The dissertation's expected D2g = B cos θ2 + A cos(θ2 + θ3 − 180°), as shoulder current."""
     m = PARAMS.masses
     b_nm = GRAVITY_M_S2 * 0.22 * (m.upper_arm_kg / 2 + m.forearm_kg + m.gripper_kg)
     a_nm = GRAVITY_M_S2 * 0.16 * (m.forearm_kg / 2 + m.gripper_kg)
-    tau = b_nm * math.cos(math.radians(q2_deg)) + a_nm * math.cos(math.radians(q2_deg + q3_deg - 180.0))
+    tau = b_nm * math.cos(math.radians(q2_deg)) + a_nm * math.cos(
+        math.radians(q2_deg + q3_deg - 180.0)
+    )
     motor = PARAMS.motors[1]
     return tau / (motor.gear_ratio * motor.torque_constant_nm_per_a)
 
@@ -34,7 +36,9 @@ def test_static_test_shows_the_spring_below_45_degrees(elbow_deg: float) -> None
     rows = []
     for q2 in SHOULDER_DEG:
         i_up, i_down = breakaway_currents_a(PARAMS, (0.0, q2, elbow_deg), joint=1)
-        rows.append((q2, (i_up + i_down) / 2, (i_up - i_down) / 2, no_spring_gravity_a(q2, elbow_deg)))
+        rows.append(
+            (q2, (i_up + i_down) / 2, (i_up - i_down) / 2, no_spring_gravity_a(q2, elbow_deg))
+        )
     print(f"\nStatic test, elbow {elbow_deg:.0f}°: shoulder  D2g mA  Fs mA  (no spring mA)")
     for q2, d2g, fs, expected in rows:
         print(f"    {q2:5.0f}°  {d2g * 1000:7.0f}  {fs * 1000:5.0f}  ({expected * 1000:5.0f})")
@@ -75,7 +79,9 @@ def test_base_steady_velocity_falls_as_the_arm_goes_vertical() -> None:
     assert v180[-1] < 0.8 * v180[0]
     assert v90[-1] < v90[0]
     assert v180[-1] < v90[-1]  # "especially θ3": the straight elbow unbalances the base most
-    assert np.all(np.diff(i180) > 0)  # the current to keep moving rises with the friction (fig 8.25)
+    assert np.all(
+        np.diff(i180) > 0
+    )  # the current to keep moving rises with the friction (fig 8.25)
 
 
 def test_shoulder_and_elbow_speeds_do_not_depend_on_the_base() -> None:

@@ -97,7 +97,9 @@ async def test_lockstep_advances_per_encoder_cycle_only() -> None:
 async def test_lockstep_runs_are_deterministic_and_real_time_mode_only_samples() -> None:
     async def run() -> list[bytes]:
         regmap = PlantRegisterMap(Plant(PlantParams(), seed=11), lockstep_dt_s=0.002)
-        return [await regmap.exchange({0xAF404: 0x80 + k, 0xAF406: 0xC0}, ENCODERS) for k in range(50)]
+        return [
+            await regmap.exchange({0xAF404: 0x80 + k, 0xAF406: 0xC0}, ENCODERS) for k in range(50)
+        ]
 
     assert await run() == await run()
     plant = quiet_plant()

@@ -1,4 +1,4 @@
-"""The serial G64 bridge emulation: a real pty cable, the protocol's serial transport, the plant behind it."""
+"""The serial G64 bridge emulation: a real pty cable, the protocol's serial transport, the plant."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Collision truth: contacts recorded against the exact (margin-free) arm, and the plant jams on them."""
+"""Collision truth: contacts against the exact (margin-free) arm, and the plant jams on them."""
 
 from __future__ import annotations
 
@@ -15,11 +15,15 @@ from sim.params import CurrentSensorParams, PlantParams
 from sim.plant import Plant
 from sim.truth import BENCH_NAME, PHYSICAL_MODEL, CollisionTruth, motion_bound_mm
 
-CAN = Cylinder((0.0, 310.0), 66.0, math.inf, name="beer-can")  # §6.6, unknown height: reaches up to the arm
+CAN = Cylinder(
+    (0.0, 310.0), 66.0, math.inf, name="beer-can"
+)  # §6.6, unknown height: reaches up to the arm
 
 
 def quiet(start_deg: tuple[float, float, float]) -> PlantParams:
-    return dataclasses.replace(PlantParams(), start_deg=start_deg, current=CurrentSensorParams(noise_a=0.0))
+    return dataclasses.replace(
+        PlantParams(), start_deg=start_deg, current=CurrentSensorParams(noise_a=0.0)
+    )
 
 
 def test_physical_model_is_the_planning_model_without_the_margin() -> None:
@@ -87,14 +91,16 @@ def test_bench_contact_is_named_bench() -> None:
 
 
 def test_cached_bounds_never_miss_a_contact() -> None:
-    """Along a random walk grazing two obstacles, check() agrees with exact clearances at every step."""
+    """On a random walk grazing two obstacles, check() agrees with exact clearances every step."""
     obstacles = [CAN, Sphere((200.0, 150.0, -50.0), 40.0, name="ball")]
     truth = CollisionTruth(obstacles)
     rng = np.random.default_rng(3)
     q = np.array([55.0, 0.0, 170.0])
     touching_steps = 0
     for k in range(400):
-        q = np.clip(q + rng.normal(0.0, 0.3, 3) + (0.08, 0.0, -0.04), (-150, -30, 90), (150, 110, 180))
+        q = np.clip(
+            q + rng.normal(0.0, 0.3, 3) + (0.08, 0.0, -0.04), (-150, -30, 90), (150, 110, 180)
+        )
         truth.check(k * 0.001, tuple(q))
         exact = {name for name, gap in truth.clearances_mm(tuple(q)).items() if gap <= 0.0}
         assert set(truth.touching) == exact
