@@ -184,6 +184,8 @@ class SimWorld:
             self.obstacles = self.scenario.obstacles_at(t1_s)
             self.truth.set_obstacles(self.obstacles)
             self._last_motion_update_s = t1_s
+        for ev in started:
+            log.info("t=%.3f s: %s %s", ev.t_s, ev.action, ev.name)
         return [timeline_event(ev) for ev in started]
 
     def advance(self, dt_s: float) -> list[Output]:
