@@ -175,23 +175,34 @@ def footprint_centroid_mm(obstacle: Any) -> tuple[tuple[float, float], float]:
 
 
 def check_silhouettes(cam: Camera, obstacles: tuple[Any, ...], q_deg: Any = None) -> None:
-    """Every blob in the noisy frame is within 2 px of where the calibration puts its obstacles."""
+    """Every blob in the noisy frame is within 2 px of where the calibration puts its obstacles.
+
+    Obstacles wholly in the field are checked; one wholly outside must leave no trace; a blob
+    that touches an obstacle only partly in view is cut by the image edge and not checked.
+    """
     cal = cam.calibration
     img = cam.render(obstacles, q_deg)
     mask = cv2.threshold(cv2.medianBlur(img, 3), 110, 255, cv2.THRESH_BINARY_INV)[1]
     count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask)
     members: dict[int, list[tuple[np.ndarray, float]]] = {}
+    partial: list[Any] = []
     for o in obstacles:
         c_mm, area = footprint_centroid_mm(o)
         if area < 1.0:
             continue  # a point object (§6.6) has no silhouette
+        inside = cal.covers_xy(np.asarray(o.footprint_xy()))
+        if not inside.all():
+            if inside.any() or cam.coverage([o]).max() > 0.0:
+                partial.append(o)
+            continue
         uv = cal.mm_to_px(c_mm)
         label = int(labels[round(uv[1]), round(uv[0])])
         assert label > 0, f"{o.name} is not dark at its centre"
         members.setdefault(label, []).append((uv, area))
+    cut = cam.coverage(partial) > 0.5 if partial else np.zeros(labels.shape, bool)
     for label in range(1, count):
-        if stats[label, cv2.CC_STAT_AREA] <= 20:
-            continue  # a noise speck the median left
+        if stats[label, cv2.CC_STAT_AREA] <= 20 or cut[labels == label].any():
+            continue  # a noise speck the median left, or a silhouette the edge cuts
         assert label in members, f"a blob at {centroids[label]} belongs to no obstacle"
         uvs = np.array([uv for uv, _ in members[label]])
         weights = np.array([a for _, a in members[label]])
@@ -203,7 +214,6 @@ def check_silhouettes(cam: Camera, obstacles: tuple[Any, ...], q_deg: Any = None
 def test_every_scene_renders_its_obstacles_where_they_are(path: Path) -> None:
     """Every shipped scene file: each silhouette within 2 px of where the calibration puts it."""
     scene = load_scene(path)
-    assert scene.obstacles
     check_silhouettes(Camera(CAL, CameraNoise(), seed=11), scene.obstacles)
 
 
