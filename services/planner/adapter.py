@@ -90,6 +90,7 @@ def apply_rules(
     grid: JointGrid,
     timing: TimingConfig,
     stops: Sequence[int] | None = None,
+    min_saving_s: float = 0.02,
 ) -> Adaption:
     """Add §8.6 via points where they are CLEAR and make the motion faster.
 
@@ -99,6 +100,7 @@ def apply_rules(
         grid: the joint grid.
         timing: the time model the improvement is measured with.
         stops: vital points where the arm stops (default: START and GOAL only).
+        min_saving_s: a via point must save at least this much (no clutter for nothing).
     """
     p = np.asarray(path_deg, dtype=np.float64).reshape(-1, 3)
     stop_set = {0, len(p) - 1, *(stops or ())}
@@ -113,7 +115,8 @@ def apply_rules(
             rule, via = made
             trial = np.vstack([a, via, b])
             clear = segments_clear(blocked, grid, trial[:-1], trial[1:]).all()
-            if clear and motion_time_s(trial, timing, [0, 2]) < motion_time_s(trial[[0, 2]], timing, [0, 1]):
+            gain = motion_time_s(trial[[0, 2]], timing, [0, 1]) - motion_time_s(trial, timing, [0, 2])
+            if clear and gain >= min_saving_s:
                 out.append(via)
                 applied.append((i, rule))
             else:
@@ -123,7 +126,7 @@ def apply_rules(
             out_stops.append(len(out) - 1)
     path = np.vstack(out)
     after = motion_time_s(path, timing, out_stops)
-    if after >= before:  # the per-segment gains did not add up (ramps shared across a run)
+    if after > before - min_saving_s:  # the per-segment gains did not add up (ramps shared across a run)
         return Adaption(p, tuple(sorted(stop_set)), before, before, ())
     return Adaption(path, tuple(out_stops), before, after, tuple(applied))
 

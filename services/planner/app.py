@@ -7,8 +7,7 @@ import logging
 import time
 
 from cell.grid import JointGrid
-from cell.obstacles import HalfSpace
-from cell.static_env import static_blocked
+from cell.static_env import static_blocked, static_obstacles
 from protocol.runtime import Shutdown, open_bus, wait_for_signals
 from services.planner.config import PlannerConfig
 from services.planner.overseer import Overseer
@@ -24,7 +23,7 @@ def static_world(cfg: PlannerConfig) -> WorldModel:
     units = static_blocked(grid, cfg.robot, cfg.static_file, cfg.cache_dir)
     log.info("static environment: %d BLOCKED units of %d at %g° (%.0f ms)",
              int(units.sum()), grid.size, grid.step_deg, 1e3 * (time.perf_counter() - t0))
-    return WorldModel.static_only(grid, units, (HalfSpace(),), cfg.robot)
+    return WorldModel.static_only(grid, units, static_obstacles(cfg.static_file), cfg.robot)
 
 
 async def run(cfg: PlannerConfig, world: WorldModel | None = None) -> None:

@@ -23,9 +23,8 @@ import numpy as np
 
 from cell.cspace import blocked_units
 from cell.grid import JointGrid
-from cell.obstacles import HalfSpace
 from cell.scene import load_scene
-from cell.static_env import static_blocked
+from cell.static_env import static_blocked, static_obstacles
 from protocol.codes import Code
 from protocol.errors import WorkcellError
 from protocol.messages import Q, Task, TaskResult
@@ -112,7 +111,7 @@ def plan_offline(cfg: PlannerConfig, scene_path: Path, start: Q | None, goal: Q 
     t1 = time.perf_counter()
     dynamic = blocked_units(scene.obstacles, grid, cfg.robot)
     t2 = time.perf_counter()
-    world = WorldModel.static_only(grid, static, (HalfSpace(),), cfg.robot).with_obstacles(scene.obstacles, dynamic)
+    world = WorldModel.static_only(grid, static, static_obstacles(cfg.static_file), cfg.robot).with_obstacles(scene.obstacles, dynamic)
     plan = TaskPlanner(cfg, world).plan(Task(0, goal, start, tuple(via)), None)
     path = plan.path_deg
     timings = {"static_ms": 1e3 * (t1 - t0), "cspace_ms": 1e3 * (t2 - t1),

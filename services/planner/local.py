@@ -27,6 +27,7 @@ from cell.cspace import enclosing_sphere
 from cell.robot import LOWER_DEG, UPPER_DEG, RobotModel, in_limits
 from services.planner.plan import PlanResult
 from services.planner.search import NoPath
+from services.planner.world import Infeasible
 
 log = logging.getLogger(__name__)
 
@@ -101,14 +102,21 @@ class LocalPlanner:
         first = self._leg(a, d, depth + 1)
         return first[:-1] + self._leg(d, b, depth + 1)
 
-    def plan(self, waypoints_deg: Sequence[npt.ArrayLike]) -> PlanResult:
-        """A path through the task's configurations; raises NoPath when the heuristic fails."""
+    def plan(self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None) -> PlanResult:
+        """A path through the task's configurations; raises NoPath when the heuristic fails.
+
+        Args:
+            waypoints_deg: START, via points…, GOAL.
+            names: labels for error messages.
+        """
         pts = [np.asarray(q, dtype=np.float64).reshape(3) for q in waypoints_deg]
         if len(pts) < 2:
             raise ValueError("a task needs at least START and GOAL")
         bad = self._colliding(np.vstack(pts))
         if bad.any():
-            raise NoPath(f"task configuration {pts[int(np.flatnonzero(bad)[0])].tolist()} is in collision")
+            i = int(np.flatnonzero(bad)[0])
+            label = names[i] if names else f"task configuration {i}"
+            raise Infeasible(f"{label} {pts[i].tolist()} is in collision or out of range")
         t0 = time.perf_counter()
         path: list[FloatArray] = [pts[0]]
         task_points = [0]
