@@ -22,6 +22,7 @@ Model (sim/PLANT.md has the derivation and the figures it reproduces):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Sequence
@@ -344,8 +345,7 @@ class Plant:
         self._q, self._qd = q_new, qd_new
         self._t_s += h
         self._measure_currents(h)
-        if self._truth is not None:
-            self._check_contacts()
+        self._check_contacts()
 
     def _measure_currents(self, h: float) -> None:
         """Sample the current sensor: noise of fig 3.8, then the optional low-pass of fig 3.9."""
@@ -359,9 +359,11 @@ class Plant:
 
     def _check_contacts(self) -> None:
         """Ask collision truth about this step; jam joints that drive deeper into contact."""
-        assert self._truth is not None
-        onsets = self._truth.check(self._t_s, self.q_deg)
-        depth = self._truth.depth_mm
+        truth = self._truth
+        if truth is None:
+            return
+        onsets = truth.check(self._t_s, self.q_deg)
+        depth = truth.depth_mm
         if depth <= 0.0:
             if (self._block_pos | self._block_neg).any():
                 log.info("contact ended at t=%.3f s: joints free", self._t_s)
@@ -375,10 +377,8 @@ class Plant:
 
 
 # ------------------------------------------------------ §8.4 identification experiments
-def _test_plant(params: PlantParams, q_deg: Sequence[float], joint: int) -> Plant:
+def _experiment_plant(params: PlantParams, q_deg: Sequence[float], joint: int) -> Plant:
     """A quiet plant at `q_deg` (no current noise, encoder zero at 0°), other joints jammed."""
-    import dataclasses  # local: only the experiments rebuild parameters
-
     quiet = dataclasses.replace(
         params,
         start_deg=(float(q_deg[0]), float(q_deg[1]), float(q_deg[2])),
@@ -400,7 +400,7 @@ def _moves(
     trial_s: float,
 ) -> bool:
     """Whether one DAC code, held for `trial_s`, moves `joint` by a count in `direction`."""
-    plant = _test_plant(params, q_deg, joint)
+    plant = _experiment_plant(params, q_deg, joint)
     start = plant.encoder_counts[joint]
     dacs = [0x80, 0x80, 0x80]
     dacs[joint] = code
@@ -458,7 +458,7 @@ def steady_velocity(
     Returns:
         (velocity in °/s from the encoder over the last `window_s`, mean current in A).
     """
-    plant = _test_plant(params, q_deg, joint)
+    plant = _experiment_plant(params, q_deg, joint)
     dacs = [0x80, 0x80, 0x80]
     dacs[joint] = code
     plant.set_dacs(dacs)
