@@ -151,7 +151,7 @@ def test_spring_lifts_the_unpowered_arm_from_park_until_stiction_holds_it() -> N
     It creeps (back-EMF braking) towards the angle where the spring's excess over gravity
     has fallen to the shoulder's static friction, and slows down all the way.
     """
-    plant = Plant(quiet())
+    plant = Plant(quiet(physics_dt_s=0.005))  # 5 ms steps: 20 simulated seconds, quickly
     speeds = []
     for _ in range(10):
         plant.step(2.0)

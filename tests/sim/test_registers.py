@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from protocol.errors import RegisterError
 from protocol.g64.registers import (
@@ -114,3 +116,25 @@ def test_bad_lockstep_period() -> None:
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError):
             PlantRegisterMap(quiet_plant(), lockstep_dt_s=bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    writes=st.dictionaries(
+        st.sampled_from([*DAC_ADDRESSES, 0xAF400, 0xAF408, 0xAF405, 0x0]),
+        st.integers(min_value=-2, max_value=0x101),
+        max_size=4,
+    )
+)
+async def test_any_write_is_all_or_nothing(writes: dict[int, int]) -> None:
+    regmap = PlantRegisterMap(quiet_plant())
+    valid = all(a in DAC_ADDRESSES and 0 <= v <= 0xFF for a, v in writes.items())
+    if valid:
+        await regmap.write(writes)
+        expected = tuple(writes.get(a, 0x80) for a in DAC_ADDRESSES)
+    else:
+        with pytest.raises(RegisterError):
+            await regmap.write(writes)
+        expected = (0x80, 0x80, 0x80)
+    assert regmap.plant.dacs == expected
+    assert await regmap.read(DAC_ADDRESSES) == bytes(expected)
