@@ -4,10 +4,12 @@ The recorder listens like any operator on `workcell/<cell>/**`; it never asks a 
 anything.  Definitions (where the issue was silent, these are our decisions):
 
 - a **re-plan** opens at vision's ENVIRONMENT-CHANGED (its `frame_t` is the first camera
-  frame that showed the change) and closes at the first controller STATE whose `path_id`
-  differs from the one the controller was following then: `latency_ms` = STATE.t − frame_t.
-  `eof_latency_ms` is the same change measured to the moment the operator saw the planner's
-  END-OF-FILE to the controller (the locus complete on the wire).
+  frame that showed the change).  Its path is the first trajectory locus the planner sends
+  the controller *after* vision's BLOCKED transfer for that change is complete (the planner
+  may re-plan at ENVIRONMENT-CHANGED already, on the old world: that locus does not avoid
+  the new obstacle, so it does not count).  It closes at the first controller STATE with
+  that path_id (or a later one): `latency_ms` = STATE.t − frame_t.  `eof_latency_ms` is
+  measured to the moment the operator saw that locus complete on the wire.
 - a **move** is one trajectory locus (path_id > 0) the controller started: from the
   NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
   `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
@@ -49,6 +51,7 @@ class Replan:
     reason: str
     frame_t: float
     old_path_id: int
+    world_t: float | None = None
     new_path_id: int | None = None
     latency_ms: float | None = None
     eof_latency_ms: float | None = None
@@ -115,11 +118,17 @@ class Recorder:
         self.controller_mode = ""
         self.all_clear_t: list[float] = []
 
-    def locus(self, path_id: int, path_deg: Sequence[tuple[float, float, float]]) -> None:
+    def locus(
+        self, path_id: int, path_deg: Sequence[tuple[float, float, float]], rx_t: float
+    ) -> None:
         """A complete trajectory locus went to the controller (the console reassembles it)."""
         move = self.moves.setdefault(path_id, Move(path_id))
         move.path_deg = tuple(path_deg)
         move.moves, move.goal_deg = len(move.path_deg), move.path_deg[-1]
+        for replan in self.replans:
+            if replan.world_t is not None and replan.new_path_id is None:
+                replan.new_path_id = path_id
+                replan.eof_latency_ms = (rx_t - replan.frame_t) * 1e3
 
     def offer(self, key: Key, msg: Message, rx_t: float) -> None:
         """Account for one message seen on the bus at wall-clock time `rx_t`."""
@@ -129,12 +138,10 @@ class Recorder:
             self.replans.append(Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id))
         elif isinstance(msg, AllClear) and key.recipient == "controller":
             self.all_clear_t.append(msg.frame_t)
-        elif (
-            isinstance(msg, EndOfFile) and key.sender == "planner" and key.recipient == "controller"
-        ):
+        elif isinstance(msg, EndOfFile) and key.sender == "vision" and key.recipient == "planner":
             for replan in self.replans:
-                if replan.eof_latency_ms is None:
-                    replan.eof_latency_ms = (rx_t - replan.frame_t) * 1e3
+                if replan.world_t is None:
+                    replan.world_t = rx_t  # the planner's world now includes the change
         elif isinstance(msg, State):
             self._on_state(msg)
         elif isinstance(msg, NewDemand):
@@ -172,8 +179,12 @@ class Recorder:
             if previous is not None and not previous.goal_reached:
                 previous.superseded_by = msg.path_id
             for replan in self.replans:
-                if replan.new_path_id is None and replan.old_path_id == old:
-                    replan.new_path_id = msg.path_id
+                done = replan.latency_ms is not None
+                if (
+                    not done
+                    and replan.new_path_id is not None
+                    and msg.path_id >= replan.new_path_id
+                ):
                     replan.latency_ms = (msg.t - replan.frame_t) * 1e3
 
     def _on_via(self, msg: ViaPoint) -> None:

@@ -287,7 +287,8 @@ class Cell:
         locus = decode_locus(body)
         goal = locus.moves[-1].q_deg if locus.moves else None
         if goal is not None:
-            self.recorder.locus(locus.path_id, [tuple(m.q_deg) for m in locus.moves])  # type: ignore[misc]
+            path = [tuple(m.q_deg) for m in locus.moves]
+            self.recorder.locus(locus.path_id, path, time.time())  # type: ignore[arg-type]
         self.console.line(
             "cell",
             f"new trajectory locus path {locus.path_id} (task {locus.task_id}): "

@@ -45,44 +45,62 @@ def feed(rec: Recorder, items: list[tuple[Key, Message, float]]) -> None:
 
 def test_replan_latency_runs_from_the_camera_frame_to_the_controllers_new_path() -> None:
     rec = Recorder()
-    rec.locus(1, [(60.0, 5.0, 100.0), (150.0, 20.0, 120.0)])
-    rec.locus(2, [(60.0, 5.0, 100.0), (90.0, 5.0, 100.0), (150.0, 20.0, 120.0)])
+    via = MoveFlags.VITAL
+    rec.locus(1, [(60.0, 5.0, 100.0), (150.0, 20.0, 120.0)], 99.9)
     feed(
         rec,
         [
             (k("controller", "planner", Code.STATE), state(99.0, 0, "idle-task"), 99.0),
             (
                 k("controller", "planner", Code.NEW_DEMAND),
-                NewDemand(1, 0, MoveFlags.VITAL, (30.0, 5.0, 100.0), 100.0),
+                NewDemand(1, 0, via, (30.0, 5.0, 100.0), 100.0),
                 100.0,
             ),
             (k("controller", "planner", Code.STATE), state(100.01, 1), 100.01),
             (
                 k("vision", "planner", Code.ENVIRONMENT_CHANGED),
-                EnvironmentChanged(1, "appeared", 101.000),
+                EnvironmentChanged(1, "appeared", 101.0),
                 101.02,
             ),
             (
                 k("vision", "controller", Code.ENVIRONMENT_CHANGED),
-                EnvironmentChanged(1, "appeared", 101.000),
+                EnvironmentChanged(1, "appeared", 101.0),
                 101.02,
             ),
-            (k("planner", "controller", Code.END_OF_FILE), EndOfFile(7), 101.030),
-            (k("controller", "planner", Code.STATE), state(101.040, 1), 101.04),
-            (k("controller", "planner", Code.STATE), state(101.045, 2), 101.045),
+        ],
+    )
+    # The planner re-plans at once on the old world (path 2): not the answer to the obstacle.
+    rec.locus(2, [(60.0, 5.0, 100.0), (150.0, 20.0, 120.0)], 101.025)
+    feed(
+        rec,
+        [
+            (k("controller", "planner", Code.STATE), state(101.026, 2), 101.026),
+            (
+                k("vision", "planner", Code.END_OF_FILE),
+                EndOfFile(2),
+                101.030,
+            ),  # BLOCKED transfer complete
+        ],
+    )
+    rec.locus(3, [(60.0, 5.0, 100.0), (90.0, 5.0, 100.0), (150.0, 20.0, 120.0)], 101.040)
+    feed(
+        rec,
+        [
+            (k("controller", "planner", Code.STATE), state(101.041, 2), 101.041),
+            (k("controller", "planner", Code.STATE), state(101.045, 3), 101.045),
             (
                 k("controller", "planner", Code.NEW_DEMAND),
-                NewDemand(2, 0, MoveFlags.VITAL, (60.0, 5.0, 100.0), 101.05),
+                NewDemand(3, 0, via, (60.0, 5.0, 100.0), 101.05),
                 101.05,
             ),
             (
                 k("controller", "planner", Code.VIA_POINT),
-                ViaPoint(2, 1, MoveFlags.VITAL, (90.0, 5.0, 100.0), 103.0),
+                ViaPoint(3, 1, via, (90.0, 5.0, 100.0), 103.0),
                 103.0,
             ),
             (
                 k("controller", "planner", Code.VIA_POINT),
-                ViaPoint(2, 2, MoveFlags.VITAL, (150.01, 20.0, 120.0), 106.05),
+                ViaPoint(3, 2, via, (150.01, 20.0, 120.0), 106.05),
                 106.05,
             ),
         ],
@@ -92,13 +110,13 @@ def test_replan_latency_runs_from_the_camera_frame_to_the_controllers_new_path()
         "the copy of ENVIRONMENT-CHANGED to the controller is the same event"
     )
     replan = report["replans"][0]
-    assert replan["new_path_id"] == 2 and replan["old_path_id"] == 1
+    assert replan["new_path_id"] == 3 and replan["old_path_id"] == 1
     assert abs(replan["latency_ms"] - 45.0) < 1e-6
-    assert abs(replan["eof_latency_ms"] - 30.0) < 1e-6
-    first, second = report["moves"]
-    assert (first["path_id"], first["goal_reached"], first["superseded_by"]) == (1, False, 2)
-    assert second["goal_reached"] is True and abs(second["duration_s"] - 5.0) < 1e-9
-    assert abs(second["goal_error_deg"] - 0.01) < 1e-9
+    assert abs(replan["eof_latency_ms"] - 40.0) < 1e-6
+    moves = {m["path_id"]: m for m in report["moves"]}
+    assert moves[1]["goal_reached"] is False and moves[1]["superseded_by"] == 2
+    assert moves[3]["goal_reached"] is True and abs(moves[3]["duration_s"] - 5.0) < 1e-9
+    assert abs(moves[3]["goal_error_deg"] - 0.01) < 1e-9
     assert report["collisions"] == []
 
 
