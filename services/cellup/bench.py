@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import functools
+import importlib.util
 import logging
 import os
 import statistics
@@ -169,9 +170,8 @@ def bench_transform(repeat: int) -> list[Row]:
 
 
 def _world(grid: JointGrid) -> Any:
-    from cell.static_env import static_blocked
-
     from cell.cspace import blocked_units
+    from cell.static_env import static_blocked
     from services.planner.world import WorldModel
 
     return WorldModel.static_only(grid, static_blocked(grid)).with_obstacles(
@@ -238,6 +238,34 @@ def bench_rules() -> list[Row]:
             float(np.mean(savings)),
             "%",
             f"mean of {RANDOM_PATHS} random paths, planner's time model (max {max(savings):.1f} %)",
+        )
+    ]
+
+
+def bench_lut_adaption() -> list[Row]:
+    """The fig 7.6 path through the controller before and after the §7.3 LUT changes.
+
+    Runs the controller owner's bench function (bench/controller_bench.py: the whole
+    controller app on the in-process plant in lock-step) rather than a copy of it.
+    """
+    path = Path(__file__).resolve().parents[2] / "bench" / "controller_bench.py"
+    spec = importlib.util.spec_from_file_location("controller_bench", path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    optimum_s, _, _ = asyncio.run(module.fig_7_6(False))
+    adapted_s, _, _ = asyncio.run(module.fig_7_6(True))
+    saving = 100.0 * (optimum_s - adapted_s) / optimum_s
+    return [
+        Row(
+            "adaption by LUT changes (fig 7.6 path)",
+            "§7.5",
+            "15 % (7.2 → 6.2 s)",
+            15.0,
+            saving,
+            "%",
+            f"controller on the in-process plant, lock-step: {optimum_s:.2f} → {adapted_s:.2f} s",
         )
     ]
 
@@ -327,6 +355,7 @@ def main(argv: list[str]) -> int:
         ("transform", lambda: bench_transform(args.repeat)),
         ("planners", lambda: bench_planners(args.repeat)),
         ("rules", bench_rules),
+        ("LUT adaption", bench_lut_adaption),
     ]
     if not args.quick:
         sections.append(("re-plan", lambda: bench_replan(scenario)))
