@@ -68,8 +68,8 @@ def describe(mask: Mask, finder: RegionFinder, recogniser: Recogniser) -> tuple[
     """Regions of a binary picture → named, modelled objects (largest first)."""
     out = []
     for region in finder.find(mask):
-        match = recogniser.match(region.features)
-        out.append(Detection(match.name, match.error, region, recogniser.model(region, match)))
+        match, model = recogniser.classify(region)
+        out.append(Detection(match.name, match.error, region, model))
     return tuple(out)
 
 

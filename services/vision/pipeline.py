@@ -135,6 +135,9 @@ class Region:
         circle_mm: minimum enclosing circle of the hull: (x, y, radius).
         rect_mm: minimum-area rectangle of the hull: (x, y, long side, short side, yaw of
             the long side in degrees, in (−90, 90]).
+        margin_mm: how far the true silhouette may reach beyond the region's pixels: edge
+            pixels less than `threshold` covered are dropped, and the median filter rounds
+            off sharp corners by up to its radius; a conservative model adds this.
     """
 
     bbox_px: tuple[int, int, int, int]
@@ -144,6 +147,7 @@ class Region:
     hull_mm: FloatArray
     circle_mm: tuple[float, float, float]
     rect_mm: tuple[float, float, float, float, float]
+    margin_mm: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -302,6 +306,8 @@ class RegionFinder:
         jac = np.stack([pts[1] - pts[0], pts[2] - pts[0]], axis=1)
         self.pixel_area_mm2 = float(abs(np.linalg.det(jac)))
         self.pitch_mm = float(np.mean(np.linalg.norm(jac, axis=0)))
+        diagonal_mm = float(np.linalg.norm(jac.sum(axis=1)))
+        self.margin_mm = (cfg.median_ksize // 2 + 1) * diagonal_mm
 
     def find(self, mask: Mask) -> list[Region]:
         """Every region of at least `min_area_px` pixels, largest first."""
@@ -348,6 +354,7 @@ class RegionFinder:
             hull_mm=hull_mm,
             circle_mm=(float(cx), float(cy), float(radius)),
             rect_mm=min_area_rect(hull_mm),
+            margin_mm=self.margin_mm,
         )
 
     def _edge_length_mm(self, contour: npt.NDArray[np.int32], *, is_hole: bool) -> float:

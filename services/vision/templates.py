@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -209,17 +210,42 @@ class Recogniser:
             return Match(None, error)
         return Match(self.templates[best], error)
 
+    def classify(self, region: Region) -> tuple[Match, Obstacle]:
+        """Match a region and model it; a match whose model does not hold the region is unknown.
+
+        Average error alone can take a stranger for a template (a triangular prism is
+        within 11 % of the matchbox on its side); the model must then still cover what
+        the camera saw, or it could be unsafe.  So the region's outline (its pixel-square
+        hull) must lie inside the template model's footprint, within the region's margin;
+        if it does not, the object is unknown and gets the bounding cylinder.
+        """
+        match = self.match(region.features)
+        model = self.model(region, match)
+        if match.template is None or _holds(model, region):
+            return match, model
+        log.info(
+            "%s matched at %.1f %% but its outline does not fit the region: unknown",
+            match.name,
+            100.0 * match.error,
+        )
+        unknown = Match(None, match.error)
+        return unknown, self.model(region, unknown)
+
     def model(self, region: Region, match: Match) -> Obstacle:
         """The obstacle model for a region: the template's shape, or the bounding cylinder.
 
-        Unknown: minimum enclosing circle of every pixel of the region, infinite height.
+        Unknown: minimum enclosing circle of every pixel of the region, widened by the
+        region's margin (what thresholding and filtering may have cut off), infinite height.
         Known: the template's dimensions at the measured centre, turned to the measured
         orientation (cv2.minAreaRect of the region).
         """
         t = match.template
         if t is None:
             x, y, r = region.circle_mm
-            return Cylinder(centre_mm=(x, y), diameter_mm=2.0 * r, height_mm=math.inf, name=UNKNOWN)
+            diameter = 2.0 * (r + region.margin_mm)
+            return Cylinder(
+                centre_mm=(x, y), diameter_mm=diameter, height_mm=math.inf, name=UNKNOWN
+            )
         centre = region.centre_mm
         yaw = region.rect_mm[4]
         if t.shape == "cylinder":
@@ -240,6 +266,15 @@ class Recogniser:
         else:
             size = (t.length_mm, t.width_mm, t.height_mm)
         return Box(centre_mm=centre, size_mm=size, yaw_deg=yaw, name=t.name)
+
+
+def _holds(model: Obstacle, region: Region) -> bool:
+    """Whether every point of the region's hull lies inside the model's footprint (± margin)."""
+    footprint = np.asarray(model.footprint_xy(64), dtype=np.float32).reshape(-1, 1, 2)
+    depth_mm = np.array(
+        [cv2.pointPolygonTest(footprint, (float(x), float(y)), True) for x, y in region.hull_mm]
+    )
+    return bool(np.all(depth_mm >= -region.margin_mm))
 
 
 def _axis_for(yaw_deg: float, tolerance_deg: float) -> Literal["x", "y"] | None:

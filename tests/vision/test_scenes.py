@@ -5,14 +5,15 @@ two obstacles are told apart; the arm in view is not reported."""
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cell.camera import CameraCalibration
-from cell.obstacles import Box, Cylinder, Sphere
-from cell.scene import load_scene
+from cell.obstacles import Box, Cylinder, Obstacle, Sphere
+from cell.scene import load_scene, parse_scene
 from services.vision.config import VisionConfig
 from services.vision.core import detect_image
 from services.vision.templates import UNKNOWN, load_templates
@@ -24,9 +25,15 @@ SEEN_AS = {"unknown": "beer can upright"}
 unknown; from above it is the beer can's silhouette, and that is what the camera can say."""
 
 
-def visible(obstacle: object) -> bool:
-    """Whether an obstacle has a silhouette at all (the §6.6 point object has none)."""
-    return not (isinstance(obstacle, Sphere) and obstacle.radius_mm == 0.0)
+def visible(obstacle: Obstacle, calibration: CameraCalibration) -> bool:
+    """Whether an obstacle shows a silhouette in the camera's field (the §6.6 point object
+    has none; the static camera post and plinth stand outside the field)."""
+    poly = obstacle.footprint_xy(64)
+    if len(poly) < 3:
+        return False
+    x, y = poly[:, 0], poly[:, 1]
+    area_mm2 = 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))
+    return area_mm2 > 1.0 and bool(calibration.covers_xy(poly).any())
 
 
 @pytest.mark.parametrize("resolution", [(256, 160), (640, 480)], ids=["256x160", "640x480"])
@@ -37,7 +44,7 @@ def test_every_shipped_scene(
     calibration = CameraCalibration().for_resolution(*resolution)
     camera = Camera(calibration, seed=5)
     scene = load_scene(scene_path)
-    truth = [o for o in scene.obstacles if visible(o)]
+    truth = [o for o in scene.obstacles if visible(o, calibration)]
     detections, _ = detect_image(camera.render(scene.obstacles), cfg, empty_frames(camera, 1)[0])
     assert len(detections) == len(truth), [d.name for d in detections]
     for obstacle in truth:
@@ -80,6 +87,20 @@ def test_unshipped_shape_is_unknown_with_infinite_height(
     footprint = stranger.footprint_xy(256)
     gap = np.hypot(*(footprint - np.asarray(d.model.centre_mm)).T)
     assert gap.max() <= d.model.diameter_mm / 2.0 + 1e-6
+
+
+@pytest.mark.parametrize("name", ["unknown_prism", "unknown_l_shape"])
+def test_unknown_scenario_objects(name: str, camera: Camera, cfg: VisionConfig) -> None:
+    """The scenarios' strangers (a triangular prism; an L of two touching boxes, one region)."""
+    scenario = tomllib.loads((REPO / "scenarios" / f"{name}.toml").read_text())
+    obstacles = parse_scene({"obstacle": [e["add"] for e in scenario["event"]]}).obstacles
+    detections, _ = detect_image(camera.render(obstacles), cfg, empty_frames(camera, 1)[0])
+    assert [d.name for d in detections] == [UNKNOWN]
+    model = detections[0].model
+    assert isinstance(model, Cylinder) and math.isinf(model.height_mm)
+    for o in obstacles:
+        gap = np.hypot(*(o.footprint_xy(256) - np.asarray(model.centre_mm)).T)
+        assert gap.max() <= model.diameter_mm / 2.0 + 1e-6
 
 
 def test_two_obstacles_told_apart(camera: Camera, cfg: VisionConfig) -> None:

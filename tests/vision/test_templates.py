@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -154,3 +155,17 @@ def test_learned_templates_round_trip(tmp_path: Path) -> None:
     assert len(again) == len(load_templates(DEFAULT_TEMPLATES)) + 1
     with pytest.raises(ValueError, match="already has"):
         append_template(path, learned)
+
+
+def test_a_match_whose_model_does_not_hold_the_outline_is_unknown() -> None:
+    """Average error can take a stranger for a template; its model must still cover it."""
+    rec = Recogniser([BOX])
+    inside = np.array([[-50.0, 280.0], [50.0, 280.0], [50.0, 300.0], [-50.0, 300.0]])
+    fits = dataclasses.replace(region(BOX.expected(), centre=(0.0, 290.0)), hull_mm=inside)
+    match, model = rec.classify(fits)
+    assert match.template is BOX and isinstance(model, Box)
+    triangle = np.array([[-45.0, 260.0], [45.0, 260.0], [0.0, 338.0]])
+    stranger = dataclasses.replace(fits, hull_mm=triangle, circle_mm=(0.0, 290.0, 52.0))
+    match, model = rec.classify(stranger)
+    assert match.template is None and match.error < 0.2  # it did match, but did not fit
+    assert isinstance(model, Cylinder) and math.isinf(model.height_mm)
