@@ -143,12 +143,14 @@ def segment_distance_bounds(
     """
     a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
-    if isinstance(obstacle, Sphere):
-        c = np.asarray(obstacle.centre_mm)
-        d = b - a
-        dd = np.maximum(np.sum(d * d, axis=1), 1e-300)
-        t = np.clip(np.sum((c - a) * d, axis=1) / dd, 0.0, 1.0)
-        exact = np.linalg.norm(a + t[:, None] * d - c, axis=1) - obstacle.radius_mm
+    if isinstance(obstacle, Sphere):  # closed form, per component (fast)
+        cx, cy, cz = obstacle.centre_mm
+        dx, dy, dz = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1], b[:, 2] - a[:, 2]
+        ex, ey, ez = cx - a[:, 0], cy - a[:, 1], cz - a[:, 2]
+        dd = np.maximum(dx * dx + dy * dy + dz * dz, 1e-300)
+        t = np.clip((ex * dx + ey * dy + ez * dz) / dd, 0.0, 1.0)
+        rx, ry, rz = ex - t * dx, ey - t * dy, ez - t * dz
+        exact = np.sqrt(rx * rx + ry * ry + rz * rz) - obstacle.radius_mm
         return exact, exact
     zero = np.zeros(a.shape[0])
     lower, upper, _ = moving_segment_bounds(obstacle, a, b, zero, zero)

@@ -11,8 +11,8 @@ each joint turns the points beyond it about its axis, a point at distance R from
 the axis moves at most 2R·sin(h/2).  If clearance − D > 0 for every part the whole
 box is CLEAR; if a point of a part stays inside the obstacle (signed distance + D ≤
 0) the whole box is BLOCKED; otherwise the box is halved.  Below one unit the
-halving goes on `MAX_REFINE_DEPTH` times inside the unit; a unit still undecided
-then is BLOCKED.  So no unit is CLEAR in which the robot can touch the obstacle,
+halving goes on inside the unit until no point can move more than `REFINE_STOP_MM`
+in a sub-box; a unit still undecided then is BLOCKED.  So no unit is CLEAR in which the robot can touch the obstacle,
 and only a thin shell of units near the C-obstacle surface may be over-blocked.
 Work is restricted to the base angles whose vertical arm plane comes within the
 robot's radius of the obstacle.
@@ -41,7 +41,7 @@ import numpy.typing as npt
 from cell.collision import moving_segment_bounds, radii_mm, segment_distance_bounds
 from cell.grid import JointGrid
 from cell.obstacles import BENCH_Z_MM, Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
-from cell.robot import FOREARM_MM, UPPER_ARM_MM, RobotModel, elbow_and_foretip
+from cell.robot import FOREARM_MM, REACH_MM, UPPER_ARM_MM, RobotModel, elbow_and_foretip
 
 log = logging.getLogger(__name__)
 
@@ -52,11 +52,17 @@ IntArray = npt.NDArray[np.int64]
 Method = Literal["exact", "slices", "spheres"]
 METHODS: tuple[str, ...] = ("exact", "slices", "spheres")
 
-MAX_REFINE_DEPTH = 9
-"""Halvings inside one unit (one joint at a time) before an undecided unit is BLOCKED."""
+REFINE_STOP_MM = 3.0
+"""Halving inside a unit (one joint at a time) stops when no point of the arm can move
+more than this within a sub-box; a unit still undecided then is BLOCKED.  So the
+over-blocked shell is about this thick in the workspace, whatever the grid step."""
 
-CSPACE_GOLDEN_ITERATIONS = 12
-"""Golden-section steps per link and box: the lower bound is at most ~0.5 mm loose."""
+MAX_REFINE_DEPTH = 16
+"""A cap on the halvings inside one unit (REFINE_STOP_MM is reached first)."""
+
+GOLDEN_SLACK_FRACTION = 0.2
+"""Golden-section steps per link are chosen so that the search's own slack is at most
+this fraction of the smallest motion bound of the batch (a coarse box needs few)."""
 
 ROOT_UNITS = 8
 """Edge of the first boxes, in units."""
@@ -133,10 +139,13 @@ def box_bounds(
         (clear: no configuration of the box touches, touching: every configuration
         touches, centre: the box's centre configuration touches).
     """
+    n = lo_deg.shape[0]
+    if n == 0:
+        empty = np.zeros(0, dtype=np.bool_)
+        return empty, empty, empty
     centre = (lo_deg + hi_deg) / 2.0
     elbow, tip = elbow_and_foretip(centre)
     g = part_motion_mm(lo_deg, hi_deg)
-    n = centre.shape[0]
     radii = radii_mm(model)
     origin = np.zeros_like(elbow)
     zero = np.zeros(n)
@@ -144,6 +153,9 @@ def box_bounds(
     clear = np.ones(n, dtype=np.bool_)
     touching = np.zeros(n, dtype=np.bool_)
     at_centre = np.zeros(n, dtype=np.bool_)
+    # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
+    need = GOLDEN_SLACK_FRACTION * max(float(g[:, 2].min()), 0.5 * REFINE_STOP_MM) / (REACH_MM + float(g.max()))
+    iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
     for k, (a, b, g0, g1) in enumerate(links):
         todo = np.ones(n, dtype=np.bool_)
         if bounding is not None:  # far from the bounding sphere: clear without the search
@@ -153,7 +165,7 @@ def box_bounds(
         if idx.size == 0:
             continue
         lower, upper, g_at = moving_segment_bounds(
-            obstacle, a[idx], b[idx], g0[idx], g1[idx], CSPACE_GOLDEN_ITERATIONS
+            obstacle, a[idx], b[idx], g0[idx], g1[idx], iterations
         )
         clear[idx] &= lower - radii[k] > 0.0
         touching[idx] |= upper + g_at - radii[k] <= 0.0
@@ -220,7 +232,8 @@ def _transform(
         clear, touching, at_centre = box_bounds(obstacle, lo, hi, model, bounding)
         # a box of several units must touch everywhere; within one unit one contact is enough
         inside = np.where(single, at_centre, touching)
-        undecided = ~clear & ~inside & single & (depth >= MAX_REFINE_DEPTH)
+        settled = (depth >= MAX_REFINE_DEPTH) | (part_motion_mm(lo, hi)[:, 2] <= REFINE_STOP_MM)
+        undecided = ~clear & ~inside & single & settled
         stats["undecided"] += int(np.count_nonzero(undecided))
         full = inside | undecided
         for i in np.flatnonzero(full & ~single):
@@ -236,33 +249,37 @@ def _children(
     a: IntArray, b: IntArray, lo: FloatArray, hi: FloatArray, depth: IntArray,
     edges: tuple[FloatArray, FloatArray, FloatArray],
 ) -> tuple[IntArray, IntArray, FloatArray, FloatArray, IntArray]:
-    """Halve boxes: along every axis wider than one unit, or, for one unit, in angle."""
+    """Halve boxes: a box of several units along every axis wider than one unit (at
+    the middle unit); a single unit in angle, along the joint that moves the fore-tip most."""
     single = np.all(b - a == 1, axis=1)
-    # boxes of several units: split at the middle unit
-    mid = np.where(b - a > 1, (a + b) // 2, b)
-    ca = np.where(_SPLITS[None, :, :] == 1, mid[:, None, :], a[:, None, :])
-    cb = np.where(_SPLITS[None, :, :] == 1, b[:, None, :], mid[:, None, :])
-    multi_ok = (ca < cb).all(axis=2) & ~single[:, None]
-    # one unit: halve the angle interval of the joint that moves the fore-tip most
-    width = np.radians(hi - lo)
-    weight = width * np.stack(
-        [_foretip_reach_mm(hi[:, 2]), _foretip_reach_mm(hi[:, 2]), np.full(lo.shape[0], FOREARM_MM)], axis=1
+    # several units: up to 8 children
+    ma, mb = a[~single], b[~single]
+    mid = np.where(mb - ma > 1, (ma + mb) // 2, mb)
+    ca = np.where(_SPLITS[None] == 1, mid[:, None], ma[:, None])
+    cb = np.where(_SPLITS[None] == 1, mb[:, None], mid[:, None])
+    ok = (ca < cb).all(axis=2)
+    ca, cb = ca[ok], cb[ok]
+    m_lo = np.stack([edges[k][ca[:, k]] for k in range(3)], axis=1)
+    m_hi = np.stack([edges[k][cb[:, k]] for k in range(3)], axis=1)
+    m_depth = np.zeros(ca.shape[0], dtype=np.int64)
+    # one unit: two children
+    sa, sb, s_lo, s_hi = a[single], b[single], lo[single], hi[single]
+    reach = _foretip_reach_mm(s_hi[:, 2])
+    weight = np.radians(s_hi - s_lo) * np.stack([reach, reach, np.full(reach.shape, FOREARM_MM)], axis=1)
+    axis = np.argmax(weight, axis=1)
+    rows = np.arange(axis.size)
+    half = (s_lo[rows, axis] + s_hi[rows, axis]) / 2.0
+    first_hi, second_lo = s_hi.copy(), s_lo.copy()
+    first_hi[rows, axis] = half
+    second_lo[rows, axis] = half
+    s_depth = depth[single] + 1
+    return (
+        np.concatenate([ca, sa, sa]),
+        np.concatenate([cb, sb, sb]),
+        np.concatenate([m_lo, s_lo, second_lo]),
+        np.concatenate([m_hi, first_hi, s_hi]),
+        np.concatenate([m_depth, s_depth, s_depth]),
     )
-    halve = np.arange(3)[None, :] == np.argmax(weight, axis=1)[:, None]
-    half = (lo + hi) / 2.0
-    cl = np.where(_SPLITS[None, :, :] == 1, half[:, None, :], lo[:, None, :])
-    ch = np.where(_SPLITS[None, :, :] == 1, hi[:, None, :], np.where(halve, half, hi)[:, None, :])
-    single_ok = ((_SPLITS[None, :, :] == 0) | halve[:, None, :]).all(axis=2) & single[:, None]
-    ml = np.stack([edges[k][ca[..., k]] for k in range(3)], axis=2)
-    mh = np.stack([edges[k][cb[..., k]] for k in range(3)], axis=2)
-    s = single[:, None, None]
-    out_lo = np.where(s, cl, ml)
-    out_hi = np.where(s, ch, mh)
-    ok = multi_ok | single_ok
-    out_depth = np.broadcast_to((depth + single)[:, None], ok.shape)
-    out_a = np.where(s, a[:, None, :], ca)
-    out_b = np.where(s, b[:, None, :], cb)
-    return out_a[ok], out_b[ok], out_lo[ok], out_hi[ok], out_depth[ok]
 
 
 def _exact(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
