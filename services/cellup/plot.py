@@ -16,6 +16,7 @@ Needs the `plot` extra (matplotlib); it is a tool, so it may use the planner's l
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 from collections.abc import Sequence
@@ -133,6 +134,16 @@ def plot_path(path_deg: FloatArray, obstacles: Sequence[Any], out: Path) -> Path
     fig = _figure(2.4 * cols, 4.8 * rows)
     elbows, tips = elbow_and_foretip(path)
     footprints = [np.asarray(o.footprint_xy(), dtype=np.float64) for o in obstacles]
+    # Side view: each obstacle's extent in distance from the base axis and in height.
+    extents = [
+        (
+            np.hypot(f[:, 0], f[:, 1]).min(),
+            np.hypot(f[:, 0], f[:, 1]).max(),
+            o.bounds()[0][2],
+            min(o.bounds()[1][2], REACH_MM),
+        )
+        for f, o in zip(footprints, obstacles, strict=True)
+    ]
     for i in range(n):
         r, c = divmod(i, cols)
         top = fig.add_subplot(2 * rows, cols, 2 * r * cols + c + 1)
@@ -151,6 +162,8 @@ def plot_path(path_deg: FloatArray, obstacles: Sequence[Any], out: Path) -> Path
         )
         top.set_title(", ".join(f"{a:g}" for a in np.round(path[i], 1)), fontsize=8)
         side.axhline(BENCH_Z_MM, color="saddlebrown", lw=2)
+        for r0, r1, z0, z1 in extents:
+            side.fill([r0, r1, r1, r0], [z0, z0, z1, z1], color="0.2", alpha=0.35)
         side.plot(
             np.hypot(chain[:, 0], chain[:, 1]), chain[:, 2], "-o", color="tab:orange", lw=3, ms=3
         )
@@ -223,10 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     """Entry point of `workcell plot`."""
-    from cell.static_env import static_blocked
-
     from cell.cspace import blocked_units
     from cell.scene import load_scene
+    from cell.static_env import static_blocked
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = build_parser().parse_args(argv[1:])
@@ -255,18 +267,20 @@ def main(argv: list[str]) -> int:
             args.out / "foretips.png",
         ),
     ]
-    start = args.start or (scene.task.start_deg if scene.task else None)
-    goal = args.goal or (scene.task.goal_deg if scene.task else None)
-    if start is not None and goal is not None:
-        from services.planner.offline import plan_offline
+    if args.start or args.goal or scene.task:
+        from services.planner.cli import plan_offline
+        from services.planner.config import load_config
+        from services.planner.search import NoPath
+        from services.planner.world import Infeasible
 
-        result = plan_offline(scene, start, goal, step_deg=args.step)
-        if result.path_deg is None or len(result.path_deg) == 0:
-            log.error("workcell plot: no path from %s to %s: %s", start, goal, result.reason)
+        cfg = dataclasses.replace(load_config(None), step_deg=args.step)
+        try:
+            planned = plan_offline(cfg, args.scene, args.start, args.goal)
+        except (NoPath, Infeasible) as err:
+            log.error("workcell plot: no path: %s", err)
             return 1
-        written.append(
-            plot_path(np.asarray(result.path_deg), scene.obstacles, args.out / "path.png")
-        )
+        path_deg = np.asarray(planned["path"], dtype=np.float64)
+        written.append(plot_path(path_deg, scene.obstacles, args.out / "path.png"))
     else:
         log.info("no --from/--to and no [task] in the scene: no path picture")
     for path in written:
