@@ -104,6 +104,13 @@ class VisionApp:
             log.exception("frame %d could not be processed", shot.seq)
             return None
         if result is not None:
+            log.debug(
+                "frame %d: %d object(s), %d dark px, %.2f ms",
+                shot.seq,
+                len(result.detections),
+                result.dark_px,
+                1e3 * result.process_s,
+            )
             await self.report(result)
         return result
 

@@ -254,7 +254,9 @@ def calibration_scan(
     if cfg.median_ksize > 1:
         image = cv2.medianBlur(image, cfg.median_ksize)
     kernel = np.ones((window_px, window_px), np.uint8)
-    bench = cv2.morphologyEx(image, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_REPLICATE)
+    bench = np.asarray(
+        cv2.morphologyEx(image, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_REPLICATE), np.uint8
+    )
     occupied = segment(image, Reference(image=bench, black_level=cfg.black_level), cfg)
     occupied = cv2.dilate(occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     if occupied.any():

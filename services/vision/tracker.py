@@ -27,9 +27,6 @@ from services.vision.pipeline import Region
 
 log = logging.getLogger(__name__)
 
-REASONS = ("appeared", "moved", "removed")
-"""ENVIRONMENT-CHANGED reasons, in the order one is chosen when several apply."""
-
 
 @dataclass(frozen=True, slots=True)
 class Detection:
@@ -90,7 +87,11 @@ def _unchanged(now: Detection, before: Detection, dist_mm: float, cfg: EventsCon
 
 
 def compare(now: Sequence[Detection], before: Sequence[Detection], cfg: EventsConfig) -> str | None:
-    """The reason `now` differs from `before` (see REASONS), or None if it does not."""
+    """The reason `now` differs from `before`, or None if it does not.
+
+    Returns:
+        "appeared", "moved" or "removed": the first that applies, in that order.
+    """
     pairs = _pairs(now, before, cfg)
     if len(pairs) < len(now):
         return "appeared"
