@@ -205,8 +205,10 @@ class ControllerApp:
                 self._cycle,
                 (counts, limits),
                 self.cfg.servo.period_s,
+                self.supervisor.detector,
             )
             offsets = await calibrator.run()
+            self.supervisor.detector.reset()
             counts = calibrator.counts + offsets
             self.unwrapper.reset((int(counts[0]), int(counts[1]), int(counts[2])))
             self.supervisor.servo.reset()

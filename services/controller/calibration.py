@@ -26,6 +26,7 @@ from cell.robot import COUNTS_PER_DEG, JOINT_NAMES
 from protocol.errors import WorkcellError
 from services.controller.config import CalibrationConfig
 from services.controller.luts import TableStack
+from services.controller.safety import CollisionDetector
 from services.controller.servo import JointServo
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,8 @@ class Calibrator:
         cycle: one bus cycle.
         first: the state read before calibration starts: (counts, switches).
         period_s: the nominal cycle period.
+        detector: the §7.4b collision rule: a joint that stalls short of its switch (a
+            jam, or an end stop with a failed switch) ends the calibration at once.
     """
 
     def __init__(
@@ -69,6 +72,7 @@ class Calibrator:
         cycle: Cycle,
         first: tuple[IntArray, Switches],
         period_s: float,
+        detector: CollisionDetector,
     ) -> None:
         self._cfg = cfg
         self._servo = servo
@@ -77,6 +81,8 @@ class Calibrator:
         self.counts, self.switches = first[0].copy(), first[1]
         self._target = self.counts.astype(np.float64)
         self._dt_s = period_s
+        self._detector = detector
+        self._t_s = 0.0
         self.dacs: tuple[int, int, int] = (0x80, 0x80, 0x80)
 
     async def run(self) -> IntArray:
@@ -114,6 +120,12 @@ class Calibrator:
         )
         self.dacs = out.dacs
         self.counts, self.switches, self._dt_s = await self._cycle(out.dacs)
+        self._t_s += self._dt_s
+        joint = self._detector.update(self._t_s, self.counts, out.error_counts)
+        if joint is not None:
+            raise CalibrationError(
+                joint, "stalled before its limit switch made (jammed, or at an end stop)"
+            )
 
     async def _seek(
         self, joint: int, sign: int, speed_deg_s: float, *, until_made: bool, travel_deg: float

@@ -67,5 +67,12 @@ def main(argv: list[str]) -> int:
         )
     if args.no_idle:
         cfg = dataclasses.replace(cfg, idle=dataclasses.replace(cfg.idle, enabled=False))
-    asyncio.run(run(cfg, RunOptions(g64_url=args.g64, bus=args, throttled=not args.unthrottled)))
-    return 0
+    failed = False
+    try:
+        asyncio.run(
+            run(cfg, RunOptions(g64_url=args.g64, bus=args, throttled=not args.unthrottled))
+        )
+    except* Exception as group:  # a fault: the DACs are already at zero drive
+        log.error("controller fault: %s", "; ".join(repr(e) for e in group.exceptions))
+        failed = True
+    return 1 if failed else 0

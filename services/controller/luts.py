@@ -274,6 +274,9 @@ class StrategicLevel:
         self._changes: dict[tuple[int, int], tuple[int, float, float]] = {}
         self._cache: dict[tuple[int, TableKind, float, float], PhasePlaneTable] = {}
         self.optimum = self._stack([(TableKind.OPTIMUM, 1.0, 0.0)] * 3)
+        for joint in range(3):  # the default variants, so that no move waits for a table build
+            self._table(joint, TableKind.IRRELEVANT, 1.0, default_creep)
+            self._table(joint, TableKind.IRREGULAR, default_gain, 0.0)
 
     @property
     def changes(self) -> dict[tuple[int, int], tuple[int, float, float]]:
@@ -288,6 +291,7 @@ class StrategicLevel:
             raise ValueError(f"lut-change gain {gain} / creep {creep} out of range")
         if flags & 0x80:
             self._changes[(move, joint)] = (flags, gain, creep)
+            self._table(joint, *self._resolve(flags, gain, creep))  # build now, not mid-move
         else:
             self._changes.pop((move, joint), None)
 

@@ -15,6 +15,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +47,9 @@ def drive_to_dacs(drive: FloatArray, dac_sign: FloatArray) -> tuple[int, int, in
 class CycleClock:
     """Fixed-rate cycle deadlines, throttled on the event loop or in simulated time.
 
-    Throttled: cycle k is due at start + k·period on `loop.time()`; a late cycle
-    skips the deadlines it missed (counted in `overruns`) instead of bunching up.
+    Throttled: cycle k is due at start + k·period on the monotonic timer
+    (`loop.time()`); a late cycle skips the deadlines it missed (counted in
+    `overruns`) instead of bunching up, and no error accumulates from cycle to cycle.
     Unthrottled: `tick()` only yields to the loop and time advances by one period
     per cycle, which is exactly the lock-step plant's notion of time.
 
@@ -55,9 +57,18 @@ class CycleClock:
         period_s: the cycle period.
         throttled: keep to real time.
         history: how many measured cycle intervals to keep (for the jitter benchmark).
+        timer: monotonic seconds; default the running loop's `time()`.
+        sleep: waits so many seconds; default `asyncio.sleep`.
     """
 
-    def __init__(self, period_s: float, throttled: bool = True, history: int = 4096) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        throttled: bool = True,
+        history: int = 4096,
+        timer: Callable[[], float] | None = None,
+        sleep: Callable[[float], Awaitable[None]] | None = None,
+    ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         self.period_s = period_s
@@ -65,6 +76,8 @@ class CycleClock:
         self.cycles = 0
         self.overruns = 0
         self.intervals_s: deque[float] = deque(maxlen=history)
+        self._timer = timer or (lambda: asyncio.get_running_loop().time())
+        self._sleep = sleep or asyncio.sleep
         self._epoch_s = time.time()
         self._start: float | None = None
         self._last = 0.0
@@ -74,7 +87,11 @@ class CycleClock:
         """Seconds since the Unix epoch, on this clock (simulated when unthrottled)."""
         if not self.throttled or self._start is None:
             return self._epoch_s + self.cycles * self.period_s
-        return self._epoch_s + (asyncio.get_running_loop().time() - self._start)
+        return self._epoch_s + (self._timer() - self._start)
+
+    def deadline(self) -> float:
+        """When the current cycle was due, on the timer (throttled)."""
+        return (self._start or 0.0) + self._k * self.period_s
 
     async def tick(self) -> float:
         """Wait for the next cycle; return the time since the previous one."""
@@ -82,22 +99,20 @@ class CycleClock:
         if not self.throttled:
             await asyncio.sleep(0)
             return self.period_s
-        loop = asyncio.get_running_loop()
         if self._start is None:
-            self._start = self._last = loop.time()
+            self._start = self._last = self._timer()
             self._epoch_s = time.time()
             await asyncio.sleep(0)
             return self.period_s
         self._k += 1
-        deadline = self._start + self._k * self.period_s
-        now = loop.time()
-        if now > deadline + self.period_s:
-            missed = math.floor((now - deadline) / self.period_s)
+        now = self._timer()
+        late_s = now - self.deadline()
+        if late_s > self.period_s:
+            missed = math.floor(late_s / self.period_s)
             self.overruns += missed
             self._k += missed
-            deadline = self._start + self._k * self.period_s
-        await asyncio.sleep(max(0.0, deadline - now))
-        t = loop.time()
+        await self._sleep(max(0.0, self.deadline() - now))
+        t = self._timer()
         dt = t - self._last
         self._last = t
         self.intervals_s.append(dt)

@@ -172,12 +172,23 @@ class Rig:
 
 @asynccontextmanager
 async def open_rig(
-    cfg: ControllerConfig | None = None, start_deg: Q = (0.0, 0.0, 180.0), random_zero: bool = False
+    cfg: ControllerConfig | None = None,
+    start_deg: Q = (0.0, 0.0, 180.0),
+    random_zero: bool = False,
+    setup: Callable[[Plant], None] | None = None,
+    wait_ready: bool = True,
 ) -> AsyncIterator[Rig]:
-    """Run ControllerApp in a task; on exit cancel it (the app zeroes the DACs)."""
+    """Run ControllerApp as task "test.controller"; on exit cancel it (the app zeroes the DACs).
+
+    Args:
+        setup: called with the plant before the controller starts (e.g. to jam a joint).
+        wait_ready: wait until the controller has calibrated (if asked) and started.
+    """
     cfg = cfg or make_config()
     hub = f"controller-test-{next(_hubs)}"
     plant = Plant(plant_params(start_deg, random_zero), seed=3)
+    if setup is not None:
+        setup(plant)
     regmap = PlantRegisterMap(plant, lockstep_dt_s=cfg.servo.period_s)
     async with AsyncExitStack() as stack:
         transports = [await stack.enter_async_context(MemoryTransport(hub)) for _ in range(3)]
@@ -204,8 +215,9 @@ async def open_rig(
         rig_box.append(rig)
         task = asyncio.create_task(app.run(), name="test.controller")
         try:
-            async with asyncio.timeout(60):
-                await app.ready.wait()
+            if wait_ready:
+                async with asyncio.timeout(60):
+                    await app.ready.wait()
             yield rig
         finally:
             task.cancel()

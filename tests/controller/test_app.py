@@ -22,6 +22,7 @@ from protocol.messages import (
     ViaPoint,
 )
 from protocol.transfer import TransferSender, encode_locus
+from services.controller.calibration import CalibrationError
 from tests.controller.helpers import CPD, FIG_7_6, locus, make_config, open_rig
 
 ZERO = (0x80, 0x80, 0x80)
@@ -228,3 +229,17 @@ async def test_calibration_against_the_limit_switches_then_park() -> None:
             int(np.argmax(q[:, j] > lim - 0.5)) for j, lim in enumerate((150.0, 110.0, 180.0))
         ]
         assert 0 < first_up[1] < first_up[2] < first_up[0]
+
+
+async def test_calibration_stall_faults_and_zeroes_the_dacs() -> None:
+    """A jammed shoulder never reaches its switch: the §7.4b rule ends the calibration at once."""
+    cfg = make_config(calibrate=True, park=True)
+    async with open_rig(cfg, random_zero=True, setup=lambda p: p.jam(1), wait_ready=False) as rig:
+        app_task = next(t for t in asyncio.all_tasks() if t.get_name() == "test.controller")
+        with pytest.raises(BaseExceptionGroup) as info:
+            async with asyncio.timeout(20):
+                await app_task
+        assert info.group_contains(CalibrationError)
+        assert rig.plant.t_s < 2.0  # stopped within the rule's readings, not after 320° of travel
+        assert rig.plant.dacs == ZERO
+        assert rig.app.supervisor.mode.value == "fault"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import statistics
 from pathlib import Path
 
@@ -136,28 +135,57 @@ def test_drive_to_dacs_is_offset_binary() -> None:
     assert drive_to_dacs(np.array([5.0, -5.0, 0.0]), np.ones(3)) == (0xFF, 0x01, 0x80)
 
 
-async def test_clock_keeps_a_fixed_rate_without_drift() -> None:
-    """Cycles busy 2 ms of 5: sleep(period) would take 60 × 7 ms; deadlines keep to 60 × 5."""
-    clock = CycleClock(0.005)
-    loop = asyncio.get_running_loop()
+class FakeTime:
+    """A timer whose sleeps overshoot by `late_s`, like epoll's millisecond rounding."""
+
+    def __init__(self, late_s: float) -> None:
+        self.t = 100.0
+        self.late_s = late_s
+
+    def timer(self) -> float:
+        return self.t
+
+    async def sleep(self, seconds: float) -> None:
+        self.t += seconds + self.late_s
+
+
+async def test_clock_keeps_its_deadlines_without_drift() -> None:
+    """Sleeps overshoot by 0.9 ms, every cycle works 2 ms of its 5: deadlines stay k·period."""
+    fake = FakeTime(late_s=0.0009)
+    clock = CycleClock(0.005, timer=fake.timer, sleep=fake.sleep)
     await clock.tick()
-    t0 = loop.time()
-    for _ in range(60):
+    start = fake.t
+    for k in range(1, 201):
         await clock.tick()
-        busy_until = loop.time() + 0.002
-        while loop.time() < busy_until:
-            pass
-    elapsed = loop.time() - t0
-    assert 60 * 0.005 - 0.001 <= elapsed < 60 * 0.005 + 0.02
-    assert statistics.median(clock.intervals_s) == pytest.approx(0.005, abs=0.0015)
+        assert clock.deadline() == pytest.approx(start + k * 0.005)
+        assert fake.t - clock.deadline() == pytest.approx(0.0009)  # never more than one overshoot
+        fake.t += 0.002  # the cycle's work
+    assert clock.overruns == 0
+    assert statistics.median(clock.intervals_s) == pytest.approx(0.005)
+    # A naive sleep(period) loop would have drifted by 200 × 2.9 ms by now.
+    assert fake.t - start == pytest.approx(200 * 0.005 + 0.0009 + 0.002)
 
 
 async def test_clock_skips_missed_deadlines_and_counts_them() -> None:
-    clock = CycleClock(0.002)
+    fake = FakeTime(late_s=0.0)
+    clock = CycleClock(0.002, timer=fake.timer, sleep=fake.sleep)
     await clock.tick()
-    await asyncio.sleep(0.011)
+    start = fake.t
+    fake.t += 0.0111  # a stall of five and a half periods
     await clock.tick()
-    assert clock.overruns >= 3
+    assert (
+        clock.overruns == 4
+    )  # cycles due at 2, 4, 6 and 8 ms skipped; the one due at 10 ms runs late
+    assert clock.deadline() == pytest.approx(start + 5 * 0.002)
+    await clock.tick()
+    assert fake.t == pytest.approx(start + 6 * 0.002)  # back on the grid, not bunched up
+
+
+async def test_real_clock_median_interval_is_the_period() -> None:
+    clock = CycleClock(0.005)
+    for _ in range(30):
+        await clock.tick()
+    assert statistics.median(clock.intervals_s) == pytest.approx(0.005, abs=0.002)
 
 
 async def test_unthrottled_clock_is_cycles_times_period() -> None:
