@@ -165,6 +165,9 @@ async def test_robot_entering_before_and_leaving_after_the_area() -> None:
             if isinstance(e.message, RobotEntering | RobotLeaving)
         ]
         assert kinds == [RobotEntering, RobotLeaving]
+        entering, leaving = rig.received(RobotEntering)[0], rig.received(RobotLeaving)[0]
+        assert not AREA(np.array(entering.q_deg))[0]  # announced before the arm got there
+        assert not AREA(np.array(leaving.q_deg))[0]  # and the all-out only once it had left
         assert all(
             e.key.recipient == "vision" for e in rig.inbox if isinstance(e.message, RobotEntering)
         )
