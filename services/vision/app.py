@@ -182,9 +182,16 @@ class VisionApp:
             tg.create_task(self.frame_loop(), name="vision.frames")
 
 
-async def run(cfg: VisionConfig) -> None:
-    """The daemon: open the bus, announce, serve until SIGINT/SIGTERM."""
-    core = await asyncio.to_thread(build_core, cfg)
+async def run(cfg: VisionConfig, core: VisionCore | None = None) -> None:
+    """The daemon: open the bus, announce, serve until SIGINT/SIGTERM.
+
+    Args:
+        cfg: configuration.
+        core: the per-frame logic, if the caller built it already (to fail fast on bad
+            templates or a bad reference image); default `build_core(cfg)`.
+    """
+    if core is None:
+        core = await asyncio.to_thread(build_core, cfg)
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(open_bus(cfg.bus, "vision"))
         await stack.enter_async_context(bus.announce())

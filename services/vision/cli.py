@@ -24,7 +24,7 @@ from typing import Any
 import cv2
 
 from protocol.runtime import add_bus_arguments, configure_logging
-from services.vision.app import run
+from services.vision.app import build_core, run
 from services.vision.config import BusConfig, VisionConfig, load_config
 from services.vision.core import detect_image
 from services.vision.pipeline import FrameError, Image, as_gray
@@ -207,10 +207,11 @@ def _daemon_main(argv: list[str]) -> int:
             open_timeout_s=args.open_timeout_s,
         )
         cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, **camera), bus=bus)
+        core = build_core(cfg)
     except (ValueError, OSError) as err:
         print(f"workcell vision: {err}", file=sys.stderr)
         return 2
-    asyncio.run(run(cfg))
+    asyncio.run(run(cfg, core))
     return 0
 
 

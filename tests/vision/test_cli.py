@@ -124,3 +124,16 @@ def test_console_script_detect(images: tuple[Path, Path]) -> None:
         check=True,
     )
     assert len(json.loads(out.stdout)["objects"]) == 2
+
+
+def test_daemon_refuses_bad_setup_before_joining_the_bus(tmp_path: Path, capsys) -> None:
+    assert main(["vision", "--templates", str(tmp_path / "missing.toml")]) == 2
+    assert "missing.toml" in capsys.readouterr().err
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"junk")
+    assert main(["vision", "--reference", str(bad)]) == 2
+    assert "not a readable image" in capsys.readouterr().err
+    cfg = tmp_path / "v.toml"
+    cfg.write_text("[camera]\nfps = 3\n")
+    assert main(["vision", "--config", str(cfg)]) == 2
+    assert "unknown keys" in capsys.readouterr().err
