@@ -222,7 +222,10 @@ def _section(name: str, cls: type[Any], table: object, base: Path) -> Any:
         raise ValueError(f"[{name}] has unknown keys {unknown}; known: {sorted(known)}")
     values = {k: (base / Path(v) if k in _PATHS else v) for k, v in table.items()}
     values.update({k: tuple(v) for k, v in values.items() if isinstance(v, list)})
-    return cls(**values)
+    try:
+        return cls(**values)
+    except TypeError as err:  # a value of the wrong type met a comparison
+        raise ValueError(f"[{name}]: a value has the wrong type ({err})") from err
 
 
 def parse_config(data: dict[str, Any], base: Path = Path(".")) -> VisionConfig:

@@ -37,6 +37,7 @@ def test_defaults_and_file(tmp_path: Path) -> None:
         ({"events": {"move_limit_mm": 80}}, "move_limit_mm"),
         ({"data": {"method": "guess"}}, "method"),
         ({"camera": {"width_px": 4}}, "too small"),
+        ({"pipeline": {"threshold": "high"}}, r"\[pipeline\]: a value has the wrong type"),
     ],
 )
 def test_bad_config_names_the_fault(data: dict, message: str) -> None:
