@@ -34,7 +34,12 @@ TIMEOUT_S = 10.0
 CAN = Cylinder(centre_mm=(60.0, 330.0), diameter_mm=60.0, height_mm=140.0, name="beer can upright")
 BESIDE = Cylinder(centre_mm=(-150.0, 300.0), diameter_mm=60.0, height_mm=140.0, name=CAN.name)
 ARM = (80.0, 15.0, 150.0)
-FAST = dataclasses.replace(VisionConfig(), data=DataConfig(step_deg=10.0, method="slices"))
+FAST = dataclasses.replace(
+    VisionConfig(),
+    data=DataConfig(step_deg=10.0, method="slices"),
+    # State stays fresh even on a loaded machine (staleness is tested in test_core.py).
+    events=dataclasses.replace(VisionConfig().events, state_stale_s=5.0),
+)
 
 
 async def expect(inbox: AsyncIterator[Envelope], code: Code) -> Envelope:
