@@ -150,17 +150,27 @@ class AmplifierParams:
     """DAC and servo amplifier (§3.5, §3.2).
 
     The DAC is 8-bit offset binary: 0x80 is 0 V, 0x00 is −10 V, 0xFF is +9.92 V.  The
-    amplifier multiplies by `gain_v_per_v` and saturates at the ±24 V supply of §3.2.
+    amplifier multiplies by `gain_v_per_v`, saturates at the ±24 V supply of §3.2, and
+    limits the motor current (the amplifiers were redesigned "to supply a smaller current",
+    §3.2): without a limit, full reverse drive at full speed would plug the motor with
+    twice the stall current.
 
     Args:
         dac_full_scale_v: DAC output at code 0x00 (negated).
         gain_v_per_v: amplifier voltage gain.
         supply_v: motor voltage saturation.
+        current_limit_a: the amplifier's current limit (default: the full-drive stall
+            current of the default motors, 24 V / 8 Ω, so only plugging is clipped).
     """
 
     dac_full_scale_v: float = 10.0
     gain_v_per_v: float = 2.4
     supply_v: float = 24.0
+    current_limit_a: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not (self.dac_full_scale_v > 0 and self.supply_v > 0 and self.current_limit_a > 0):
+            raise ValueError("dac_full_scale_v, supply_v and current_limit_a must be > 0")
 
     def motor_volts(self, dac: int) -> float:
         """Motor terminal voltage for one DAC code."""

@@ -10,8 +10,8 @@ Model (sim/PLANT.md has the derivation and the figures it reproduces):
 * Shoulder balance spring (§8.6a(i)), base friction that grows with the unbalanced
   load on the base gearbox (§8.6a(ii)), static + Coulomb + viscous friction (§8.4).
 * Motors: V = R·i + L·di/dt + k·N·ω; the current is integrated exactly over a step
-  (stable for any L/R), so the current follows torque and, when a joint is jammed,
-  climbs to V/R as the back-EMF vanishes (§7.4).
+  (stable for any L/R) and clipped at the amplifier's limit, so the current follows
+  torque and, when a joint is jammed, climbs to V/R as the back-EMF vanishes (§7.4).
 * Semi-implicit Euler at `physics_dt_s` (1 ms).  Friction follows a Stribeck curve
   from static to Coulomb.  Static friction is a constraint:
   stationary joints stay stuck while the force needed to hold them is within their
@@ -297,7 +297,8 @@ class Plant:
         back_emf = self._kt * self._gear * qd
         i_ss = (self._volts - back_emf) / self._r_ohm
         decay = np.exp(-h * self._r_per_l)
-        self._i_a = i_ss + (self._i_a - i_ss) * decay
+        limit = self.params.amplifier.current_limit_a
+        self._i_a = np.clip(i_ss + (self._i_a - i_ss) * decay, -limit, limit)
         mass, bias, gravity, tilt, _ = self._arm(q, qd)
         force = self._gear * self._kt * self._i_a - bias - gravity - self._visc * qd
         force[1] += self._spring_torque(float(q[1]))
@@ -399,26 +400,27 @@ def _moves(
     direction: int,
     trial_s: float,
 ) -> bool:
-    """Whether one DAC code, held for `trial_s`, moves `joint` by a count in `direction`."""
+    """Whether one DAC code, held for `trial_s`, moves `joint` in `direction`.
+
+    Motion is read from the joint angle (an ideal encoder): in this model a joint held by
+    static friction does not move at all, so any displacement is breakaway.
+    """
     plant = _experiment_plant(params, q_deg, joint)
-    start = plant.encoder_counts[joint]
+    start = plant.q_deg[joint]
     dacs = [0x80, 0x80, 0x80]
     dacs[joint] = code
     plant.set_dacs(dacs)
     plant.step(trial_s)
-    moved = (
-        plant.encoder_counts[joint] - start + COUNTER_MODULUS // 2
-    ) % COUNTER_MODULUS - COUNTER_MODULUS // 2
-    return moved * direction >= 1
+    return (plant.q_deg[joint] - start) * direction > 0.0
 
 
 def breakaway_currents_a(
-    params: PlantParams, q_deg: Sequence[float], joint: int, trial_s: float = 0.1
+    params: PlantParams, q_deg: Sequence[float], joint: int, trial_s: float = 0.02
 ) -> tuple[float, float]:
     """The §8.4i static test: the motor currents at which `joint` starts to move up and down.
 
     As in the dissertation, the other joints are held, and the DAC output is raised one
-    bit at a time until the encoder shows motion (here by bisection over the 256 codes,
+    bit at a time until the joint moves (here by bisection over the 256 codes,
     which gives the same code because motion is monotone in the drive).  The current is
     the stall current at that code.  Gravity is then ``(i_up + i_down) / 2`` and the
     static friction ``(i_up − i_down) / 2``.

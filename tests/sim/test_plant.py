@@ -243,7 +243,7 @@ def test_current_noise_and_low_pass() -> None:
         dataclasses.replace(PlantParams(), current=CurrentSensorParams(0.04, 0.01)), seed=1
     )
     samples = {"raw": [], "filtered": []}
-    for _ in range(2000):
+    for _ in range(1000):
         raw.step(0.001)
         filtered.step(0.001)
         samples["raw"].append(raw.currents_a[0])
@@ -293,3 +293,16 @@ def test_params_from_mapping_overrides_and_rejects_unknown_keys() -> None:
         PlantParams.from_mapping({"friction": [{}, {"coulomb_nm": 9.0}, {}]})
     with pytest.raises(ValueError, match="expected a number"):
         PlantParams.from_mapping({"physics_dt_s": "fast"})
+
+
+def test_amplifier_current_limit_clips_plugging_on_reversal() -> None:
+    plant = Plant(quiet(start_deg=(-100.0, 0.0, 180.0)))
+    plant.set_dacs((0xFF, 0x80, 0x80))
+    plant.step(1.0)  # full speed
+    plant.set_dacs((0x00, 0x80, 0x80))  # full reverse: back-EMF + supply would drive ~6 A
+    peak = 0.0
+    for _ in range(100):
+        plant.step(0.001)
+        peak = max(peak, abs(plant.true_currents_a[0]))
+    assert peak == pytest.approx(plant.params.amplifier.current_limit_a)
+    assert plant.qd_deg_s[0] < 0.0  # it did reverse

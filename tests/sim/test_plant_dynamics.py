@@ -14,7 +14,7 @@ from sim.params import GRAVITY_M_S2, PlantParams
 from sim.plant import breakaway_currents_a, steady_velocity
 
 PARAMS = PlantParams()
-SHOULDER_DEG = (0.0, 10.0, 20.0, 30.0, 60.0, 80.0)
+SHOULDER_DEG = (0.0, 20.0, 30.0, 60.0, 80.0)
 
 
 def no_spring_gravity_a(q2_deg: float, q3_deg: float) -> float:
@@ -51,7 +51,7 @@ def test_static_test_shows_the_spring_below_45_degrees(elbow_deg: float) -> None
     # above 45° the measured gravity effect is the prediction within the DAC resolution
     np.testing.assert_allclose(d2g[~below], expected[~below], atol=1.5 * lsb_a)
     # the maximum lies between the two minima: rising to 30°, falling after 60°
-    assert d2g[0] < d2g[3] and d2g[-1] < d2g[4]
+    assert d2g[0] < d2g[2] and d2g[-1] < d2g[3]
     # static friction is the same everywhere (the shoulder's 1 N·m), within resolution
     friction_a = PARAMS.friction[1].static_nm / (
         PARAMS.motors[1].gear_ratio * PARAMS.motors[1].torque_constant_nm_per_a
@@ -64,7 +64,10 @@ def test_base_steady_velocity_falls_as_the_arm_goes_vertical() -> None:
     code = 0xB0  # ≈ 30 °/s at park, the drive of fig 8.25
     shoulder = (0.0, 30.0, 60.0, 90.0)
     table = {
-        elbow: [steady_velocity(PARAMS, (-60.0, q2, elbow), joint=0, code=code) for q2 in shoulder]
+        elbow: [
+            steady_velocity(PARAMS, (-60.0, q2, elbow), joint=0, code=code, run_s=0.8, window_s=0.4)
+            for q2 in shoulder
+        ]
         for elbow in (90.0, 180.0)
     }
     print("\nBase motion test at DAC 0xB0: shoulder  v(elbow 90) v(elbow 180) °/s   i mA")

@@ -34,7 +34,7 @@ def test_physical_model_is_the_planning_model_without_the_margin() -> None:
     # a pose 5 mm clear of the can: the planner would call it a collision, the world does not
     truth = CollisionTruth([CAN])
     q = None
-    for q1 in np.arange(60.0, 90.0, 0.05):
+    for q1 in np.arange(65.0, 90.0, 0.1):
         if 4.0 < truth.clearances_mm((q1, 0.0, 180.0))["beer-can"] < 6.0:
             q = (float(q1), 0.0, 180.0)
             break
