@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from services.planner.plan import PlanResult
 from services.planner.search import CostModel, GridSearch
-from services.planner.smoothing import merge_diagonals, remove_constant_steps, segments_clear, string_pull
+from services.planner.smoothing import merge_diagonals, remove_constant_steps, segments_clear, shortcut
 from services.planner.world import Anchor, WorldModel
 
 log = logging.getLogger(__name__)
@@ -54,8 +54,10 @@ class GlobalPlanner:
         if len(waypoints_deg) < 2:
             raise ValueError("a task needs at least START and GOAL")
         labels = list(names) if names else _labels(len(waypoints_deg))
-        anchors = [self.world.anchor(q, label) for q, label in zip(waypoints_deg, labels, strict=True)]
-        timings = {"search": 0.0, "smoothing": 0.0}
+        t0 = time.perf_counter()
+        qs = self.world.check_all(waypoints_deg, labels)
+        anchors = [self.world.anchor(q, label, checked=True) for q, label in zip(qs, labels, strict=True)]
+        timings = {"feasibility": 1e3 * (time.perf_counter() - t0), "search": 0.0, "smoothing": 0.0}
         pieces: list[FloatArray] = []
         raws: list[FloatArray] = []
         expanded = 0
@@ -94,7 +96,7 @@ class GlobalPlanner:
         # checked segment to its node (the grid cannot vouch for a BLOCKED unit).
         head = [] if a.joined else [a.q_deg]
         tail = [] if b.joined else [b.q_deg]
-        pulled = string_pull(np.vstack([*head, core, *tail]), blocked, grid)
+        pulled = shortcut(np.vstack([*head, core, *tail]), blocked, grid, self.cost.norm)
         path = np.vstack([*([a.q_deg] if a.joined else []), pulled, *([b.q_deg] if b.joined else [])])
         timings["smoothing"] += 1e3 * (time.perf_counter() - t1)
         return raw, _dedupe(path), result.expanded

@@ -10,12 +10,15 @@ replaces (triangle inequality), so it can never make a path longer.
 * `remove_constant_steps`: the §6.4 routine that removes the nodes inside runs of constant
   joint motion.
 * `string_pull`: shortcutting (Dupont 1988 as in §6.4): from each kept point, jump to the
-  farthest later point that is joined to it by a CLEAR straight segment.
+  farthest later point that is joined to it by a CLEAR straight segment; `shortcut` repeats
+  it on the path resampled every node step, alternating direction, while the cost falls.
 * `intermediate`: §6.5 — configurations close together along each segment, so the
   controller's own interpolation cannot stray from the checked segment.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -144,6 +147,68 @@ def string_pull(path_deg: npt.ArrayLike, blocked: BoolArray, grid: JointGrid) ->
         i = i + 1 + (int(reach[-1]) if reach.size else 0)
         keep.append(i)
     return p[keep]
+
+
+def shortcut(
+    path_deg: npt.ArrayLike,
+    blocked: BoolArray,
+    grid: JointGrid,
+    norm: Callable[[FloatArray], FloatArray],
+    passes: int = 3,
+    rounds: int = 12,
+    tries: int = 64,
+    seed: int = 0,
+) -> FloatArray:
+    """String pulling that may also cut from and to the middle of segments.
+
+    First `string_pull`, then passes on the path resampled one node step apart (alternating
+    direction), then rounds of partial shortcuts between random points on the path (as
+    OMPL's PathSimplifier does, but `tries` candidates checked at once; seeded, so the
+    result is reproducible).  Each step is kept only if it lowers the cost, so the result
+    is never longer than a plain `string_pull` and every segment stays CLEAR.
+
+    Args:
+        norm: cost of straight moves, (n, 3) displacements → (n,) (`CostModel.norm`).
+    """
+
+    def cost(p: FloatArray) -> float:
+        return float(norm(np.diff(p, axis=0)).sum()) if len(p) > 1 else 0.0
+
+    best = string_pull(path_deg, blocked, grid)
+    best_cost = cost(best)
+    for k in range(passes):
+        dense, _ = intermediate(best, grid.step_deg)
+        cand = string_pull(dense, blocked, grid) if k % 2 else string_pull(dense[::-1], blocked, grid)[::-1]
+        c = cost(cand)
+        if c >= best_cost - 1e-9:
+            break
+        best, best_cost = np.ascontiguousarray(cand), c
+    rng = np.random.default_rng(seed)
+    for _ in range(rounds):
+        if len(best) < 2:
+            break
+        seg_cost = norm(np.diff(best, axis=0))
+        cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
+        if cum[-1] <= 0:
+            break
+        s = np.sort(rng.uniform(0.0, cum[-1], size=(tries, 2)), axis=1)
+        seg = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(best) - 2)
+        frac = np.where(seg_cost[seg] > 0, (s - cum[seg]) / np.maximum(seg_cost[seg], 1e-300), 0.0)
+        pts = best[seg] + frac[..., np.newaxis] * (best[seg + 1] - best[seg])
+        gain = (s[:, 1] - s[:, 0]) - norm(pts[:, 1] - pts[:, 0])
+        ok = (seg[:, 1] > seg[:, 0]) & (gain > 1e-6)
+        if not ok.any():
+            continue
+        ok[ok] = segments_clear(blocked, grid, pts[ok, 0], pts[ok, 1])
+        if not ok.any():
+            continue
+        i = int(np.flatnonzero(ok)[np.argmax(gain[ok])])
+        a, b = seg[i]
+        best = np.vstack([best[: a + 1], pts[i, 0], pts[i, 1], best[b + 1:]])
+        keep = np.concatenate([[True], np.any(np.abs(np.diff(best, axis=0)) > 1e-9, axis=1)])
+        best = best[keep]
+        best_cost = cost(best)
+    return best
 
 
 def intermediate(path_deg: npt.ArrayLike, max_step_deg: float) -> tuple[FloatArray, npt.NDArray[np.int64]]:

@@ -154,36 +154,52 @@ class WorldModel:
         Raises:
             Infeasible: with the reason, naming `what` (e.g. "GOAL", "via point 2").
         """
-        q = as_configurations(q_deg)
-        if q.shape[0] != 1 or not np.all(np.isfinite(q)):
-            raise Infeasible(f"{what} {q.tolist()} is not one finite configuration")
-        if not in_limits(q)[0]:
-            raise Infeasible(
-                f"{what} {tuple(q[0].tolist())} is outside the joint limits "
-                f"{list(zip(LOWER_DEG, UPPER_DEG, strict=True))}"
-            )
-        gap = float(self.clearance_mm(q)[0])
-        if gap <= 0.0:
-            near = min(self.exact, key=lambda o: float(clearance_mm(q, [o], self.model)[0]))
-            label = near.name or type(near).__name__
-            raise Infeasible(f"{what} {tuple(q[0].tolist())} collides with {label} ({gap:.1f} mm)")
-        if self._in_unknown(q)[0]:
-            raise Infeasible(
-                f"{what} {tuple(q[0].tolist())} lies in a unit BLOCKED by vision (obstacle geometry unknown)"
-            )
-        return q[0]
+        return self.check_all([q_deg], [what])[0]
 
-    def anchor(self, q_deg: npt.ArrayLike, what: str, max_ring: int = 3) -> Anchor:
+    def check_all(self, qs_deg: Sequence[npt.ArrayLike], names: Sequence[str]) -> FloatArray:
+        """`check` for several configurations with one exact-geometry query (it costs ~10 ms a call).
+
+        Returns:
+            The configurations (n, 3).
+        """
+        rows = []
+        for q_deg, what in zip(qs_deg, names, strict=True):
+            q = np.asarray(q_deg, dtype=np.float64)
+            if q.shape != (3,) or not np.all(np.isfinite(q)):
+                raise Infeasible(f"{what} {np.asarray(q_deg).tolist()} is not one finite configuration")
+            if not in_limits(q)[0]:
+                raise Infeasible(
+                    f"{what} {tuple(q.tolist())} is outside the joint limits "
+                    f"{list(zip(LOWER_DEG, UPPER_DEG, strict=True))}"
+                )
+            rows.append(q)
+        q_all = np.vstack(rows)
+        gaps = self.clearance_mm(q_all)
+        for q, what, gap in zip(q_all, names, gaps, strict=True):
+            if gap <= 0.0:
+                near = min(self.exact, key=lambda o: float(clearance_mm(q, [o], self.model)[0]))
+                label = near.name or type(near).__name__
+                raise Infeasible(f"{what} {tuple(q.tolist())} collides with {label} ({gap:.1f} mm)")
+        unknown = self._in_unknown(q_all)
+        for q, what, bad in zip(q_all, names, unknown, strict=True):
+            if bad:
+                raise Infeasible(f"{what} {tuple(q.tolist())} lies in a unit BLOCKED by vision (obstacle geometry unknown)")
+        return q_all
+
+    def anchor(self, q_deg: npt.ArrayLike, what: str, max_ring: int = 3, checked: bool = False) -> Anchor:
         """Check a configuration and join it to the grid.
 
         Its nearest node when that unit is CLEAR (the straight piece lies inside the unit);
         otherwise the nearest CLEAR node within `max_ring` steps whose straight segment from
         the configuration is free on the exact geometry.
 
+        Args:
+            checked: the configuration already passed `check` / `check_all`.
+
         Raises:
             Infeasible: the configuration is refused, or no CLEAR node can be joined.
         """
-        q = self.check(q_deg, what)
+        q = np.asarray(q_deg, dtype=np.float64) if checked else self.check(q_deg, what)
         node = self.grid.nearest(q)[0]
         if not self.blocked[tuple(node)]:
             return Anchor(q, node, joined=False)
