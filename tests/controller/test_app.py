@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import numpy as np
 import pytest
@@ -220,7 +221,10 @@ async def test_idle_task_swings_the_waist_and_resumes_after_a_path() -> None:
 
 async def test_calibration_against_the_limit_switches_then_park() -> None:
     cfg = make_config(calibrate=True, park=True)
-    async with open_rig(cfg, start_deg=(10.0, 20.0, 150.0), random_zero=True) as rig:
+    cfg = dataclasses.replace(
+        cfg, calibration=dataclasses.replace(cfg.calibration, speed_deg_s=40.0)
+    )
+    async with open_rig(cfg, start_deg=(100.0, 70.0, 165.0), random_zero=True) as rig:
         sup = rig.app.supervisor
         await rig.until(lambda: sup.mode.value == "parked", wall_s=60)
         true_counts = np.rint(np.multiply(rig.plant.q_deg, CPD))

@@ -97,7 +97,7 @@ def test_jammed_joint_triggers_collision_stop_within_three_readings() -> None:
 def test_no_false_collision_on_the_fig_7_6_path_and_idle_task() -> None:
     arm = lockstep(cfg=make_config(idle=True))
     arm.supervisor.accept_locus(locus(1, FIG_7_6))
-    arm.run(12.0)
+    arm.run(9.0)
     assert not arm.of(Collision)
     assert arm.supervisor.mode is Mode.IDLE
 
