@@ -5,10 +5,18 @@ the controller's State messages carry the arm's configuration, so the arm's coll
 model (two capsules and the gripper sphere, cell.robot.RobotModel) is projected straight
 down through the camera calibration and only those pixels are hidden; obstacles
 elsewhere in the picture stay visible while the arm works above them.
+
+Seen from above a capsule is a stadium (the convex hull of its two end circles); the
+polygons are built in mm, mapped to pixels and filled with cv2.fillPoly (sub-pixel
+vertices), so anisotropic pixels cost nothing.  Several configurations (the arm between
+two State messages) give the union of their silhouettes.
 """
 
 from __future__ import annotations
 
+import math
+
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -18,17 +26,24 @@ from cell.robot import RobotModel, elbow_and_foretip
 Mask = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float64]
 
+_CIRCLE_POINTS = 48
+_SHIFT_BITS = 4
+"""Fractional bits of the fixed-point vertices handed to cv2.fillPoly (1/16 px)."""
 
-def _segment_distance(points: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
-    """Distance of points (n, 2) to the segment a–b in the plane. Shape (n,)."""
-    ab = b - a
-    denom = float(ab @ ab)
-    t = np.zeros(len(points)) if denom == 0.0 else np.clip((points - a) @ ab / denom, 0.0, 1.0)
-    return np.asarray(np.linalg.norm(points - (a + t[:, np.newaxis] * ab), axis=1), np.float64)
+
+def _circle(centre_xy: FloatArray, radius_mm: float) -> FloatArray:
+    a = np.linspace(0.0, 2.0 * np.pi, _CIRCLE_POINTS, endpoint=False)
+    return centre_xy + radius_mm * np.stack([np.cos(a), np.sin(a)], axis=1)
+
+
+def _stadium(p0_xy: FloatArray, p1_xy: FloatArray, radius_mm: float) -> FloatArray:
+    """Top view of a capsule: the convex hull of its two end circles. Shape (N, 2) mm."""
+    ends = np.concatenate([_circle(p0_xy, radius_mm), _circle(p1_xy, radius_mm)])
+    return np.asarray(cv2.convexHull(ends.astype(np.float32)), np.float64).reshape(-1, 2)
 
 
 class ArmMasker:
-    """Pixels covered by the arm's top-down silhouette for a given configuration.
+    """Pixels covered by the arm's top-down silhouette for given configurations.
 
     Args:
         calibration: the camera's pixel ↔ mm mapping.
@@ -37,26 +52,32 @@ class ArmMasker:
     """
 
     def __init__(self, calibration: CameraCalibration, model: RobotModel, margin_mm: float) -> None:
+        self.calibration = calibration
         self.shape = (calibration.height_px, calibration.width_px)
-        v, u = np.mgrid[0 : calibration.height_px, 0 : calibration.width_px]
-        self._xy_mm = calibration.px_to_mm(
-            np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
-        )
-        # Half a pixel diagonal more, so a pixel the silhouette only clips is hidden too.
-        half_px = 0.5 * float(np.hypot(calibration.mm_per_px_x, calibration.mm_per_px_y))
-        pad = margin_mm + half_px
-        self._radii = (
-            model.upper_arm_radius_mm + pad,
-            model.forearm_radius_mm + pad,
-            model.gripper_radius_mm + pad,
+        # Half a pixel diagonal more, so a pixel the silhouette only clips is hidden too,
+        # and the inscribed polygon's shortfall on a circle.
+        half_px = 0.5 * math.hypot(calibration.mm_per_px_x, calibration.mm_per_px_y)
+        chord = 1.0 / math.cos(math.pi / _CIRCLE_POINTS)
+        self._radii = tuple(
+            (r + margin_mm + half_px) * chord
+            for r in (model.upper_arm_radius_mm, model.forearm_radius_mm, model.gripper_radius_mm)
         )
 
     def mask(self, q_deg: npt.ArrayLike) -> Mask:
-        """Shape (H, W): True where the arm may be seen at configuration `q_deg` (3,)."""
-        elbow, tip = (p[0, :2] for p in elbow_and_foretip(q_deg))
-        origin = np.zeros(2)
+        """Shape (H, W): True where the arm may be seen at any of the configurations (n, 3)."""
+        elbows, tips = elbow_and_foretip(q_deg)
         upper_r, fore_r, grip_r = self._radii
-        hidden = _segment_distance(self._xy_mm, origin, elbow) <= upper_r
-        hidden |= _segment_distance(self._xy_mm, elbow, tip) <= fore_r
-        hidden |= np.linalg.norm(self._xy_mm - tip, axis=1) <= grip_r
-        return hidden.reshape(self.shape)
+        origin = np.zeros(2)
+        polygons = []
+        for elbow, tip in zip(elbows[:, :2], tips[:, :2], strict=True):
+            polygons += [
+                _stadium(origin, elbow, upper_r),
+                _stadium(elbow, tip, fore_r),
+                _circle(tip, grip_r),
+            ]
+        scale = float(1 << _SHIFT_BITS)
+        fixed = [np.rint(self.calibration.mm_to_px(p) * scale).astype(np.int32) for p in polygons]
+        out = np.zeros(self.shape, np.uint8)
+        for pts in fixed:  # one at a time: several polygons in one call fill by parity
+            cv2.fillPoly(out, [pts], 1, cv2.LINE_8, _SHIFT_BITS)
+        return out.astype(np.bool_)

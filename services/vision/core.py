@@ -120,6 +120,8 @@ class VisionCore:
         self.all_clear = False
         self._arm_q: npt.NDArray[np.float64] | None = None
         self._arm_t = -float("inf")
+        self._arm_prev_q: npt.NDArray[np.float64] | None = None
+        self._arm_prev_t = -float("inf")
         self._arm_entering = False
         if reference is not None:
             self._set_reference(reference)
@@ -146,14 +148,22 @@ class VisionCore:
 
     def arm_state(self, q_deg: Sequence[float], now_s: float) -> None:
         """The arm's configuration from the controller's State message (time.monotonic())."""
+        self._arm_prev_q, self._arm_prev_t = self._arm_q, self._arm_t
         self._arm_q = np.asarray(q_deg, dtype=np.float64).reshape(3)
         self._arm_t = now_s
 
     def arm_mask(self, now_s: float) -> Mask | None:
-        """Pixels to hold from memory now: the arm's silhouette, everything, or None."""
-        q = self._arm_q
-        if q is not None and now_s - self._arm_t <= self.cfg.events.state_stale_s:
-            hidden = self.masker.mask(q)
+        """Pixels to hold from memory now: the arm's silhouette, everything, or None.
+
+        The arm moves between State messages and frames, so the silhouette covers the last
+        two reported configurations and the next one extrapolated from them.
+        """
+        q, prev, stale_s = self._arm_q, self._arm_prev_q, self.cfg.events.state_stale_s
+        if q is not None and now_s - self._arm_t <= stale_s:
+            configs = q
+            if prev is not None and now_s - self._arm_prev_t <= stale_s:
+                configs = np.stack([q, prev, 2.0 * q - prev])
+            hidden = self.masker.mask(configs)
             return hidden if hidden.any() else None
         if self._arm_entering:
             return np.ones_like(self._memory)

@@ -126,3 +126,17 @@ def test_obstacles_already_there_at_start_up_are_reported(
     gone = feed(core, camera, [], cfg.events.debounce_frames, t0=20.0)
     assert gone[-1].change is not None and gone[-1].change.reason == "removed"
     assert gone[-1].all_clear
+
+
+def test_a_moving_arm_is_covered_between_state_messages(cfg: VisionConfig, camera: Camera) -> None:
+    """Frames lag the telemetry: the mask spans the last two States and the next one."""
+    q0, q1, q2 = (70.0, 15.0, 150.0), (78.0, 15.0, 150.0), (86.0, 15.0, 150.0)
+    core = calibrated_core(cfg, camera)
+    core.arm_state(q0, now_s=0.0)
+    core.arm_state(q1, now_s=0.0)
+    moving = feed(core, camera, [], cfg.events.debounce_frames, t0=10.0, q_deg=q2)
+    assert all(not r.detections and r.change is None for r in moving)
+    # With only the last State the arm, 8° further on, sticks out of its mask.
+    lagging = calibrated_core(cfg, camera)
+    lagging.arm_state(q1, now_s=0.0)
+    assert feed(lagging, camera, [], 1, t0=10.0, q_deg=q2)[0].detections
