@@ -20,6 +20,7 @@ import argparse
 import asyncio
 import dataclasses
 import math
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -147,13 +148,14 @@ def main() -> int:
         print(text, flush=True)
         lines.append(text)
 
+    load = os.getloadavg()[0]
     emit("# sim-plant: figures")
     emit()
     emit(
-        "`.venv/bin/python bench/sim_bench.py` on the shared 2-core machine"
-        " (other engineers' tests running;"
+        f"`.venv/bin/python bench/sim_bench.py` on the shared 2-core machine, load average"
+        f" {load:.1f} at the start"
     )
-    emit("speeds vary ~2x with load).")
+    emit("(other engineers' tests running: speeds scale roughly with 2 / load when it exceeds 2).")
     emit()
     emit("## Speed: simulated seconds per wall second (1 kHz physics)")
     emit()

@@ -13,11 +13,11 @@ Model (sim/PLANT.md has the derivation and the figures it reproduces):
   (stable for any L/R) and clipped at the amplifier's limit, so the current follows
   torque and, when a joint is jammed, climbs to V/R as the back-EMF vanishes (§7.4).
 * Semi-implicit Euler at `physics_dt_s` (1 ms).  Friction follows a Stribeck curve
-  from static to Coulomb.  Static friction is a constraint:
-  stationary joints stay stuck while the force needed to hold them is within their
-  static friction; a moving joint whose velocity would cross zero stops exactly.  Jams,
-  end stops and obstacle contacts are the same constraint with unlimited holding force
-  in one or both directions, so there is no chatter.
+  from static to Coulomb.  Static friction is a constraint: stationary joints stay
+  stuck while the force needed to hold them is within their static friction; a moving
+  joint whose velocity would cross zero stops exactly.  Jams, end stops and obstacle
+  contacts are the same constraint with unlimited holding force in one or both
+  directions, so there is no chatter.
 """
 
 from __future__ import annotations
@@ -40,6 +40,12 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 Q = tuple[float, float, float]
+
+
+def _triple(values: npt.ArrayLike) -> Q:
+    """Three numbers as a tuple of Python floats (the public boundary's type)."""
+    a, b, c = np.asarray(values, dtype=np.float64).tolist()
+    return (a, b, c)
 
 
 class ContactSensor(Protocol):
@@ -82,10 +88,8 @@ class Plant:
         self._kt = np.array([mo.torque_constant_nm_per_a for mo in p.motors])
         self._r_ohm = np.array([mo.resistance_ohm for mo in p.motors])
         self._l_h = np.array([mo.inductance_h for mo in p.motors])
-        with np.errstate(divide="ignore"):
-            self._r_per_l = (
-                self._r_ohm / self._l_h
-            )  # inf without inductance: current follows at once
+        with np.errstate(divide="ignore"):  # no inductance: R/L = inf, the current follows at once
+            self._r_per_l = self._r_ohm / self._l_h
         self._reflected = tuple(float(mo.gear_ratio**2 * mo.rotor_inertia_kg_m2) for mo in p.motors)
         self._fs = np.array([f.static_nm for f in p.friction])
         self._fc = np.array([f.coulomb_nm for f in p.friction])
@@ -158,26 +162,22 @@ class Plant:
     @property
     def q_deg(self) -> Q:
         """Joint angles in degrees."""
-        q = np.degrees(self._q)
-        return (float(q[0]), float(q[1]), float(q[2]))
+        return _triple(np.degrees(self._q))
 
     @property
     def qd_deg_s(self) -> Q:
         """Joint velocities in degrees per second."""
-        qd = np.degrees(self._qd)
-        return (float(qd[0]), float(qd[1]), float(qd[2]))
+        return _triple(np.degrees(self._qd))
 
     @property
     def currents_a(self) -> Q:
         """Measured motor currents (noise of fig 3.8, optional low-pass of fig 3.9)."""
-        i = self._i_meas_a
-        return (float(i[0]), float(i[1]), float(i[2]))
+        return _triple(self._i_meas_a)
 
     @property
     def true_currents_a(self) -> Q:
         """Motor currents without measurement noise (for tests and ground truth)."""
-        i = self._i_a
-        return (float(i[0]), float(i[1]), float(i[2]))
+        return _triple(self._i_a)
 
     @property
     def encoder_counts(self) -> tuple[int, int, int]:
@@ -382,7 +382,7 @@ def _experiment_plant(params: PlantParams, q_deg: Sequence[float], joint: int) -
     """A quiet plant at `q_deg` (no current noise, encoder zero at 0°), other joints jammed."""
     quiet = dataclasses.replace(
         params,
-        start_deg=(float(q_deg[0]), float(q_deg[1]), float(q_deg[2])),
+        start_deg=_triple(q_deg),
         current=dataclasses.replace(params.current, noise_a=0.0),
         joints=dataclasses.replace(params.joints, random_zero=False),
     )

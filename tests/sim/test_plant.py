@@ -306,3 +306,12 @@ def test_amplifier_current_limit_clips_plugging_on_reversal() -> None:
         peak = max(peak, abs(plant.true_currents_a[0]))
     assert peak == pytest.approx(plant.params.amplifier.current_limit_a)
     assert plant.qd_deg_s[0] < 0.0  # it did reverse
+
+
+def test_tail_balances_the_horizontal_arm_and_not_the_vertical_one() -> None:
+    """§8.6a(ii): balanced at the base with the arm extended; unbalanced when vertical."""
+    park = Plant(quiet()).tilt_moment_nm
+    vertical = Plant(quiet(start_deg=(0.0, 90.0, 180.0))).tilt_moment_nm
+    folded = Plant(quiet(start_deg=(0.0, 90.0, 90.0))).tilt_moment_nm
+    assert abs(park) < 0.1
+    assert vertical < folded < -1.0  # the tail pulls back; the folded forearm offsets a little
