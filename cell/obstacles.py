@@ -305,12 +305,12 @@ class Polyhedron:
         rel = p[..., np.newaxis, :] - start  # (..., E, 3)
         t = np.clip(np.sum(rel * vec, axis=-1) / np.sum(vec * vec, axis=-1), 0.0, 1.0)
         edge = np.linalg.norm(rel - t[..., np.newaxis] * vec, axis=-1).min(axis=-1)
-        foot = p[..., np.newaxis, :] - plane[..., np.newaxis] * normals  # (..., F, 3)
-        foot_plane = foot @ normals.T + offsets  # (..., F, F)
+        # a nearest point inside a face belongs to the face of the largest plane distance
+        best = np.argmax(plane, axis=-1)
+        foot = p - inside_sd[..., np.newaxis] * normals[best]
         slack = 1e-9 * (1.0 + np.abs(offsets).max())
-        on_face = (foot_plane <= slack).all(axis=-1) & (plane > 0.0)
-        face = np.where(on_face, plane, np.inf).min(axis=-1)
-        outside = np.minimum(edge, face)
+        on_face = (foot @ normals.T + offsets <= slack).all(axis=-1)
+        outside = np.where(on_face, inside_sd, edge)
         return np.asarray(np.where(inside_sd <= 0.0, inside_sd, outside))
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:

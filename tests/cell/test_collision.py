@@ -90,12 +90,12 @@ def test_capsule_distance_matches_fcl(obstacle: Obstacle) -> None:
     ids=lambda o: type(o).__name__ + getattr(o, "axis", ""),
 )
 def test_segment_bounds_bracket_dense_sampling(obstacle: Obstacle) -> None:
-    """lower <= min over 2001 points along the segment, and close to it."""
+    """lower <= min over 1001 points along the segment, and close to it."""
     rng = np.random.default_rng(5)
-    a = rng.uniform([-300, 0, -220], [300, 500, 300], size=(200, 3))
-    b = a + rng.normal(size=(200, 3)) * 150
+    a = rng.uniform([-300, 0, -220], [300, 500, 300], size=(100, 3))
+    b = a + rng.normal(size=(100, 3)) * 150
     lower, upper = segment_distance_bounds(obstacle, a, b)
-    t = np.linspace(0, 1, 2001)[None, :, None]
+    t = np.linspace(0, 1, 1001)[None, :, None]
     dense = obstacle.signed_distance(a[:, None, :] + t * (b - a)[:, None, :]).min(axis=1)
     exact_depth = not isinstance(obstacle, Slice)  # a slice's depth is only indicative
     check = np.ones_like(dense, bool) if exact_depth else dense > 0

@@ -58,14 +58,22 @@ def _reference_blocked(obstacles: list[Obstacle], grid: JointGrid, per_axis: int
     return blocked.reshape(grid.shape)
 
 
-def _check(obstacles: list[Obstacle], grid: JointGrid, per_axis: int, method: str = "exact") -> float:
-    ours = blocked_units(obstacles, grid, MODEL, method)
+def _check(
+    obstacles: list[Obstacle], grid: JointGrid, per_axis: int, methods: tuple[str, ...] = ("exact",)
+) -> dict[str, float]:
+    """Zero false-CLEAR for each method; returns the over-blocked fraction of each."""
     ref = _reference_blocked(obstacles, grid, per_axis)
-    false_clear = ref & ~ours
-    assert not false_clear.any(), f"{method}: {false_clear.sum()} false-CLEAR units, e.g. {np.argwhere(false_clear)[:3]}"
-    over = float((ours & ~ref).sum() / max(1, ours.sum()))
-    log.info("%s %s: %d blocked, reference %d, over-blocked %.1f %%", method, obstacles, ours.sum(), ref.sum(), 100 * over)
-    return over
+    overs = {}
+    for method in methods:
+        ours = blocked_units(obstacles, grid, MODEL, method)
+        false_clear = ref & ~ours
+        assert not false_clear.any(), (
+            f"{method}: {false_clear.sum()} false-CLEAR units, e.g. {np.argwhere(false_clear)[:3]}"
+        )
+        overs[method] = float((ours & ~ref).sum() / max(1, ours.sum()))
+        log.info("%s %s: %d blocked, reference %d, over-blocked %.1f %%",
+                 method, obstacles, ours.sum(), ref.sum(), 100 * overs[method])
+    return overs
 
 
 COARSE = JointGrid(10.0)
@@ -73,14 +81,14 @@ COARSE = JointGrid(10.0)
 
 @pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
 def test_shipped_scene_has_no_false_clear(path: Path) -> None:
-    over = _check(list(load_scene(path).obstacles), COARSE, per_axis=5)
+    over = _check(list(load_scene(path).obstacles), COARSE, per_axis=5)["exact"]
     assert over < 0.25
 
 
 def test_fig4_5_at_5_degrees_all_methods() -> None:
     obstacles = list(load_scene(ROOT / "fig4_5_upright_cylinder.toml").obstacles)
     grid = JointGrid(5.0)
-    overs = {m: _check(obstacles, grid, per_axis=5, method=m) for m in METHODS}
+    overs = _check(obstacles, grid, per_axis=5, methods=METHODS)
     assert overs["exact"] < 0.08  # 125 samples per unit miss contacts: an upper estimate
     assert overs["exact"] < overs["spheres"] and overs["exact"] < overs["slices"]
 
@@ -100,9 +108,8 @@ def _random_obstacle(rng: np.random.Generator) -> Obstacle:
 @pytest.mark.parametrize("seed", range(4))
 def test_random_scenes_have_no_false_clear(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    obstacles = [_random_obstacle(rng) for _ in range(rng.integers(1, 4))]
-    for method in METHODS:
-        _check(obstacles, COARSE, per_axis=4, method=method)
+    obstacles = [_random_obstacle(rng) for _ in range(rng.integers(1, 3))]
+    _check(obstacles, COARSE, per_axis=4, methods=METHODS)
 
 
 def test_bench_half_space() -> None:

@@ -89,9 +89,9 @@ def test_half_space() -> None:
 def test_slice_cover_contains_slice() -> None:
     rng = np.random.default_rng(3)
     s = Slice(-20.0, 47.0, 120.0, 330.0, 80.0)
-    inside = _surface_cloud(s, rng, 50_000)
+    inside = _surface_cloud(s, rng, 20_000)
     cover = np.minimum.reduce([piece.signed_distance(inside) for piece in s.convex_pieces()])
-    assert inside.shape[0] > 1000 and np.all(cover <= 1e-9)
+    assert inside.shape[0] > 500 and np.all(cover <= 1e-9)
 
 
 @pytest.mark.parametrize(

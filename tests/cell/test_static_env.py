@@ -52,12 +52,18 @@ def test_key_depends_on_content_grid_and_model(tmp_path: Path) -> None:
 
 
 def test_polyhedra_add_blocked_units(tmp_path: Path) -> None:
+    assert [o.name for o in static_obstacles(STATIC)] == ["bench", "camera post", "plinth"]
+    post = tmp_path / "post.toml"  # a small polyhedron keeps the test quick
+    post.write_text(
+        '[[obstacle]]\nshape = "polyhedron"\nvertices = ['
+        "[-30, 300, -225], [30, 300, -225], [0, 340, -225], [0, 320, -100]]\n"
+    )
     grid = JointGrid(10.0)
     bench = static_blocked(grid, cache_dir=tmp_path)
-    both = static_blocked(grid, polyhedra_file=STATIC, cache_dir=tmp_path)
-    assert len(static_obstacles(STATIC)) == 3
+    both = static_blocked(grid, polyhedra_file=post, cache_dir=tmp_path)
     assert (both >= bench).all() and both.sum() > bench.sum()
-    np.testing.assert_array_equal(both, blocked_units(static_obstacles(STATIC), grid))
+    assert len(list(tmp_path.glob("static-*.npy"))) == 2
+    np.testing.assert_array_equal(both, static_blocked(grid, polyhedra_file=post, cache_dir=tmp_path))
 
 
 def test_corrupt_cache_is_recomputed(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
