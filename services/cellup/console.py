@@ -104,9 +104,11 @@ class Console:
         """Print which daemons are up and the rates of the summarised streams."""
         now = time.monotonic()
         period_s = max(now - self._last_status_t, 1e-9)
+        fresh = {
+            n: c - self._summarised_at_status.get(n, 0) for n, c in sorted(self.summarised.items())
+        }
         rates = ", ".join(
-            f"{name} {(count - self._summarised_at_status.get(name, 0)) / period_s:.0f}/s"
-            for name, count in sorted(self.summarised.items())
+            f"{name} {count / period_s:.3g}/s" for name, count in fresh.items() if count
         )
         self._summarised_at_status = dict(self.summarised)
         self._last_status_t = now

@@ -50,7 +50,8 @@ LINKS: tuple[tuple[str, str], ...] = (
 _OBSERVED: tuple[Code, ...] = tuple(
     c for c in Code if c not in (Code.FRAME, Code.G64_REQUEST, Code.G64_REPLY)
 )
-"""What the operator decodes; frames and bus cycles are only counted (see `_count_stream`)."""
+"""What the operator decodes.  Camera frames and G64 bus cycles are left out: decoding 40 kB
+frames and a thousand bus cycles a second would cost the cell a core for nothing."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,7 +133,6 @@ class Cell:
         self._stack = AsyncExitStack()
         self._tg: asyncio.TaskGroup | None = None
         self._alive_changed = asyncio.Condition()
-        self._frames = 0
         self._bridge_url = ""
         self._waiters: list[Callable[[Code, Message], None]] = []
         self._tasks: list[asyncio.Task[None]] = []
@@ -164,7 +164,6 @@ class Cell:
         self._stack.push_async_callback(self._cancel_tasks)
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
-        self._spawn(self._count_stream(), "cellup.frames")
         for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
             self._spawn(self._watch(party), f"cellup.alive.{party}")
         self._spawn(self._status(), "cellup.status")
@@ -217,12 +216,17 @@ class Cell:
         await self.supervisor.start(name, workcell_argv(daemon_argv(self.command, name)))
 
     async def _stop_daemons(self) -> None:
-        """Controller first, so it parks and zeroes its DACs while the sim still answers."""
-        order = ["controller", "bridge", "planner", "vision", "sim"]
-        codes = {n: await self.supervisor.stop(n) for n in order if n in self.supervisor.children}
-        self.console.line(
-            "cell", "stopped: " + ", ".join(f"{n}={c}" for n, c in codes.items() if n != "router")
+        """The controller first, so it parks and zeroes its DACs while the sim still answers;
+        then the bridge; then planner, vision and sim together."""
+        children = self.supervisor.children
+        codes = {
+            n: await self.supervisor.stop(n) for n in ("controller", "bridge") if n in children
+        }
+        rest = [n for n in ("planner", "vision", "sim") if n in children]
+        codes |= dict(
+            zip(rest, await asyncio.gather(*map(self.supervisor.stop, rest)), strict=True)
         )
+        self.console.line("cell", "stopped: " + ", ".join(f"{n}={c}" for n, c in codes.items()))
 
     async def _cancel_tasks(self) -> None:
         for task in self._tasks:
@@ -304,22 +308,13 @@ class Cell:
             "cell", f"vision: {int(units.sum())} of {units.size} units BLOCKED at {step_deg:g}°"
         )
 
-    async def _count_stream(self) -> None:
-        """Count camera frames by their sequence number (the latest only, so never a backlog)."""
-        assert self.bus is not None
-        async with self.bus.subscribe(
-            Code.FRAME, sender="*", recipient="*", maxsize=2, latest_only=True
-        ) as frames:
-            async for envelope in frames:
-                self._frames = envelope.message.seq  # type: ignore[attr-defined]
-
     async def _status(self) -> None:
         while True:
             await asyncio.sleep(self.console.status_period_s)
             rec = self.recorder
             self.console.status(
                 self.alive,
-                f"frames seen {self._frames} | controller {rec.controller_mode or '?'}"
+                f"controller {rec.controller_mode or '?'}"
                 f" path {rec.controller_path_id}"
                 f" | re-plans {len(rec.replans)} | collisions {len(rec.collisions)}",
             )

@@ -10,6 +10,8 @@ from protocol.messages import Message
 from services.cellup.runner import Cell
 
 HERE = Path(__file__).resolve().parent
+FAST_START = {"controller": ["--no-calibrate"]}
+"""The short demo's encoders read 0 at 0°, so the controller may skip its ~18 s calibration."""
 SHORT_DEMO = Path(__file__).resolve().parents[2] / "services" / "cellup" / "short_demo.toml"
 
 

@@ -23,7 +23,7 @@ from services.cellup.commands import DAEMONS, daemon_argv
 from services.cellup.runner import Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
 from sim.scenario import load_scenario
-from tests.e2e.conftest import SHORT_DEMO, next_message, until
+from tests.e2e.conftest import FAST_START, SHORT_DEMO, next_message, until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
 
@@ -68,7 +68,7 @@ def assert_demonstration(report: dict[str, object]) -> None:
 
 
 async def test_demonstration_replans_around_the_can_and_back(tmp_path: Path) -> None:
-    async with Cell(CellOptions(scenario=SHORT_DEMO, cell="e2e")) as cell:
+    async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="e2e")) as cell:
         for name in DAEMONS:  # the processes run exactly what compose.yaml runs, bar the endpoint
             assert cell.supervisor.children[name].argv == workcell_argv(
                 daemon_argv(cell.command, name)
@@ -109,7 +109,7 @@ def _min_clearance(path_deg: tuple[tuple[float, float, float], ...]) -> float:
 
 
 async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> None:
-    async with Cell(CellOptions(scenario=SHORT_DEMO, cell="e2e-kill")) as cell:
+    async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="e2e-kill")) as cell:
         async with cell.messages(Code.STATE) as states:
             await cell.send_task(TASKS[0][1])
             await next_message(
@@ -158,8 +158,10 @@ async def test_serial_links_and_g64_over_the_bridge() -> None:
 
 
 async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
-    async with Cell(CellOptions(scenario=SHORT_DEMO, cell="a")) as a:
-        options_b = CellOptions(scenario=SHORT_DEMO, cell="b", port=a.port, embedded_router=False)
+    async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="a")) as a:
+        options_b = CellOptions(
+            scenario=SHORT_DEMO, extra=FAST_START, cell="b", port=a.port, embedded_router=False
+        )
         async with Cell(options_b) as b:
             await a.send_task(TASKS[0][1])
             await until(a, lambda: goal_reached(a), 40, "cell a's goal reached")
