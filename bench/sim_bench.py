@@ -51,8 +51,12 @@ def sweep_plant(truth: CollisionTruth | None) -> Plant:
     return plant
 
 
-def speed(seconds: float, truth: bool, camera_fps: float | None) -> tuple[float, int]:
-    """Simulated seconds per wall second for `seconds` of simulated time; (ratio, exact checks)."""
+def speed(seconds: float, truth: bool, camera_fps: float | None) -> tuple[float, float, int]:
+    """Simulate `seconds`; (sim s per wall s, sim s per CPU s of this process, exact checks).
+
+    CPU time is what an otherwise idle machine would give: the shared machine is often
+    loaded far beyond its two cores by the other engineers' test runs.
+    """
     collision = CollisionTruth([CAN]) if truth else None
     plant = sweep_plant(collision)
     cam = None
@@ -62,7 +66,7 @@ def speed(seconds: float, truth: bool, camera_fps: float | None) -> tuple[float,
         cam = Camera(seed=1)
     frame_s = 1.0 / camera_fps if camera_fps else math.inf
     next_frame = 0.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     while plant.t_s < seconds - 1e-9:
         if plant.t_s >= next_frame and cam is not None:
             cam.render([CAN], plant.q_deg)
@@ -71,18 +75,18 @@ def speed(seconds: float, truth: bool, camera_fps: float | None) -> tuple[float,
         if plant.q_deg[0] > 140.0 or plant.q_deg[0] < 0.0:  # turn round inside the range
             d = plant.dacs
             plant.set_dacs((0x100 - d[0], 0x100 - d[1], d[2]))
-    wall = time.perf_counter() - t0
-    return seconds / wall, collision.exact_evaluations if collision else 0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return seconds / wall, seconds / cpu, collision.exact_evaluations if collision else 0
 
 
-async def lockstep_cycles(n: int) -> float:
-    """G64 exchange cycles per wall second in lock-step at 10 ms per cycle."""
+async def lockstep_cycles(n: int) -> tuple[float, float]:
+    """G64 exchange cycles per wall second and per CPU second, in lock-step at 10 ms per cycle."""
     regmap = PlantRegisterMap(sweep_plant(None), lockstep_dt_s=0.01)
     addresses = [a for pair in ENCODER_ADDRESSES for a in pair]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(n):
         await regmap.exchange({0xAF404: 0xB0}, addresses)
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
 def full_drive_speeds() -> list[float]:
@@ -157,23 +161,25 @@ def main() -> int:
     )
     emit("(other engineers' tests running: speeds scale roughly with 2 / load when it exceeds 2).")
     emit()
-    emit("## Speed: simulated seconds per wall second (1 kHz physics)")
+    emit("## Speed: simulated seconds per second (1 kHz physics)")
     emit()
-    emit("| what | ours | needed |")
-    emit("|---|---|---|")
-    ratio, _ = speed(seconds, truth=False, camera_fps=None)
-    emit(f"| plant alone, base and shoulder driven | {ratio:.1f} | 1.0 (real time) |")
-    ratio, exact = speed(seconds, truth=True, camera_fps=None)
+    emit("| what | per CPU second (idle machine) | per wall second (as loaded) | needed |")
+    emit("|---|---|---|---|")
+    wall, cpu, _ = speed(seconds, truth=False, camera_fps=None)
+    emit(f"| plant alone, base and shoulder driven | {cpu:.1f} | {wall:.1f} | 1.0 (real time) |")
+    wall, cpu, exact = speed(seconds, truth=True, camera_fps=None)
     emit(
         f"| + collision truth (beer can + bench, {exact} exact checks in {seconds:.0f} s)"
-        f" | {ratio:.1f} | 1.0 |"
+        f" | {cpu:.1f} | {wall:.1f} | 1.0 |"
     )
-    ratio, _ = speed(seconds, truth=True, camera_fps=25.0)
-    emit(f"| + camera 256 × 160 at 25 frames/s (sim.camera.Camera) | {ratio:.1f} | 1.0 |")
-    cycles = asyncio.run(lockstep_cycles(200 if args.quick else 1000))
+    wall, cpu, _ = speed(seconds, truth=True, camera_fps=25.0)
     emit(
-        f"| lock-step G64 cycles/s (10 ms each) via PlantRegisterMap"
-        f" | {cycles:.0f} cycles/s = {cycles * 0.01:.1f} sim s/s | — |"
+        f"| + camera 256 × 160 at 25 frames/s (sim.camera.Camera) | {cpu:.1f} | {wall:.1f} | 1.0 |"
+    )
+    wall, cpu = asyncio.run(lockstep_cycles(200 if args.quick else 1000))
+    emit(
+        f"| lock-step G64 cycles (10 ms each) via PlantRegisterMap, cycles/s"
+        f" | {cpu:.0f} ({cpu * 0.01:.1f} sim s/s) | {wall:.0f} ({wall * 0.01:.1f} sim s/s) | — |"
     )
     emit()
 
