@@ -100,7 +100,8 @@ def test_segment_bounds_bracket_dense_sampling(obstacle: Obstacle) -> None:
     exact_depth = not isinstance(obstacle, Slice)  # a slice's depth is only indicative
     check = np.ones_like(dense, bool) if exact_depth else dense > 0
     assert np.all(lower[check] <= dense[check] + 1e-9)
-    assert np.all((lower <= 0) == (dense <= 0) | (lower <= 1.0))
+    mismatch = (lower <= 0) != (dense <= 0)  # the sign may differ only right at the surface
+    assert np.all(np.abs(dense[mismatch]) < 1.0)
     assert np.all(dense <= upper + 0.2)  # the upper bound is an attained value (or 3 samples)
     slack = 1.0 if isinstance(obstacle, Slice) else 0.2  # slice cover: circumscribed arcs
     assert np.all(dense[check] - lower[check] < slack)
