@@ -44,7 +44,7 @@ from protocol.runtime import Shutdown, open_bus, wait_for_signals
 from sim.camera import Camera
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
-from sim.scenario import ObstacleEvent, Scenario, obstacle_detail
+from sim.scenario import ObstacleEvent, Scenario, obstacle_detail, obstacle_name
 from sim.serial_bridge import SerialBridge
 from sim.truth import CollisionTruth, Contact
 
@@ -158,7 +158,7 @@ class SimWorld:
             WorldEvent(
                 0.0,
                 "obstacle-added",
-                {"name": o.name or f"obstacle-{i}", "t_sim_s": 0.0, "obstacle": obstacle_detail(o)},
+                {"name": obstacle_name(o, i), "t_sim_s": 0.0, "obstacle": obstacle_detail(o)},
             )
             for i, o in enumerate(self.obstacles)
         ]
@@ -170,7 +170,13 @@ class SimWorld:
             return []
         self._next_frame_s += self._frame_period_s
         self.frames += 1
-        return [FrameJob(self.frames, self.t_s, self.obstacles, self.plant.q_deg)]
+        # A gliding obstacle is drawn where it is now, not where truth last updated it.
+        bench = (
+            self.scenario.obstacles_at(self.t_s)
+            if self.scenario.moving_at(self.t_s)
+            else self.obstacles
+        )
+        return [FrameJob(self.frames, self.t_s, bench, self.plant.q_deg)]
 
     def _apply_timeline(self, t0_s: float, t1_s: float) -> list[Output]:
         """Bring the bench (and collision truth) up to t1_s; announce the events in (t0_s, t1_s]."""

@@ -132,7 +132,7 @@ class Scenario:
 
     def obstacles_at(self, t_s: float) -> tuple[Obstacle, ...]:
         """What stands on the bench at simulated time `t_s` (events at exactly t_s included)."""
-        bench: dict[str, Obstacle] = {_name(o, i): o for i, o in enumerate(self.initial)}
+        bench: dict[str, Obstacle] = {obstacle_name(o, i): o for i, o in enumerate(self.initial)}
         for ev in self.events:
             if ev.t_s > t_s:
                 break
@@ -162,7 +162,8 @@ class Scenario:
         return tuple((t.at_s, t.message(i)) for i, t in enumerate(self.tasks, start=1))
 
 
-def _name(obstacle: Obstacle, index: int) -> str:
+def obstacle_name(obstacle: Obstacle, index: int) -> str:
+    """The name the timeline (and `sim.truth`) knows an obstacle by: its own, or obstacle-<i>."""
     return obstacle.name or f"obstacle-{index}"
 
 
@@ -404,7 +405,7 @@ def parse_scenario(data: Mapping[str, Any], base_dir: Path | None = None) -> Sce
     initial += _obstacles(f"[[{OBSTACLE_KEY}]]", data.get(OBSTACLE_KEY, []))
     bench: dict[str, Obstacle] = {}
     for i, o in enumerate(initial):
-        name = _name(o, i)
+        name = obstacle_name(o, i)
         if name in bench:
             raise _fail(f"[[{OBSTACLE_KEY}]]", f"two obstacles are named {name!r}")
         bench[name] = o

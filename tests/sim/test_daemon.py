@@ -349,3 +349,15 @@ def test_sim_cli_refuses_bad_input_clearly(
     assert main(["sim", "--scenario", str(tmp_path / "missing.toml")]) == 2
     with pytest.raises(SystemExit):
         main(["sim", "--scenario", str(bad), "--speed", "0"])
+
+
+def test_frames_show_a_gliding_obstacle_where_it_is() -> None:
+    sc = scenario(
+        '[[obstacle]]\nshape = "box"\nname = "b"\ncentre = [0.0, 300.0]\nsize = [40, 40, 40]\n'
+        '[[event]]\nt_s = 0.0\nmove = "b"\nby_mm = [100.0, 0.0]\nduration_s = 1.0\n'
+    )
+    frames = [o for o in run_world(SimWorld(sc), 1.2) if isinstance(o, FrameJob)]
+    for f in frames:
+        (box,) = f.obstacles
+        expect = 100.0 * min(f.t_sim_s, 1.0)
+        assert box.centre_mm[0] == pytest.approx(expect, abs=1e-6)  # type: ignore[union-attr]
