@@ -17,6 +17,7 @@ What goes out (DESIGN.md §4):
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import time
 from collections import Counter
@@ -24,6 +25,7 @@ from contextlib import AsyncExitStack
 
 from protocol.bus import Bus
 from protocol.codes import Code
+from protocol.errors import TransportError
 from protocol.messages import (
     CONTENT_BLOCKED,
     AllClear,
@@ -78,6 +80,7 @@ class VisionApp:
         self.stats: Counter[str] = Counter()
         self._change_seq = 0
         self._last_body: bytes | None = None
+        self._unsent: FrameResult | None = None
 
     def counters(self) -> dict[str, int]:
         """Everything counted so far: frames, rejects by reason, events sent."""
@@ -103,15 +106,29 @@ class VisionApp:
             self.source.reject("pipeline-error", f"frame {shot.seq}")
             log.exception("frame %d could not be processed", shot.seq)
             return None
-        if result is not None:
-            log.debug(
-                "frame %d: %d object(s), %d dark px, %.2f ms",
-                shot.seq,
-                len(result.detections),
-                result.dark_px,
-                1e3 * result.process_s,
+        if result is None:
+            return None
+        log.debug(
+            "frame %d: %d object(s), %d dark px, %.2f ms",
+            shot.seq,
+            len(result.detections),
+            result.dark_px,
+            1e3 * result.process_s,
+        )
+        if self._unsent is not None:  # what could not be sent goes with this frame
+            lost, self._unsent = self._unsent, None
+            result = dataclasses.replace(
+                result,
+                frame_t=lost.frame_t if lost.all_clear else result.frame_t,
+                change=result.change or lost.change,
+                all_clear=result.all_clear or lost.all_clear,
             )
+        try:
             await self.report(result)
+        except TransportError as err:
+            self.stats["send-failed"] += 1
+            self._unsent, self._last_body = result, None
+            log.warning("could not report frame %d (tried again with the next): %s", shot.seq, err)
         return result
 
     async def report(self, result: FrameResult) -> None:

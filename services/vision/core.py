@@ -118,10 +118,9 @@ class VisionCore:
         self._scan: list[Image] = []
         self._memory: Mask = np.zeros((calibration.height_px, calibration.width_px), dtype=np.bool_)
         self.all_clear = False
-        self._arm_q: npt.NDArray[np.float64] | None = None
-        self._arm_t = -float("inf")
-        self._arm_prev_q: npt.NDArray[np.float64] | None = None
-        self._arm_prev_t = -float("inf")
+        # The last two (time, configuration) reports, newest first, replaced in one
+        # assignment: the loop writes them while a worker thread reads them.
+        self._arm_reports: tuple[tuple[float, npt.NDArray[np.float64]], ...] = ()
         self._arm_entering = False
         if reference is not None:
             self._set_reference(reference)
@@ -148,9 +147,8 @@ class VisionCore:
 
     def arm_state(self, q_deg: Sequence[float], now_s: float) -> None:
         """The arm's configuration from the controller's State message (time.monotonic())."""
-        self._arm_prev_q, self._arm_prev_t = self._arm_q, self._arm_t
-        self._arm_q = np.asarray(q_deg, dtype=np.float64).reshape(3)
-        self._arm_t = now_s
+        q = np.asarray(q_deg, dtype=np.float64).reshape(3)
+        self._arm_reports = ((now_s, q), *self._arm_reports[:1])
 
     def arm_mask(self, now_s: float) -> Mask | None:
         """Pixels to hold from memory now: the arm's silhouette, everything, or None.
@@ -158,11 +156,11 @@ class VisionCore:
         The arm moves between State messages and frames, so the silhouette covers the last
         two reported configurations and the next one extrapolated from them.
         """
-        q, prev, stale_s = self._arm_q, self._arm_prev_q, self.cfg.events.state_stale_s
-        if q is not None and now_s - self._arm_t <= stale_s:
-            configs = q
-            if prev is not None and now_s - self._arm_prev_t <= stale_s:
-                configs = np.stack([q, prev, 2.0 * q - prev])
+        stale_s = self.cfg.events.state_stale_s
+        fresh = [q for t, q in self._arm_reports if now_s - t <= stale_s]
+        if fresh:
+            q = fresh[0]
+            configs = np.stack([q, fresh[1], 2.0 * q - fresh[1]]) if len(fresh) == 2 else q
             hidden = self.masker.mask(configs)
             return hidden if hidden.any() else None
         if self._arm_entering:

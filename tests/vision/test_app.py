@@ -13,6 +13,7 @@ from pathlib import Path
 from cell.obstacles import Cylinder
 from protocol.bus import Bus, Envelope
 from protocol.codes import Code
+from protocol.errors import LinkClosed
 from protocol.messages import (
     CONTENT_BLOCKED,
     EnvironmentChanged,
@@ -26,7 +27,7 @@ from protocol.transport.memory import MemoryTransport
 from services.vision.app import VisionApp, build_core, run
 from services.vision.config import BusConfig, DataConfig, VisionConfig
 from services.vision.dataproc import DataProcessor
-from services.vision.sources import BusSource
+from services.vision.sources import BusSource, CameraImage
 from sim.camera import Camera
 from tests.vision.helpers import save_png
 
@@ -136,3 +137,34 @@ async def test_run_with_a_folder_camera_and_a_reference_file(tmp_path: Path) -> 
             os.kill(os.getpid(), signal.SIGTERM)  # wait_for_signals has its handler installed
             async with asyncio.timeout(TIMEOUT_S):
                 await daemon
+
+
+class FlakyLink(MemoryTransport):
+    """A memory transport whose sends fail while `down` (a router that went away)."""
+
+    down = False
+
+    async def publish(self, key: str, payload: bytes) -> None:
+        if self.down:
+            raise LinkClosed(self.url)
+        await super().publish(key, payload)
+
+
+async def test_what_could_not_be_sent_goes_with_the_next_frame() -> None:
+    async with FlakyLink("vision-flaky") as link, MemoryTransport("vision-flaky") as peer:
+        vision, controller = Bus(link, party="vision"), Bus(peer, party="controller")
+        app = VisionApp(
+            FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
+        )
+        camera = Camera(seed=6)
+        async with controller.subscribe(Code.ALL_CLEAR, sender="vision") as inbox:
+            for i in range(FAST.camera.calibration_frames):
+                await app.handle(CameraImage(camera.render([]), float(i), i))
+            link.down = True
+            result = await app.handle(CameraImage(camera.render([]), 10.0, 10))
+            assert result is not None and result.all_clear
+            assert app.stats["send-failed"] == 1
+            link.down = False
+            await app.handle(CameraImage(camera.render([]), 11.0, 11))
+            env = await expect(inbox, Code.ALL_CLEAR)
+            assert env.message.frame_t == 10.0
