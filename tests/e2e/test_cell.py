@@ -158,19 +158,31 @@ async def test_serial_links_and_g64_over_the_bridge() -> None:
 
 
 async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
+    """Cell a runs whole; cell b (its own planner) shares a's router.  Each planner answers
+    only the task sent in its own cell, and nothing of one cell shows up in the other."""
     async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="a")) as a:
         options_b = CellOptions(
-            scenario=SHORT_DEMO, extra=FAST_START, cell="b", port=a.port, embedded_router=False
+            scenario=SHORT_DEMO, cell="b", port=a.port, embedded_router=False, daemons=("planner",)
         )
         async with Cell(options_b) as b:
-            await a.send_task(TASKS[0][1])
-            await until(a, lambda: goal_reached(a), 40, "cell a's goal reached")
+            async with (
+                a.messages(Code.TASK_RESULT) as a_results,
+                b.messages(Code.TASK_RESULT) as b_results,
+            ):
+                await a.send_task(TASKS[0][1])
+                await next_message(a_results, lambda m: True, 20, "cell a's task result")
+                await b.send_task(TASKS[0][1])
+                await next_message(b_results, lambda m: True, 20, "cell b's task result")
+                # cell a's planner must not answer b's task (nor b's planner a's)
+                with pytest.raises(AssertionError):
+                    await next_message(
+                        a_results, lambda m: True, 3, "a second task result in cell a"
+                    )
+                assert b_results.empty()
         b_counts = b.report()["message_counts"]
     a_counts = a.report()["message_counts"]
-    assert not any(k.startswith("operator>planner:task") for k in b_counts), (
-        "cell b got cell a's task"
-    )
-    assert a_counts.get("operator>planner:task") == 1
-    assert not any(m.path_id > 0 for m in b.recorder.moves.values()), (
-        "cell b moved on cell a's task"
+    assert a_counts.get("planner>operator:task-result") == 1
+    assert b_counts.get("planner>operator:task-result") == 1
+    assert not any(name.startswith(("sim>", "vision>", "controller>")) for name in b_counts), (
+        b_counts
     )
