@@ -113,6 +113,9 @@ class BusSource(Source):
                 except TimeoutError:
                     self.reject("camera-stalled", f"no frame for {self.cfg.stall_s:g} s")
                     continue
+                except StopAsyncIteration:
+                    log.warning("camera: the bus subscription ended (every link closed)")
+                    return
                 msg = env.message
                 if not isinstance(msg, Frame):
                     continue
