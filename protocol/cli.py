@@ -25,7 +25,7 @@ import msgpack
 from protocol.codec import decode
 from protocol.codes import PARTIES, Code
 from protocol.errors import DecodeError, LinkTimeout, TransportError
-from protocol.keys import everything
+from protocol.keys import ANY, alive, everything
 from protocol.messages import SCHEMA_VERSION, Message
 from protocol.runtime import (
     Shutdown,
@@ -34,6 +34,7 @@ from protocol.runtime import (
     open_bus,
     wait_for_signals,
 )
+from protocol.transport.base import Transport
 from protocol.transport.zenoh import ZenohTransport
 from protocol.zenoh_cli_decoder import describe, describe_message
 
@@ -90,27 +91,34 @@ async def _send(args: argparse.Namespace, msg: Message) -> None:
         print(f"sent {describe_message(msg)}", flush=True)
 
 
+async def _print_traffic(transport: Transport, keyexpr: str, count: int) -> None:
+    async with transport.subscribe(keyexpr, maxsize=4096) as samples:
+        print(f"watching {keyexpr} on {transport.url}", flush=True)
+        seen = 0
+        async for sample in samples:
+            print(f"{sample.key} {describe(sample.key, sample.payload)}", flush=True)
+            seen += 1
+            if count and seen >= count:
+                raise Shutdown()
+
+
+async def _print_liveliness(transport: Transport, cell: str) -> None:
+    async with transport.watch_liveliness(alive(cell, ANY)) as changes:
+        async for token, is_alive in changes:
+            print(f"{token} {'alive' if is_alive else 'gone'}", flush=True)
+
+
 async def _watch(args: argparse.Namespace) -> None:
     async with open_bus(args, "operator") as bus:
-        seen = 0
-        keyexpr = args.keyexpr or everything(None)
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(wait_for_signals(), name="watch.signals")
-
-                async def print_all() -> None:
-                    nonlocal seen
-                    async with bus.transport.subscribe(keyexpr, maxsize=4096) as samples:
-                        print(f"watching {keyexpr} on {bus.transport.url}", flush=True)
-                        async for sample in samples:
-                            print(
-                                f"{sample.key} {describe(sample.key, sample.payload)}", flush=True
-                            )
-                            seen += 1
-                            if args.count and seen >= args.count:
-                                raise Shutdown()
-
-                tg.create_task(print_all(), name="watch.print")
+                if args.alive:
+                    tg.create_task(_print_liveliness(bus.transport, bus.cell), name="watch.alive")
+                keyexpr = args.keyexpr or everything(None)
+                tg.create_task(
+                    _print_traffic(bus.transport, keyexpr, args.count), name="watch.print"
+                )
         except* Shutdown:
             pass
 
@@ -170,6 +178,11 @@ def build_parser(command: str) -> argparse.ArgumentParser:
             help="key-expression to watch (default: workcell/**)",
         )
         parser.add_argument("--count", type=int, default=0, help="exit after this many messages")
+        parser.add_argument(
+            "--alive",
+            action="store_true",
+            help="also print the cell's liveliness tokens as they come and go",
+        )
     return parser
 
 

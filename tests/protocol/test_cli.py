@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from protocol.bus import Bus
 from protocol.cli import message_from_json
 from protocol.codec import encode
 from protocol.codes import Code
@@ -118,7 +119,7 @@ async def test_router_send_and_both_subscribers_show_the_decoded_message(tcp_por
                 "--line",
                 "{key} {value}",
             ) as zsub,
-            process(WORKCELL, "watch", "--connect", endpoint, "--count", "2") as watch,
+            process(WORKCELL, "watch", "--connect", endpoint, "--count", "2", "--alive") as watch,
         ):
             await line_with(watch, "watching workcell/**")
             async with ZenohTransport(
@@ -143,6 +144,9 @@ async def test_router_send_and_both_subscribers_show_the_decoded_message(tcp_por
                 assert code == 0, err
                 assert (await line_with(zsub, "stop")) == STOP_LINE
                 assert (await line_with(watch, "stop")) == STOP_LINE
+                async with Bus(probe, party="vision").announce():
+                    assert await line_with(watch, "alive/") == "workcell/rm501/alive/vision alive"
+                assert await line_with(watch, "alive/") == "workcell/rm501/alive/vision gone"
                 await probe.publish(
                     "workcell/rm501/sim/vision/frame", b"\x81\xa1v\x07"
                 )  # bad version
