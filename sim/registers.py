@@ -20,14 +20,12 @@ import math
 from collections.abc import Mapping, Sequence
 
 from protocol.errors import RegisterError
+from protocol.g64.memory import check_cycle
 from protocol.g64.registers import (
     DAC_ADDRESSES,
     ENCODER_ADDRESSES,
     LIMIT_SWITCH_ADDRESS,
-    READABLE,
-    WRITABLE,
     RegisterMap,
-    check_byte,
 )
 from sim.plant import Plant
 
@@ -60,32 +58,31 @@ class PlantRegisterMap(RegisterMap):
         self.lockstep_dt_s = lockstep_dt_s
         self.rejected = 0
 
-    def _reject(self, message: str) -> RegisterError:
-        """Count and log a refused cycle; the caller raises what this returns."""
-        self.rejected += 1
-        log.warning("G64 cycle refused: %s", message)
-        return RegisterError(message)
+    def _check(self, values: Mapping[int, int], addresses: Sequence[int]) -> None:
+        """Validate a whole cycle before any of it happens; count and log a refusal."""
+        try:
+            check_cycle(values, addresses)
+        except RegisterError as err:
+            self.rejected += 1
+            log.warning("G64 cycle refused: %s", err)
+            raise
+
+    async def exchange(self, values: Mapping[int, int], addresses: Sequence[int]) -> bytes:
+        """One bus cycle, checked as a whole: a bad read address also keeps the writes out."""
+        self._check(values, addresses)
+        await self.write(values)
+        return await self.read(addresses)
 
     async def write(self, values: Mapping[int, int]) -> None:
         """Set DACs atomically: every address and value is checked before any is applied."""
-        for address, value in values.items():
-            if address not in WRITABLE:
-                raise self._reject(f"&{address:X} is not writable")
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise self._reject(f"value {value!r} for &{address:X} is not an integer")
-            try:
-                check_byte(address, value)
-            except RegisterError as err:
-                raise self._reject(str(err)) from err
+        self._check(values, ())
         if values:
             dacs = [values.get(a, d) for a, d in zip(DAC_ADDRESSES, self.plant.dacs, strict=True)]
             self.plant.set_dacs(dacs)
 
     async def read(self, addresses: Sequence[int]) -> bytes:
         """Read bytes from one instant; in lock-step, an encoder read first advances the plant."""
-        for address in addresses:
-            if address not in READABLE:
-                raise self._reject(f"&{address:X} is not readable")
+        self._check({}, addresses)
         if self.lockstep_dt_s is not None and any(a in _ENCODER_BYTE for a in addresses):
             self.plant.step(self.lockstep_dt_s)
         counts = self.plant.encoder_counts

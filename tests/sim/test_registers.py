@@ -84,6 +84,7 @@ async def test_bad_reads_raise_without_advancing_time() -> None:
     with pytest.raises(RegisterError):
         await regmap.exchange({0xAF404: 0x90}, [0xAF999])
     assert regmap.plant.t_s == 0.0
+    assert regmap.plant.dacs == (0x80, 0x80, 0x80)  # the cycle's good write was kept out too
     assert regmap.rejected == 2
 
 
