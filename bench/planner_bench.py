@@ -13,8 +13,10 @@ Every returned path is then checked at 0.25° against the exact geometry (cell.c
 Our plan time is search + §6.4 post-processing and string pulling (the issue's target
 "including smoothing"); the exact-geometry feasibility check of START and GOAL
 (cell.collision, ~10 ms a call, independent of the grid) and the C-space (vision's Data
-Processor's job in the cell) are reported separately.  The machine is shared, so every
-query is timed three times and the fastest run counts.  OMPL gets RRTConnect with a 1 s
+Processor's job in the cell) are reported separately.  The machine is shared with six
+other engineers' test runs (load average 10–20 on 2 cores), so wall time is meaningless:
+every figure is CPU time of the planning thread (`time.thread_time`), each query is run
+three times and the fastest run counts.  OMPL gets RRTConnect with a 1 s
 budget, then PathSimplifier.simplifyMax; its time is CPU time of planning + simplifying
 (the same clock as our "whole plan CPU ms" column: feasibility + search + smoothing).
 
@@ -142,8 +144,9 @@ def bench_scene(
     exact = [*static_obstacles(), *scene.obstacles]
     rng = np.random.default_rng(42)
     qs = queries(world, scene, n_queries, rng)
-    ours_ms, cpu_ms, feas_ms, ompl_ms, ratio, wins, touched, ompl_touched, failed = [], [], [], [], 0, 0, 0, 0
-    planner = GlobalPlanner(world)
+    ours_ms, cpu_ms, feas_ms, ompl_ms, ratio = [], [], [], [], []
+    wins = touched = ompl_touched = failed = 0
+    planner = GlobalPlanner(world, clock=time.thread_time)
     for q in qs:
         runs, cpu = [], []
         try:
@@ -229,7 +232,7 @@ def main() -> int:
         from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_ERROR)
-    header = ("| scene | grid | static load ms | plans | ours median ms (wall) | whole plan CPU ms | ours max ms | feasibility ms | ours touching |"
+    header = ("| scene | grid | static load ms | plans | ours median ms | whole plan ms | ours max ms | feasibility ms | ours touching |"
               + ("" if args.no_ompl else " OMPL median ms | L1 ours/OMPL (median) | ours ≤ OMPL | OMPL touching |"))
     rows = [header, "|" + "---|" * (header.count("|") - 1)]
     steps = [5.0] + ([] if args.skip_fine else [1.0])

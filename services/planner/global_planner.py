@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -32,9 +32,15 @@ class GlobalPlanner:
         world: the snapshot to plan in.
         cost: the search metric.
         smooth: run the §6.4 post-processing (off: the raw node path, for comparisons).
+        clock: the clock of `timings_ms` (wall time; the benchmark passes `time.thread_time`
+            to measure CPU time on a shared machine).
     """
 
-    def __init__(self, world: WorldModel, cost: CostModel | None = None, smooth: bool = True) -> None:
+    def __init__(
+        self, world: WorldModel, cost: CostModel | None = None, smooth: bool = True,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.clock = clock
         self.world = world
         self.cost = cost or CostModel()
         self.smooth = smooth
@@ -54,10 +60,10 @@ class GlobalPlanner:
         if len(waypoints_deg) < 2:
             raise ValueError("a task needs at least START and GOAL")
         labels = list(names) if names else _labels(len(waypoints_deg))
-        t0 = time.perf_counter()
+        t0 = self.clock()
         qs = self.world.check_all(waypoints_deg, labels)
         anchors = [self.world.anchor(q, label, checked=True) for q, label in zip(qs, labels, strict=True)]
-        timings = {"feasibility": 1e3 * (time.perf_counter() - t0), "search": 0.0, "smoothing": 0.0}
+        timings = {"feasibility": 1e3 * (self.clock() - t0), "search": 0.0, "smoothing": 0.0}
         pieces: list[FloatArray] = []
         raws: list[FloatArray] = []
         expanded = 0
@@ -78,13 +84,13 @@ class GlobalPlanner:
 
     def _leg(self, a: Anchor, b: Anchor, timings: dict[str, float]) -> tuple[FloatArray, FloatArray, int]:
         grid, blocked = self.world.grid, self.world.blocked
-        t0 = time.perf_counter()
+        t0 = self.clock()
         direct = np.vstack([a.q_deg, b.q_deg])
         if segments_clear(blocked, grid, a.q_deg, b.q_deg)[0]:
-            timings["search"] += 1e3 * (time.perf_counter() - t0)
+            timings["search"] += 1e3 * (self.clock() - t0)
             return direct, direct, 0
         result = self._search.search(a.node_idx, b.node_idx)
-        t1 = time.perf_counter()
+        t1 = self.clock()
         timings["search"] += 1e3 * (t1 - t0)
         nodes_deg = grid.angles(result.path_idx)
         raw = np.vstack([a.q_deg, nodes_deg, b.q_deg])
@@ -98,7 +104,7 @@ class GlobalPlanner:
         tail = [] if b.joined else [b.q_deg]
         pulled = shortcut(np.vstack([*head, core, *tail]), blocked, grid, self.cost.norm)
         path = np.vstack([*([a.q_deg] if a.joined else []), pulled, *([b.q_deg] if b.joined else [])])
-        timings["smoothing"] += 1e3 * (time.perf_counter() - t1)
+        timings["smoothing"] += 1e3 * (self.clock() - t1)
         return raw, _dedupe(path), result.expanded
 
 

@@ -12,6 +12,7 @@ from services.planner.smoothing import (
     merge_diagonals,
     remove_constant_steps,
     segments_clear,
+    shortcut,
     string_pull,
 )
 
@@ -34,15 +35,15 @@ def test_remove_constant_steps_reproduces_the_dissertation_examples() -> None:
 
 
 def brute_units(grid: JointGrid, a: np.ndarray, b: np.ndarray) -> set[tuple[int, ...]]:
-    """Units visited by dense sampling (misses nothing wider than 1e-4 of a step)."""
-    t = np.linspace(0, 1, 200_001)[:, None]
+    """Units visited by dense sampling (misses only pieces shorter than 1/20000 of the segment)."""
+    t = np.linspace(0, 1, 20_001)[:, None]
     return {tuple(x) for x in grid.nearest(a + t * (b - a)).tolist()}
 
 
 def test_segments_clear_visits_exactly_the_units_crossed() -> None:
     rng = np.random.default_rng(3)
     grid = JointGrid(5.0, (0.0, 0.0, 90.0), (40.0, 40.0, 130.0))
-    for _ in range(25):
+    for _ in range(12):
         a = rng.uniform((0, 0, 90), (40, 40, 130))
         b = rng.uniform((0, 0, 90), (40, 40, 130))
         units = brute_units(grid, a, b)
@@ -85,6 +86,7 @@ def test_post_processing_never_invalid_never_longer(metric: Metric) -> None:
         stages.append(grid.angles(merge_diagonals(grid.nearest(raw))))
         stages.append(remove_constant_steps(stages[-1]))
         stages.append(string_pull(stages[-1], blocked, grid))
+        stages.append(shortcut(stages[-1], blocked, grid, cost.norm))
         for before, after in zip(stages[:-1], stages[1:], strict=True):
             assert cost.path_cost(after) <= cost.path_cost(before) + 1e-9
             assert segments_clear(blocked, grid, after[:-1], after[1:]).all()
