@@ -57,14 +57,17 @@ class MemoryTransport(Transport):
         self.url = f"memory://{name}"
         self.stats = TransportStats()
         self._open = False
+        self._channels: set[Channel[Sample]] = set()
 
     async def open(self) -> None:
         """Nothing to connect; marks the transport usable."""
         self._open = True
 
     async def close(self) -> None:
-        """Marks the transport closed; subscriptions end when their contexts exit."""
+        """Marks the transport closed and ends its subscriptions' iterations."""
         self._open = False
+        for channel in self._channels:
+            channel.close()
 
     def _check_open(self) -> None:
         if not self._open:
@@ -99,10 +102,12 @@ class MemoryTransport(Transport):
         )
         entry = (keyexpr, channel, accept)
         self._hub.subscribers.append(entry)
+        self._channels.add(channel)
         try:
             yield channel
         finally:
             self._hub.subscribers.remove(entry)
+            self._channels.discard(channel)
             channel.close()
 
     @asynccontextmanager

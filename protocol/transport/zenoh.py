@@ -65,6 +65,7 @@ class ZenohTransport(Transport):
         self.stats = TransportStats()
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._channels: set[Channel[Sample] | Channel[tuple[str, bool]]] = set()
 
     def config(self) -> zenoh.Config:
         """The zenoh config for this transport (a fresh object: zenoh.open consumes it)."""
@@ -108,6 +109,8 @@ class ZenohTransport(Transport):
         for publisher in publishers.values():
             publisher.undeclare()  # type: ignore[no-untyped-call]
         await asyncio.to_thread(session.close)
+        for channel in self._channels:  # end every iteration still waiting on this session
+            channel.close()
         log.info("zenoh session closed (%s)", self.url)
 
     def _publisher(self, key: str) -> zenoh.Publisher:
@@ -159,11 +162,13 @@ class ZenohTransport(Transport):
         subscriber = self.session.declare_subscriber(
             keyexpr, zenoh.handlers.Callback(on_sample, on_drop)
         )
+        self._channels.add(channel)
         try:
             yield channel
         finally:
             if self._session is not None:
                 subscriber.undeclare()  # type: ignore[no-untyped-call]
+            self._channels.discard(channel)
             channel.close()
 
     @asynccontextmanager
@@ -194,9 +199,11 @@ class ZenohTransport(Transport):
         subscriber = self.session.liveliness().declare_subscriber(
             keyexpr, zenoh.handlers.Callback(on_change), history=True
         )
+        self._channels.add(channel)
         try:
             yield channel
         finally:
             if self._session is not None:
                 subscriber.undeclare()  # type: ignore[no-untyped-call]
+            self._channels.discard(channel)
             channel.close()

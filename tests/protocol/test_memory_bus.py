@@ -161,3 +161,18 @@ async def test_liveliness_announce_and_watch() -> None:
 def test_bus_rejects_unknown_parties() -> None:
     with pytest.raises(ValueError, match="unknown party 'toaster'"):
         Bus(MemoryTransport("x"), party="toaster")
+
+
+async def test_cells_are_isolated_and_closing_the_link_ends_a_subscription() -> None:
+    async with MemoryTransport("two-cells") as t:
+        a_vision, b_planner = (
+            Bus(t, cell="cell-a", party="vision"),
+            Bus(t, cell="cell-b", party="planner"),
+        )
+        a_planner = Bus(t, cell="cell-a", party="planner")
+        async with b_planner.subscribe() as b_inbox, a_planner.subscribe() as a_inbox:
+            await a_vision.send("planner", AllClear(1.0))
+            assert (await _next(a_inbox)).key.cell == "cell-a"
+            await t.close()
+            async with asyncio.timeout(TIMEOUT_S):
+                assert [e async for e in b_inbox] == []  # cell-b heard nothing; iteration ended

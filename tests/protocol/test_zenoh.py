@@ -176,3 +176,12 @@ async def test_remote_register_map_over_zenoh(tcp_port: int) -> None:
         finally:
             server.cancel()
             await asyncio.gather(server, return_exceptions=True)
+
+
+async def test_closing_the_session_ends_a_subscription(tcp_port: int) -> None:
+    async with router(tcp_port):
+        t = client(tcp_port)
+        async with t, Bus(t, party="planner").subscribe(Code.STOP) as inbox:
+            await t.close()
+            async with asyncio.timeout(TIMEOUT_S):
+                assert [e async for e in inbox] == []
