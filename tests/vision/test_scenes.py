@@ -155,3 +155,25 @@ def test_arm_alone_is_not_reported_and_unmasked_it_would_be(
     # The same frames with no State: the arm is a (big, unknown) object — the mask matters.
     detections, _ = detect_image(camera.render([], q_deg), cfg, empty_frames(camera, 1)[0])
     assert detections and detections[0].name == UNKNOWN
+
+
+def test_seeded_random_placements_are_named_and_placed(cfg: VisionConfig) -> None:
+    """Every template's object at random positions (and yaws) inside the field."""
+    rng = np.random.default_rng(42)
+    camera = Camera(seed=9)
+    empty = empty_frames(camera, 1)[0]
+    x_min, x_max, y_min, y_max = camera.calibration.bounds_mm
+    for t in load_templates(cfg.recognition.templates_file):
+        for _ in range(4):
+            x, y = rng.uniform(x_min + 90, x_max - 90), rng.uniform(y_min + 90, y_max - 90)
+            if t.shape == "cylinder":
+                o: Obstacle = Cylinder((x, y), t.diameter_mm, t.height_mm, name=t.name)
+            elif t.shape == "lying-cylinder":
+                axis = "x" if rng.random() < 0.5 else "y"
+                o = Cylinder((x, y), t.diameter_mm, t.length_mm, axis=axis, name=t.name)
+            else:
+                size = (t.length_mm, t.width_mm, t.height_mm)
+                o = Box((x, y), size, yaw_deg=float(rng.uniform(-90, 90)), name=t.name)
+            (d,) = detect_image(camera.render([o]), cfg, empty)[0]
+            assert d.name == t.name, (o, d.name, d.error)
+            assert np.hypot(*(np.asarray(d.centre_mm) - (x, y))) < 5.0
