@@ -314,7 +314,7 @@ class RegionFinder:
     def find(self, mask: Mask) -> list[Region]:
         """Every region of at least `min_area_px` pixels, largest first."""
         binary = np.ascontiguousarray(mask, dtype=np.uint8)
-        count, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        _, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
         keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= self.cfg.min_area_px) + 1
         keep = keep[np.argsort(-stats[keep, cv2.CC_STAT_AREA], kind="stable")]
         labels_i32 = np.asarray(labels, np.int32)
