@@ -5,7 +5,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.codec import MAX_PAYLOAD_BYTES, MESSAGE_TYPES, decode, encode
@@ -15,11 +15,13 @@ from protocol.messages import Frame, LutChange, MoveFlags, State, Task
 from tests.protocol.strategies import any_message
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(any_message)
 def test_every_message_round_trips(msg: object) -> None:
     assert decode(encode(msg)) == msg  # type: ignore[arg-type]
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.binary(max_size=200))
 def test_garbage_decodes_or_raises_decode_error(data: bytes) -> None:
     try:

@@ -6,7 +6,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.bus import Bus
@@ -87,6 +87,7 @@ def test_degree_helpers_round_trip() -> None:
     assert counts_to_raw(counts)[0].tolist() == [65536 - 12000, 65536 - 2490, 7200]
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(
     st.lists(st.tuples(*(st.integers(-3000, 3000) for _ in range(3))), min_size=1, max_size=50),
     st.tuples(*(st.integers(-12000, 12000) for _ in range(3))),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol.bus import Bus
@@ -65,6 +65,7 @@ def test_cobs_known_vectors() -> None:
     assert cobs_encode(bytes(range(1, 255))) == b"\xff" + bytes(range(1, 255))
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.binary(max_size=2000))
 def test_cobs_round_trip_has_no_zeros(data: bytes) -> None:
     stuffed = cobs_encode(data)
@@ -72,6 +73,7 @@ def test_cobs_round_trip_has_no_zeros(data: bytes) -> None:
     assert len(stuffed) <= len(data) + len(data) // 254 + 1
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.binary(max_size=500))
 def test_garbage_never_raises_and_the_next_good_frame_gets_through(garbage: bytes) -> None:
     decoder = _decoder()
@@ -84,6 +86,7 @@ def test_garbage_never_raises_and_the_next_good_frame_gets_through(garbage: byte
     assert decoder.feed(GOOD) == [message_content(KEY, PAYLOAD)]
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.integers(0, len(GOOD) - 2))
 def test_truncated_frame_is_dropped_and_the_link_resynchronises(cut: int) -> None:
     decoder = _decoder()
@@ -91,6 +94,7 @@ def test_truncated_frame_is_dropped_and_the_link_resynchronises(cut: int) -> Non
     assert out == [message_content(KEY, PAYLOAD)]
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.integers(8, 8 * len(GOOD) - 9))
 def test_bit_flipped_frame_is_never_delivered(bit: int) -> None:
     damaged = bytearray(GOOD)
@@ -101,6 +105,7 @@ def test_bit_flipped_frame_is_never_delivered(bit: int) -> None:
     assert decoder.feed(GOOD) == [message_content(KEY, PAYLOAD)]
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.lists(st.binary(min_size=1, max_size=300), min_size=1, max_size=10), st.data())
 def test_any_split_of_a_stream_delivers_every_frame(
     payloads: list[bytes], data: st.DataObject

@@ -78,6 +78,7 @@ def test_blocked_round_trips_for_any_grid(
     assert step == 2.5 and np.array_equal(back, blocked)
 
 
+@settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
 @given(st.binary(max_size=100))
 def test_blocked_garbage_raises_decode_error(data: bytes) -> None:
     try:
