@@ -13,6 +13,7 @@ import cv2
 from cell.camera import CameraCalibration
 from cell.robot import as_configurations, in_limits
 from cell.scene import load_scene
+from protocol.errors import TransportError
 from protocol.runtime import add_bus_arguments, configure_logging
 from sim.camera import Camera, CameraNoise
 
@@ -149,7 +150,11 @@ def sim_main(argv: list[str]) -> int:
     except (OSError, ValueError) as err:
         print(f"workcell sim: {err}", file=sys.stderr)
         return 2
-    asyncio.run(run(cfg, scenario))
+    try:
+        asyncio.run(run(cfg, scenario))
+    except TransportError as err:  # e.g. no router within --open-timeout
+        print(f"workcell sim: {err}", file=sys.stderr)
+        return 1
     return 0
 
 

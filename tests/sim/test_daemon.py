@@ -361,3 +361,15 @@ def test_frames_show_a_gliding_obstacle_where_it_is() -> None:
         (box,) = f.obstacles
         expect = 100.0 * min(f.t_sim_s, 1.0)
         assert box.centre_mm[0] == pytest.approx(expect, abs=1e-6)  # type: ignore[union-attr]
+
+
+def test_sim_without_a_router_gives_up_clearly(
+    tcp_port: int, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sim.cli import main
+
+    path = tmp_path / "sc.toml"
+    path.write_text("seed = 1\n")
+    args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}", "--open-timeout", "0.5"]
+    assert main(["sim", "--scenario", str(path), *args]) == 1
+    assert "workcell sim:" in capsys.readouterr().err
