@@ -53,6 +53,11 @@ log = logging.getLogger(__name__)
 MOTION_UPDATE_S = 0.01
 """While an obstacle glides, collision truth gets its new position this often (sim time)."""
 
+LAG_LIMIT_S = 1.0
+"""Real time: if physics falls this far behind the clock it resumes the pace from there."""
+LAG_WARNING_PERIOD_S = 10.0
+"""At most one lag warning per this many wall seconds."""
+
 _ENCODERS = frozenset(a for pair in ENCODER_ADDRESSES for a in pair)
 
 
@@ -368,13 +373,17 @@ async def _physics(cfg: SimConfig, world: SimWorld, sink: OutputSink) -> None:
     """Step the world against the wall clock (or as fast as `speed` allows) until the duration."""
     loop = asyncio.get_running_loop()
     start = loop.time()
+    lost_s, warned_at = 0.0, -math.inf
     while cfg.duration_s is None or world.t_s < cfg.duration_s - 1e-9:
         for item in world.advance(cfg.chunk_s):
             await sink.put(item)
         delay = start + world.t_s / cfg.speed - loop.time()
-        if delay < -1.0 and cfg.real_time:
-            log.warning("physics is %.1f s behind real time", -delay)
+        if delay < -LAG_LIMIT_S and cfg.real_time:
             start -= delay  # do not sprint to catch up; keep the pace from here
+            lost_s -= delay
+            if loop.time() - warned_at > LAG_WARNING_PERIOD_S:
+                warned_at = loop.time()
+                log.warning("physics cannot keep real time: %.1f s lost so far (CPU busy?)", lost_s)
         await asyncio.sleep(max(delay, 0.0))
     log.info("reached the duration %.3f s of simulated time", world.t_s)
     await _drain(sink)
