@@ -48,7 +48,12 @@ from services.planner.smoothing import segments_clear
 from services.planner.world import Infeasible, WorldModel
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = ["s6_6_point_object.toml", "two_obstacles.toml", "fig4_5_upright_cylinder.toml", "unknown_height.toml"]
+SCENES = [
+    "s6_6_point_object.toml",
+    "two_obstacles.toml",
+    "fig4_5_upright_cylinder.toml",
+    "unknown_height.toml",
+]
 CHECK_DEG = 0.25
 
 
@@ -94,7 +99,9 @@ def queries(world: WorldModel, scene: Scene, n: int, rng: np.random.Generator) -
     return out
 
 
-def ompl_plan(blocked: np.ndarray, grid: JointGrid, q: np.ndarray) -> tuple[np.ndarray | None, float]:
+def ompl_plan(
+    blocked: np.ndarray, grid: JointGrid, q: np.ndarray
+) -> tuple[np.ndarray | None, float]:
     """RRTConnect + PathSimplifier on the grid's units; (path or None, seconds)."""
     from ompl import base as ob
     from ompl import geometric as og
@@ -110,7 +117,9 @@ def ompl_plan(blocked: np.ndarray, grid: JointGrid, q: np.ndarray) -> tuple[np.n
     shape = np.asarray(grid.shape) - 1
 
     def valid(s: object) -> bool:
-        idx = np.clip(np.rint((np.array([s[0], s[1], s[2]]) - lo) / grid.step_deg), 0, shape).astype(int)  # type: ignore[index]
+        idx = np.clip(
+            np.rint((np.array([s[0], s[1], s[2]]) - lo) / grid.step_deg), 0, shape
+        ).astype(int)  # type: ignore[index]
         return not bool(blocked[idx[0], idx[1], idx[2]])
 
     ss.setStateValidityChecker(valid)
@@ -128,7 +137,9 @@ def ompl_plan(blocked: np.ndarray, grid: JointGrid, q: np.ndarray) -> tuple[np.n
     path = ss.getSolutionPath()
     og.PathSimplifier(si).simplifyMax(path)
     dt = time.process_time() - t0
-    return np.array([[path.getState(i)[j] for j in range(3)] for i in range(path.getStateCount())]), dt
+    return np.array(
+        [[path.getState(i)[j] for j in range(3)] for i in range(path.getStateCount())]
+    ), dt
 
 
 def bench_scene(
@@ -140,7 +151,9 @@ def bench_scene(
     static = static_blocked(grid)
     t1 = time.perf_counter()
     dyn = cached_units(scene.obstacles, grid, name)
-    world = WorldModel.static_only(grid, static, static_obstacles()).with_obstacles(scene.obstacles, dyn)
+    world = WorldModel.static_only(grid, static, static_obstacles()).with_obstacles(
+        scene.obstacles, dyn
+    )
     exact = [*static_obstacles(), *scene.obstacles]
     rng = np.random.default_rng(42)
     qs = queries(world, scene, n_queries, rng)
@@ -160,8 +173,11 @@ def bench_scene(
         ours_ms.append(min(r.timings_ms["search"] + r.timings_ms["smoothing"] for r in runs))
         cpu_ms.append(min(cpu))
         if verbose:
-            print(f"    {np.round(q, 1).tolist()}: {ours_ms[-1]:.2f} ms, {runs[0].expanded} expanded, "
-                  f"L1 {l1_deg(runs[0].path_deg):.0f}", file=sys.stderr)
+            print(
+                f"    {np.round(q, 1).tolist()}: {ours_ms[-1]:.2f} ms, {runs[0].expanded} expanded, "
+                f"L1 {l1_deg(runs[0].path_deg):.0f}",
+                file=sys.stderr,
+            )
         feas_ms.append(min(r.timings_ms["feasibility"] for r in runs))
         ours = runs[0].path_deg
         touched += touches(ours, exact)
@@ -175,13 +191,17 @@ def bench_scene(
             ratio.append(a / b if b > 0 else 1.0)
             wins += a <= b + 1e-6
     med = float(np.median(ours_ms)) if ours_ms else float("nan")
-    line = (f"| {name} | {step:g}° | {1e3 * (t1 - t0):.0f} | {len(ours_ms)} | {med:.2f} | "
-            f"{float(np.median(cpu_ms)) if cpu_ms else float('nan'):.2f} | "
-            f"{max(ours_ms, default=float('nan')):.1f} | {float(np.median(feas_ms)) if feas_ms else float('nan'):.1f} "
-            f"| {touched} |")
+    line = (
+        f"| {name} | {step:g}° | {1e3 * (t1 - t0):.0f} | {len(ours_ms)} | {med:.2f} | "
+        f"{float(np.median(cpu_ms)) if cpu_ms else float('nan'):.2f} | "
+        f"{max(ours_ms, default=float('nan')):.1f} | {float(np.median(feas_ms)) if feas_ms else float('nan'):.1f} "
+        f"| {touched} |"
+    )
     if with_ompl:
-        line += (f" {float(np.median(ompl_ms)) if ompl_ms else float('nan'):.1f} | "
-                 f"{float(np.median(ratio)) if ratio else float('nan'):.2f} | {wins}/{len(ratio)} | {ompl_touched} |")
+        line += (
+            f" {float(np.median(ompl_ms)) if ompl_ms else float('nan'):.1f} | "
+            f"{float(np.median(ratio)) if ratio else float('nan'):.2f} | {wins}/{len(ratio)} | {ompl_touched} |"
+        )
     rows.append(line)
     return {"median_ms": med, "failed": failed}
 
@@ -193,17 +213,21 @@ def bench_replan(step: float, rows: list[str]) -> None:
     base = WorldModel.static_only(grid, static, static_obstacles())
     before = Sphere((0.0, 210.0, 50.0), 0.0, name="point object")
     after = Sphere((0.0, 250.0, 0.0), 20.0, name="point object moved")
-    GlobalPlanner(base.with_obstacles([before], cached_units((before,), grid, "replan"))).plan([(30, 5, 100), (140, 5, 105)])
+    GlobalPlanner(base.with_obstacles([before], cached_units((before,), grid, "replan"))).plan(
+        [(30, 5, 100), (140, 5, 105)]
+    )
     t0 = time.perf_counter()
     units = cached_units((after,), grid, "replan") if step < 5 else blocked_units([after], grid)
     t1 = time.perf_counter()
     world = base.with_obstacles([after], units, version=1)
     result = GlobalPlanner(world).plan([(30, 5, 100), (140, 5, 105)])
     t2 = time.perf_counter()
-    rows.append(f"| re-plan after the obstacle moved | {step:g}° | C-space {1e3 * (t1 - t0):.0f} ms"
-                f"{' (cached)' if step < 5 else ''} | new world + plan {1e3 * (t2 - t1):.1f} ms "
-                f"(feasibility {result.timings_ms['feasibility']:.1f}, search {result.timings_ms['search']:.1f}, "
-                f"smoothing {result.timings_ms['smoothing']:.1f}) | 1.4 s |")
+    rows.append(
+        f"| re-plan after the obstacle moved | {step:g}° | C-space {1e3 * (t1 - t0):.0f} ms"
+        f"{' (cached)' if step < 5 else ''} | new world + plan {1e3 * (t2 - t1):.1f} ms "
+        f"(feasibility {result.timings_ms['feasibility']:.1f}, search {result.timings_ms['search']:.1f}, "
+        f"smoothing {result.timings_ms['smoothing']:.1f}) | 1.4 s |"
+    )
 
 
 def bench_local(rows: list[str]) -> None:
@@ -217,7 +241,9 @@ def bench_local(rows: list[str]) -> None:
             ok = f"L1 {result.l1_deg:.0f}°, touches: {touches(result.path_deg, [*static_obstacles(), *scene.obstacles])}"
         except (NoPath, Infeasible) as err:
             ok = f"no path ({err})"
-        rows.append(f"| local heuristic, {name} | {1e3 * (time.perf_counter() - t0):.1f} ms | {ok} | 3 s |")
+        rows.append(
+            f"| local heuristic, {name} | {1e3 * (time.perf_counter() - t0):.1f} ms | {ok} | 3 s |"
+        )
 
 
 def main() -> int:
@@ -232,8 +258,14 @@ def main() -> int:
         from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_ERROR)
-    header = ("| scene | grid | static load ms | plans | ours median ms | whole plan ms | ours max ms | feasibility ms | ours touching |"
-              + ("" if args.no_ompl else " OMPL median ms | L1 ours/OMPL (median) | ours ≤ OMPL | OMPL touching |"))
+    header = (
+        "| scene | grid | static load ms | plans | ours median ms | whole plan ms | ours max ms | feasibility ms | ours touching |"
+        + (
+            ""
+            if args.no_ompl
+            else " OMPL median ms | L1 ours/OMPL (median) | ours ≤ OMPL | OMPL touching |"
+        )
+    )
     rows = [header, "|" + "---|" * (header.count("|") - 1)]
     steps = [5.0] + ([] if args.skip_fine else [1.0])
     for step in steps:
@@ -241,7 +273,9 @@ def main() -> int:
             print(f"... {name} at {step:g}°", file=sys.stderr, flush=True)
             bench_scene(name, step, args.queries, not args.no_ompl, rows, args.verbose)
     print("\n".join(rows))
-    print("\ndissertation: global 1.4 s per path, local 3 s (§6.6); targets: < 5 ms at 5°, < 300 ms at 1°\n")
+    print(
+        "\ndissertation: global 1.4 s per path, local 3 s (§6.6); targets: < 5 ms at 5°, < 300 ms at 1°\n"
+    )
     other = ["| what | grid | ours | | dissertation |", "|---|---|---|---|---|"]
     for step in steps:
         bench_replan(step, other)

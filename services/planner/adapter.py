@@ -115,7 +115,9 @@ def apply_rules(
             rule, via = made
             trial = np.vstack([a, via, b])
             clear = segments_clear(blocked, grid, trial[:-1], trial[1:]).all()
-            gain = motion_time_s(trial[[0, 2]], timing, [0, 1]) - motion_time_s(trial, timing, [0, 2])
+            gain = motion_time_s(trial[[0, 2]], timing, [0, 1]) - motion_time_s(
+                trial, timing, [0, 2]
+            )
             if clear and gain >= min_saving_s:
                 out.append(via)
                 applied.append((i, rule))
@@ -126,7 +128,9 @@ def apply_rules(
             out_stops.append(len(out) - 1)
     path = np.vstack(out)
     after = motion_time_s(path, timing, out_stops)
-    if after > before - min_saving_s:  # the per-segment gains did not add up (ramps shared across a run)
+    if (
+        after > before - min_saving_s
+    ):  # the per-segment gains did not add up (ramps shared across a run)
         return Adaption(p, tuple(sorted(stop_set)), before, before, ())
     return Adaption(path, tuple(out_stops), before, after, tuple(applied))
 

@@ -21,8 +21,13 @@ def static_world(cfg: PlannerConfig) -> WorldModel:
     grid = JointGrid(cfg.step_deg)
     t0 = time.perf_counter()
     units = static_blocked(grid, cfg.robot, cfg.static_file, cfg.cache_dir)
-    log.info("static environment: %d BLOCKED units of %d at %g° (%.0f ms)",
-             int(units.sum()), grid.size, grid.step_deg, 1e3 * (time.perf_counter() - t0))
+    log.info(
+        "static environment: %d BLOCKED units of %d at %g° (%.0f ms)",
+        int(units.sum()),
+        grid.size,
+        grid.step_deg,
+        1e3 * (time.perf_counter() - t0),
+    )
     return WorldModel.static_only(grid, units, static_obstacles(cfg.static_file), cfg.robot)
 
 
@@ -44,6 +49,11 @@ async def run(cfg: PlannerConfig, world: WorldModel | None = None) -> None:
                 tg.create_task(overseer.run_controller(), name="planner.controller")
                 tg.create_task(overseer.run_currents(), name="planner.currents")
                 tg.create_task(overseer.run_replan(), name="planner.replan")
-                log.info("planner ready (%s planner, %s metric, %g° grid)", cfg.planner, cfg.metric.value, cfg.step_deg)
+                log.info(
+                    "planner ready (%s planner, %s metric, %g° grid)",
+                    cfg.planner,
+                    cfg.metric.value,
+                    cfg.step_deg,
+                )
         except* Shutdown:
             log.info("planner stopped: %s", overseer.stats)

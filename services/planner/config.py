@@ -74,7 +74,9 @@ class PlannerConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"planner.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.approach_speed <= 1:
-            raise ValueError(f"planner.approach_speed must be in (0, 1], got {self.approach_speed!r}")
+            raise ValueError(
+                f"planner.approach_speed must be in (0, 1], got {self.approach_speed!r}"
+            )
 
 
 _SECTIONS: dict[str, type[Any]] = {
@@ -89,7 +91,9 @@ def _build(cls: type[Any], table: dict[str, Any], where: str) -> Any:
     names = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(table) - set(names))
     if unknown:
-        raise ValueError(f"[{where}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+        raise ValueError(
+            f"[{where}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
+        )
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
     try:
         return cls(**values)
@@ -101,7 +105,9 @@ def parse_config(data: dict[str, Any]) -> PlannerConfig:
     """A config from a parsed TOML document; ValueError names the table and key on bad input."""
     unknown = sorted(set(data) - {"planner", *_SECTIONS})
     if unknown:
-        raise ValueError(f"unknown table(s) {', '.join(unknown)}; known: planner, {', '.join(_SECTIONS)}")
+        raise ValueError(
+            f"unknown table(s) {', '.join(unknown)}; known: planner, {', '.join(_SECTIONS)}"
+        )
     top = dict(data.get("planner", {}))
     for key in ("static_file", "cache_dir"):
         if top.get(key) is not None:
@@ -110,8 +116,12 @@ def parse_config(data: dict[str, Any]) -> PlannerConfig:
         try:
             top["metric"] = Metric(top["metric"])
         except ValueError:
-            raise ValueError(f"[planner]: metric must be one of {[m.value for m in Metric]}") from None
-    sections = {name: _build(cls, dict(data.get(name, {})), name) for name, cls in _SECTIONS.items()}
+            raise ValueError(
+                f"[planner]: metric must be one of {[m.value for m in Metric]}"
+            ) from None
+    sections = {
+        name: _build(cls, dict(data.get(name, {})), name) for name, cls in _SECTIONS.items()
+    }
     return _build(PlannerConfig, {**top, **sections}, "planner")  # type: ignore[no-any-return]
 
 

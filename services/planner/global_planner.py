@@ -17,7 +17,12 @@ import numpy.typing as npt
 
 from services.planner.plan import PlanResult
 from services.planner.search import CostModel, GridSearch
-from services.planner.smoothing import merge_diagonals, remove_constant_steps, segments_clear, shortcut
+from services.planner.smoothing import (
+    merge_diagonals,
+    remove_constant_steps,
+    segments_clear,
+    shortcut,
+)
 from services.planner.world import Anchor, WorldModel
 
 log = logging.getLogger(__name__)
@@ -37,7 +42,10 @@ class GlobalPlanner:
     """
 
     def __init__(
-        self, world: WorldModel, cost: CostModel | None = None, smooth: bool = True,
+        self,
+        world: WorldModel,
+        cost: CostModel | None = None,
+        smooth: bool = True,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.clock = clock
@@ -46,7 +54,9 @@ class GlobalPlanner:
         self.smooth = smooth
         self._search = GridSearch(world.blocked, world.grid.step_deg, self.cost)
 
-    def plan(self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None) -> PlanResult:
+    def plan(
+        self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None
+    ) -> PlanResult:
         """A path through the task's configurations in order.
 
         Args:
@@ -62,7 +72,9 @@ class GlobalPlanner:
         labels = list(names) if names else _labels(len(waypoints_deg))
         t0 = self.clock()
         qs = self.world.check_all(waypoints_deg, labels)
-        anchors = [self.world.anchor(q, label, checked=True) for q, label in zip(qs, labels, strict=True)]
+        anchors = [
+            self.world.anchor(q, label, checked=True) for q, label in zip(qs, labels, strict=True)
+        ]
         timings = {"feasibility": 1e3 * (self.clock() - t0), "search": 0.0, "smoothing": 0.0}
         pieces: list[FloatArray] = []
         raws: list[FloatArray] = []
@@ -82,7 +94,9 @@ class GlobalPlanner:
             expanded=expanded,
         )
 
-    def _leg(self, a: Anchor, b: Anchor, timings: dict[str, float]) -> tuple[FloatArray, FloatArray, int]:
+    def _leg(
+        self, a: Anchor, b: Anchor, timings: dict[str, float]
+    ) -> tuple[FloatArray, FloatArray, int]:
         grid, blocked = self.world.grid, self.world.blocked
         t0 = self.clock()
         direct = np.vstack([a.q_deg, b.q_deg])
@@ -103,7 +117,9 @@ class GlobalPlanner:
         head = [] if a.joined else [a.q_deg]
         tail = [] if b.joined else [b.q_deg]
         pulled = shortcut(np.vstack([*head, core, *tail]), blocked, grid, self.cost.norm)
-        path = np.vstack([*([a.q_deg] if a.joined else []), pulled, *([b.q_deg] if b.joined else [])])
+        path = np.vstack(
+            [*([a.q_deg] if a.joined else []), pulled, *([b.q_deg] if b.joined else [])]
+        )
         timings["smoothing"] += 1e3 * (self.clock() - t1)
         return raw, _dedupe(path), result.expanded
 
@@ -119,4 +135,4 @@ def _dedupe(path: FloatArray) -> FloatArray:
     out = path[keep]
     if len(out) >= 2 and np.all(np.abs(out[-1] - out[-2]) <= 1e-9):
         out = np.delete(out, -2, axis=0)
-    return out
+    return np.asarray(out)

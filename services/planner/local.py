@@ -22,8 +22,8 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.collision import clearance_mm
-from cell.obstacles import HalfSpace, Obstacle, Sphere
 from cell.cspace import enclosing_sphere
+from cell.obstacles import HalfSpace, Obstacle, Sphere
 from cell.robot import LOWER_DEG, UPPER_DEG, RobotModel, in_limits
 from services.planner.plan import PlanResult
 from services.planner.search import NoPath
@@ -39,7 +39,9 @@ MAX_DEPTH = 6
 
 def as_spheres(obstacles: Sequence[Obstacle]) -> tuple[Obstacle, ...]:
     """Spheres and the bench stay; anything else becomes its enclosing sphere (§4.6)."""
-    return tuple(o if isinstance(o, (Sphere, HalfSpace)) else enclosing_sphere(o) for o in obstacles)
+    return tuple(
+        o if isinstance(o, (Sphere, HalfSpace)) else enclosing_sphere(o) for o in obstacles
+    )
 
 
 class LocalPlanner:
@@ -52,7 +54,9 @@ class LocalPlanner:
     """
 
     def __init__(
-        self, obstacles: Sequence[Obstacle], model: RobotModel | None = None,
+        self,
+        obstacles: Sequence[Obstacle],
+        model: RobotModel | None = None,
         static: Sequence[Obstacle] = (HalfSpace(),),
     ) -> None:
         self.obstacles = as_spheres(obstacles) + tuple(static)
@@ -95,14 +99,22 @@ class LocalPlanner:
         if not self._colliding(self._samples(a, b)).any():
             return [a, b]
         if depth >= MAX_DEPTH:
-            raise NoPath(f"local heuristic gave up after {MAX_DEPTH} levels of via points (it is not complete)")
+            raise NoPath(
+                f"local heuristic gave up after {MAX_DEPTH} levels of via points "
+                "(it is not complete)"
+            )
         d = self._via(a, b)
         if d is None:
-            raise NoPath("local heuristic found no CLEAR via point off the obstructed range (it is not complete)")
+            raise NoPath(
+                "local heuristic found no CLEAR via point off the obstructed range "
+                "(it is not complete)"
+            )
         first = self._leg(a, d, depth + 1)
         return first[:-1] + self._leg(d, b, depth + 1)
 
-    def plan(self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None) -> PlanResult:
+    def plan(
+        self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None
+    ) -> PlanResult:
         """A path through the task's configurations; raises NoPath when the heuristic fails.
 
         Args:
@@ -124,4 +136,9 @@ class LocalPlanner:
             path += self._leg(a, b, 0)[1:]
             task_points.append(len(path) - 1)
         arr = np.vstack(path)
-        return PlanResult(arr, tuple(task_points), arr.copy(), {"search": 1e3 * (time.perf_counter() - t0), "smoothing": 0.0})
+        return PlanResult(
+            arr,
+            tuple(task_points),
+            arr.copy(),
+            {"search": 1e3 * (time.perf_counter() - t0), "smoothing": 0.0},
+        )

@@ -33,8 +33,8 @@ from protocol.messages import (
     Collision,
     EnvironmentChanged,
     LutChange,
-    MoveFlags,
     MotorCurrents,
+    MoveFlags,
     NewDemand,
     Q,
     State,
@@ -131,7 +131,11 @@ class Overseer:
                 self._reject("bad blocked body", err)
                 return
             if abs(step_deg - grid.step_deg) > 1e-9 or units.shape != grid.shape:
-                self._reject("grid mismatch", f"transfer at {step_deg}° {units.shape}, planner grid {grid.step_deg}° {grid.shape}")
+                self._reject(
+                    "grid mismatch",
+                    f"transfer at {step_deg}° {units.shape}, "
+                    f"planner grid {grid.step_deg}° {grid.shape}",
+                )
                 return
         self.world = self.world.with_vision(units, self.world.version + 1)
         self.stats.worlds += 1
@@ -162,12 +166,19 @@ class Overseer:
             return
         start = self.current_deg if task.start_deg is None else task.start_deg
         vital = tuple(task.vital) if task.vital else (True,) * (len(task.via_deg) + 1)
-        self.active = ActiveTask(task, sender, plan, 0, 0, (), CurrentAdapter(vital, self.cfg.adaption), 0, start)
+        self.active = ActiveTask(
+            task, sender, plan, 0, 0, (), CurrentAdapter(vital, self.cfg.adaption), 0, start
+        )
         await self._send_plan(plan)
         await self._send(
             sender,
             TaskResult(
-                task.task_id, True, "", tuple(_q(p) for p in plan.path_deg), plan.motion_time_s, plan.plan_ms
+                task.task_id,
+                True,
+                "",
+                tuple(_q(p) for p in plan.path_deg),
+                plan.motion_time_s,
+                plan.plan_ms,
             ),
         )
 
@@ -181,13 +192,15 @@ class Overseer:
         assert active is not None
         self._path_ids += 1
         locus = plan.locus(self._path_ids, self.cfg.intermediate_step_deg)
-        ends = plan.task_moves(self.cfg.intermediate_step_deg)[plan.lead:]
+        ends = plan.task_moves(self.cfg.intermediate_step_deg)[plan.lead :]
         learned = {move: active.adapter.flags(passed + k) for k, move in enumerate(ends)}
         locus = replace(
             locus,
             moves=tuple(
-                replace(m, flags=learned[i]) if learned.get(i, MoveFlags.VITAL) != MoveFlags.VITAL
-                and not m.flags & MoveFlags.VITAL else m
+                replace(m, flags=learned[i])
+                if learned.get(i, MoveFlags.VITAL) != MoveFlags.VITAL
+                and not m.flags & MoveFlags.VITAL
+                else m
                 for i, m in enumerate(locus.moves)
             ),
         )
@@ -196,8 +209,13 @@ class Overseer:
         await self.bus.send_transfer("controller", CONTENT_TRAJECTORY, encode_locus(locus))
         self.stats.plans += 1
         self.stats.loci += 1
-        log.info("locus %d: %d moves, %.2f s of motion, planned in %.1f ms",
-                 locus.path_id, len(locus.moves), plan.motion_time_s, plan.plan_ms)
+        log.info(
+            "locus %d: %d moves, %.2f s of motion, planned in %.1f ms",
+            locus.path_id,
+            len(locus.moves),
+            plan.motion_time_s,
+            plan.plan_ms,
+        )
 
     async def run_replan(self) -> None:
         """Re-plan the active task whenever the world changes (coalescing bursts)."""
@@ -215,7 +233,9 @@ class Overseer:
                 plan = await asyncio.to_thread(planner.plan, remaining, self.current_deg)
             except (Infeasible, NoPath) as err:
                 log.warning("re-plan of task %d failed: %s", active.task.task_id, err)
-                await self._send(active.sender, TaskResult(active.task.task_id, False, f"re-plan failed: {err}"))
+                await self._send(
+                    active.sender, TaskResult(active.task.task_id, False, f"re-plan failed: {err}")
+                )
                 self.active = None
                 continue
             await self._send_plan(plan, active.passed)
@@ -232,7 +252,9 @@ class Overseer:
                     self.current_deg = msg.q_deg
                 elif isinstance(msg, NewDemand):
                     self.detector.new_demand(msg.move, msg.t)
-                    self._demand_move = msg.move if self.active and msg.path_id == self.active.path_id else -1
+                    self._demand_move = (
+                        msg.move if self.active and msg.path_id == self.active.path_id else -1
+                    )
                 elif isinstance(msg, ViaPoint):
                     self.current_deg = msg.q_deg
                     await self._on_via_point(msg)
@@ -243,13 +265,17 @@ class Overseer:
         active = self.active
         if active is None or msg.path_id != active.path_id:
             return
-        active.passed = max(active.passed, sum(1 for m in active.task_moves if m <= msg.move) + active.passed_base)
+        active.passed = max(
+            active.passed, sum(1 for m in active.task_moves if m <= msg.move) + active.passed_base
+        )
         if msg.move != active.locus_moves - 1:
             return
         active.repetitions_done += 1
         changes = active.adapter.end_repetition()
         if active.repetitions_done >= active.task.repeat:
-            log.info("task %d done after %d repetition(s)", active.task.task_id, active.repetitions_done)
+            log.info(
+                "task %d done after %d repetition(s)", active.task.task_id, active.repetitions_done
+            )
             self.active = None
             return
         again = replace(active.task, start_deg=active.start_deg)
@@ -257,7 +283,9 @@ class Overseer:
         try:
             plan = await asyncio.to_thread(planner.plan, again, self.current_deg)
         except (Infeasible, NoPath) as err:
-            await self._send(active.sender, TaskResult(active.task.task_id, False, f"repetition failed: {err}"))
+            await self._send(
+                active.sender, TaskResult(active.task.task_id, False, f"repetition failed: {err}")
+            )
             self.active = None
             return
         await self._send_plan(plan)
@@ -269,7 +297,10 @@ class Overseer:
     async def _on_collision(self, msg: Collision) -> None:
         log.warning("collision reported by %s on joint %d: %s", msg.detector, msg.joint, msg.reason)
         if self.active is not None:
-            await self._send(self.active.sender, TaskResult(self.active.task.task_id, False, f"collision: {msg.reason}"))
+            await self._send(
+                self.active.sender,
+                TaskResult(self.active.task.task_id, False, f"collision: {msg.reason}"),
+            )
             self.active = None
 
     # ----------------------------------------------------------------- currents
@@ -287,10 +318,17 @@ class Overseer:
                     continue
                 for e in events:
                     if e.kind == "transient" and self.active is not None and self._demand_move >= 0:
-                        self.active.adapter.marker(_task_move(self.active, self._demand_move), e.joint, e.marker)
-                    elif e.kind == "collision" and (e.reason == "level" or self.cfg.stop_on_unexpected_transient):
+                        self.active.adapter.marker(
+                            _task_move(self.active, self._demand_move), e.joint, e.marker
+                        )
+                    elif e.kind == "collision" and (
+                        e.reason == "level" or self.cfg.stop_on_unexpected_transient
+                    ):
                         self.stats.stops += 1
-                        await self._send("controller", Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"))
+                        await self._send(
+                            "controller",
+                            Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"),
+                        )
 
     async def _send(self, recipient: str, msg: TaskResult | Stop | LutChange) -> None:
         try:
@@ -318,5 +356,7 @@ def _remaining(active: ActiveTask) -> Task | None:
     n_via = len(task.via_deg)
     if active.passed > n_via:
         return None
-    vital = task.vital[active.passed:] if task.vital else ()
-    return replace(task, start_deg=None, via_deg=task.via_deg[active.passed:], vital=vital, repeat=1)
+    vital = task.vital[active.passed :] if task.vital else ()
+    return replace(
+        task, start_deg=None, via_deg=task.via_deg[active.passed :], vital=vital, repeat=1
+    )

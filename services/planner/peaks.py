@@ -84,7 +84,7 @@ class PeakEvent:
 
 
 def _run_lengths(over: npt.NDArray[np.bool_], carry: int) -> npt.NDArray[np.int64]:
-    """Length of the run of True ending at each sample; the run before the batch was `carry` long."""
+    """Length of the run of True ending at each sample (the run before the batch: `carry`)."""
     idx = np.arange(1, len(over) + 1)
     last_false = np.maximum.accumulate(np.where(~over, idx, 0))
     runs = idx - last_false
@@ -112,7 +112,9 @@ class PeakDetector:
         self._move = move
 
     def _expected(self, t: FloatArray) -> npt.NDArray[np.bool_]:
-        return (t >= self._demand_t - self.cfg.demand_lead_s) & (t <= self._demand_t + self.cfg.demand_window_s)
+        return (t >= self._demand_t - self.cfg.demand_lead_s) & (
+            t <= self._demand_t + self.cfg.demand_window_s
+        )
 
     def feed(self, t0: float, rate_hz: float, samples: npt.ArrayLike) -> list[PeakEvent]:
         """Process one batch of samples (rows t0 + i / rate_hz, one column per joint)."""
@@ -133,7 +135,9 @@ class PeakDetector:
         return sorted(events, key=lambda e: e.t)
 
     def _levels(self, t: FloatArray, s: FloatArray) -> list[PeakEvent]:
-        level = np.where(self._expected(t), self.cfg.level_a * self.cfg.demand_level_factor, self.cfg.level_a)
+        level = np.where(
+            self._expected(t), self.cfg.level_a * self.cfg.demand_level_factor, self.cfg.level_a
+        )
         over = np.abs(s) > level[:, np.newaxis]
         events: list[PeakEvent] = []
         for j in range(self.joints):
@@ -158,7 +162,7 @@ class PeakDetector:
         t_end = t[3:]
         events: list[PeakEvent] = []
         for j in range(self.joints):
-            # One event per run of windows with the same marker; a run may continue from the last batch.
+            # One event per run of windows with one marker; a run may go on from the last batch.
             prev = np.concatenate([[self._in_run[j]], marker[:-1, j]])
             starts = np.flatnonzero((marker[:, j] != 0) & (marker[:, j] != prev))
             for i in starts:
@@ -167,6 +171,8 @@ class PeakDetector:
                 if self._expected(np.array([te]))[0]:
                     events.append(PeakEvent("transient", j, te, m, self._move))
                 else:
-                    events.append(PeakEvent("collision", j, te, m, self._move, "unexpected transient"))
+                    events.append(
+                        PeakEvent("collision", j, te, m, self._move, "unexpected transient")
+                    )
             self._in_run[j] = int(marker[-1, j])
         return events

@@ -29,7 +29,7 @@ import heapq
 import itertools
 import threading
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -48,7 +48,7 @@ _KEY_SPAN = 1 << 24
 """Secondary-key range of the bucket key (h buckets); far above any grid's h in steps."""
 
 
-class Metric(str, Enum):
+class Metric(StrEnum):
     """The path cost the search minimises."""
 
     L1 = "l1"
@@ -192,7 +192,10 @@ class GridSearch:
 
     def _check_node(self, name: str, node: IntArray) -> None:
         if np.any(node < 0) or np.any(node >= self.shape):
-            raise NoPath(f"{name} node {tuple(node.tolist())} is outside the grid {tuple(self.shape.tolist())}")
+            raise NoPath(
+                f"{name} node {tuple(node.tolist())} is outside the grid "
+                f"{tuple(self.shape.tolist())}"
+            )
         if self.blocked[tuple(node)]:
             raise NoPath(f"{name} node {tuple(node.tolist())} is BLOCKED")
 
@@ -204,7 +207,8 @@ class GridSearch:
         if ls != lg:
             size = int(np.count_nonzero(self._labels == lg))
             raise NoPath(
-                f"GOAL node {tuple(g3.tolist())} lies in a CLEAR region of {size} nodes enclosed by "
+                f"GOAL node {tuple(g3.tolist())} lies in a CLEAR region of {size} nodes "
+                "enclosed by "
                 f"BLOCKED units, not connected to START node {tuple(s3.tolist())}"
             )
 
@@ -235,8 +239,14 @@ class GridSearch:
             _give_workspace(g, parent)
 
     def _run(
-        self, start: int, goal: int, s3: IntArray, g3: IntArray, touched: list[IntArray],
-        g: FloatArray, parent: IntArray,
+        self,
+        start: int,
+        goal: int,
+        s3: IntArray,
+        g3: IntArray,
+        touched: list[IntArray],
+        g: FloatArray,
+        parent: IntArray,
     ) -> SearchResult:
         free = self._free
         offsets, move_cost, eps = self._offsets, self._move_cost, self._eps
@@ -249,8 +259,9 @@ class GridSearch:
         def push(nodes: IntArray, g_nodes: FloatArray) -> None:
             ijk = np.stack(np.unravel_index(nodes, pshape), axis=1)
             h = self.cost.norm((ijk - goal_p) * step)
-            key = (np.floor((g_nodes + h + eps) / f_width).astype(np.int64) * _KEY_SPAN
-                   + np.floor(h / h_width + 1e-9).astype(np.int64))
+            key = np.floor((g_nodes + h + eps) / f_width).astype(np.int64) * _KEY_SPAN + np.floor(
+                h / h_width + 1e-9
+            ).astype(np.int64)
             order = np.argsort(key, kind="stable")
             cuts = np.flatnonzero(np.diff(key[order])) + 1
             for part in np.split(order, cuts):
@@ -297,7 +308,8 @@ class GridSearch:
 
         if not np.isfinite(g[goal]):
             raise NoPath(
-                f"GOAL node {tuple(g3.tolist())} is not reachable from START node {tuple(s3.tolist())}: "
+                f"GOAL node {tuple(g3.tolist())} is not reachable from START node "
+                f"{tuple(s3.tolist())}: "
                 f"all {expanded} CLEAR nodes connected to START were searched"
             )
         chain = [goal]
@@ -305,7 +317,9 @@ class GridSearch:
             chain.append(int(parent[chain[-1]]))
         flat = np.asarray(chain[::-1], dtype=np.int64)
         path = np.stack(np.unravel_index(flat, pshape), axis=1).astype(np.int64) - 1
-        return SearchResult(path_idx=path, cost=float(g[goal]), expanded=expanded, iterations=iterations)
+        return SearchResult(
+            path_idx=path, cost=float(g[goal]), expanded=expanded, iterations=iterations
+        )
 
 
 def search(

@@ -60,7 +60,7 @@ def remove_constant_steps(path: npt.ArrayLike) -> npt.NDArray[np.float64]:
     d = np.diff(p, axis=0)
     inner_changes = np.any(np.abs(d[1:] - d[:-1]) > 1e-9, axis=1)
     keep = np.concatenate([[True], inner_changes, [True]])
-    return p[keep]
+    return np.asarray(p[keep])
 
 
 def segments_clear(
@@ -87,7 +87,9 @@ def segments_clear(
     a = np.asarray(a_deg, dtype=np.float64).reshape(-1, 3)
     b = np.asarray(b_deg, dtype=np.float64).reshape(-1, 3)
     m = len(a)
-    inside = np.all((a >= lo - 1e-9) & (a <= hi + 1e-9) & (b >= lo - 1e-9) & (b <= hi + 1e-9), axis=1)
+    inside = np.all(
+        (a >= lo - 1e-9) & (a <= hi + 1e-9) & (b >= lo - 1e-9) & (b <= hi + 1e-9), axis=1
+    )
     ua = (a - lo) / grid.step_deg
     ub = (b - lo) / grid.step_deg
     d = ub - ua
@@ -141,7 +143,7 @@ def string_pull(path_deg: npt.ArrayLike, blocked: BoolArray, grid: JointGrid) ->
     i = 0
     n = len(p)
     while i < n - 1:
-        clear = segments_clear(blocked, grid, np.broadcast_to(p[i], (n - i - 1, 3)), p[i + 1:])
+        clear = segments_clear(blocked, grid, np.broadcast_to(p[i], (n - i - 1, 3)), p[i + 1 :])
         reach = np.flatnonzero(clear)
         # The next point is reachable on a valid input; fall back to it if rounding says no.
         i = i + 1 + (int(reach[-1]) if reach.size else 0)
@@ -178,7 +180,11 @@ def shortcut(
     best_cost = cost(best)
     for k in range(passes):
         dense, _ = intermediate(best, grid.step_deg)
-        cand = string_pull(dense, blocked, grid) if k % 2 else string_pull(dense[::-1], blocked, grid)[::-1]
+        cand = (
+            string_pull(dense, blocked, grid)
+            if k % 2
+            else string_pull(dense[::-1], blocked, grid)[::-1]
+        )
         c = cost(cand)
         if c >= best_cost - 1e-9:
             break
@@ -204,14 +210,16 @@ def shortcut(
             continue
         i = int(np.flatnonzero(ok)[np.argmax(gain[ok])])
         a, b = seg[i]
-        best = np.vstack([best[: a + 1], pts[i, 0], pts[i, 1], best[b + 1:]])
+        best = np.vstack([best[: a + 1], pts[i, 0], pts[i, 1], best[b + 1 :]])
         keep = np.concatenate([[True], np.any(np.abs(np.diff(best, axis=0)) > 1e-9, axis=1)])
         best = best[keep]
         best_cost = cost(best)
     return best
 
 
-def intermediate(path_deg: npt.ArrayLike, max_step_deg: float) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+def intermediate(
+    path_deg: npt.ArrayLike, max_step_deg: float
+) -> tuple[FloatArray, npt.NDArray[np.int64]]:
     """Configurations along each segment so that no joint moves more than `max_step_deg` (§6.5).
 
     Returns:

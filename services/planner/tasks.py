@@ -42,7 +42,9 @@ FloatArray = npt.NDArray[np.float64]
 APPROACH_STEP_MM = 1.0
 
 
-def inverse_kinematics_deg(foretip_mm: npt.ArrayLike, t1_hint_deg: float | None = None) -> FloatArray:
+def inverse_kinematics_deg(
+    foretip_mm: npt.ArrayLike, t1_hint_deg: float | None = None
+) -> FloatArray:
     """Joint angles (3,) that put the fore-tip at a point (elbow above the line shoulder → tip).
 
     Raises:
@@ -125,18 +127,22 @@ class TaskPlanner:
     def _planner(self) -> GlobalPlanner | LocalPlanner:
         if self.cfg.planner == "local":
             if self.world.unknown is not None and self.world.unknown.any():
-                raise Infeasible("the local planner needs obstacle geometry; vision sent BLOCKED units only")
+                raise Infeasible(
+                    "the local planner needs obstacle geometry; vision sent BLOCKED units only"
+                )
             return LocalPlanner(self.world.dynamic_exact, self.world.model, self.world.static_exact)
         if self._global is None:
             self._global = GlobalPlanner(self.world, self.cost)
         return self._global
 
     def approach_path(self, goal_deg: FloatArray, approach_mm: float) -> FloatArray:
-        """Configurations from `approach_mm` above the GOAL down to it (fore-tip on a vertical line)."""
+        """Configurations from `approach_mm` above the GOAL down to it (fore-tip vertical)."""
         _, tip = elbow_and_foretip(goal_deg)
         n = max(1, int(math.ceil(approach_mm / APPROACH_STEP_MM)))
         heights = np.linspace(approach_mm, 0.0, n + 1)
-        pts = [inverse_kinematics_deg(tip[0] + (0.0, 0.0, h), float(goal_deg[0])) for h in heights[:-1]]
+        pts = [
+            inverse_kinematics_deg(tip[0] + (0.0, 0.0, h), float(goal_deg[0])) for h in heights[:-1]
+        ]
         return np.vstack([*pts, goal_deg])
 
     def plan(self, task: Task, current_deg: Q | None) -> TaskPlan:
@@ -192,7 +198,9 @@ class TaskPlanner:
         adaption = None
         if self.cfg.adapt_rules:
             vital_stops = [0, *[stops[k + 1] for k, v in enumerate(point_vital) if v]]
-            adaption = apply_rules(path, self.world.blocked, self.world.grid, self.cfg.timing, vital_stops)
+            adaption = apply_rules(
+                path, self.world.blocked, self.world.grid, self.cfg.timing, vital_stops
+            )
             path, stops = adaption.path_deg, _remap(stops, planned.path_deg, adaption.path_deg)
         flags = [MoveFlags.IRRELEVANT] * (len(path) - 1)  # post-processing via points: pass through
         for k, stop in enumerate(stops[1:]):
@@ -235,4 +243,3 @@ def _remap(stops: list[int], before: FloatArray, after: FloatArray) -> list[int]
             j += 1
         out.append(j)
     return out
-

@@ -120,7 +120,7 @@ def motion_time_s(
     a = np.asarray(cfg.accel_deg_s2)
     total = 0.0
     for i, j in zip(rests[:-1], rests[1:], strict=True):
-        dist = np.abs(np.diff(p[i:j + 1], axis=0)).sum(axis=0)
+        dist = np.abs(np.diff(p[i : j + 1], axis=0)).sum(axis=0)
         # Extra time of the ramps over pure cruise, per joint: v/a for a trapezoid, and
         # 2√(D/a) − D/v for a triangle that never reaches cruise.
         ramp = np.where(dist >= v * v / a, v / a, 2.0 * np.sqrt(dist / a) - dist / v)

@@ -97,28 +97,50 @@ class WorldModel:
             if shape != self.grid.shape:
                 raise ValueError(f"{name} has shape {shape}, grid is {self.grid.shape}")
         if self.unknown is not None and np.shape(self.unknown) != self.grid.shape:
-            raise ValueError(f"unknown has shape {np.shape(self.unknown)}, grid is {self.grid.shape}")
-        blocked = np.asarray(self.static_blocked, dtype=np.bool_) | np.asarray(self.dynamic_blocked, dtype=np.bool_)
+            raise ValueError(
+                f"unknown has shape {np.shape(self.unknown)}, grid is {self.grid.shape}"
+            )
+        blocked = np.asarray(self.static_blocked, dtype=np.bool_) | np.asarray(
+            self.dynamic_blocked, dtype=np.bool_
+        )
         blocked.setflags(write=False)
         object.__setattr__(self, "blocked", blocked)
 
     @classmethod
     def static_only(
-        cls, grid: JointGrid, static_blocked: BoolArray, exact: Sequence[Obstacle] = (HalfSpace(),),
+        cls,
+        grid: JointGrid,
+        static_blocked: BoolArray,
+        exact: Sequence[Obstacle] = (HalfSpace(),),
         model: RobotModel | None = None,
     ) -> WorldModel:
         """The world before any transfer from vision: the static environment alone."""
-        return cls(grid, static_blocked, grid.empty(), tuple(exact), (), None, model or RobotModel(), 0)
+        return cls(
+            grid, static_blocked, grid.empty(), tuple(exact), (), None, model or RobotModel(), 0
+        )
 
     def with_vision(self, dynamic_blocked: BoolArray, version: int) -> WorldModel:
         """A new snapshot with vision's BLOCKED units in place of the previous dynamic part."""
         d = np.asarray(dynamic_blocked, dtype=np.bool_)
-        return WorldModel(self.grid, self.static_blocked, d, self.static_exact, (), d, self.model, version)
+        return WorldModel(
+            self.grid, self.static_blocked, d, self.static_exact, (), d, self.model, version
+        )
 
-    def with_obstacles(self, obstacles: Sequence[Obstacle], dynamic_blocked: BoolArray, version: int = 0) -> WorldModel:
+    def with_obstacles(
+        self, obstacles: Sequence[Obstacle], dynamic_blocked: BoolArray, version: int = 0
+    ) -> WorldModel:
         """A new snapshot whose dynamic obstacles are known exactly (offline scenes, tests)."""
         d = np.asarray(dynamic_blocked, dtype=np.bool_)
-        return WorldModel(self.grid, self.static_blocked, d, self.static_exact, tuple(obstacles), None, self.model, version)
+        return WorldModel(
+            self.grid,
+            self.static_blocked,
+            d,
+            self.static_exact,
+            tuple(obstacles),
+            None,
+            self.model,
+            version,
+        )
 
     @property
     def exact(self) -> tuple[Obstacle, ...]:
@@ -154,10 +176,10 @@ class WorldModel:
         Raises:
             Infeasible: with the reason, naming `what` (e.g. "GOAL", "via point 2").
         """
-        return self.check_all([q_deg], [what])[0]
+        return np.asarray(self.check_all([q_deg], [what])[0])
 
     def check_all(self, qs_deg: Sequence[npt.ArrayLike], names: Sequence[str]) -> FloatArray:
-        """`check` for several configurations with one exact-geometry query (it costs ~10 ms a call).
+        """`check` for several configurations with one exact-geometry query (~10 ms a call).
 
         Returns:
             The configurations (n, 3).
@@ -166,7 +188,9 @@ class WorldModel:
         for q_deg, what in zip(qs_deg, names, strict=True):
             q = np.asarray(q_deg, dtype=np.float64)
             if q.shape != (3,) or not np.all(np.isfinite(q)):
-                raise Infeasible(f"{what} {np.asarray(q_deg).tolist()} is not one finite configuration")
+                raise Infeasible(
+                    f"{what} {np.asarray(q_deg).tolist()} is not one finite configuration"
+                )
             if not in_limits(q)[0]:
                 raise Infeasible(
                     f"{what} {tuple(q.tolist())} is outside the joint limits "
@@ -183,10 +207,15 @@ class WorldModel:
         unknown = self._in_unknown(q_all)
         for q, what, bad in zip(q_all, names, unknown, strict=True):
             if bad:
-                raise Infeasible(f"{what} {tuple(q.tolist())} lies in a unit BLOCKED by vision (obstacle geometry unknown)")
+                raise Infeasible(
+                    f"{what} {tuple(q.tolist())} lies in a unit BLOCKED by vision "
+                    "(obstacle geometry unknown)"
+                )
         return q_all
 
-    def anchor(self, q_deg: npt.ArrayLike, what: str, max_ring: int = 3, checked: bool = False) -> Anchor:
+    def anchor(
+        self, q_deg: npt.ArrayLike, what: str, max_ring: int = 3, checked: bool = False
+    ) -> Anchor:
         """Check a configuration and join it to the grid.
 
         Its nearest node when that unit is CLEAR (the straight piece lies inside the unit);

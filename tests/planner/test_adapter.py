@@ -30,7 +30,9 @@ def test_time_model_speed_limits_follow_section_8_6() -> None:
 
 
 def test_trapezoid_and_triangle_profiles() -> None:
-    cfg = TimingConfig(speed_deg_s=(50, 50, 50), accel_deg_s2=(100, 100, 100), base_friction=0, shoulder_gravity=0)
+    cfg = TimingConfig(
+        speed_deg_s=(50, 50, 50), accel_deg_s2=(100, 100, 100), base_friction=0, shoulder_gravity=0
+    )
     assert motion_time_s([[0, 0, 180], [100, 0, 180]], cfg) == pytest.approx(100 / 50 + 50 / 100)
     assert motion_time_s([[0, 0, 180], [4, 0, 180]], cfg) == pytest.approx(2 * np.sqrt(4 / 100))
     stops = motion_time_s([[0, 0, 180], [50, 0, 180], [100, 0, 180]], cfg)
@@ -55,18 +57,26 @@ def test_section_8_7_rule_tests(capsys: pytest.CaptureFixture[str]) -> None:
     # (ii) gravity: shoulder −10° → 90° with the elbow at 180°.
     orig_ii = np.array([[0, -10, 180], [0, 90, 180]], float)
     t_orig_ii = motion_time_s(orig_ii, TIMING)
-    text_ii = np.array([[0, -10, 180], [0, 50, 90], [0, 90, 180]], float)  # "in towards 90° until 50°"
+    text_ii = np.array(
+        [[0, -10, 180], [0, 50, 90], [0, 90, 180]], float
+    )  # "in towards 90° until 50°"
     t_text_ii = motion_time_s(text_ii, TIMING, stops=[])
     adapted_ii = apply_rules(orig_ii, free, GRID, TIMING)
     with capsys.disabled():
         print("\n§8.7 rule tests: ours (time model) vs dissertation (three RM-501s, measured)")
-        print(f"  (i)  via [0,90,180] {t_orig_i:.2f} s → rule via [0,0,180] {t_mod_i:.2f} s, "
-              f"saving {100 * (1 - t_mod_i / t_orig_i):.1f} %   | 4.44 → 4.14 s, 6.8 %")
-        print(f"       rules added to the original path: {[r for _, r in adapted_i.applied]}, "
-              f"{adapted_i.time_before_s:.2f} → {adapted_i.time_after_s:.2f} s")
-        print(f"  (ii) elbow at 180°  {t_orig_ii:.2f} s → text path via [0,50,90] {t_text_ii:.2f} s; "
-              f"rule via {np.round(adapted_ii.path_deg[1], 1).tolist() if adapted_ii.applied else 'rejected'} "
-              f"{adapted_ii.time_after_s:.2f} s   | 1.94 → 1.74 s, 10 %")
+        print(
+            f"  (i)  via [0,90,180] {t_orig_i:.2f} s → rule via [0,0,180] {t_mod_i:.2f} s, "
+            f"saving {100 * (1 - t_mod_i / t_orig_i):.1f} %   | 4.44 → 4.14 s, 6.8 %"
+        )
+        print(
+            f"       rules added to the original path: {[r for _, r in adapted_i.applied]}, "
+            f"{adapted_i.time_before_s:.2f} → {adapted_i.time_after_s:.2f} s"
+        )
+        print(
+            f"  (ii) elbow at 180°  {t_orig_ii:.2f} s → text path via [0,50,90] {t_text_ii:.2f} s; "
+            f"rule via {np.round(adapted_ii.path_deg[1], 1).tolist() if adapted_ii.applied else 'rejected'} "
+            f"{adapted_ii.time_after_s:.2f} s   | 1.94 → 1.74 s, 10 %"
+        )
     assert t_mod_i < t_orig_i
     assert adapted_i.time_after_s <= adapted_i.time_before_s
     # An adaption is kept only when it is faster under the model; never slower.
@@ -92,12 +102,17 @@ def test_current_adaption_over_repetitions() -> None:
     changes_by_rep = []
     for _ in range(3):
         adapter.marker(0, 2, +1)  # move 0: elbow drives +
-        adapter.marker(1, 2, +1)  # move 1 restarts the elbow the same way → irrelevant stop at via 0
+        adapter.marker(
+            1, 2, +1
+        )  # move 1 restarts the elbow the same way → irrelevant stop at via 0
         adapter.marker(1, 0, +1)
         adapter.marker(2, 0, -1)  # the base reverses at via 1 → irregular stop
         changes_by_rep.append(adapter.end_repetition())
     first = {(c.move, c.joint): c for c in changes_by_rep[0]}
-    assert first[(0, 2)].flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT and first[(0, 2)].creep > 0
+    assert (
+        first[(0, 2)].flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
+        and first[(0, 2)].creep > 0
+    )
     assert first[(1, 0)].flags == MoveFlags.CHANGE_LUT and first[(1, 0)].gain < 1
     last = {(c.move, c.joint): c for c in changes_by_rep[-1]}
     assert last[(0, 2)].creep > first[(0, 2)].creep

@@ -15,10 +15,10 @@ from cell.cspace import blocked_units
 from cell.grid import JointGrid
 from cell.obstacles import HalfSpace
 from cell.scene import load_scene
-from protocol.messages import State
-from protocol.transport.zenoh import ZenohTransport
 from protocol.bus import Bus
 from protocol.codes import Code
+from protocol.messages import State
+from protocol.transport.zenoh import ZenohTransport
 from services.cli import main
 from services.planner import app
 from services.planner.config import PlannerConfig, load_config, parse_config
@@ -40,7 +40,9 @@ def test_plan_json(capsys: pytest.CaptureFixture[str]) -> None:
     path = np.array(doc["path"])
     assert path[0].tolist() == [30, 5, 100] and path[-1].tolist() == [140, 5, 105]
     assert doc["cost"]["l1_deg"] == pytest.approx(np.abs(np.diff(path, axis=0)).sum())
-    assert doc["cost"]["max_joint_deg"] == pytest.approx(np.abs(np.diff(path, axis=0)).max(axis=1).sum())
+    assert doc["cost"]["max_joint_deg"] == pytest.approx(
+        np.abs(np.diff(path, axis=0)).max(axis=1).sum()
+    )
     assert doc["motion_time_s"] > 0
     assert {"cspace_ms", "search_ms", "smoothing_ms"} <= set(doc["timings_ms"])
     t = np.linspace(0, 1, 400)[:, None]
@@ -50,7 +52,22 @@ def test_plan_json(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_plan_text_local_and_from_to(capsys: pytest.CaptureFixture[str]) -> None:
     scene = SCENES / "two_obstacles.toml"
-    assert main(["plan", "--scene", str(scene), "--planner", "local", "--from", "30,0,150", "--to", "150,0,150"]) == 0
+    assert (
+        main(
+            [
+                "plan",
+                "--scene",
+                str(scene),
+                "--planner",
+                "local",
+                "--from",
+                "30,0,150",
+                "--to",
+                "150,0,150",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "local planner" in out and "cost: L1" in out and "C-space" in out
 
@@ -68,8 +85,13 @@ def test_plan_bad_input(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> N
 
 
 def test_config_parsing(tmp_path: Path) -> None:
-    cfg = parse_config({"planner": {"step_deg": 1.0, "metric": "time"}, "peaks": {"level_a": 2.0},
-                        "timing": {"speed_deg_s": [50, 50, 90]}})
+    cfg = parse_config(
+        {
+            "planner": {"step_deg": 1.0, "metric": "time"},
+            "peaks": {"level_a": 2.0},
+            "timing": {"speed_deg_s": [50, 50, 90]},
+        }
+    )
     assert cfg.step_deg == 1.0 and cfg.metric is Metric.TIME and cfg.peaks.level_a == 2.0
     assert cfg.timing.speed_deg_s == (50, 50, 90)
     with pytest.raises(ValueError, match=r"\[peaks\]: unknown key\(s\) levl_a"):
@@ -84,7 +106,9 @@ def test_config_parsing(tmp_path: Path) -> None:
     assert load_config(None) == PlannerConfig()
 
 
-async def test_task_command_against_the_daemon(tcp_port: int, capsys: pytest.CaptureFixture[str]) -> None:
+async def test_task_command_against_the_daemon(
+    tcp_port: int, capsys: pytest.CaptureFixture[str]
+) -> None:
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
     endpoint = f"tcp/127.0.0.1:{tcp_port}"
@@ -96,19 +120,39 @@ async def test_task_command_against_the_daemon(tcp_port: int, capsys: pytest.Cap
             async with ZenohTransport("client", connect=[endpoint]) as t:
                 controller = Bus(t, party="controller")
                 await controller.wait_matched("planner", Code.STATE, 10.0)
-                await controller.send("planner", State(0.0, (0.0, 0.0, 180.0), (0.0, 0.0, 180.0), (0, 0, 0), "idle-task", 0, 0))
+                await controller.send(
+                    "planner",
+                    State(0.0, (0.0, 0.0, 180.0), (0.0, 0.0, 180.0), (0, 0, 0), "idle-task", 0, 0),
+                )
                 await asyncio.sleep(0.3)
                 rc = await asyncio.to_thread(
-                    main, ["task", "--goal", "90,20,150", "--via", "45,10,160", "--vital", "0,1", "--id", "5", *bus_args]
+                    main,
+                    [
+                        "task",
+                        "--goal",
+                        "90,20,150",
+                        "--via",
+                        "45,10,160",
+                        "--vital",
+                        "0,1",
+                        "--id",
+                        "5",
+                        *bus_args,
+                    ],
                 )
                 out = capsys.readouterr().out
                 assert rc == 0, out
                 assert "task 5: planned" in out and "90.00" in out
-                rc = await asyncio.to_thread(main, ["task", "--goal", "0,-30,90", "--id", "6", *bus_args])
+                rc = await asyncio.to_thread(
+                    main, ["task", "--goal", "0,-30,90", "--id", "6", *bus_args]
+                )
                 assert rc == 1 and "refused" in capsys.readouterr().out
         finally:
             daemon.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await daemon
-    rc = await asyncio.to_thread(main, ["task", "--goal", "90,20,150", "--timeout", "0.5", "--open-timeout", "0.5", *bus_args])
+    rc = await asyncio.to_thread(
+        main,
+        ["task", "--goal", "90,20,150", "--timeout", "0.5", "--open-timeout", "0.5", *bus_args],
+    )
     assert rc == 3  # nobody there: a clear error, not a hang

@@ -61,20 +61,28 @@ def locus_path(locus: Locus, start: tuple[float, float, float]) -> np.ndarray:
     return np.vstack([start, [m.q_deg for m in locus.moves]])
 
 
-async def test_daemon_plans_tasks_and_replans_on_a_new_world(tcp_port: int, static_units: np.ndarray) -> None:
+async def test_daemon_plans_tasks_and_replans_on_a_new_world(
+    tcp_port: int, static_units: np.ndarray
+) -> None:
     first = blocked_units([Sphere((0.0, 210.0, 50.0), 0.0)], GRID)  # the §6.6 point object
     second = blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID)
-    cfg = PlannerConfig(bus={"transport": "zenoh", "mode": "client", "connect": [f"tcp/127.0.0.1:{tcp_port}"]})
+    cfg = PlannerConfig(
+        bus={"transport": "zenoh", "mode": "client", "connect": [f"tcp/127.0.0.1:{tcp_port}"]}
+    )
     start = (30.0, 5.0, 100.0)
     async with ZenohTransport("router", listen=[f"tcp/127.0.0.1:{tcp_port}"]):
-        daemon = asyncio.create_task(app.run(cfg, WorldModel.static_only(GRID, static_units)), name="test.planner")
+        daemon = asyncio.create_task(
+            app.run(cfg, WorldModel.static_only(GRID, static_units)), name="test.planner"
+        )
         try:
             async with (
                 party(tcp_port, "vision") as vision,
                 party(tcp_port, "controller") as controller,
                 party(tcp_port, "operator") as operator,
                 party(tcp_port, "sim") as sim,
-                controller.subscribe(Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner") as loci,
+                controller.subscribe(
+                    Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
+                ) as loci,
                 controller.subscribe(Code.STOP, sender="planner") as stops,
                 operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
             ):
@@ -82,10 +90,16 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(tcp_port: int, stat
                 await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
                 await operator.wait_matched("planner", Code.TASK, TIMEOUT_S)
                 await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
-                await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(GRID.step_deg, first))
-                await controller.send("planner", State(0.0, start, start, (0, 0, 0), "idle-task", 0, 0))
+                await vision.send_transfer(
+                    "planner", CONTENT_BLOCKED, encode_blocked(GRID.step_deg, first)
+                )
+                await controller.send(
+                    "planner", State(0.0, start, start, (0, 0, 0), "idle-task", 0, 0)
+                )
                 # Bad input changes nothing and the daemon goes on: a transfer for another grid.
-                await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(10.0, np.zeros((31, 15, 10), bool)))
+                await vision.send_transfer(
+                    "planner", CONTENT_BLOCKED, encode_blocked(10.0, np.zeros((31, 15, 10), bool))
+                )
                 await asyncio.sleep(SETTLE_S)
 
                 await operator.send("planner", Task(41, (140.0, 5.0, 105.0)))
@@ -95,7 +109,9 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(tcp_port: int, stat
                 path = np.array(result.path_deg)
                 assert np.allclose(path[0], start) and np.allclose(path[-1], (140, 5, 105))
                 assert segments_clear(first, GRID, path[:-1], path[1:]).all()
-                assert not segments_clear(first, GRID, [start], [(140, 5, 105)])[0]  # a detour was needed
+                assert not segments_clear(first, GRID, [start], [(140, 5, 105)])[
+                    0
+                ]  # a detour was needed
 
                 locus = await next_locus(loci, receiver)
                 assert locus.task_id == 41 and np.allclose(locus.moves[-1].q_deg, (140, 5, 105))
@@ -105,7 +121,9 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(tcp_port: int, stat
 
                 # The environment changes: vision says so, then sends the new world model.
                 await vision.send("planner", EnvironmentChanged(1, "moved", 0.0))
-                await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(GRID.step_deg, second))
+                await vision.send_transfer(
+                    "planner", CONTENT_BLOCKED, encode_blocked(GRID.step_deg, second)
+                )
                 async with asyncio.timeout(TIMEOUT_S):
                     while True:
                         replanned = await next_locus(loci, receiver)
@@ -118,7 +136,11 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(tcp_port: int, stat
                 await operator.send("planner", Task(42, (0.0, -30.0, 90.0)))
                 async with asyncio.timeout(TIMEOUT_S):
                     refused = (await anext(results)).message
-                assert isinstance(refused, TaskResult) and not refused.ok and "collides" in refused.reason
+                assert (
+                    isinstance(refused, TaskResult)
+                    and not refused.ok
+                    and "collides" in refused.reason
+                )
 
                 # A jammed joint: the Peak Detector sees the current level and sends STOP.
                 await sim.wait_matched("planner", Code.MOTOR_CURRENTS, TIMEOUT_S)

@@ -49,9 +49,13 @@ async def test_repeated_task_learns_lut_changes() -> None:
     hub = MemoryTransport("overseer-test")
     try:
         async with hub:
-            controller, operator, sim = (Bus(hub, party=p) for p in ("controller", "operator", "sim"))
+            controller, operator, sim = (
+                Bus(hub, party=p) for p in ("controller", "operator", "sim")
+            )
             async with (
-                controller.subscribe(Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner") as loci,
+                controller.subscribe(
+                    Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
+                ) as loci,
                 controller.subscribe(Code.LUT_CHANGE, sender="planner") as luts,
                 operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
             ):
@@ -67,7 +71,9 @@ async def test_repeated_task_learns_lut_changes() -> None:
 
                 await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
                 park = (0.0, 0.0, 180.0)
-                await controller.send("planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0))
+                await controller.send(
+                    "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
+                )
                 await asyncio.sleep(0.2)
                 goal, via = (90.0, 20.0, 150.0), (45.0, 10.0, 160.0)
                 await operator.send("planner", Task(9, goal, park, (via,), (False, True), repeat=2))
@@ -76,32 +82,48 @@ async def test_repeated_task_learns_lut_changes() -> None:
                 assert isinstance(result, TaskResult) and result.ok, result
                 first = await next_locus()
                 via_move = next(i for i, m in enumerate(first.moves) if np.allclose(m.q_deg, via))
-                assert first.moves[via_move].flags == MoveFlags.NONE  # non-vital, optimum table so far
+                assert (
+                    first.moves[via_move].flags == MoveFlags.NONE
+                )  # non-vital, optimum table so far
                 last = len(first.moves) - 1
 
                 # Repetition 1: the elbow's drive starts positive in both task moves → an irrelevant stop.
                 for move, t in ((0, 1.0), (via_move + 1, 2.0)):
-                    await controller.send("planner", NewDemand(first.path_id, move, first.moves[move].flags,
-                                                               first.moves[move].q_deg, t))
+                    await controller.send(
+                        "planner",
+                        NewDemand(
+                            first.path_id, move, first.moves[move].flags, first.moves[move].q_deg, t
+                        ),
+                    )
                     await asyncio.sleep(0.05)
                     await sim.send("planner", currents_with_transient(t, 2, 0.8))
                     await asyncio.sleep(0.05)
-                await controller.send("planner", ViaPoint(first.path_id, last, MoveFlags.VITAL, goal, 3.0))
+                await controller.send(
+                    "planner", ViaPoint(first.path_id, last, MoveFlags.VITAL, goal, 3.0)
+                )
 
                 second = await next_locus()
                 assert second.path_id > first.path_id and second.task_id == 9
                 async with asyncio.timeout(TIMEOUT_S):
                     change = (await anext(luts)).message
                 assert isinstance(change, LutChange)
-                assert change.joint == 2 and change.flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
+                assert (
+                    change.joint == 2
+                    and change.flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
+                )
                 assert change.creep > 0
-                via_move_2 = next(i for i, m in enumerate(second.moves) if np.allclose(m.q_deg, via))
+                via_move_2 = next(
+                    i for i, m in enumerate(second.moves) if np.allclose(m.q_deg, via)
+                )
                 assert change.move == via_move_2
                 assert second.moves[via_move_2].flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
                 assert np.allclose(second.moves[-1].q_deg, goal)
 
                 # Repetition 2 ends: the task is done, no further locus.
-                await controller.send("planner", ViaPoint(second.path_id, len(second.moves) - 1, MoveFlags.VITAL, goal, 9.0))
+                await controller.send(
+                    "planner",
+                    ViaPoint(second.path_id, len(second.moves) - 1, MoveFlags.VITAL, goal, 9.0),
+                )
                 await asyncio.sleep(0.3)
                 assert receiver.in_progress is None
                 with contextlib.suppress(TimeoutError):

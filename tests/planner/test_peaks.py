@@ -21,8 +21,8 @@ def ramp(x: np.ndarray, joint: int, t_s: float, delta_a: float, length_s: float 
     """A current transient: the level changes by delta_a over length_s, then stays."""
     i0 = int(t_s * RATE_HZ)
     n = int(length_s * RATE_HZ)
-    x[i0:i0 + n, joint] += np.linspace(0, delta_a, n)
-    x[i0 + n:, joint] += delta_a
+    x[i0 : i0 + n, joint] += np.linspace(0, delta_a, n)
+    x[i0 + n :, joint] += delta_a
 
 
 def run(x: np.ndarray, demands: list[tuple[int, float]], batch: int = 37) -> list[PeakEvent]:
@@ -34,7 +34,7 @@ def run(x: np.ndarray, demands: list[tuple[int, float]], batch: int = 37) -> lis
         t0 = start / RATE_HZ
         while pending and pending[0][1] <= t0 + batch / RATE_HZ:
             det.new_demand(*pending.pop(0))
-        events += det.feed(t0, RATE_HZ, x[start:start + batch])
+        events += det.feed(t0, RATE_HZ, x[start : start + batch])
     return events
 
 
@@ -62,7 +62,10 @@ def test_irrelevant_stop_gives_opposite_markers_irregular_gives_equal() -> None:
     ramp(x, 0, 1.0, -0.6)  # decelerating into the non-vital via point
     ramp(x, 0, 1.5, 0.6)  # restarting in the same direction
     events = run(x, [(1, 0.99), (2, 1.49)])
-    assert [(e.kind, e.marker, e.move) for e in events] == [("transient", -1, 1), ("transient", 1, 2)]
+    assert [(e.kind, e.marker, e.move) for e in events] == [
+        ("transient", -1, 1),
+        ("transient", 1, 2),
+    ]
 
 
 def test_hard_collision_by_level_with_the_counter() -> None:

@@ -11,7 +11,9 @@ from cell.grid import JointGrid
 from services.planner.search import STENCIL, CostModel, GridSearch, Metric, NoPath, search
 
 
-def oracle(blocked: np.ndarray, start: tuple[int, ...], goal: tuple[int, ...], cost: CostModel, step: float) -> float | None:
+def oracle(
+    blocked: np.ndarray, start: tuple[int, ...], goal: tuple[int, ...], cost: CostModel, step: float
+) -> float | None:
     """A plain Dijkstra over the 26-neighbour graph, one node at a time."""
     move = cost.norm(STENCIL * step)
     best = {start: 0.0}
@@ -52,7 +54,11 @@ def test_cost_equals_brute_force_on_small_grids(metric: Metric) -> None:
     found = missing = 0
     for _ in range(60):
         blocked, start, goal = random_case(rng)
-        speeds = tuple(float(v) for v in rng.uniform(0.5, 2.0, size=3)) if metric is Metric.TIME else (1.0, 1.0, 1.0)
+        speeds = (
+            tuple(float(v) for v in rng.uniform(0.5, 2.0, size=3))
+            if metric is Metric.TIME
+            else (1.0, 1.0, 1.0)
+        )
         cost = CostModel(metric, speeds)  # type: ignore[arg-type]
         ref = oracle(blocked, start, goal, cost, 5.0)
         if ref is None:

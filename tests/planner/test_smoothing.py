@@ -30,7 +30,9 @@ def test_remove_constant_steps_reproduces_the_dissertation_examples() -> None:
     """§6.4: runs of constant joint motion collapse to their ends."""
     run1 = np.array([[40, -20, 100], [45, -20, 100], [50, -20, 100], [55, -20, 100]], float)
     assert remove_constant_steps(run1).tolist() == [[40, -20, 100], [55, -20, 100]]
-    run2 = np.array([[60, 10, 140], [65, 15, 140], [70, 20, 140], [75, 25, 140], [80, 30, 140]], float)
+    run2 = np.array(
+        [[60, 10, 140], [65, 15, 140], [70, 20, 140], [75, 25, 140], [80, 30, 140]], float
+    )
     assert remove_constant_steps(run2).tolist() == [[60, 10, 140], [80, 30, 140]]
 
 
@@ -72,7 +74,7 @@ def test_post_processing_never_invalid_never_longer(metric: Metric) -> None:
         for _ in range(int(rng.integers(1, 6))):  # random boxes of joint space
             lo = rng.integers(0, np.array(grid.shape) - 4)
             hi = lo + rng.integers(2, 12, size=3)
-            blocked[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+            blocked[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = True
         s = tuple(int(x) for x in rng.integers(0, grid.shape))
         g = tuple(int(x) for x in rng.integers(0, grid.shape))
         if blocked[s] or blocked[g]:

@@ -26,10 +26,23 @@ SCENES = Path(__file__).resolve().parents[2] / "scenes"
 GRID = JointGrid(5.0)
 
 # Figures 6.17–6.28: the configurations of the dissertation's path around the point object.
-DISSERTATION_6_6 = np.array([
-    [30, 5, 100], [45, 5, 100], [65, 10, 100], [65, 15, 105], [65, 20, 115], [75, 30, 120],
-    [90, 30, 120], [105, 30, 120], [125, 25, 120], [130, 15, 115], [135, 10, 110], [140, 5, 105],
-], dtype=float)
+DISSERTATION_6_6 = np.array(
+    [
+        [30, 5, 100],
+        [45, 5, 100],
+        [65, 10, 100],
+        [65, 15, 105],
+        [65, 20, 115],
+        [75, 30, 120],
+        [90, 30, 120],
+        [105, 30, 120],
+        [125, 25, 120],
+        [130, 15, 115],
+        [135, 10, 110],
+        [140, 5, 105],
+    ],
+    dtype=float,
+)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +53,9 @@ def static_units() -> np.ndarray:
 def scene_world(name: str, static_units: np.ndarray) -> tuple[WorldModel, tuple[Obstacle, ...]]:
     scene = load_scene(SCENES / name)
     dyn = blocked_units(scene.obstacles, GRID)
-    return WorldModel.static_only(GRID, static_units).with_obstacles(scene.obstacles, dyn), scene.obstacles
+    return WorldModel.static_only(GRID, static_units).with_obstacles(
+        scene.obstacles, dyn
+    ), scene.obstacles
 
 
 def dense(path: np.ndarray, step_deg: float = 0.25) -> np.ndarray:
@@ -61,7 +76,9 @@ def test_feasibility_refuses_with_reasons(static_units: np.ndarray) -> None:
     assert in_collision(np.array([[0, -30, 90]]), [HalfSpace()])[0]
 
 
-def test_valid_configuration_in_a_blocked_unit_is_joined_by_a_checked_segment(static_units: np.ndarray) -> None:
+def test_valid_configuration_in_a_blocked_unit_is_joined_by_a_checked_segment(
+    static_units: np.ndarray,
+) -> None:
     world, obstacles = scene_world("s6_6_point_object.toml", static_units)
     rng = np.random.default_rng(42)
     q = rng.uniform((30, -30, 90), (150, 110, 180), size=(20000, 3))
@@ -83,7 +100,9 @@ def test_valid_configuration_in_a_blocked_unit_is_joined_by_a_checked_segment(st
     assert joined >= 5
 
 
-def test_section_6_6_example_around_the_point_object(static_units: np.ndarray, capsys: pytest.CaptureFixture[str]) -> None:
+def test_section_6_6_example_around_the_point_object(
+    static_units: np.ndarray, capsys: pytest.CaptureFixture[str]
+) -> None:
     world, obstacles = scene_world("s6_6_point_object.toml", static_units)
     result = GlobalPlanner(world).plan([(30, 5, 100), (140, 5, 105)])
     path = result.path_deg
@@ -93,23 +112,31 @@ def test_section_6_6_example_around_the_point_object(static_units: np.ndarray, c
     theirs_l1 = float(np.abs(np.diff(DISSERTATION_6_6, axis=0)).sum())
     with capsys.disabled():
         print("\n§6.6 around the point object (0, 210, 50), 5° grid")
-        print(f"  ours:         {len(path)} via points, L1 {result.l1_deg:.0f}°, max-joint {result.max_joint_deg:.0f}°, "
-              f"least clearance {ours_gap.min():.1f} mm, search {result.timings_ms['search']:.1f} ms")
-        print(f"  dissertation: {len(DISSERTATION_6_6)} configurations, L1 {theirs_l1:.0f}°, least clearance under "
-              f"our model {theirs_gap.min():.1f} mm (figs 6.17–6.28; 1.4 s per plan)")
+        print(
+            f"  ours:         {len(path)} via points, L1 {result.l1_deg:.0f}°, max-joint {result.max_joint_deg:.0f}°, "
+            f"least clearance {ours_gap.min():.1f} mm, search {result.timings_ms['search']:.1f} ms"
+        )
+        print(
+            f"  dissertation: {len(DISSERTATION_6_6)} configurations, L1 {theirs_l1:.0f}°, least clearance under "
+            f"our model {theirs_gap.min():.1f} mm (figs 6.17–6.28; 1.4 s per plan)"
+        )
         for p in path:
             print(f"    {p[0]:7.2f} {p[1]:7.2f} {p[2]:7.2f}")
     assert np.allclose(path[0], (30, 5, 100)) and np.allclose(path[-1], (140, 5, 105))
     assert (ours_gap > 0).all()
     assert segments_clear(world.blocked, GRID, path[:-1], path[1:]).all()
     # The direct move passes through the object: the planner must go around it.
-    assert (clearance_mm(dense(np.array([[30, 5, 100], [140, 5, 105]], float)), all_obstacles) <= 0).any()
+    assert (
+        clearance_mm(dense(np.array([[30, 5, 100], [140, 5, 105]], float)), all_obstacles) <= 0
+    ).any()
     if (theirs_gap > 0).all():  # where their path is valid in our model too, ours is no longer
         assert result.l1_deg <= theirs_l1 + 1e-9
 
 
 @pytest.mark.parametrize("scene", ["s6_6_point_object.toml", "two_obstacles.toml"])
-def test_seeded_random_queries_never_touch_an_obstacle_at_quarter_degree(static_units: np.ndarray, scene: str) -> None:
+def test_seeded_random_queries_never_touch_an_obstacle_at_quarter_degree(
+    static_units: np.ndarray, scene: str
+) -> None:
     world, obstacles = scene_world(scene, static_units)
     every = (*obstacles, HalfSpace())
     planner = GlobalPlanner(world)
@@ -151,7 +178,14 @@ def test_task_with_approach_vital_flags_and_locus(static_units: np.ndarray) -> N
     world, _ = scene_world("two_obstacles.toml", static_units)
     cfg = PlannerConfig()
     goal = (150.0, 0.0, 150.0)
-    task = Task(7, goal, (30.0, 0.0, 150.0), via_deg=((90.0, 40.0, 150.0),), vital=(False, True), approach_mm=10.0)
+    task = Task(
+        7,
+        goal,
+        (30.0, 0.0, 150.0),
+        via_deg=((90.0, 40.0, 150.0),),
+        vital=(False, True),
+        approach_mm=10.0,
+    )
     plan = TaskPlanner(cfg, world).plan(task, None)
     _, tip_goal = elbow_and_foretip(goal)
     top = plan.path_deg[plan.task_points[-1] - 10]  # 10 moves of 1 mm up from the GOAL
@@ -164,7 +198,10 @@ def test_task_with_approach_vital_flags_and_locus(static_units: np.ndarray) -> N
     locus = plan.locus(1, cfg.intermediate_step_deg)
     assert np.abs(np.diff([m.q_deg for m in locus.moves], axis=0)).max() <= 5.0 + 1e-9
     ends = plan.task_moves(cfg.intermediate_step_deg)
-    assert locus.moves[ends[0]].flags == MoveFlags.NONE and locus.moves[ends[1]].flags == MoveFlags.VITAL
+    assert (
+        locus.moves[ends[0]].flags == MoveFlags.NONE
+        and locus.moves[ends[1]].flags == MoveFlags.VITAL
+    )
     assert np.allclose(locus.moves[-1].q_deg, top)  # lifted back (the §6.2 retreat)
 
 
