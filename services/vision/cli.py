@@ -3,6 +3,7 @@
     workcell vision [--config FILE] [--camera URL] [--reference EMPTY.png] [bus options]
     workcell vision learn NAME [--image FILE | --camera URL] [--shape cylinder|lying-cylinder|box]
                                [--height-mm H] [--reference EMPTY.png] [--templates FILE]
+                               [bus options, for --camera bus]
     workcell detect IMAGE [--json] [--reference EMPTY.png] [--templates FILE]
 
 Exit codes: 0 ok, 1 nothing usable found (detect: never; learn: not exactly one object),
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import json
 import logging
@@ -23,12 +25,12 @@ from typing import Any
 
 import cv2
 
-from protocol.runtime import add_bus_arguments, configure_logging
+from protocol.runtime import add_bus_arguments, configure_logging, open_bus
 from services.vision.app import build_core, run
-from services.vision.config import BusConfig, VisionConfig, load_config
+from services.vision.config import BUS_SOURCE, BusConfig, VisionConfig, load_config
 from services.vision.core import detect_image
 from services.vision.pipeline import FrameError, Image, as_gray
-from services.vision.sources import FOLDER_PREFIX, FolderSource, read_image
+from services.vision.sources import FOLDER_PREFIX, BusSource, FolderSource, read_image
 from services.vision.templates import SHAPES, Recogniser, Template, append_template
 from services.vision.tracker import Detection
 
@@ -104,8 +106,34 @@ def _detect_main(argv: list[str]) -> int:
     return 0
 
 
-def _grab(url: str) -> Image:
-    """One frame from a VideoCapture source or the first image of a `dir:` folder."""
+def _bus_config(args: argparse.Namespace) -> BusConfig:
+    """The `add_bus_arguments` options as the daemon's BusConfig."""
+    return BusConfig(
+        transport=args.transport,
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        mode=args.mode,
+        cell=args.cell,
+        link=tuple(args.link),
+        open_timeout_s=args.open_timeout_s,
+    )
+
+
+async def _grab_from_bus(cfg: VisionConfig, wait_s: float) -> Image:
+    """The next Frame the sim sends to vision."""
+    async with open_bus(cfg.bus, "vision") as bus:
+        frames = BusSource(cfg.camera, bus).frames()
+        try:
+            async with asyncio.timeout(wait_s), contextlib.aclosing(frames):
+                return (await anext(frames)).image
+        except (TimeoutError, StopAsyncIteration):
+            raise FrameError("camera-stalled", f"no frame on the bus within {wait_s:g} s") from None
+
+
+def _grab(url: str, cfg: VisionConfig) -> Image:
+    """One frame from the bus, a VideoCapture source or the first image of a `dir:` folder."""
+    if url == BUS_SOURCE:
+        return asyncio.run(_grab_from_bus(cfg, wait_s=10.0))
     if url.startswith(FOLDER_PREFIX):
         paths = FolderSource(dataclasses.replace(VisionConfig().camera, url=url)).paths()
         if not paths:
@@ -143,17 +171,21 @@ def _learn_main(argv: list[str]) -> int:
     parser.add_argument("name")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", type=Path, help="an image file")
-    src.add_argument("--camera", help="a VideoCapture source (index, file, URL) or dir:PATH")
+    src.add_argument(
+        "--camera", help="bus (the sim's frames), a device index, a file or URL, or dir:PATH"
+    )
     parser.add_argument("--shape", choices=SHAPES, default="cylinder")
     parser.add_argument(
         "--height-mm", type=float, help="vertical size (box: required; cylinder: default inf)"
     )
     _common(parser)
+    add_bus_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose - 1)
     try:
         cfg = _config(args)
-        image = read_image(args.image) if args.image is not None else _grab(args.camera)
+        cfg = dataclasses.replace(cfg, bus=_bus_config(args))
+        image = read_image(args.image) if args.image is not None else _grab(args.camera, cfg)
         reference = None if args.reference is None else read_image(args.reference)
         # A new template file starts with no templates.
         known = None if cfg.recognition.templates_file.exists() else Recogniser([])
@@ -197,16 +229,8 @@ def _daemon_main(argv: list[str]) -> int:
             )
             if v is not None
         }
-        bus = BusConfig(
-            transport=args.transport,
-            connect=tuple(args.connect),
-            listen=tuple(args.listen),
-            mode=args.mode,
-            cell=args.cell,
-            link=tuple(args.link),
-            open_timeout_s=args.open_timeout_s,
-        )
-        cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, **camera), bus=bus)
+        camera_cfg = dataclasses.replace(cfg.camera, **camera)
+        cfg = dataclasses.replace(cfg, camera=camera_cfg, bus=_bus_config(args))
         core = build_core(cfg)
     except (ValueError, OSError) as err:
         print(f"workcell vision: {err}", file=sys.stderr)

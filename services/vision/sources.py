@@ -17,7 +17,7 @@ import asyncio
 import logging
 import time
 from collections import Counter
-from collections.abc import AsyncIterator
+from collections.abc import AsyncGenerator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,7 +91,7 @@ class Source:
         self.stats[reason] += 1
         log.warning("camera: %s (%s so far): %s", reason, self.stats[reason], detail)
 
-    def frames(self) -> AsyncIterator[CameraImage]:
+    def frames(self) -> AsyncGenerator[CameraImage, None]:
         """The frames, until the source ends (a folder played once) or the task is cancelled."""
         raise NotImplementedError
 
@@ -103,7 +103,7 @@ class BusSource(Source):
         super().__init__(cfg)
         self.bus = bus
 
-    async def frames(self) -> AsyncIterator[CameraImage]:
+    async def frames(self) -> AsyncGenerator[CameraImage, None]:
         async with self.bus.subscribe(Code.FRAME, latest_only=True, maxsize=2) as envelopes:
             it = aiter(envelopes)
             while True:
@@ -141,7 +141,7 @@ class CaptureSource(Source):
         cap.release()
         return None
 
-    async def frames(self) -> AsyncIterator[CameraImage]:
+    async def frames(self) -> AsyncGenerator[CameraImage, None]:
         seq = 0
         while True:
             cap = await asyncio.to_thread(self._open)
@@ -175,7 +175,7 @@ class FolderSource(Source):
             raise FileNotFoundError(f"camera folder {self.folder} does not exist")
         return sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
-    async def frames(self) -> AsyncIterator[CameraImage]:
+    async def frames(self) -> AsyncGenerator[CameraImage, None]:
         seq = 0
         while True:
             for path in self.paths():

@@ -25,6 +25,7 @@ from protocol.messages import (
 )
 from protocol.transfer import TransferReceiver, decode_blocked
 from protocol.transport.zenoh import ZenohTransport
+from services.vision.templates import load_templates
 from sim.camera import Camera
 
 TIMEOUT_S = 20.0
@@ -182,3 +183,30 @@ async def test_scenario_events_on_a_real_router(tcp_port: int, tmp_path: Path) -
     for reason in ("wrong-size", "camera-stalled", "undecodable"):
         assert reason in log, f"{reason} not logged:\n{log[-3000:]}"
     assert "vision stopped; counters" in log
+
+
+async def test_learn_from_the_bus(tcp_port: int, tmp_path: Path) -> None:
+    """`workcell vision learn NAME --camera bus` takes the next sim frame from the router."""
+    templates = tmp_path / "t.toml"
+    tin = Cylinder(centre_mm=(30.0, 330.0), diameter_mm=100.0, height_mm=40.0)
+    async with (
+        ZenohTransport("router", listen=[f"tcp/127.0.0.1:{tcp_port}"]),
+        ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as link,
+    ):
+        publisher = Publisher(Bus(link, party="sim"))
+        publisher.obstacles = (tin,)
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "services.cli", "vision", "learn", "biscuit tin",
+            "--camera", "bus", "--height-mm", "40", "--templates", str(templates),
+            "--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
+        )  # fmt: skip
+        async with asyncio.TaskGroup() as tg:
+            task = tg.create_task(publisher.run(), name="test.publisher")
+            async with asyncio.timeout(TIMEOUT_S):
+                out, _ = await proc.communicate()
+            task.cancel()
+    assert proc.returncode == 0, out.decode()[-2000:]
+    (learned,) = load_templates(templates)
+    assert learned.name == "biscuit tin" and learned.height_mm == 40.0
+    assert abs(learned.diameter_mm - 100.0) < 4.0
