@@ -188,3 +188,17 @@ def test_a_scan_with_an_object_already_there_still_sees_it(
     (r,) = finder.find(segment(occupied, ref, pcfg))
     assert r.area_px == pytest.approx(40 * 40, abs=8)
     assert not segment(bench, ref, pcfg).any()  # taken away: the bench there is bench again
+
+
+def test_a_dimmer_light_makes_no_objects_and_loses_none(
+    calibration: CameraCalibration, pcfg: PipelineConfig
+) -> None:
+    """The threshold is a fraction of the reference at each pixel: the back light may fall by
+    a third since the scan without false objects, and objects keep their size."""
+    bench = drawn_bench()
+    ref = calibration_scan([bench], pcfg, WINDOW)
+    dim = (bench * 0.67).astype(np.uint8)
+    assert not segment(dim, ref, pcfg).any()
+    cv2.rectangle(dim, (100, 40), (139, 79), DARK, -1)
+    (r,) = RegionFinder(calibration, pcfg).find(segment(dim, ref, pcfg))
+    assert r.area_px == 40 * 40 - 4
