@@ -13,8 +13,15 @@ from protocol.codec import encode
 from protocol.codes import Code
 from protocol.errors import DecodeError
 from protocol.keys import alive
-from protocol.messages import CONTENT_TRAJECTORY, AllClear, MoveFlags, RobotEntering, Stop
-from protocol.transfer import Locus, LocusMove, TransferReceiver, decode_locus, encode_locus
+from protocol.messages import CONTENT_TRAJECTORY, AllClear, Message, MoveFlags, RobotEntering, Stop
+from protocol.transfer import (
+    Locus,
+    LocusMove,
+    TransferReceiver,
+    TransferSender,
+    decode_locus,
+    encode_locus,
+)
 from protocol.transport import open_transport
 from protocol.transport.framing import (
     FrameDecoder,
@@ -219,3 +226,51 @@ async def test_robot_entering_round_trip_over_pty(pty_cable: PtyCable) -> None:
             got.message == RobotEntering((30.0, 10.0, 150.0))
             and got.key.code is Code.ROBOT_ENTERING
         )
+
+
+async def test_line_noise_inside_a_transfer_drops_it_and_the_next_one_applies(
+    pty_cable: PtyCable,
+) -> None:
+    def wire(msgs: list[Message], damage_frame: int | None = None) -> bytes:
+        frames = []
+        for i, msg in enumerate(msgs):
+            raw = bytearray(
+                frame(
+                    message_content(
+                        f"workcell/rm501/planner/controller/{msg.code.value}", encode(msg)
+                    )
+                )
+            )
+            if i == damage_frame:
+                raw[len(raw) // 2] ^= 0x10  # one bit of line noise mid-frame
+            frames.append(bytes(raw))
+        return b"".join(frames)
+
+    sender = TransferSender()
+    old, hit, new = (
+        encode_locus(Locus(n, (LocusMove((float(n), 0.0, 180.0)),) * 40)) for n in (1, 2, 3)
+    )
+    async with SerialTransport(pty_cable.b_path) as b:
+        controller = Bus(b, party="controller")
+        rx = TransferReceiver(CONTENT_TRAJECTORY)
+        codes = (Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE)
+        applied: list[bytes] = []
+        async with controller.subscribe(*codes, maxsize=1024) as inbox:
+
+            async def apply_until_eof() -> None:
+                while True:
+                    envelope = await anext(inbox)
+                    body = rx.offer(envelope.message)
+                    if body is not None:
+                        applied.append(body)
+                    if envelope.key.code is Code.END_OF_FILE:
+                        return
+
+            for body, damage in ((old, None), (hit, 2), (new, None)):
+                pty_cable.inject_to_b(wire(sender.messages(CONTENT_TRAJECTORY, body, 64), damage))
+                async with asyncio.timeout(TIMEOUT_S):
+                    await apply_until_eof()
+                if body is hit:
+                    assert applied == [old]  # the damaged transfer changed nothing
+        assert applied == [old, new]
+        assert rx.stats.dropped == 1 and b.decoder.stats.bad_crc + b.decoder.stats.bad_cobs == 1
