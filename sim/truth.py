@@ -15,6 +15,7 @@ obstacles are recomputed only when the arm has come appreciably closer.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Sequence
@@ -49,6 +50,18 @@ def motion_bound_mm(dq_deg: np.ndarray) -> float:
     """
     d = np.radians(np.abs(dq_deg))
     return float(REACH_MM * (d[0] + d[1]) + FOREARM_MM * d[2])
+
+
+def _translation_mm(old: Obstacle, new: Obstacle) -> float | None:
+    """How far `new` is `old` moved (0 if equal); None if it changed otherwise."""
+    if new == old:
+        return 0.0
+    centre = getattr(old, "centre_mm", None)
+    if centre is None or type(new) is not type(old):
+        return None
+    if dataclasses.replace(new, centre_mm=centre) != old:
+        return None
+    return float(np.linalg.norm(np.subtract(new.centre_mm, centre)))  # type: ignore[union-attr]
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,13 +127,24 @@ class CollisionTruth:
         return max(self._touching.values(), default=0.0)
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
-        """Replace the obstacle set (a scenario step); contacts with removed ones end."""
+        """Replace the obstacle set (a scenario step); contacts with removed ones end.
+
+        Cached clearances survive for unchanged obstacles and, less the distance moved,
+        for obstacles that were only translated (a gliding obstacle updated every 10 ms).
+        """
+        previous = dict(zip(self._names, self._obstacles, strict=True))
         self._obstacles = tuple(obstacles)
         self._names = tuple(ob.name or f"obstacle-{i}" for i, ob in enumerate(self._obstacles))
         self._touching = {
             k: v for k, v in self._touching.items() if k in self._names or k == BENCH_NAME
         }
-        self._cache.clear()
+        cache = {BENCH_NAME: self._cache[BENCH_NAME]} if BENCH_NAME in self._cache else {}
+        for name, ob in zip(self._names, self._obstacles, strict=True):
+            old, cached = previous.get(name), self._cache.get(name)
+            shift = _translation_mm(old, ob) if old is not None and cached is not None else None
+            if cached is not None and shift is not None:
+                cache[name] = (cached[0], cached[1] - shift)
+        self._cache = cache
 
     def _parts(self) -> list[tuple[str, Obstacle | None]]:
         """(name, obstacle) pairs to check; None stands for the bench."""

@@ -135,3 +135,24 @@ def test_removing_the_obstacle_ends_the_contact_and_bad_input_raises() -> None:
     for bad in ((1.0, 2.0), (0.0, math.nan, 180.0)):
         with pytest.raises(ValueError):
             truth.check(0.0, bad)
+
+
+def test_a_gliding_obstacle_keeps_a_shifted_cache_and_is_still_caught() -> None:
+    """set_obstacles every step as a can slides onto the arm at rest: few exact checks, contact found."""
+    truth = CollisionTruth([CAN])
+    q = (60.0, 0.0, 180.0)
+    truth.check(0.0, q)
+    by_check = 0
+    x_mm = 0.0
+    for k in range(1, 400):
+        x_mm += 0.5  # towards the arm at 0.5 mm per step
+        truth.set_obstacles([dataclasses.replace(CAN, centre_mm=(x_mm, 310.0))])
+        before = truth.exact_evaluations
+        truth.check(k * 0.001, q)
+        by_check += truth.exact_evaluations - before
+        exact = truth.clearances_mm(q)["beer-can"]
+        assert ("beer-can" in truth.touching) == (exact <= 0.0)
+        if truth.contacts:
+            break
+    assert [c.obstacle for c in truth.contacts] == ["beer-can"]
+    assert by_check < k / 2  # far from the arm the shifted cache spares the exact checks
