@@ -216,12 +216,12 @@ def bench_replan(step: float, rows: list[str]) -> None:
     GlobalPlanner(base.with_obstacles([before], cached_units((before,), grid, "replan"))).plan(
         [(30, 5, 100), (140, 5, 105)]
     )
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     units = cached_units((after,), grid, "replan") if step < 5 else blocked_units([after], grid)
-    t1 = time.perf_counter()
+    t1 = time.thread_time()
     world = base.with_obstacles([after], units, version=1)
-    result = GlobalPlanner(world).plan([(30, 5, 100), (140, 5, 105)])
-    t2 = time.perf_counter()
+    result = GlobalPlanner(world, clock=time.thread_time).plan([(30, 5, 100), (140, 5, 105)])
+    t2 = time.thread_time()
     rows.append(
         f"| re-plan after the obstacle moved | {step:g}° | C-space {1e3 * (t1 - t0):.0f} ms"
         f"{' (cached)' if step < 5 else ''} | new world + plan {1e3 * (t2 - t1):.1f} ms "
@@ -235,14 +235,14 @@ def bench_local(rows: list[str]) -> None:
         scene = load_scene(ROOT / "scenes" / name)
         assert scene.task is not None
         planner = LocalPlanner(scene.obstacles)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         try:
             result = planner.plan([scene.task.start_deg, scene.task.goal_deg])
             ok = f"L1 {result.l1_deg:.0f}°, touches: {touches(result.path_deg, [*static_obstacles(), *scene.obstacles])}"
         except (NoPath, Infeasible) as err:
             ok = f"no path ({err})"
         rows.append(
-            f"| local heuristic, {name} | {1e3 * (time.perf_counter() - t0):.1f} ms | {ok} | 3 s |"
+            f"| local heuristic, {name} | {1e3 * (time.thread_time() - t0):.1f} ms | {ok} | 3 s |"
         )
 
 

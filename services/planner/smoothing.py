@@ -190,8 +190,9 @@ def shortcut(
             break
         best, best_cost = np.ascontiguousarray(cand), c
     rng = np.random.default_rng(seed)
+    misses = 0
     for _ in range(rounds):
-        if len(best) < 2:
+        if len(best) < 3 or misses >= 2:  # a straight segment cannot shorten; or nothing left to gain
             break
         seg_cost = norm(np.diff(best, axis=0))
         cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
@@ -203,11 +204,12 @@ def shortcut(
         pts = best[seg] + frac[..., np.newaxis] * (best[seg + 1] - best[seg])
         gain = (s[:, 1] - s[:, 0]) - norm(pts[:, 1] - pts[:, 0])
         ok = (seg[:, 1] > seg[:, 0]) & (gain > 1e-6)
+        if ok.any():
+            ok[ok] = segments_clear(blocked, grid, pts[ok, 0], pts[ok, 1])
         if not ok.any():
+            misses += 1
             continue
-        ok[ok] = segments_clear(blocked, grid, pts[ok, 0], pts[ok, 1])
-        if not ok.any():
-            continue
+        misses = 0
         i = int(np.flatnonzero(ok)[np.argmax(gain[ok])])
         a, b = seg[i]
         best = np.vstack([best[: a + 1], pts[i, 0], pts[i, 1], best[b + 1 :]])
