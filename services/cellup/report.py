@@ -55,6 +55,7 @@ class Replan:
     new_path_id: int | None = None
     latency_ms: float | None = None
     eof_latency_ms: float | None = None
+    answer: Move | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(slots=True)
@@ -108,7 +109,10 @@ class Recorder:
 
     def __init__(self) -> None:
         self.replans: list[Replan] = []
+        self.history: list[Move] = []
+        """Every locus in the order it was sent (a restarted planner may reuse a path_id)."""
         self.moves: dict[int, Move] = {}
+        """The latest locus for each path_id: where NEW-DEMAND / VIA-POINT markers go."""
         self.collisions: list[dict[str, Any]] = []
         self.detected_collisions: list[dict[str, Any]] = []
         self.task_results: list[dict[str, Any]] = []
@@ -122,12 +126,13 @@ class Recorder:
         self, path_id: int, path_deg: Sequence[tuple[float, float, float]], rx_t: float
     ) -> None:
         """A complete trajectory locus went to the controller (the console reassembles it)."""
-        move = self.moves.setdefault(path_id, Move(path_id))
+        move = self.moves[path_id] = Move(path_id)
+        self.history.append(move)
         move.path_deg = tuple(path_deg)
         move.moves, move.goal_deg = len(move.path_deg), move.path_deg[-1]
         for replan in self.replans:
-            if replan.world_t is not None and replan.new_path_id is None:
-                replan.new_path_id = path_id
+            if replan.world_t is not None and replan.answer is None:
+                replan.answer, replan.new_path_id = move, path_id
                 replan.eof_latency_ms = (rx_t - replan.frame_t) * 1e3
 
     def offer(self, key: Key, msg: Message, rx_t: float) -> None:
@@ -145,7 +150,7 @@ class Recorder:
         elif isinstance(msg, State):
             self._on_state(msg)
         elif isinstance(msg, NewDemand):
-            move = self.moves.setdefault(msg.path_id, Move(msg.path_id))
+            move = self._move(msg.path_id)
             if move.start_t is None and msg.path_id > 0:
                 move.start_t = msg.t
         elif isinstance(msg, ViaPoint):
@@ -171,24 +176,28 @@ class Recorder:
     def _on_state(self, msg: State) -> None:
         self.trace.add_state(msg)
         self.controller_mode = msg.mode
+        current = self.moves.get(msg.path_id)
+        for replan in self.replans:
+            if replan.latency_ms is None and replan.answer is not None and current is not None:
+                # the answering locus, or one sent after it (path_ids restart with the planner)
+                if self.history.index(current) >= self.history.index(replan.answer):
+                    replan.latency_ms = (msg.t - replan.frame_t) * 1e3
         if msg.path_id == self.controller_path_id:
             return
-        old, self.controller_path_id = self.controller_path_id, msg.path_id
-        if msg.path_id > 0:
-            previous = self.moves.get(old)
-            if previous is not None and not previous.goal_reached:
-                previous.superseded_by = msg.path_id
-            for replan in self.replans:
-                done = replan.latency_ms is not None
-                if (
-                    not done
-                    and replan.new_path_id is not None
-                    and msg.path_id >= replan.new_path_id
-                ):
-                    replan.latency_ms = (msg.t - replan.frame_t) * 1e3
+        previous = self.moves.get(self.controller_path_id)
+        self.controller_path_id = msg.path_id
+        if msg.path_id > 0 and previous is not None and not previous.goal_reached:
+            previous.superseded_by = msg.path_id
+
+    def _move(self, path_id: int) -> Move:
+        """The latest locus with this path_id (one is made for markers of an unseen locus)."""
+        if path_id not in self.moves:
+            self.moves[path_id] = Move(path_id)
+            self.history.append(self.moves[path_id])
+        return self.moves[path_id]
 
     def _on_via(self, msg: ViaPoint) -> None:
-        move = self.moves.setdefault(msg.path_id, Move(msg.path_id))
+        move = self._move(msg.path_id)
         if move.moves is not None and msg.move == move.moves - 1:
             move.end_t, move.final_q_deg = msg.t, msg.q_deg
             move.goal_reached = True
@@ -196,7 +205,7 @@ class Recorder:
     def report(self) -> dict[str, Any]:
         """The JSON summary of `workcell up --report`."""
         moves = []
-        for move in sorted(self.moves.values(), key=lambda m: m.path_id):
+        for move in self.history:
             if move.path_id <= 0 or move.start_t is None:
                 continue  # path 0 is the controller's own simulated task (§6.5)
             error = None
@@ -216,7 +225,7 @@ class Recorder:
                     "superseded_by": move.superseded_by,
                 }
             )
-        replans = [asdict(r) for r in self.replans]
+        replans = [{k: v for k, v in asdict(r).items() if k != "answer"} for r in self.replans]
         latencies = [r.latency_ms for r in self.replans if r.latency_ms is not None]
         return {
             "replans": replans,

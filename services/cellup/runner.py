@@ -22,7 +22,7 @@ from typing import Any
 
 from protocol.bus import Bus
 from protocol.codes import Code
-from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task
+from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
 from services.cellup.commands import (
@@ -172,6 +172,10 @@ class Cell:
         if self.options.g64_serial:
             await self.supervisor.start("bridge", workcell_argv(self._bridge_argv()))
         await self.wait_alive(self.options.daemons, self.options.ready_timeout_s)
+        if "controller" in self.options.daemons:  # the planner needs the arm's position for a task
+            await self.wait_until(
+                lambda: bool(self.recorder.controller_mode), self.options.ready_timeout_s
+            )
         self.console.line("cell", f"all daemons up on {self.endpoint} (cell {self.options.cell!r})")
 
     async def _wire(self) -> CellCommand:
@@ -351,11 +355,39 @@ class Cell:
         )
         await self.bus.send("planner", task)
 
+    async def request_task(
+        self, task: Task, reply_timeout_s: float = 2.0, attempts: int = 5
+    ) -> TaskResult:
+        """Send TASK until the planner answers with its TASK-RESULT.
+
+        Why retry: a daemon's liveliness token can be seen before its subscriptions reach
+        the router, so a TASK sent the moment the planner comes UP may find nobody listening.
+        """
+        async with self.messages(Code.TASK_RESULT) as results:
+            for attempt in range(1, attempts + 1):
+                await self.send_task(task)
+                try:
+                    async with asyncio.timeout(reply_timeout_s):
+                        while True:
+                            result = await results.get()
+                            if isinstance(result, TaskResult) and result.task_id == task.task_id:
+                                return result
+                except TimeoutError:
+                    log.warning(
+                        "task %d: no TASK-RESULT (attempt %d of %d)",
+                        task.task_id,
+                        attempt,
+                        attempts,
+                    )
+        raise TimeoutError(f"the planner did not answer task {task.task_id}")
+
     async def run_tasks(self, tasks: Sequence[tuple[float, Task]]) -> None:
         """Send each (at_s, task) at `at_s` seconds of the scenario (from the sim's start)."""
         for at_s, task in sorted(tasks, key=lambda item: item[0]):
             await asyncio.sleep(max(0.0, self.sim_up_t + at_s - time.time()))
-            await self.send_task(task)
+            result = await self.request_task(task)
+            verdict = "accepted" if result.ok else f"refused: {result.reason}"
+            self.console.line("cell", f"task {task.task_id} {verdict} ({result.plan_ms:.1f} ms)")
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         """Signal one daemon's process group (the planner-kill test)."""

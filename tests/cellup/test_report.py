@@ -159,3 +159,30 @@ def test_console_prints_events_and_summarises_streams() -> None:
         k("controller", "planner", Code.VIA_POINT),
         ViaPoint(1, 0, MoveFlags.VITAL, (1.0, 2.0, 3.0), 0.0),
     )
+
+
+def test_a_restarted_planner_reusing_a_path_id_is_a_new_move() -> None:
+    rec = Recorder()
+    flags = MoveFlags.VITAL
+    rec.locus(1, [(0.0, 0.0, 180.0), (30.0, 5.0, 100.0)], 1.0)
+    rec.offer(
+        k("controller", "planner", Code.NEW_DEMAND),
+        NewDemand(1, 0, flags, (10.0, 0.0, 170.0), 1.0),
+        1.0,
+    )
+    rec.locus(
+        1, [(5.0, 0.0, 175.0), (150.0, 5.0, 100.0)], 9.0
+    )  # the new planner counts from 1 again
+    rec.offer(
+        k("controller", "planner", Code.NEW_DEMAND),
+        NewDemand(1, 0, flags, (9.0, 0.0, 170.0), 9.5),
+        9.5,
+    )
+    rec.offer(
+        k("controller", "planner", Code.VIA_POINT),
+        ViaPoint(1, 1, flags, (150.0, 5.0, 100.0), 12.5),
+        12.5,
+    )
+    first, second = rec.report()["moves"]
+    assert first["goal_reached"] is False and first["goal_deg"] == (30.0, 5.0, 100.0)
+    assert second["goal_reached"] is True and abs(second["duration_s"] - 3.0) < 1e-9

@@ -9,6 +9,7 @@ own markers (STATE, VIA-POINT, NEW-DEMAND).
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import signal
 from pathlib import Path
 
@@ -111,7 +112,7 @@ def _min_clearance(path_deg: tuple[tuple[float, float, float], ...]) -> float:
 async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> None:
     async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="e2e-kill")) as cell:
         async with cell.messages(Code.STATE) as states:
-            await cell.send_task(TASKS[0][1])
+            assert (await cell.request_task(TASKS[0][1])).ok
             await next_message(
                 states,
                 lambda m: isinstance(m, State) and m.path_id > 0 and m.mode == "following",
@@ -130,7 +131,15 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
             # Restart only the planner; the cell carries on without restarting anything else.
             await cell.start_daemon("planner")
             await cell.wait_alive(["planner"], 30)
-            await cell.send_task(TASKS[0][1].__class__(**{**_fields(TASKS[0][1]), "task_id": 2}))
+            # The new planner knows the arm only from the controller's next STATEs.
+            while not states.empty():
+                states.get_nowait()
+            for _ in range(2):
+                await next_message(
+                    states, lambda m: isinstance(m, State), 10, "STATE after the restart"
+                )
+            result = await cell.request_task(dataclasses.replace(TASKS[0][1], task_id=2))
+            assert result.ok, result.reason
             await next_message(
                 states,
                 lambda m: isinstance(m, State) and m.path_id > held.path_id,
@@ -141,10 +150,6 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
         for name in ("sim", "vision", "controller"):
             assert len(cell.supervisor.children[name].exits) == 0, f"{name} was restarted or died"
     assert cell.report()["collisions"] == []
-
-
-def _fields(msg: object) -> dict[str, object]:
-    return {name: getattr(msg, name) for name in msg.__dataclass_fields__}  # type: ignore[attr-defined]
 
 
 async def test_serial_links_and_g64_over_the_bridge() -> None:
