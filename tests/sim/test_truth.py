@@ -138,7 +138,7 @@ def test_removing_the_obstacle_ends_the_contact_and_bad_input_raises() -> None:
 
 
 def test_a_gliding_obstacle_keeps_a_shifted_cache_and_is_still_caught() -> None:
-    """set_obstacles every step as a can slides onto the arm at rest: few exact checks, contact found."""
+    """A can slides onto the arm at rest, updated every step: few exact checks, contact found."""
     truth = CollisionTruth([CAN])
     q = (60.0, 0.0, 180.0)
     truth.check(0.0, q)
