@@ -272,9 +272,11 @@ class OutputSink:
         self.dropped = 0
 
     async def put(self, item: Output) -> None:
+        """Queue an output, waiting for room."""
         await self.queue.put(item)
 
     def __call__(self, item: Output) -> None:
+        """Queue an output now, or drop and count it if the queue is full."""
         try:
             self.queue.put_nowait(item)
         except asyncio.QueueFull:
@@ -318,6 +320,7 @@ class SimConfig:
 
     @property
     def real_time(self) -> bool:
+        """Paced by the wall clock at 1:1 (message stamps are then `time.time()`)."""
         return self.lockstep_dt_s is None and self.speed == 1.0
 
 
@@ -343,6 +346,7 @@ class Publisher:
         return time.time() if self.real_time else self.epoch_s + t_sim_s
 
     async def publish(self, item: Output) -> None:
+        """Send one output to its recipient (a frame is rendered first, in a worker thread)."""
         recipient: str
         msg: Message
         if isinstance(item, FrameJob):
