@@ -128,6 +128,12 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 "the controller holding after the planner died",
             )
             assert held.path_id > 0
+            for _ in range(3):  # and it stays where it is while nobody plans
+                later = await next_message(
+                    states, lambda m: isinstance(m, State), 10, "STATE while held"
+                )
+                assert later.mode == "holding"
+                assert np.abs(np.subtract(later.q_deg, held.q_deg)).max() < 0.5, (held, later)
             # Restart only the planner; the cell carries on without restarting anything else.
             await cell.start_daemon("planner")
             await cell.wait_alive(["planner"], 30)
@@ -138,13 +144,17 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 await next_message(
                     states, lambda m: isinstance(m, State), 10, "STATE after the restart"
                 )
+            sent_before = len(cell.recorder.history)
             result = await cell.request_task(dataclasses.replace(TASKS[0][1], task_id=2))
             assert result.ok, result.reason
-            await next_message(
-                states,
-                lambda m: isinstance(m, State) and m.path_id > held.path_id,
+            await until(
+                cell,
+                lambda: (
+                    len(cell.recorder.history) > sent_before
+                    and cell.recorder.controller_mode == "following"
+                ),
                 30,
-                "a new path after the planner came back",
+                "the controller following the new planner's path",
             )
             await until(cell, lambda: goal_reached(cell), 40, "the goal reached after the restart")
         for name in ("sim", "vision", "controller"):
