@@ -151,14 +151,20 @@ class StrategyConfig:
     Args:
         creep: irrelevant stop: preset drive at zero error (fraction of full).
         low_gain: irregular stop: gain of the low-gain table.
+        pass_creep: the creep through a pass-through point: a non-vital move flagged
+            IRRELEVANT without CHANGE_LUT (the planner's intermediate configurations),
+            for each joint that goes on in the same direction.
     """
 
     creep: float = 0.25
     low_gain: float = 0.35
+    pass_creep: float = 0.5
 
     def __post_init__(self) -> None:
-        if not 0 < self.creep < 1 or not 0 < self.low_gain <= 1:
-            raise ValueError("strategy.creep must be in (0, 1) and strategy.low_gain in (0, 1]")
+        if not 0 < self.creep < 1 or not 0 < self.low_gain <= 1 or not 0 < self.pass_creep < 1:
+            raise ValueError(
+                "strategy.creep and pass_creep must be in (0, 1), strategy.low_gain in (0, 1]"
+            )
 
 
 @dataclass(frozen=True, slots=True)

@@ -256,6 +256,7 @@ class StrategicLevel:
         full_speed_cpp: per joint, speed at full drive in counts per period (for the creep speed).
         default_creep: creep when a change does not give one.
         default_gain: low gain when a change does not give one.
+        pass_creep: the creep through the planner's pass-through points.
     """
 
     _CACHE_MAX = 64
@@ -266,17 +267,20 @@ class StrategicLevel:
         full_speed_cpp: tuple[float, float, float],
         default_creep: float,
         default_gain: float,
+        pass_creep: float,
     ) -> None:
         self._laws = laws
         self._full_speed_cpp = full_speed_cpp
         self._default_creep = default_creep
         self._default_gain = default_gain
+        self._pass_creep = pass_creep
         self._changes: dict[tuple[int, int], tuple[int, float, float]] = {}
         self._cache: dict[tuple[int, TableKind, float, float], PhasePlaneTable] = {}
         self.optimum = self._stack([(TableKind.OPTIMUM, 1.0, 0.0)] * 3)
         for joint in range(3):  # the default variants, so that no move waits for a table build
             self._table(joint, TableKind.IRRELEVANT, 1.0, default_creep)
             self._table(joint, TableKind.IRREGULAR, default_gain, 0.0)
+            self._table(joint, TableKind.IRRELEVANT, 1.0, pass_creep)
 
     @property
     def changes(self) -> dict[tuple[int, int], tuple[int, float, float]]:
@@ -299,12 +303,37 @@ class StrategicLevel:
         """Forget every LUT change (a locus of another task)."""
         self._changes.clear()
 
-    def select(self, move: int, flags: int, final: bool) -> Selection:
-        """The tables for move `move` whose locus flag byte is `flags`."""
+    def select(
+        self,
+        move: int,
+        flags: int,
+        final: bool,
+        continues: npt.NDArray[np.bool_] | None = None,
+    ) -> Selection:
+        """The tables for move `move` whose locus flag byte is `flags`.
+
+        Args:
+            move: the move number within its locus.
+            flags: the move's flag byte.
+            final: the goal (always optimum).
+            continues: per joint, whether the joint's next move goes on in the same
+                direction.  A non-vital move flagged IRRELEVANT without CHANGE_LUT is a
+                pass-through point (the planner's intermediate configurations): those
+                joints get the irrelevant-stop table with the pass-through creep, the
+                others stop there as usual.
+        """
         chosen: list[tuple[TableKind, float, float]] = []
+        passing = not flags & 0x81 and bool(flags & 0x02) and not final
         for joint in range(3):
-            f, gain, creep = self._changes.get((move, joint), (flags, 1.0, 0.0))
-            chosen.append((TableKind.OPTIMUM, 1.0, 0.0) if final else self._resolve(f, gain, creep))
+            change = self._changes.get((move, joint))
+            if final:
+                chosen.append((TableKind.OPTIMUM, 1.0, 0.0))
+            elif change is not None:
+                chosen.append(self._resolve(*change))
+            elif passing and continues is not None and continues[joint]:
+                chosen.append((TableKind.IRRELEVANT, 1.0, self._pass_creep))
+            else:
+                chosen.append(self._resolve(flags, 1.0, 0.0))
         kinds = (chosen[0][0], chosen[1][0], chosen[2][0])
         latch = np.array([k is TableKind.IRREGULAR for k in kinds])
         return Selection(kinds, self._stack(chosen), latch)

@@ -166,8 +166,9 @@ class Supervisor:
         self._now = now
         servo = cfg.servo
         self._laws = servo.laws()
+        st = cfg.strategy
         self.strategic = StrategicLevel(
-            self._laws, servo.full_speed_cpp(), cfg.strategy.creep, cfg.strategy.low_gain
+            self._laws, servo.full_speed_cpp(), st.creep, st.low_gain, st.pass_creep
         )
         signs = servo.joint_values("dac_sign")
         self.servo = JointServo(
@@ -451,13 +452,23 @@ class Supervisor:
 
     def _select_tables(self, move: Move) -> None:
         if move.purpose is Purpose.PATH:
-            self._selection = self.strategic.select(move.number, int(move.flags), move.final)
+            self._selection = self.strategic.select(
+                move.number, int(move.flags), move.final, self._continues(move)
+            )
         else:
             self._selection = self.strategic.select(move.number, int(MoveFlags.VITAL), move.final)
         self._latched = self._selection.latch_at_start.copy()
         changed = [k.value for k in self._selection.kinds if k is not TableKind.OPTIMUM]
         if changed:
             log.debug("move %d tables %s", move.number, [k.value for k in self._selection.kinds])
+
+    def _continues(self, move: Move) -> BoolArray:
+        """Per joint: does the next move go on in the same direction (beyond the via tolerance)?"""
+        tol = self._cfg.servo.via_tol_counts
+        now = move.target_counts - self.counts
+        nxt = self._plan[0].target_counts - move.target_counts if self._plan else np.zeros(3)
+        same: BoolArray = (np.abs(now) > tol) & (np.abs(nxt) > tol) & (np.sign(now) == np.sign(nxt))
+        return same
 
     def _plan_retrace(self) -> None:
         """After the goal: back along the path (clear when planned) to where it began."""

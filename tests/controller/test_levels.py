@@ -96,7 +96,7 @@ def test_irrelevant_table_keeps_a_creep_and_irregular_table_a_low_gain() -> None
 
 
 def test_strategic_level_resolves_flags_and_lut_changes() -> None:
-    level = StrategicLevel((PARAMS, PARAMS, PARAMS), (50.0, 50.0, 50.0), 0.25, 0.35)
+    level = StrategicLevel((PARAMS, PARAMS, PARAMS), (50.0, 50.0, 50.0), 0.25, 0.35, 0.5)
     change = int(MoveFlags.CHANGE_LUT)
     assert level.select(0, int(MoveFlags.VITAL), final=False).kinds == (TableKind.OPTIMUM,) * 3
     # A flag byte that changes the table without being vital: for all joints.
@@ -119,6 +119,13 @@ def test_strategic_level_resolves_flags_and_lut_changes() -> None:
     )
     level.note_change(1, 2, int(MoveFlags.NONE), 1.0, 0.0)
     assert level.changes == {}
+    # A pass-through point (IRRELEVANT without CHANGE_LUT): only the joints that go on.
+    on = np.array([True, False, True])
+    sel = level.select(3, int(MoveFlags.IRRELEVANT), final=False, continues=on)
+    assert sel.kinds == (TableKind.IRRELEVANT, TableKind.OPTIMUM, TableKind.IRRELEVANT)
+    assert sel.stack.tables[0].params.creep == 0.5 and not sel.latch_at_start.any()
+    vital = level.select(3, int(MoveFlags.IRRELEVANT | MoveFlags.VITAL), final=False, continues=on)
+    assert vital.kinds == (TableKind.OPTIMUM,) * 3
     with pytest.raises(ValueError):
         level.note_change(0, 3, change, 1.0, 0.0)
     with pytest.raises(ValueError):

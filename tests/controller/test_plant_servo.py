@@ -153,3 +153,29 @@ def test_locus_outside_limits_is_refused_and_changes_nothing() -> None:
     assert not arm.supervisor.accept_locus(locus(2, ((30.0, 0.0, 200.0),)))
     assert (arm.supervisor.path_id, arm.supervisor.mode) == before
     assert arm.supervisor.stats.loci_rejected == 1
+
+
+def test_pass_through_points_are_passed_without_stopping() -> None:
+    """The planner's intermediate configurations (non-vital, IRRELEVANT, 5° apart): run through."""
+    start, goal = np.array([0.0, 0.0, 180.0]), np.array([60.0, 40.0, 120.0])
+    q = tuple(
+        tuple(float(v) for v in start + f * (goal - start)) for f in np.linspace(0, 1, 13)[1:]
+    )
+    times = {}
+    for name, flags in (("vital", None), ("pass", [MoveFlags.IRRELEVANT] * 11 + [MoveFlags.VITAL])):
+        arm = lockstep(tuple(start))
+        arm.supervisor.accept_locus(locus(1, q, flags=flags))  # type: ignore[arg-type]
+        done = arm.run(15.0, until=lambda a=arm: len(a.of(ViaPoint)) == 12)  # type: ignore[misc]
+        assert done
+        times[name] = arm.plant.t_s
+        # Every joint came within the via tolerance of every via point (at its own moment).
+        counts = np.array(arm.counts_trace)
+        for p in q:
+            assert np.all(np.min(np.abs(counts - goal_counts(p)), axis=0) <= 80)
+        assert np.max(np.abs(arm.supervisor.counts - goal_counts(q[-1]))) <= GOAL_TOL
+        assert not arm.of(Collision)
+        if name == "pass":  # the base never slowed to a stop between the points
+            speed = np.abs(np.diff(np.array(arm.q_trace)[:, 0])) / arm.period_s
+            moving = np.array(arm.t_trace[1:]) < arm.of(ViaPoint)[-2].t - 0.05
+            assert np.min(speed[moving][20:]) > 5.0
+    assert times["pass"] < 0.8 * times["vital"], times
