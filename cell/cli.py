@@ -32,8 +32,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", type=Path, required=True, help="scene TOML file")
     p.add_argument("--step", type=float, default=5.0, help="grid step in degrees (default 5)")
     p.add_argument("--method", choices=METHODS, default="exact", help="transform (default exact)")
-    p.add_argument("--static", action="store_true",
-                   help="also block the static environment (the bench top; cached)")
+    p.add_argument(
+        "--static",
+        action="store_true",
+        help="also block the static environment (the bench top; cached)",
+    )
     p.add_argument("--out", type=Path, help="write the BLOCKED array here (.npy)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-v", "--verbose", action="count", default=0)
@@ -43,8 +46,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     """Run the command; argv[0] is the command name."""
     args = _parser().parse_args(argv[1:])
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         grid = JointGrid(args.step)
         scene = load_scene(args.scene)
@@ -77,7 +82,9 @@ def main(argv: list[str]) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{result['blocked']} of {grid.size} units BLOCKED "
-              f"({args.method}, {grid.step_deg:g}°, {len(scene.obstacles)} obstacle(s)) "
-              f"in {elapsed_s * 1000:.1f} ms" + (f"; written to {args.out}" if args.out else ""))
+        print(
+            f"{result['blocked']} of {grid.size} units BLOCKED "
+            f"({args.method}, {grid.step_deg:g}°, {len(scene.obstacles)} obstacle(s)) "
+            f"in {elapsed_s * 1000:.1f} ms" + (f"; written to {args.out}" if args.out else "")
+        )
     return 0

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.obstacles import HalfSpace, Obstacle, Slice, Sphere
-from cell.robot import BENCH_Z_MM, RobotModel, elbow_and_foretip
+from cell.robot import BENCH_Z_MM, DEFAULT_MODEL, RobotModel, elbow_and_foretip
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def _golden(
     g0: FloatArray | None = None,
     g1: FloatArray | None = None,
     iterations: int = GOLDEN_ITERATIONS,
-) -> tuple[FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Bounds of min over t in [0, 1] of sd(a + t(b − a)) − g(t), g linear from g0 to g1.
 
     Both terms are convex in t, so a golden-section search brackets the minimiser.
@@ -197,7 +197,7 @@ def part_clearance_bounds(
 
 
 def clearance_mm(
-    q_deg: npt.ArrayLike, obstacles: Sequence[Obstacle], model: RobotModel = RobotModel()
+    q_deg: npt.ArrayLike, obstacles: Sequence[Obstacle], model: RobotModel = DEFAULT_MODEL
 ) -> FloatArray:
     """Smallest gap between the robot model's surface and any obstacle, in mm.
 
@@ -218,14 +218,14 @@ def clearance_mm(
 
 
 def in_collision(
-    q_deg: npt.ArrayLike, obstacles: Sequence[Obstacle], model: RobotModel = RobotModel()
+    q_deg: npt.ArrayLike, obstacles: Sequence[Obstacle], model: RobotModel = DEFAULT_MODEL
 ) -> BoolArray:
     """Whether the robot model touches any obstacle at each configuration. Shape (n,)."""
     return np.asarray(clearance_mm(q_deg, obstacles, model) <= 0.0)
 
 
 def bench_clearance_mm(
-    q_deg: npt.ArrayLike, model: RobotModel = RobotModel(), bench_z_mm: float = BENCH_Z_MM
+    q_deg: npt.ArrayLike, model: RobotModel = DEFAULT_MODEL, bench_z_mm: float = BENCH_Z_MM
 ) -> FloatArray:
     """Height of the robot model's lowest surface point above the bench top (exact). Shape (n,)."""
     return clearance_mm(q_deg, [HalfSpace(bench_z_mm)], model)

@@ -6,16 +6,19 @@ model meets an obstacle at *any* configuration inside it (§4.5).  Three methods
 ``exact`` (default) — conservative and gap-free.  Joint space is cut into boxes of
 units, coarse first.  For a box with centre c and half-widths h the clearance of
 each part of the robot at c (cell/collision.py, never over-estimated) is compared
-with a bound D(c, h) of how far any point of that part can move inside the box:
-each joint turns the points beyond it about its axis, a point at distance R from
-the axis moves at most 2R·sin(h/2).  If clearance − D > 0 for every part the whole
-box is CLEAR; if a point of a part stays inside the obstacle (signed distance + D ≤
-0) the whole box is BLOCKED; otherwise the box is halved.  Below one unit the
-halving goes on inside the unit until no point can move more than `REFINE_STOP_MM`
-in a sub-box; a unit still undecided then is BLOCKED.  So no unit is CLEAR in which the robot can touch the obstacle,
-and only a thin shell of units near the C-obstacle surface may be over-blocked.
-Work is restricted to the base angles whose vertical arm plane comes within the
-robot's radius of the obstacle.
+with a bound D(c, h) of how far any point of that part can move inside the box
+(`part_motion_mm`: each joint turns the points beyond it about its axis).  If
+clearance − D > 0 for every part the whole box is CLEAR.  A box of several units
+is BLOCKED as a whole if some point stays inside the obstacle everywhere in it
+(signed distance + D ≤ 0); a unit is BLOCKED as soon as one configuration in it
+touches.  Otherwise the box is halved: a box of several units at its middle units,
+a single unit in angle, along the joint that moves the fore-tip most, until no point
+can move more than `REFINE_STOP_MM` in a sub-box; a unit still undecided then is
+BLOCKED.  So no unit is CLEAR in which the robot can touch the obstacle, and only
+units whose worst configuration comes within about `REFINE_STOP_MM` of it may be
+over-blocked.  Work is restricted to the base angles whose vertical arm plane
+comes within the robot's radius of the obstacle; the bench half-space is the same
+for every base angle, so one (θ2, θ3) plane is computed and copied.
 
 ``slices`` — the dissertation's similar 2-D slices (§4.4, §4.7): the obstacle is
 replaced by the rectangle [Dmin, Dmax] × [bench, top] of its footprint's bounding
@@ -39,9 +42,17 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.collision import moving_segment_bounds, radii_mm, segment_distance_bounds
-from cell.grid import JointGrid
-from cell.obstacles import BENCH_Z_MM, Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
-from cell.robot import FOREARM_MM, REACH_MM, UPPER_ARM_MM, RobotModel, elbow_and_foretip
+from cell.grid import DEFAULT_GRID, JointGrid
+from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
+from cell.robot import (
+    BENCH_Z_MM,
+    DEFAULT_MODEL,
+    FOREARM_MM,
+    REACH_MM,
+    UPPER_ARM_MM,
+    RobotModel,
+    elbow_and_foretip,
+)
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +93,9 @@ def _unit_edges(grid: JointGrid) -> tuple[FloatArray, FloatArray, FloatArray]:
 def _foretip_reach_mm(t3_deg: FloatArray) -> FloatArray:
     """Distance origin → fore-tip as a function of the elbow angle (law of cosines)."""
     c = np.cos(np.radians(t3_deg))
-    return np.asarray(np.sqrt(UPPER_ARM_MM**2 + FOREARM_MM**2 - 2.0 * UPPER_ARM_MM * FOREARM_MM * c))
+    return np.asarray(
+        np.sqrt(UPPER_ARM_MM**2 + FOREARM_MM**2 - 2.0 * UPPER_ARM_MM * FOREARM_MM * c)
+    )
 
 
 def part_motion_mm(lo_deg: FloatArray, hi_deg: FloatArray) -> FloatArray:
@@ -123,7 +136,10 @@ def part_motion_mm(lo_deg: FloatArray, hi_deg: FloatArray) -> FloatArray:
 
 
 def box_bounds(
-    obstacle: Obstacle, lo_deg: FloatArray, hi_deg: FloatArray, model: RobotModel,
+    obstacle: Obstacle,
+    lo_deg: FloatArray,
+    hi_deg: FloatArray,
+    model: RobotModel,
     bounding: Sphere | None = None,
 ) -> tuple[BoolArray, BoolArray, BoolArray]:
     """Classify joint boxes, each result shape (n,).
@@ -149,12 +165,20 @@ def box_bounds(
     radii = radii_mm(model)
     origin = np.zeros_like(elbow)
     zero = np.zeros(n)
-    links = ((origin, elbow, zero, g[:, 0]), (elbow, tip, g[:, 1], g[:, 2]), (tip, tip, g[:, 2], g[:, 2]))
+    links = (
+        (origin, elbow, zero, g[:, 0]),
+        (elbow, tip, g[:, 1], g[:, 2]),
+        (tip, tip, g[:, 2], g[:, 2]),
+    )
     clear = np.ones(n, dtype=np.bool_)
     touching = np.zeros(n, dtype=np.bool_)
     at_centre = np.zeros(n, dtype=np.bool_)
     # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
-    need = GOLDEN_SLACK_FRACTION * max(float(g[:, 2].min()), 0.5 * REFINE_STOP_MM) / (REACH_MM + float(g.max()))
+    need = (
+        GOLDEN_SLACK_FRACTION
+        * max(float(g[:, 2].min()), 0.5 * REFINE_STOP_MM)
+        / (REACH_MM + float(g.max()))
+    )
     iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
     for k, (a, b, g0, g1) in enumerate(links):
         todo = np.ones(n, dtype=np.bool_)
@@ -200,8 +224,11 @@ def _root_boxes(shape: tuple[int, int, int], t1_units: BoolArray) -> tuple[IntAr
     breaks = np.flatnonzero(np.diff(idx) > 1)
     starts = np.concatenate([[idx[0]], idx[breaks + 1]])
     stops = np.concatenate([idx[breaks], [idx[-1]]]) + 1
-    t1 = [(s, min(s + ROOT_UNITS, e)) for s, e in zip(starts, stops, strict=True)
-          for s in range(s, e, ROOT_UNITS)]
+    t1 = [
+        (s, min(s + ROOT_UNITS, e))
+        for s, e in zip(starts, stops, strict=True)
+        for s in range(s, e, ROOT_UNITS)
+    ]
     t2 = [(s, min(s + ROOT_UNITS, shape[1])) for s in range(0, shape[1], ROOT_UNITS)]
     t3 = [(s, min(s + ROOT_UNITS, shape[2])) for s in range(0, shape[2], ROOT_UNITS)]
     boxes = np.array([[i, j, k] for i in t1 for j in t2 for k in t3], dtype=np.int64)  # (n, 3, 2)
@@ -227,7 +254,14 @@ def _transform(
         single = np.all(b - a == 1, axis=1)
         if np.any(single):  # drop sub-boxes of units already known to be BLOCKED
             keep = ~single | ~blocked[a[:, 0], a[:, 1], a[:, 2]]
-            a, b, lo, hi, depth, single = a[keep], b[keep], lo[keep], hi[keep], depth[keep], single[keep]
+            a, b, lo, hi, depth, single = (
+                a[keep],
+                b[keep],
+                lo[keep],
+                hi[keep],
+                depth[keep],
+                single[keep],
+            )
         stats["evaluated"] += a.shape[0]
         clear, touching, at_centre = box_bounds(obstacle, lo, hi, model, bounding)
         # a box of several units must touch everywhere; within one unit one contact is enough
@@ -237,16 +271,22 @@ def _transform(
         stats["undecided"] += int(np.count_nonzero(undecided))
         full = inside | undecided
         for i in np.flatnonzero(full & ~single):
-            blocked[a[i, 0]:b[i, 0], a[i, 1]:b[i, 1], a[i, 2]:b[i, 2]] = True
+            blocked[a[i, 0] : b[i, 0], a[i, 1] : b[i, 1], a[i, 2] : b[i, 2]] = True
         unit = full & single
         blocked[a[unit, 0], a[unit, 1], a[unit, 2]] = True
         split = ~clear & ~full
-        a, b, lo, hi, depth = _children(a[split], b[split], lo[split], hi[split], depth[split], edges)
+        a, b, lo, hi, depth = _children(
+            a[split], b[split], lo[split], hi[split], depth[split], edges
+        )
     return blocked, stats
 
 
 def _children(
-    a: IntArray, b: IntArray, lo: FloatArray, hi: FloatArray, depth: IntArray,
+    a: IntArray,
+    b: IntArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    depth: IntArray,
     edges: tuple[FloatArray, FloatArray, FloatArray],
 ) -> tuple[IntArray, IntArray, FloatArray, FloatArray, IntArray]:
     """Halve boxes: a box of several units along every axis wider than one unit (at
@@ -265,7 +305,9 @@ def _children(
     # one unit: two children
     sa, sb, s_lo, s_hi = a[single], b[single], lo[single], hi[single]
     reach = _foretip_reach_mm(s_hi[:, 2])
-    weight = np.radians(s_hi - s_lo) * np.stack([reach, reach, np.full(reach.shape, FOREARM_MM)], axis=1)
+    weight = np.radians(s_hi - s_lo) * np.stack(
+        [reach, reach, np.full(reach.shape, FOREARM_MM)], axis=1
+    )
     axis = np.argmax(weight, axis=1)
     rows = np.arange(axis.size)
     half = (s_lo[rows, axis] + s_hi[rows, axis]) / 2.0
@@ -288,7 +330,9 @@ def _exact(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) ->
     blocked = grid.empty()
     for obstacle in obstacles:
         if isinstance(obstacle, HalfSpace):  # the same for every base angle: one plane, copied
-            plane, stats = _transform(obstacle, (np.zeros(2), edges[1], edges[2]), model, np.ones(1, np.bool_))
+            plane, stats = _transform(
+                obstacle, (np.zeros(2), edges[1], edges[2]), model, np.ones(1, np.bool_)
+            )
             one = np.broadcast_to(plane, grid.shape)
         else:
             disc = _xy_disc(obstacle)
@@ -311,7 +355,9 @@ def enclosing_sphere(obstacle: Obstacle) -> Sphere:
         return Sphere((centre[0], centre[1], centre[2]), math.hypot(r, half), name=obstacle.name)
     if isinstance(obstacle, Box):
         centre, _, half3 = obstacle._frame
-        return Sphere((centre[0], centre[1], centre[2]), float(np.linalg.norm(half3)), name=obstacle.name)
+        return Sphere(
+            (centre[0], centre[1], centre[2]), float(np.linalg.norm(half3)), name=obstacle.name
+        )
     verts = (
         np.asarray(obstacle.vertices_mm)
         if isinstance(obstacle, Polyhedron)
@@ -319,7 +365,9 @@ def enclosing_sphere(obstacle: Obstacle) -> Sphere:
     )
     centre = (verts.min(axis=0) + verts.max(axis=0)) / 2.0
     radius = float(np.linalg.norm(verts - centre, axis=1).max())
-    return Sphere((float(centre[0]), float(centre[1]), float(centre[2])), radius, name=obstacle.name)
+    return Sphere(
+        (float(centre[0]), float(centre[1]), float(centre[2])), radius, name=obstacle.name
+    )
 
 
 def slice_model(obstacle: Obstacle) -> Slice:
@@ -377,8 +425,8 @@ def _spheres(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) 
 
 def blocked_units(
     obstacles: Sequence[Obstacle],
-    grid: JointGrid = JointGrid(),
-    model: RobotModel = RobotModel(),
+    grid: JointGrid = DEFAULT_GRID,
+    model: RobotModel = DEFAULT_MODEL,
     method: Method | str = "exact",
 ) -> BoolArray:
     """BLOCKED units of the grid for the obstacles.

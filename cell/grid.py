@@ -83,7 +83,9 @@ class JointGrid:
         """Flat indices (n,) → node indices (n, 3)."""
         return np.stack(np.unravel_index(np.asarray(flat, dtype=np.int64), self.shape), axis=1)
 
-    def unit_bounds(self, index: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    def unit_bounds(
+        self, index: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """The units of nodes (n, 3): lower and upper corners in degrees, clipped to the limits."""
         centre = self.angles(index)
         half = self.step_deg / 2.0
@@ -109,3 +111,7 @@ class JointGrid:
             raise ValueError(f"bitmap has {len(data)} bytes, grid needs {expected}")
         bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), count=self.size)
         return bits.astype(np.bool_).reshape(self.shape)
+
+
+DEFAULT_GRID = JointGrid()
+"""The 5° grid of §6.4 (immutable, so safe as a default argument)."""

@@ -119,7 +119,7 @@ class Sphere:
 
     def footprint_xy(self, n: int = 64) -> FloatArray:
         """The silhouette circle."""
-        return _circle(self.radius_mm, n) + np.asarray(self.centre_mm[:2])
+        return np.asarray(_circle(self.radius_mm, n) + np.asarray(self.centre_mm[:2]))
 
 
 @dataclass(frozen=True)
@@ -349,14 +349,18 @@ class Slice:
     name: str = ""
 
     def __post_init__(self) -> None:
-        _finite("slice angles / radii", (self.t1_min_deg, self.t1_max_deg, self.d_min_mm, self.d_max_mm))
+        _finite(
+            "slice angles / radii", (self.t1_min_deg, self.t1_max_deg, self.d_min_mm, self.d_max_mm)
+        )
         if not 0.0 < self.t1_max_deg - self.t1_min_deg <= 180.0:
             raise ValueError(
                 f"slice needs 0 < t1_max_deg - t1_min_deg <= 180, got "
                 f"[{self.t1_min_deg}, {self.t1_max_deg}]"
             )
         if not 0.0 <= self.d_min_mm < self.d_max_mm:
-            raise ValueError(f"slice needs 0 <= d_min_mm < d_max_mm, got {self.d_min_mm}, {self.d_max_mm}")
+            raise ValueError(
+                f"slice needs 0 <= d_min_mm < d_max_mm, got {self.d_min_mm}, {self.d_max_mm}"
+            )
         _positive("slice height_mm", self.height_mm)
 
     @property
@@ -389,9 +393,14 @@ class Slice:
         # inside: depth to the nearest of the six faces (radial faces: r·sin of the offset)
         off_lo = np.minimum((phi - lo) % (2.0 * np.pi), np.pi / 2.0)
         off_hi = np.minimum((hi - phi) % (2.0 * np.pi), np.pi / 2.0)
-        depth = np.minimum.reduce([
-            rh - np.abs(r - rc), zh - np.abs(p[..., 2] - zc), r * np.sin(off_lo), r * np.sin(off_hi)
-        ])
+        depth = np.minimum.reduce(
+            [
+                rh - np.abs(r - rc),
+                zh - np.abs(p[..., 2] - zc),
+                r * np.sin(off_lo),
+                r * np.sin(off_hi),
+            ]
+        )
         return np.asarray(np.where(outside > 0.0, outside, -np.maximum(depth, 0.0)))
 
     def convex_pieces(self) -> tuple[Polyhedron, ...]:

@@ -53,6 +53,10 @@ class RobotModel:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
+DEFAULT_MODEL = RobotModel()
+"""The default collision model (immutable, so safe as a default argument)."""
+
+
 def as_configurations(q_deg: npt.ArrayLike) -> FloatArray:
     """Coerce to shape (n, 3) float64 degrees; a single (3,) configuration becomes (1, 3)."""
     q = np.asarray(q_deg, dtype=np.float64)

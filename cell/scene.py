@@ -107,7 +107,9 @@ class _Fields:
             or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
         ):
             want = " or ".join(str(n) for n in lengths)
-            raise ValueError(f"{self.where}: field {key!r} must be a list of {want} numbers, got {value!r}")
+            raise ValueError(
+                f"{self.where}: field {key!r} must be a list of {want} numbers, got {value!r}"
+            )
         if not all(math.isfinite(v) for v in value):
             raise ValueError(f"{self.where}: field {key!r} must be finite, got {value!r}")
         return tuple(float(v) for v in value)
@@ -135,14 +137,22 @@ class _Fields:
 
 def _cylinder(f: _Fields) -> Obstacle:
     axis = f.text("axis", "z")
-    return Cylinder(f.vector("centre", (2,)), f.number("diameter"), f.number("height", allow_unknown=True),
-                    axis=axis, name=f.text("name", ""))  # type: ignore[arg-type]
+    if axis not in ("x", "y", "z"):
+        raise ValueError(f"{f.where}: field 'axis' must be 'x', 'y' or 'z', got {axis!r}")
+    x, y = f.vector("centre", (2,))
+    return Cylinder(
+        (x, y),
+        f.number("diameter"),
+        f.number("height", allow_unknown=True),
+        axis="x" if axis == "x" else "y" if axis == "y" else "z",
+        name=f.text("name", ""),
+    )
 
 
 def _box(f: _Fields) -> Obstacle:
     size = f.vector("size", (3,))
-    return Box(f.vector("centre", (2,)), (size[0], size[1], size[2]), f.number("yaw", 0.0),
-               name=f.text("name", ""))  # type: ignore[arg-type]
+    x, y = f.vector("centre", (2,))
+    return Box((x, y), (size[0], size[1], size[2]), f.number("yaw", 0.0), name=f.text("name", ""))
 
 
 def _sphere(f: _Fields) -> Obstacle:
@@ -156,7 +166,9 @@ def _polyhedron(f: _Fields) -> Obstacle:
 
 def _slice(f: _Fields) -> Obstacle:
     t1, d = f.vector("t1", (2,)), f.vector("d", (2,))
-    return Slice(t1[0], t1[1], d[0], d[1], f.number("height", allow_unknown=True), name=f.text("name", ""))
+    return Slice(
+        t1[0], t1[1], d[0], d[1], f.number("height", allow_unknown=True), name=f.text("name", "")
+    )
 
 
 _SHAPES: dict[str, Callable[[_Fields], Obstacle]] = {
@@ -207,7 +219,9 @@ def parse_scene(data: Mapping[str, Any]) -> Scene:
         f = _Fields(f"obstacle[{i}]", table)
         shape = f.text("shape")
         if shape not in _SHAPES:
-            raise ValueError(f"{f.where}: field 'shape' must be one of {sorted(_SHAPES)}, got {shape!r}")
+            raise ValueError(
+                f"{f.where}: field 'shape' must be one of {sorted(_SHAPES)}, got {shape!r}"
+            )
         f.where = f"obstacle[{i}] ({shape})"
         try:
             obstacle = _SHAPES[shape](f)

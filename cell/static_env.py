@@ -21,9 +21,9 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.cspace import blocked_units
-from cell.grid import JointGrid
+from cell.grid import DEFAULT_GRID, JointGrid
 from cell.obstacles import HalfSpace, Obstacle
-from cell.robot import BENCH_Z_MM, RobotModel
+from cell.robot import BENCH_Z_MM, DEFAULT_MODEL, RobotModel
 from cell.scene import load_scene
 
 log = logging.getLogger(__name__)
@@ -72,8 +72,13 @@ def _load(path: Path, grid: JointGrid) -> BoolArray | None:
         log.warning("static environment cache %s unreadable (%s): recomputing", path, err)
         return None
     if blocked.dtype != np.bool_ or blocked.shape != grid.shape:
-        log.warning("static environment cache %s has %s %s, grid needs %s: recomputing",
-                    path, blocked.dtype, blocked.shape, grid.shape)
+        log.warning(
+            "static environment cache %s has %s %s, grid needs %s: recomputing",
+            path,
+            blocked.dtype,
+            blocked.shape,
+            grid.shape,
+        )
         return None
     return np.asarray(blocked)
 
@@ -92,8 +97,8 @@ def _save(path: Path, blocked: BoolArray) -> None:
 
 
 def static_blocked(
-    grid: JointGrid = JointGrid(),
-    model: RobotModel = RobotModel(),
+    grid: JointGrid = DEFAULT_GRID,
+    model: RobotModel = DEFAULT_MODEL,
     polyhedra_file: Path | None = None,
     cache_dir: Path | None = None,
 ) -> BoolArray:

@@ -22,8 +22,21 @@ WORKCELL = Path(sys.executable).with_name("workcell")
 def test_console_script_writes_the_array(tmp_path: Path) -> None:
     out = tmp_path / "blocked.npy"
     run = subprocess.run(
-        [str(WORKCELL), "cspace", "--scene", str(SCENE), "--step", "10", "--out", str(out), "--json"],
-        capture_output=True, text=True, timeout=60, check=True,
+        [
+            str(WORKCELL),
+            "cspace",
+            "--scene",
+            str(SCENE),
+            "--step",
+            "10",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
     )
     result = json.loads(run.stdout)
     blocked = np.load(out)
@@ -34,11 +47,16 @@ def test_console_script_writes_the_array(tmp_path: Path) -> None:
     assert result["time_s"] > 0
 
 
-def test_methods_and_static(capsys: object, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_methods_and_static(
+    capsys: object, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("WORKCELL_CACHE", str(tmp_path))
     counts = {}
     for method in ("exact", "slices", "spheres"):
-        assert main(["cspace", "--scene", str(SCENE), "--step", "10", "--method", method, "--json"]) == 0
+        assert (
+            main(["cspace", "--scene", str(SCENE), "--step", "10", "--method", method, "--json"])
+            == 0
+        )
         counts[method] = json.loads(capsys.readouterr().out)["blocked"]  # type: ignore[attr-defined]
     assert counts["exact"] < counts["spheres"] and counts["exact"] < counts["slices"]
     assert main(["cspace", "--scene", str(SCENE), "--step", "10", "--static"]) == 0

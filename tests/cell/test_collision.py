@@ -36,7 +36,9 @@ def _rotation_z_to(v: np.ndarray) -> np.ndarray:
 
 def _fcl_object(obstacle: Obstacle) -> fcl.CollisionObject:
     if isinstance(obstacle, Sphere):
-        return fcl.CollisionObject(fcl.Sphere(obstacle.radius_mm), fcl.Transform(np.array(obstacle.centre_mm)))
+        return fcl.CollisionObject(
+            fcl.Sphere(obstacle.radius_mm), fcl.Transform(np.array(obstacle.centre_mm))
+        )
     if isinstance(obstacle, Box):
         centre, rot, half = obstacle._frame
         return fcl.CollisionObject(fcl.Box(*(2 * half)), fcl.Transform(rot, centre))
@@ -47,7 +49,9 @@ def _fcl_object(obstacle: Obstacle) -> fcl.CollisionObject:
     raise TypeError(obstacle)
 
 
-def _fcl_capsule_distance(a: np.ndarray, b: np.ndarray, radius: float, obj: fcl.CollisionObject) -> float:
+def _fcl_capsule_distance(
+    a: np.ndarray, b: np.ndarray, radius: float, obj: fcl.CollisionObject
+) -> float:
     d = b - a
     cap = fcl.CollisionObject(
         fcl.Capsule(radius, float(np.linalg.norm(d))), fcl.Transform(_rotation_z_to(d), (a + b) / 2)
@@ -64,7 +68,9 @@ OBSTACLES: list[Obstacle] = [
 ]
 
 
-@pytest.mark.parametrize("obstacle", OBSTACLES, ids=lambda o: type(o).__name__ + getattr(o, "axis", ""))
+@pytest.mark.parametrize(
+    "obstacle", OBSTACLES, ids=lambda o: type(o).__name__ + getattr(o, "axis", "")
+)
 def test_capsule_distance_matches_fcl(obstacle: Obstacle) -> None:
     """Positive gaps agree with fcl's capsule distance, and are never larger."""
     rng = np.random.default_rng(11)
@@ -85,8 +91,11 @@ def test_capsule_distance_matches_fcl(obstacle: Obstacle) -> None:
 
 @pytest.mark.parametrize(
     "obstacle",
-    [*OBSTACLES, Polyhedron(Box((30.0, 280.0), (110.0, 55.0, 35.0), 25.0).vertices_mm),
-     Slice(60.0, 100.0, 200.0, 300.0, 100.0)],
+    [
+        *OBSTACLES,
+        Polyhedron(Box((30.0, 280.0), (110.0, 55.0, 35.0), 25.0).vertices_mm),
+        Slice(60.0, 100.0, 200.0, 300.0, 100.0),
+    ],
     ids=lambda o: type(o).__name__ + getattr(o, "axis", ""),
 )
 def test_segment_bounds_bracket_dense_sampling(obstacle: Obstacle) -> None:
@@ -119,12 +128,14 @@ def test_robot_clearance_against_sampled_surface_points() -> None:
     fore = elbow[:, None, :] + t * (tip - elbow)[:, None, :]
     ref = np.full(q.shape[0], np.inf)
     for o in obstacles:
-        ref = np.minimum.reduce([
-            ref,
-            o.signed_distance(up).min(axis=1) - MODEL.upper_arm_radius_mm,
-            o.signed_distance(fore).min(axis=1) - MODEL.forearm_radius_mm,
-            o.signed_distance(tip) - MODEL.gripper_radius_mm,
-        ])
+        ref = np.minimum.reduce(
+            [
+                ref,
+                o.signed_distance(up).min(axis=1) - MODEL.upper_arm_radius_mm,
+                o.signed_distance(fore).min(axis=1) - MODEL.forearm_radius_mm,
+                o.signed_distance(tip) - MODEL.gripper_radius_mm,
+            ]
+        )
     assert np.all(clr <= ref + 1e-9)
     assert np.all(ref - clr < 0.5)
     np.testing.assert_array_equal(in_collision(q, obstacles, MODEL), clr <= 0)

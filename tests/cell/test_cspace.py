@@ -1,4 +1,5 @@
-"""The C-space transform against a brute-force reference: dense sampling inside units."""
+"""The C-space transform against a brute-force reference (cell/reference.py): dense
+sampling of configurations inside units, an independent point model of the arm."""
 
 from __future__ import annotations
 
@@ -11,58 +12,24 @@ import pytest
 from cell.cspace import METHODS, blocked_units, enclosing_sphere, slice_model
 from cell.grid import JointGrid
 from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Sphere
-from cell.robot import RobotModel, link_points
+from cell.reference import sampled_blocked_units
+from cell.robot import RobotModel
 from cell.scene import load_scene
 
 log = logging.getLogger(__name__)
 
 MODEL = RobotModel()
 ROOT = Path(__file__).resolve().parents[2] / "scenes"
-SCENES = sorted(p for p in ROOT.rglob("*.toml") if "static" not in p.parts)  # static: not under the camera
-RADII = np.array([MODEL.upper_arm_radius_mm] * 16 + [MODEL.forearm_radius_mm] * 17)
-
-
-def _reference_clearance(q: np.ndarray, obstacles: list[Obstacle]) -> np.ndarray:
-    """Independent of cell.collision: 33 points along the links plus the gripper sphere."""
-    pts = link_points(q, per_link=16)  # (n, 33, 3), origin .. fore-tip
-    out = np.full(q.shape[0], np.inf)
-    for o in obstacles:
-        sd = o.signed_distance(pts)
-        out = np.minimum(out, (sd - RADII).min(axis=1))
-        out = np.minimum(out, sd[:, -1] - MODEL.gripper_radius_mm)
-    return out
-
-
-def _reference_blocked(obstacles: list[Obstacle], grid: JointGrid, per_axis: int) -> np.ndarray:
-    """Units in which one of per_axis³ sampled configurations (corners included) touches.
-
-    Only units whose node clearance is below 45 mm are sampled: in a unit of at most 5°
-    no point of the arm moves more than 2.5° × (380 + 380 + 160) mm ≈ 40 mm.
-    """
-    assert grid.step_deg <= 5.0 or per_axis >= 2
-    idx = np.indices(grid.shape).reshape(3, -1).T
-    nodes = grid.angles(idx)
-    reach = np.radians(grid.step_deg / 2) * (380 + 380 + 160)
-    near = _reference_clearance(nodes, obstacles) <= reach + 5.0
-    lo, hi = grid.unit_bounds(idx[near])
-    s = np.linspace(0.0, 1.0, per_axis)
-    frac = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)
-    blocked = np.zeros(grid.size, dtype=bool)
-    chunk = max(1, 200_000 // frac.shape[0])
-    near_idx = np.flatnonzero(near)
-    for i in range(0, near_idx.size, chunk):
-        sl = slice(i, i + chunk)
-        q = lo[sl, None, :] + frac[None] * (hi[sl] - lo[sl])[:, None, :]
-        c = _reference_clearance(q.reshape(-1, 3), obstacles).reshape(q.shape[0], -1)
-        blocked[near_idx[sl]] = (c <= 0.0).any(axis=1)
-    return blocked.reshape(grid.shape)
+SCENES = sorted(
+    p for p in ROOT.rglob("*.toml") if "static" not in p.parts
+)  # static: not under the camera
 
 
 def _check(
     obstacles: list[Obstacle], grid: JointGrid, per_axis: int, methods: tuple[str, ...] = ("exact",)
 ) -> dict[str, float]:
     """Zero false-CLEAR for each method; returns the over-blocked fraction of each."""
-    ref = _reference_blocked(obstacles, grid, per_axis)
+    ref = sampled_blocked_units(obstacles, grid, MODEL, per_axis)
     overs = {}
     for method in methods:
         ours = blocked_units(obstacles, grid, MODEL, method)
@@ -71,8 +38,14 @@ def _check(
             f"{method}: {false_clear.sum()} false-CLEAR units, e.g. {np.argwhere(false_clear)[:3]}"
         )
         overs[method] = float((ours & ~ref).sum() / max(1, ours.sum()))
-        log.info("%s %s: %d blocked, reference %d, over-blocked %.1f %%",
-                 method, obstacles, ours.sum(), ref.sum(), 100 * overs[method])
+        log.info(
+            "%s %s: %d blocked, reference %d, over-blocked %.1f %%",
+            method,
+            obstacles,
+            ours.sum(),
+            ref.sum(),
+            100 * overs[method],
+        )
     return overs
 
 
@@ -99,7 +72,9 @@ def _random_obstacle(rng: np.random.Generator) -> Obstacle:
     if kind == 0:
         return Cylinder((x, y), rng.uniform(20, 90), rng.uniform(30, 250))
     if kind == 1:
-        return Cylinder((x, y), rng.uniform(20, 60), rng.uniform(60, 160), axis=str(rng.choice(["x", "y"])))  # type: ignore[arg-type]
+        return Cylinder(
+            (x, y), rng.uniform(20, 60), rng.uniform(60, 160), axis=str(rng.choice(["x", "y"]))
+        )  # type: ignore[arg-type]
     if kind == 2:
         return Box((x, y), tuple(rng.uniform(20, 120, size=3)), yaw_deg=rng.uniform(-90, 90))  # type: ignore[arg-type]
     return Sphere((x, y, rng.uniform(-200, 250)), rng.uniform(0, 60))

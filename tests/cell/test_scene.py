@@ -11,7 +11,11 @@ from cell.camera import CameraCalibration
 from cell.obstacles import Box, Cylinder, Slice, Sphere
 from cell.scene import load_scene, parse_scene
 
-SCENES = sorted(p for p in (Path(__file__).resolve().parents[2] / "scenes").rglob("*.toml") if "static" not in p.parts)
+SCENES = sorted(
+    p
+    for p in (Path(__file__).resolve().parents[2] / "scenes").rglob("*.toml")
+    if "static" not in p.parts
+)
 
 
 def test_there_are_shipped_scenes() -> None:
@@ -37,17 +41,25 @@ def test_fig4_5_and_point_object() -> None:
 
 
 def test_all_shapes_parse() -> None:
-    scene = parse_scene({
-        "obstacle": [
-            {"shape": "cylinder", "centre": [0, 300], "diameter": 60, "height": math.inf},
-            {"shape": "cylinder", "centre": [0, 300], "diameter": 60, "height": 140, "axis": "y"},
-            {"shape": "box", "centre": [0, 300], "size": [1, 2, 3], "yaw": 10},
-            {"shape": "sphere", "centre": [0, 300, 5], "radius": 4},
-            {"shape": "polyhedron", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]},
-            {"shape": "slice", "t1": [60, 100], "d": [200, 300], "height": "unknown"},
-        ],
-        "task": {"start": [0, 0, 180], "goal": [90, 10, 120], "via": [[45, 10, 150]]},
-    })
+    scene = parse_scene(
+        {
+            "obstacle": [
+                {"shape": "cylinder", "centre": [0, 300], "diameter": 60, "height": math.inf},
+                {
+                    "shape": "cylinder",
+                    "centre": [0, 300],
+                    "diameter": 60,
+                    "height": 140,
+                    "axis": "y",
+                },
+                {"shape": "box", "centre": [0, 300], "size": [1, 2, 3], "yaw": 10},
+                {"shape": "sphere", "centre": [0, 300, 5], "radius": 4},
+                {"shape": "polyhedron", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]},
+                {"shape": "slice", "t1": [60, 100], "d": [200, 300], "height": "unknown"},
+            ],
+            "task": {"start": [0, 0, 180], "goal": [90, 10, 120], "via": [[45, 10, 150]]},
+        }
+    )
     kinds = [type(o) for o in scene.obstacles]
     assert kinds[2] is Box and kinds[5] is Slice
     assert math.isinf(scene.obstacles[0].height_mm)  # type: ignore[union-attr]
@@ -58,13 +70,44 @@ def test_all_shapes_parse() -> None:
     ("data", "message"),
     [
         ({"obstacle": [{"shape": "cone"}]}, r"obstacle\[0\]: field 'shape' must be one of"),
-        ({"obstacle": [{"shape": "box", "centre": [0, 1]}]}, r"obstacle\[0\] \(box\): missing field 'size'"),
-        ({"obstacle": [{"shape": "box", "centre": [0], "size": [1, 1, 1]}]}, r"field 'centre' must be a list of 2"),
-        ({"obstacle": [{"shape": "sphere", "centre": [0, 1, 2], "radius": "big"}]}, r"field 'radius' must be a number"),
-        ({"obstacle": [{"shape": "sphere", "centre": [0, 1, 2], "radius": 1, "colour": 3}]}, r"unknown field\(s\) 'colour'"),
-        ({"obstacle": [{"shape": "cylinder", "centre": [0, 1], "diameter": -1, "height": 1}]}, r"\(cylinder\): cylinder diameter_mm"),
-        ({"obstacle": [{"shape": "cylinder", "centre": [0, 1], "diameter": 1, "height": math.inf, "axis": "x"}]}, r"unknown height"),
-        ({"task": {"start": [0, 0, 180], "goal": [0, 0, 200]}}, r"\[task\]: field 'goal' .* outside the joint limits"),
+        (
+            {"obstacle": [{"shape": "box", "centre": [0, 1]}]},
+            r"obstacle\[0\] \(box\): missing field 'size'",
+        ),
+        (
+            {"obstacle": [{"shape": "box", "centre": [0], "size": [1, 1, 1]}]},
+            r"field 'centre' must be a list of 2",
+        ),
+        (
+            {"obstacle": [{"shape": "sphere", "centre": [0, 1, 2], "radius": "big"}]},
+            r"field 'radius' must be a number",
+        ),
+        (
+            {"obstacle": [{"shape": "sphere", "centre": [0, 1, 2], "radius": 1, "colour": 3}]},
+            r"unknown field\(s\) 'colour'",
+        ),
+        (
+            {"obstacle": [{"shape": "cylinder", "centre": [0, 1], "diameter": -1, "height": 1}]},
+            r"\(cylinder\): cylinder diameter_mm",
+        ),
+        (
+            {
+                "obstacle": [
+                    {
+                        "shape": "cylinder",
+                        "centre": [0, 1],
+                        "diameter": 1,
+                        "height": math.inf,
+                        "axis": "x",
+                    }
+                ]
+            },
+            r"unknown height",
+        ),
+        (
+            {"task": {"start": [0, 0, 180], "goal": [0, 0, 200]}},
+            r"\[task\]: field 'goal' .* outside the joint limits",
+        ),
         ({"task": {"start": [0, 0, 180]}}, r"\[task\]: missing field 'goal'"),
         ({"obstacles": []}, r"unknown table\(s\) 'obstacles'"),
         ({"obstacle": {"shape": "box"}}, r"array of tables"),

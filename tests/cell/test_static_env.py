@@ -12,7 +12,13 @@ from cell.cspace import blocked_units
 from cell.grid import JointGrid
 from cell.obstacles import HalfSpace
 from cell.robot import RobotModel, elbow_and_foretip
-from cell.static_env import CACHE_ENV, cache_key, default_cache_dir, static_blocked, static_obstacles
+from cell.static_env import (
+    CACHE_ENV,
+    cache_key,
+    default_cache_dir,
+    static_blocked,
+    static_obstacles,
+)
 
 STATIC = Path(__file__).resolve().parents[2] / "scenes" / "static" / "camera_stand.toml"
 
@@ -63,7 +69,9 @@ def test_polyhedra_add_blocked_units(tmp_path: Path) -> None:
     both = static_blocked(grid, polyhedra_file=post, cache_dir=tmp_path)
     assert (both >= bench).all() and both.sum() > bench.sum()
     assert len(list(tmp_path.glob("static-*.npy"))) == 2
-    np.testing.assert_array_equal(both, static_blocked(grid, polyhedra_file=post, cache_dir=tmp_path))
+    np.testing.assert_array_equal(
+        both, static_blocked(grid, polyhedra_file=post, cache_dir=tmp_path)
+    )
 
 
 def test_corrupt_cache_is_recomputed(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
