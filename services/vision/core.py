@@ -227,7 +227,10 @@ def detect_image(
     img = as_gray(image)
     calibration = default_calibration(img.shape[1], img.shape[0])
     window = bench_window_px(calibration, cfg.pipeline)
-    ref = calibration_scan([img if reference is None else reference], cfg.pipeline, window)
+    if reference is None:
+        ref = calibration_scan([img], cfg.pipeline, window, expect_empty=False)
+    else:
+        ref = calibration_scan([reference], cfg.pipeline, window)
     finder = RegionFinder(calibration, cfg.pipeline)
     detections = describe(segment(img, ref, cfg.pipeline), finder, rec)
     return detections, time.perf_counter() - start

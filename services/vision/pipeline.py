@@ -232,7 +232,11 @@ def bench_window_px(calibration: PixelMapping, cfg: PipelineConfig) -> int:
 
 
 def calibration_scan(
-    frames: Sequence[npt.ArrayLike], cfg: PipelineConfig, window_px: int
+    frames: Sequence[npt.ArrayLike],
+    cfg: PipelineConfig,
+    window_px: int,
+    *,
+    expect_empty: bool = True,
 ) -> Reference:
     """§5.2: an initial scan gives the reference (the empty bench) and the noise level.
 
@@ -243,6 +247,13 @@ def calibration_scan(
     level, so the object is seen from the first frame instead of becoming part of the
     bench.  The noise level is the largest dark-pixel count any scan frame still shows on
     the rest (the §3.4 background noise).
+
+    Args:
+        frames: the scan.
+        cfg: pipeline settings.
+        window_px: see `bench_window_px`.
+        expect_empty: False for a lone image with objects in it (`detect` without a
+            reference): the repair is then the method, not a warning.
 
     Raises:
         ValueError: no frames, or frames of different sizes.
@@ -260,7 +271,8 @@ def calibration_scan(
     occupied = segment(image, Reference(image=bench, black_level=cfg.black_level), cfg)
     occupied = cv2.dilate(occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     if occupied.any():
-        log.warning(
+        log.log(
+            logging.WARNING if expect_empty else logging.DEBUG,
             "calibration scan: %d px were not empty bench; the bench level around them is used",
             int(np.count_nonzero(occupied)),
         )
