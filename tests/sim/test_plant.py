@@ -315,3 +315,15 @@ def test_tail_balances_the_horizontal_arm_and_not_the_vertical_one() -> None:
     folded = Plant(quiet(start_deg=(0.0, 90.0, 90.0))).tilt_moment_nm
     assert abs(park) < 0.1
     assert vertical < folded < -1.0  # the tail pulls back; the folded forearm offsets a little
+
+
+def test_steps_are_split_into_physics_sub_steps() -> None:
+    a, b = Plant(quiet()), Plant(quiet())
+    for plant in (a, b):
+        plant.set_dacs((0xC0, 0xA0, 0x90))
+    a.step(0.0025)  # three sub-steps of 0.833 ms
+    b.step(0.0)
+    assert a.t_s == pytest.approx(0.0025) and b.t_s == 0.0
+    for _ in range(3):
+        b.step(0.0025 / 3)
+    np.testing.assert_allclose(a.q_deg, b.q_deg, atol=1e-12)

@@ -5,6 +5,7 @@ Run with ``-s`` to see the tables (they are also in sim/PLANT.md, from bench/sim
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -94,3 +95,25 @@ def test_shoulder_and_elbow_speeds_do_not_depend_on_the_base() -> None:
         for q1 in (-90.0, 0.0, 90.0)
     ]
     assert max(speeds) - min(speeds) < 0.5
+
+
+def test_steady_current_is_the_friction_torque_over_the_torque_constant() -> None:
+    """§8.4ii: at constant velocity the motor current carries the friction torque (Fc + b·ω)."""
+    from sim.plant import Plant
+
+    v_deg_s, i_a = steady_velocity(PARAMS, (-60.0, 0.0, 180.0), joint=0, code=0xB0)
+    friction = PARAMS.friction[0]
+    tilt_nm = abs(Plant(dataclasses.replace(PARAMS, start_deg=(0.0, 0.0, 180.0))).tilt_moment_nm)
+    torque_nm = (
+        friction.coulomb_nm
+        + PARAMS.base_load.per_nm * tilt_nm
+        + friction.viscous_nm_s_per_rad * math.radians(v_deg_s)
+    )
+    motor = PARAMS.motors[0]
+    assert i_a == pytest.approx(
+        torque_nm / (motor.gear_ratio * motor.torque_constant_nm_per_a), rel=0.02
+    )
+    # and the voltage balance of §8.4ii: V = R·i + k·N·ω
+    volts = PARAMS.amplifier.motor_volts(0xB0)
+    back_emf = motor.torque_constant_nm_per_a * motor.gear_ratio * math.radians(v_deg_s)
+    assert volts == pytest.approx(motor.resistance_ohm * i_a + back_emf, rel=1e-3)
