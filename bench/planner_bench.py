@@ -17,7 +17,8 @@ Processor's job in the cell) are reported separately.  The machine is shared wit
 other engineers' test runs (load average 10–20 on 2 cores), so wall time is meaningless:
 every figure is CPU time of the planning thread (`time.thread_time`), each query is run
 three times and the fastest run counts.  OMPL gets RRTConnect with a 1 s
-budget, then PathSimplifier.simplifyMax; its time is CPU time of planning + simplifying
+budget, then PathSimplifier.simplifyMax, three times per query (RRT is random): the run
+with the median L1 is compared; its time is CPU time of planning + simplifying
 (the same clock as our "whole plan CPU ms" column: feasibility + search + smoothing).
 
 Dissertation (§6.6): global planner 1.4 s per path (2-D slices in joint space), local
@@ -142,6 +143,10 @@ def ompl_plan(
     ), dt
 
 
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
 def bench_scene(
     name: str, step: float, n_queries: int, with_ompl: bool, rows: list[str], verbose: bool = False
 ) -> dict[str, float]:
@@ -174,7 +179,8 @@ def bench_scene(
         cpu_ms.append(min(cpu))
         if verbose:
             print(
-                f"    {np.round(q, 1).tolist()}: {ours_ms[-1]:.2f} ms, {runs[0].expanded} expanded, "
+                f"    {np.round(q, 1).tolist()}: {ours_ms[-1]:.2f} ms, "
+                f"{runs[0].expanded} expanded, "
                 f"L1 {l1_deg(runs[0].path_deg):.0f}",
                 file=sys.stderr,
             )
@@ -182,26 +188,27 @@ def bench_scene(
         ours = runs[0].path_deg
         touched += touches(ours, exact)
         if with_ompl:
-            theirs, dt = ompl_plan(world.blocked, grid, q)
-            if theirs is None:
+            tries = [
+                ompl_plan(world.blocked, grid, q) for _ in range(3)
+            ]  # RRT is random: median run
+            tries = sorted((t for t in tries if t[0] is not None), key=lambda t: l1_deg(t[0]))
+            if not tries:
                 continue
+            theirs, dt = tries[len(tries) // 2]
             ompl_ms.append(1e3 * dt)
-            ompl_touched += touches(theirs, exact)
+            ompl_touched += sum(touches(t[0], exact) for t in tries)
             a, b = l1_deg(ours), l1_deg(theirs)
             ratio.append(a / b if b > 0 else 1.0)
             wins += a <= b + 1e-6
-    med = float(np.median(ours_ms)) if ours_ms else float("nan")
+    med = _median(ours_ms)
+    worst = max(ours_ms, default=float("nan"))
     line = (
         f"| {name} | {step:g}° | {1e3 * (t1 - t0):.0f} | {len(ours_ms)} | {med:.2f} | "
-        f"{float(np.median(cpu_ms)) if cpu_ms else float('nan'):.2f} | "
-        f"{max(ours_ms, default=float('nan')):.1f} | {float(np.median(feas_ms)) if feas_ms else float('nan'):.1f} "
-        f"| {touched} |"
+        f"{_median(cpu_ms):.2f} | {worst:.1f} | {_median(feas_ms):.1f} | {touched} |"
     )
     if with_ompl:
-        line += (
-            f" {float(np.median(ompl_ms)) if ompl_ms else float('nan'):.1f} | "
-            f"{float(np.median(ratio)) if ratio else float('nan'):.2f} | {wins}/{len(ratio)} | {ompl_touched} |"
-        )
+        wins_text = f"{wins}/{len(ratio)}"
+        line += f" {_median(ompl_ms):.1f} | {_median(ratio):.2f} | {wins_text} | {ompl_touched} |"
     rows.append(line)
     return {"median_ms": med, "failed": failed}
 
@@ -225,7 +232,8 @@ def bench_replan(step: float, rows: list[str]) -> None:
     rows.append(
         f"| re-plan after the obstacle moved | {step:g}° | C-space {1e3 * (t1 - t0):.0f} ms"
         f"{' (cached)' if step < 5 else ''} | new world + plan {1e3 * (t2 - t1):.1f} ms "
-        f"(feasibility {result.timings_ms['feasibility']:.1f}, search {result.timings_ms['search']:.1f}, "
+        f"(feasibility {result.timings_ms['feasibility']:.1f}, "
+        f"search {result.timings_ms['search']:.1f}, "
         f"smoothing {result.timings_ms['smoothing']:.1f}) | 1.4 s |"
     )
 
@@ -238,7 +246,8 @@ def bench_local(rows: list[str]) -> None:
         t0 = time.thread_time()
         try:
             result = planner.plan([scene.task.start_deg, scene.task.goal_deg])
-            ok = f"L1 {result.l1_deg:.0f}°, touches: {touches(result.path_deg, [*static_obstacles(), *scene.obstacles])}"
+            hit = touches(result.path_deg, [*static_obstacles(), *scene.obstacles])
+            ok = f"L1 {result.l1_deg:.0f}°, touches: {hit}"
         except (NoPath, Infeasible) as err:
             ok = f"no path ({err})"
         rows.append(
@@ -259,7 +268,8 @@ def main() -> int:
 
         ou.setLogLevel(ou.LOG_ERROR)
     header = (
-        "| scene | grid | static load ms | plans | ours median ms | whole plan ms | ours max ms | feasibility ms | ours touching |"
+        "| scene | grid | static load ms | plans | ours median ms | whole plan ms | ours max ms "
+        "| feasibility ms | ours touching |"
         + (
             ""
             if args.no_ompl
@@ -274,7 +284,8 @@ def main() -> int:
             bench_scene(name, step, args.queries, not args.no_ompl, rows, args.verbose)
     print("\n".join(rows))
     print(
-        "\ndissertation: global 1.4 s per path, local 3 s (§6.6); targets: < 5 ms at 5°, < 300 ms at 1°\n"
+        "\ndissertation: global 1.4 s per path, local 3 s (§6.6); "
+        "targets: < 5 ms at 5°, < 300 ms at 1°\n"
     )
     other = ["| what | grid | ours | | dissertation |", "|---|---|---|---|---|"]
     for step in steps:

@@ -192,7 +192,9 @@ def shortcut(
     rng = np.random.default_rng(seed)
     misses = 0
     for _ in range(rounds):
-        if len(best) < 3 or misses >= 2:  # a straight segment cannot shorten; or nothing left to gain
+        if (
+            len(best) < 3 or misses >= 2
+        ):  # a straight segment cannot shorten; or nothing left to gain
             break
         seg_cost = norm(np.diff(best, axis=0))
         cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
@@ -216,7 +218,56 @@ def shortcut(
         keep = np.concatenate([[True], np.any(np.abs(np.diff(best, axis=0)) > 1e-9, axis=1)])
         best = best[keep]
         best_cost = cost(best)
-    return best
+    return _pull_vertices(best, blocked, grid, norm)
+
+
+def _pull_vertices(
+    path: FloatArray,
+    blocked: BoolArray,
+    grid: JointGrid,
+    norm: Callable[[FloatArray], FloatArray],
+    rounds: int = 4,
+) -> FloatArray:
+    """Move each interior vertex part of the way towards the chord of its neighbours, where
+    both new segments stay CLEAR and the cost falls (all vertices and fractions at once)."""
+    fractions = np.array([1.0, 0.75, 0.5, 0.25, 0.1])
+    p = path.copy()
+    for _ in range(rounds):
+        if len(p) < 3:
+            break
+        a, v, b = p[:-2], p[1:-1], p[2:]
+        target = (a + b) / 2
+        cand = v[:, None, :] + fractions[None, :, None] * (target - v)[:, None, :]  # (m, f, 3)
+        m, f = cand.shape[:2]
+        old = norm(v - a) + norm(b - v)
+        new = (
+            norm((cand - a[:, None]).reshape(-1, 3)) + norm((b[:, None] - cand).reshape(-1, 3))
+        ).reshape(m, f)
+        gain = old[:, None] - new
+        flat = cand.reshape(-1, 3)
+        ok = gain.ravel() > 1e-6
+        if ok.any():
+            aa = np.repeat(a, f, axis=0)[ok]
+            bb = np.repeat(b, f, axis=0)[ok]
+            ok[ok] = segments_clear(blocked, grid, aa, flat[ok]) & segments_clear(
+                blocked, grid, flat[ok], bb
+            )
+        ok = ok.reshape(m, f)
+        if not ok.any():
+            break
+        # Odd and even vertices take turns, so two neighbours never move against each other.
+        changed = False
+        for parity in (0, 1):
+            for i in range(parity, m, 2):
+                if ok[i].any():
+                    j = int(np.argmax(np.where(ok[i], gain[i], -np.inf)))
+                    p[i + 1] = cand[i, j]
+                    changed = True
+            if parity == 0 and changed:
+                break  # re-evaluate with the moved vertices before the odd ones move
+        if not changed:
+            break
+    return p
 
 
 def intermediate(

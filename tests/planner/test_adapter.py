@@ -62,6 +62,7 @@ def test_section_8_7_rule_tests(capsys: pytest.CaptureFixture[str]) -> None:
     )  # "in towards 90° until 50°"
     t_text_ii = motion_time_s(text_ii, TIMING, stops=[])
     adapted_ii = apply_rules(orig_ii, free, GRID, TIMING)
+    rule_ii = np.round(adapted_ii.path_deg[1], 1).tolist() if adapted_ii.applied else "rejected"
     with capsys.disabled():
         print("\n§8.7 rule tests: ours (time model) vs dissertation (three RM-501s, measured)")
         print(
@@ -74,7 +75,7 @@ def test_section_8_7_rule_tests(capsys: pytest.CaptureFixture[str]) -> None:
         )
         print(
             f"  (ii) elbow at 180°  {t_orig_ii:.2f} s → text path via [0,50,90] {t_text_ii:.2f} s; "
-            f"rule via {np.round(adapted_ii.path_deg[1], 1).tolist() if adapted_ii.applied else 'rejected'} "
+            f"rule via {rule_ii} "
             f"{adapted_ii.time_after_s:.2f} s   | 1.94 → 1.74 s, 10 %"
         )
     assert t_mod_i < t_orig_i

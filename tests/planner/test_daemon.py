@@ -1,4 +1,4 @@
-"""The planner daemon on a real zenoh router: transfers in, TASK → TASK-RESULT, loci out, re-plans."""
+"""The planner daemon on a real zenoh router: transfers in, TASK → TASK-RESULT, loci out."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ from services.planner.world import WorldModel
 GRID = JointGrid(5.0)
 TIMEOUT_S = 10.0
 SETTLE_S = 0.5
-"""Transfers and the TASK travel on different sessions: give the router time to deliver them in order."""
+"""Transfers and the TASK travel on different sessions: time for the router to deliver both."""
 
 
 @pytest.fixture(scope="module")

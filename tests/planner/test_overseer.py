@@ -87,7 +87,7 @@ async def test_repeated_task_learns_lut_changes() -> None:
                 )  # non-vital, optimum table so far
                 last = len(first.moves) - 1
 
-                # Repetition 1: the elbow's drive starts positive in both task moves → an irrelevant stop.
+                # Repetition 1: the elbow starts positive in both task moves → an irrelevant stop.
                 for move, t in ((0, 1.0), (via_move + 1, 2.0)):
                     await controller.send(
                         "planner",

@@ -113,11 +113,13 @@ def test_section_6_6_example_around_the_point_object(
     with capsys.disabled():
         print("\n§6.6 around the point object (0, 210, 50), 5° grid")
         print(
-            f"  ours:         {len(path)} via points, L1 {result.l1_deg:.0f}°, max-joint {result.max_joint_deg:.0f}°, "
+            f"  ours:         {len(path)} via points, L1 {result.l1_deg:.0f}°, "
+            f"max-joint {result.max_joint_deg:.0f}°, "
             f"least clearance {ours_gap.min():.1f} mm, search {result.timings_ms['search']:.1f} ms"
         )
         print(
-            f"  dissertation: {len(DISSERTATION_6_6)} configurations, L1 {theirs_l1:.0f}°, least clearance under "
+            f"  dissertation: {len(DISSERTATION_6_6)} configurations, L1 {theirs_l1:.0f}°, "
+            "least clearance under "
             f"our model {theirs_gap.min():.1f} mm (figs 6.17–6.28; 1.4 s per plan)"
         )
         for p in path:
