@@ -162,17 +162,12 @@ def box_bounds(
     centre = (lo_deg + hi_deg) / 2.0
     elbow, tip = elbow_and_foretip(centre)
     g = part_motion_mm(lo_deg, hi_deg)
-    radii = radii_mm(model)
-    origin = np.zeros_like(elbow)
-    zero = np.zeros(n)
-    links = (
-        (origin, elbow, zero, g[:, 0]),
-        (elbow, tip, g[:, 1], g[:, 2]),
-        (tip, tip, g[:, 2], g[:, 2]),
-    )
-    clear = np.ones(n, dtype=np.bool_)
-    touching = np.zeros(n, dtype=np.bool_)
-    at_centre = np.zeros(n, dtype=np.bool_)
+    # the three parts stacked into one batch of 3n segments (the gripper: a point)
+    a = np.concatenate([np.zeros_like(elbow), elbow, tip])
+    b = np.concatenate([elbow, tip, tip])
+    g0 = np.concatenate([np.zeros(n), g[:, 1], g[:, 2]])
+    g1 = np.concatenate([g[:, 0], g[:, 2], g[:, 2]])
+    radius = np.repeat(radii_mm(model), n)
     # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
     need = (
         GOLDEN_SLACK_FRACTION
@@ -180,20 +175,24 @@ def box_bounds(
         / (REACH_MM + float(g.max()))
     )
     iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
-    for k, (a, b, g0, g1) in enumerate(links):
-        todo = np.ones(n, dtype=np.bool_)
-        if bounding is not None:  # far from the bounding sphere: clear without the search
-            far, _ = segment_distance_bounds(bounding, a, b)
-            todo = far - np.maximum(g0, g1) - radii[k] <= 0.0
-        idx = np.flatnonzero(todo)
-        if idx.size == 0:
-            continue
+    part_clear = np.ones(3 * n, dtype=np.bool_)
+    part_touching = np.zeros(3 * n, dtype=np.bool_)
+    part_at_centre = np.zeros(3 * n, dtype=np.bool_)
+    todo = np.ones(3 * n, dtype=np.bool_)
+    if bounding is not None:  # far from the bounding sphere: clear without the search
+        far, _ = segment_distance_bounds(bounding, a, b)
+        todo = far - np.maximum(g0, g1) - radius <= 0.0
+    idx = np.flatnonzero(todo)
+    if idx.size:
         lower, upper, g_at = moving_segment_bounds(
             obstacle, a[idx], b[idx], g0[idx], g1[idx], iterations
         )
-        clear[idx] &= lower - radii[k] > 0.0
-        touching[idx] |= upper + g_at - radii[k] <= 0.0
-        at_centre[idx] |= upper - radii[k] <= 0.0
+        part_clear[idx] = lower - radius[idx] > 0.0
+        part_touching[idx] = upper + g_at - radius[idx] <= 0.0
+        part_at_centre[idx] = upper - radius[idx] <= 0.0
+    clear = part_clear.reshape(3, n).all(axis=0)
+    touching = part_touching.reshape(3, n).any(axis=0)
+    at_centre = part_at_centre.reshape(3, n).any(axis=0)
     return clear, touching & ~clear, at_centre & ~clear
 
 
