@@ -57,7 +57,11 @@ def main(argv: list[str]) -> int:
         print(f"workcell cspace: {err}", file=sys.stderr)
         return 2
     start = time.perf_counter()
-    blocked = blocked_units(scene.obstacles, grid, method=args.method)
+    try:
+        blocked = blocked_units(scene.obstacles, grid, method=args.method)
+    except ValueError as err:  # a model that cannot represent an obstacle
+        print(f"workcell cspace: {err}", file=sys.stderr)
+        return 2
     elapsed_s = time.perf_counter() - start
     if args.static:
         blocked |= static_blocked(grid)

@@ -382,12 +382,15 @@ def slice_model(obstacle: Obstacle) -> Slice:
     d_min = float(np.linalg.norm(nearest))
     height = float(hi[2] - BENCH_Z_MM)
     if d_min == 0.0:  # the base axis is under the footprint: every base angle
-        return Slice(-180.0, 0.0, 0.0, d_max, height, name=obstacle.name)
+        return Slice(-180.0, 0.0, 0.0, max(d_max, 1e-6), height, name=obstacle.name)
     centre = (lo[:2] + hi[:2]) / 2.0
     phi = math.atan2(centre[1], centre[0])
     rel = np.mod(np.arctan2(corners[:, 1], corners[:, 0]) - phi + np.pi, 2 * np.pi) - np.pi
     t1 = np.degrees(phi + rel)
-    return Slice(float(t1.min()), float(t1.max()), d_min, d_max, height, name=obstacle.name)
+    # a point or a radial line has no width: pad it (outwards, so still conservative)
+    pad = 1e-6
+    t1_lo, t1_hi = float(t1.min()), max(float(t1.max()), float(t1.min()) + pad)
+    return Slice(t1_lo, t1_hi, d_min, max(d_max, d_min + pad), height, name=obstacle.name)
 
 
 def _slices(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:

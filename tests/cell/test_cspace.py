@@ -108,6 +108,14 @@ def test_models_contain_the_obstacle() -> None:
     assert sl.t1_min_deg < 90 < sl.t1_max_deg
 
 
+def test_point_object_in_every_model() -> None:
+    """The §6.6 point object (radius 0): a degenerate footprint still gives a slice model."""
+    point = [Sphere((0.0, 210.0, 50.0), 0.0)]
+    counts = {m: int(blocked_units(point, COARSE, method=m).sum()) for m in METHODS}
+    assert 0 < counts["exact"] == counts["spheres"] <= counts["slices"]
+    _check(point, COARSE, per_axis=4, methods=METHODS)
+
+
 def test_rotating_an_obstacle_about_z_shifts_the_units() -> None:
     """An upright cylinder turned by one step about the base axis blocks the same units, shifted."""
     grid = JointGrid(10.0)
