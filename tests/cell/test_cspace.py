@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.cspace import METHODS, blocked_units, enclosing_sphere, slice_model
+from cell.cspace import METHODS, blocked_units, enclosing_sphere, part_motion_mm, slice_model
 from cell.grid import JointGrid
 from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Sphere
 from cell.reference import sampled_blocked_units
-from cell.robot import RobotModel
+from cell.robot import RobotModel, link_points
 from cell.scene import load_scene
 
 log = logging.getLogger(__name__)
@@ -125,3 +125,26 @@ def test_rotating_an_obstacle_about_z_shifts_the_units() -> None:
     two = blocked_units([Cylinder((r * np.cos(a[1]), r * np.sin(a[1])), 60, 140)], grid)
     assert one.sum() > 0
     np.testing.assert_array_equal(one[:-1], two[1:])
+
+
+def test_motion_bound_holds_for_every_point_of_the_arm() -> None:
+    """part_motion_mm bounds the displacement of every link point over its joint box,
+    linearly along each link (the property the exact transform rests on)."""
+    rng = np.random.default_rng(42)
+    n = 4000
+    lo_lim, hi_lim = np.array([-150.0, -30.0, 90.0]), np.array([150.0, 110.0, 180.0])
+    half = rng.uniform(0.0, [8.0, 8.0, 8.0], size=(n, 3))
+    centre = rng.uniform(lo_lim, hi_lim, size=(n, 3))
+    lo, hi = np.maximum(centre - half, lo_lim), np.minimum(centre + half, hi_lim)
+    centre = (lo + hi) / 2.0
+    q = rng.uniform(lo, hi)  # one configuration in each box
+    corner = np.where(rng.integers(0, 2, size=(n, 3)) == 1, lo, hi)  # and one corner
+    g = part_motion_mm(lo, hi)
+    t = np.linspace(0.0, 1.0, 21)
+    for other in (q, corner):
+        p_c, p_q = link_points(centre, per_link=20), link_points(other, per_link=20)
+        moved = np.linalg.norm(p_q - p_c, axis=2)  # (n, 41): upper arm 0..19, forearm 20..40
+        upper_bound = t[:20][None, :] * g[:, 0:1]
+        fore_bound = (1 - t)[None, :] * g[:, 1:2] + t[None, :] * g[:, 2:3]
+        assert np.all(moved[:, :20] <= upper_bound + 1e-9)
+        assert np.all(moved[:, 20:] <= fore_bound + 1e-9)
