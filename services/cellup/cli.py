@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.messages import Task
@@ -89,15 +90,15 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
     )
-    async with Cell(options) as cell:
-        try:
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(wait_for_signals(), name="up.signals")
-                tg.create_task(cell.run_tasks(tasks), name="up.tasks")
-                if args.duration is not None:
-                    tg.create_task(_stop_after(args.duration), name="up.duration")
-        except* Shutdown:
-            cell.console.line("cell", "shutting down")
+    cell = Cell(options)
+    try:
+        # Signals are watched from the very start, so a SIGTERM while the daemons are still
+        # starting stops them too (the Cell's exit stops whatever it had started).
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(wait_for_signals(), name="up.signals")
+            tg.create_task(_run_cell(cell, tasks, args.duration), name="up.cell")
+    except* Shutdown:
+        cell.console.line("cell", "stopped")
     report = cell.report()
     if args.report:
         args.report.write_text(json.dumps(report, indent=2, default=str))
@@ -110,9 +111,17 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
     return report
 
 
-async def _stop_after(duration_s: float) -> None:
-    await asyncio.sleep(duration_s)
-    raise Shutdown
+async def _run_cell(
+    cell: Cell, tasks: Sequence[tuple[float, Task]], duration_s: float | None
+) -> None:
+    """Start the cell, send the scenario's tasks, and stop after `duration_s` (None: never)."""
+    async with cell:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(cell.run_tasks(tasks), name="up.tasks")
+            if duration_s is not None:
+                await asyncio.sleep(duration_s)
+                raise Shutdown
+            await asyncio.Event().wait()
 
 
 def main(argv: list[str]) -> int:

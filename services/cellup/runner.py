@@ -223,7 +223,7 @@ class Cell:
         """The controller first, so it parks and zeroes its DACs while the sim still answers;
         then the bridge; then planner, vision and sim together."""
         children = self.supervisor.children
-        codes = {
+        codes: dict[str, int | None] = {
             n: await self.supervisor.stop(n) for n in ("controller", "bridge") if n in children
         }
         rest = [n for n in ("planner", "vision", "sim") if n in children]

@@ -1,8 +1,14 @@
 """A small process supervisor: each daemon a child in its own process group.
 
-Why process groups: a daemon may start helpers (socat, a thread pool, a pty emulator);
-signalling the group reaches all of them, so Ctrl-C never leaves orphans.  Stopping
-sends SIGTERM to the group, waits `stop_timeout_s`, then SIGKILLs it.
+Why process groups: a daemon may start helpers (a pty emulator, a thread pool);
+signalling the group reaches all of them.  Why a group of its own: a Ctrl-C in the
+terminal reaches only `workcell up`, which then stops the daemons in a safe order (the
+controller first, so it parks while the sim still answers).  Stopping sends SIGTERM to
+the group, waits `stop_timeout_s`, then SIGKILLs it.
+
+And if the supervisor itself is killed outright (SIGKILL, a crash), each child gets
+SIGTERM from the kernel (Linux `PR_SET_PDEATHSIG`, set by a two-line launcher before
+the daemon's own interpreter starts), so nothing is left running either way.
 """
 
 from __future__ import annotations
@@ -23,9 +29,26 @@ LineSink = Callable[[str, str], None]
 """Receives (child name, one line of its output)."""
 
 
+_PR_SET_PDEATHSIG = 1
+_GUARD = (
+    "import ctypes, os, signal, sys\n"
+    "if sys.platform.startswith('linux'):\n"
+    f"    ctypes.CDLL(None, use_errno=True).prctl({_PR_SET_PDEATHSIG}, signal.SIGTERM)\n"
+    "if os.getppid() != int(sys.argv[1]):\n"  # the supervisor died before prctl took effect
+    "    sys.exit(1)\n"
+    "os.execv(sys.argv[2], sys.argv[2:])\n"
+)
+"""Runs in the fresh child before exec: no threads yet, so prctl is safe (unlike preexec_fn)."""
+
+
 def workcell_argv(argv: Sequence[str]) -> list[str]:
     """The full command line that runs `workcell ARGV...` with this interpreter."""
     return [sys.executable, "-m", "services.cli", *argv]
+
+
+def guarded(argv: Sequence[str]) -> list[str]:
+    """`argv` behind the launcher that asks for SIGTERM when this process dies."""
+    return [sys.executable, "-c", _GUARD, str(os.getpid()), *argv]
 
 
 @dataclass(slots=True)
@@ -81,7 +104,7 @@ class Supervisor:
             child = self.children[name] = Child(name, list(argv))
         child.argv = list(argv)
         child.process = await asyncio.create_subprocess_exec(
-            *child.argv,
+            *guarded(child.argv),
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.STDOUT,

@@ -100,3 +100,40 @@ async def test_restart_after_a_kill() -> None:
         await lines.wait_for("ready again")
         assert sup.children["p"].running
     assert sup.children["p"].exits == [-signal.SIGKILL, 0]
+
+
+SUPERVISOR_THEN_HANG = """
+import asyncio, sys
+from services.cellup.supervisor import Supervisor
+
+CHILD = "import os, time; print('pid', os.getpid(), flush=True); time.sleep(60)"
+
+async def main():
+    sup = Supervisor(lambda name, line: print(name, line, flush=True))
+    await sup.start("child", [sys.executable, "-c", CHILD])
+    await asyncio.sleep(60)
+
+asyncio.run(main())
+"""
+
+
+async def test_children_go_when_the_supervisor_is_killed_outright() -> None:
+    parent = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", SUPERVISOR_THEN_HANG, stdout=asyncio.subprocess.PIPE
+    )
+    assert parent.stdout is not None
+    async with asyncio.timeout(20):
+        line = (await parent.stdout.readline()).decode()
+    child = int(line.split()[-1])
+    assert _alive(child)
+    gone = asyncio.Event()
+    pidfd = os.pidfd_open(child)  # readable once the child has exited
+    asyncio.get_running_loop().add_reader(pidfd, gone.set)
+    try:
+        parent.kill()  # SIGKILL: no clean-up code of the supervisor runs
+        await parent.wait()
+        async with asyncio.timeout(10):
+            await gone.wait()
+    finally:
+        asyncio.get_running_loop().remove_reader(pidfd)
+        os.close(pidfd)

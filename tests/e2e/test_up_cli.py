@@ -8,6 +8,8 @@ import os
 import re
 import signal
 import sys
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 import pytest
@@ -26,15 +28,62 @@ def _alive(pid: int) -> bool:
         return f.read().split()[2] != "Z"
 
 
+class Up:
+    """A running `workcell up` and the lines it printed."""
+
+    def __init__(self, process: asyncio.subprocess.Process) -> None:
+        self.process = process
+        self.lines: list[str] = []
+        self.pids: dict[str, int] = {}
+
+    async def read_until(self, text: str, timeout_s: float) -> None:
+        """Read the console until a line contains `text`."""
+        assert self.process.stdout is not None
+        try:
+            async with asyncio.timeout(timeout_s):
+                async for raw in self.process.stdout:
+                    line = raw.decode(errors="replace").rstrip()
+                    self.lines.append(line)
+                    started = re.search(r"started (\w+) \(pid (\d+)\)", line)
+                    if started:
+                        self.pids[started.group(1)] = int(started.group(2))
+                    if text in line:
+                        return
+        except TimeoutError:
+            raise AssertionError(
+                f"no {text!r} in {timeout_s:g} s:\n" + "\n".join(self.lines[-30:])
+            ) from None
+        raise AssertionError(f"workcell up ended before {text!r}:\n" + "\n".join(self.lines[-30:]))
+
+    async def terminate(self, timeout_s: float = 60) -> tuple[int, str]:
+        """SIGTERM, then the exit status and the rest of the output."""
+        assert self.process.stdout is not None
+        self.process.send_signal(signal.SIGTERM)
+        async with asyncio.timeout(timeout_s):
+            rest = (await self.process.stdout.read()).decode(errors="replace")
+            return await self.process.wait(), rest
+
+
+@asynccontextmanager
+async def workcell_up(*args: str) -> AsyncIterator[Up]:
+    process = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "services.cli", "up", "--scenario", str(SHORT_DEMO), *args,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    up = Up(process)
+    try:
+        yield up
+    finally:
+        if process.returncode is None:  # a failed test: the daemons go with it (PDEATHSIG)
+            process.kill()
+            await process.wait()
+        for name, pid in up.pids.items():
+            assert not _alive(pid), f"{name} (pid {pid}) survived workcell up"
+
+
 async def test_up_console_report_and_clean_sigterm(tmp_path: Path) -> None:
     report_path, plot_path = tmp_path / "report.json", tmp_path / "trace.png"
-    up = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "services.cli",
-        "up",
-        "--scenario",
-        str(SHORT_DEMO),
+    args = (
         "--no-calibrate",
         "--report",
         str(report_path),
@@ -42,42 +91,25 @@ async def test_up_console_report_and_clean_sigterm(tmp_path: Path) -> None:
         str(plot_path),
         "--cell",
         "e2e-up",
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.STDOUT,
-        start_new_session=True,
     )
-    assert up.stdout is not None
-    lines: list[str] = []
-    pids: dict[str, int] = {}
-    async with asyncio.timeout(60):
-        async for raw in up.stdout:
-            line = raw.decode(errors="replace").rstrip()
-            lines.append(line)
-            started = re.search(r"started (\w+) \(pid (\d+)\)", line)
-            if started:
-                pids[started.group(1)] = int(started.group(2))
-            if "new trajectory locus" in line:
-                break
-    assert {"router", "sim", "vision", "planner", "controller"} <= set(pids), lines[-20:]
-    console = "\n".join(lines)
-    for expected in (
-        "sim is UP",
-        "vision is UP",
-        "planner is UP",
-        "controller is UP",
-        "all daemons up",
-        "operator → planner",
-        "task",
-    ):
-        assert expected in console, f"console lacks {expected!r}"
-    up.send_signal(signal.SIGTERM)
-    async with asyncio.timeout(60):
-        rest = (await up.stdout.read()).decode(errors="replace")
-        assert await up.wait() == 0, rest[-3000:]
-    assert "stopped: controller=0" in rest, rest[-3000:]
-    for name, pid in pids.items():
-        assert not _alive(pid), f"{name} (pid {pid}) survived workcell up"
+    async with workcell_up(*args) as up:
+        await up.read_until("new trajectory locus", 60)
+        assert {"router", "sim", "vision", "planner", "controller"} <= set(up.pids)
+        console = "\n".join(up.lines)
+        for expected in ("sim is UP", "vision is UP", "planner is UP", "controller is UP",
+                         "all daemons up", "operator → planner", "task 1"):  # fmt: skip
+            assert expected in console, f"console lacks {expected!r}"
+        status, rest = await up.terminate()
+        assert status == 0, rest[-3000:]
+        assert "stopped: controller=0" in rest, rest[-3000:]
     report = json.loads(report_path.read_text())
     assert {"replans", "moves", "collisions"} <= set(report)
     assert report["collisions"] == []
     assert plot_path.read_bytes().startswith(b"\x89PNG")
+
+
+async def test_sigterm_while_the_daemons_are_starting() -> None:
+    async with workcell_up("--no-calibrate", "--cell", "e2e-up-early") as up:
+        await up.read_until("started controller", 60)  # the daemons are not up yet
+        status, rest = await up.terminate()
+        assert status == 0, rest[-3000:]
