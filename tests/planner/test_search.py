@@ -48,8 +48,9 @@ def check_chain(blocked: np.ndarray, path: np.ndarray) -> None:
     assert np.abs(np.diff(path, axis=0)).max(initial=0) <= 1, "a move is not to a 26-neighbour"
 
 
+@pytest.mark.parametrize("merge", [False, True], ids=["buckets", "merged-batches"])
 @pytest.mark.parametrize("metric", [Metric.L1, Metric.TIME])
-def test_cost_equals_brute_force_on_small_grids(metric: Metric) -> None:
+def test_cost_equals_brute_force_on_small_grids(metric: Metric, merge: bool) -> None:
     rng = np.random.default_rng(42)
     found = missing = 0
     for _ in range(60):
@@ -67,7 +68,10 @@ def test_cost_equals_brute_force_on_small_grids(metric: Metric) -> None:
                 search(blocked, start, goal, 5.0, cost)
             continue
         found += 1
-        r = search(blocked, start, goal, 5.0, cost)
+        batching = (
+            {"merge_after": 0, "min_batch": 64, "f_slack": 3} if merge else {"merge_after": 10**9}
+        )
+        r = GridSearch(blocked, 5.0, cost, **batching).search(start, goal)  # type: ignore[arg-type]
         assert r.cost == pytest.approx(ref, abs=1e-9)
         assert tuple(r.path_idx[0]) == start and tuple(r.path_idx[-1]) == goal
         check_chain(blocked, r.path_idx)
