@@ -47,26 +47,27 @@ class JointConfig:
         prop_band_counts: K of fig 3.17: proportional control only within ±K counts.
         kp: drive (fraction of full) per count of error in the proportional region.
         kd: drive per count-per-period of change of error in the proportional region.
-        switch_band_counts: width of the linear band across the switching curve.
+        speed_band: speed above the switching curve, as a fraction of full speed, that
+            gives full reverse (the reverse is proportional below that).
         min_drive: least drive in the proportional region outside the dead band (friction).
         ki_per_count_s: integral gain inside the proportional band (gravity, load friction).
         bias_max: clamp on the integral term (fraction of full drive).
         dac_sign: +1 if a positive DAC drive moves the joint positive (clockwise / up, §3.6).
     """
 
-    max_speed_deg_s: float = 60.0
-    decel_deg_s2: float = 300.0
+    max_speed_deg_s: float = 72.0
+    decel_deg_s2: float = 600.0
     prop_band_counts: float = 40.0
     kp: float = 0.01
     kd: float = 0.05
-    switch_band_counts: float = 20.0
+    speed_band: float = 0.25
     min_drive: float = 0.03
     ki_per_count_s: float = 0.1
     bias_max: float = 0.3
     dac_sign: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_deg_s", "decel_deg_s2", "prop_band_counts", "switch_band_counts"):
+        for name in ("max_speed_deg_s", "decel_deg_s2", "prop_band_counts", "speed_band"):
             _positive(self, name)
         if self.ki_per_count_s < 0 or not 0 <= self.bias_max < 1:
             raise ValueError("ki_per_count_s must be >= 0 and bias_max in [0, 1)")
@@ -80,7 +81,8 @@ class JointConfig:
             prop_band_counts=self.prop_band_counts,
             kp=self.kp,
             kd=self.kd,
-            switch_band_counts=self.switch_band_counts,
+            full_speed_cpp=self.max_speed_deg_s * counts_per_deg * period_s,
+            speed_band=self.speed_band,
             min_drive=self.min_drive,
             dead_band_counts=goal_tol_counts / 2.0,
         )
@@ -104,8 +106,8 @@ class ServoConfig:
     settle_cpp: float = 1.0
     joints: tuple[JointConfig, JointConfig, JointConfig] = (
         JointConfig(),
-        JointConfig(),
-        JointConfig(),
+        JointConfig(kd=0.1),  # more damping: gravity and the spring pull the shoulder
+        JointConfig(max_speed_deg_s=88.0),  # the elbow's 250:1 gearbox (sim/params.py)
     )
 
     def __post_init__(self) -> None:

@@ -4,10 +4,15 @@ A table maps (position error e, change of error per period δe) to a drive in [-
 (±1 = full drive, 0 = the DAC's zero 0x80).  For a target ahead (e > 0):
 
 * far from the target, full drive towards it, until the *switching region*: the
-  stopping distance under full reverse, s²/(2a) with s = −δe the speed of approach,
-  reaches the remaining distance |e| − K;
-* through the switching region, full reverse (a narrow linear band of
-  `switch_band_counts` smooths the switch so that the table does not chatter);
+  speed of approach s = −δe reaches the switching curve v(e) = √(2a(|e| − K)), the
+  speed from which the joint just stops at the edge of the proportional band;
+* through the switching region, reverse drive: the curve's own drive (the plant is
+  close to a velocity source, drive ≈ speed / full speed) less (s − v(e)) /
+  `speed_band`, so a joint well above the curve gets full reverse and one on it
+  follows it down.  The 1990 table switched to full reverse outright; at 100 Hz
+  against the sim's plant, which brakes seven times harder under full reverse than
+  a gentle curve assumes, that chatters between ±full drive (±3 A) all the way down,
+  so the reverse is proportional here;
 * inside |e| ≤ K, proportional control only: kp·e + kd·δe, with a minimum drive
   that overcomes static friction outside the goal dead band.
 
@@ -19,8 +24,10 @@ Strategic variants (§7.3), built from the same law:
 
 * **optimum**: the law above;
 * **irrelevant stop** (the joint restarts in the same direction): the switching
-  curve aims at a creep speed instead of zero, s² − s_c² = 2a(|e| − K), and a preset
-  output `creep` is kept at zero error, so the joint slows but never stops;
+  curve aims at a creep speed instead of zero, v² = s_c² + 2a(|e| − K), and a preset
+  output `creep` is kept at zero error, so the joint slows but never stops; past the
+  point the creep ramps down to nothing over `overshoot_counts` (it holds there, without
+  the optimum table's hard pull back, until the move ends);
 * **irregular stop** (the joint restarts in the opposite direction): the law scaled
   by a low `gain` (drive and assumed deceleration), so the joint moves slowly and
   never quite reaches the non-vital destination.
@@ -60,7 +67,9 @@ class LawParams:
         prop_band_counts: K, the half-width of the proportional region.
         kp: drive per count of error inside the proportional region.
         kd: drive per count-per-period of δe inside the proportional region.
-        switch_band_counts: width of the linear band across the switching curve.
+        full_speed_cpp: the joint's speed at full drive, counts per period.
+        speed_band: speed excess over the curve, as a fraction of full speed, that
+            gives full reverse.
         min_drive: smallest drive inside the proportional region (static friction).
         dead_band_counts: no drive within this error (half the goal tolerance).
         drive_max: largest drive (1 = full; <1 for a slow move or a low-gain table).
@@ -73,7 +82,8 @@ class LawParams:
     prop_band_counts: float
     kp: float
     kd: float
-    switch_band_counts: float
+    full_speed_cpp: float
+    speed_band: float = 0.25
     min_drive: float = 0.0
     dead_band_counts: float = 2.0
     drive_max: float = 1.0
@@ -82,7 +92,7 @@ class LawParams:
     overshoot_counts: float = 80.0
 
     def __post_init__(self) -> None:
-        for name in ("decel_cpp2", "prop_band_counts", "switch_band_counts"):
+        for name in ("decel_cpp2", "prop_band_counts", "full_speed_cpp", "speed_band"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.drive_max <= 1:
@@ -98,12 +108,11 @@ def law(params: LawParams, e: FloatArray, de: FloatArray) -> FloatArray:
     sign = np.where(e >= 0.0, 1.0, -1.0)
     ae = np.abs(e)
     approach = -de * sign  # speed towards the target, counts per period
-    s_end = params.creep_speed_cpp
-    stop_counts = np.where(approach > 0.0, np.maximum(approach**2 - s_end**2, 0.0), 0.0) / (
-        2.0 * params.decel_cpp2
-    )
-    margin = ae - params.prop_band_counts - stop_counts
-    far = np.clip(margin / params.switch_band_counts, -1.0, 1.0) * sign
+    to_go = np.maximum(ae - params.prop_band_counts, 0.0)
+    curve = np.sqrt(params.creep_speed_cpp**2 + 2.0 * params.decel_cpp2 * to_go)
+    v_full = params.full_speed_cpp
+    far = np.clip(curve / v_full - (approach - curve) / (params.speed_band * v_full), -1.0, 1.0)
+    far = far * sign
     near = params.kp * e + params.kd * de
     near = np.where(
         ae > params.dead_band_counts,
@@ -112,8 +121,10 @@ def law(params: LawParams, e: FloatArray, de: FloatArray) -> FloatArray:
     )
     drive = np.where(ae > params.prop_band_counts, far, near)
     if params.creep > 0.0:
-        # Irrelevant stop: never below the creep drive forward, unless overshot too far.
-        drive = np.where(e >= -params.overshoot_counts, np.maximum(drive, params.creep), drive)
+        # Irrelevant stop: never below the creep forward; past the point, ramp it out.
+        ramp = params.creep * np.clip(1.0 + e / params.overshoot_counts, 0.0, 1.0)
+        past = np.where(e >= -params.overshoot_counts, ramp, np.clip(drive, -params.creep, 0.0))
+        drive = np.where(e >= 0.0, np.maximum(drive, params.creep), past)
     out: FloatArray = np.clip(drive, -1.0, 1.0) * params.drive_max
     return out
 

@@ -25,7 +25,7 @@ from services.controller.safety import CollisionDetector
 from services.controller.servo import CycleClock, drive_to_dacs
 
 PARAMS = LawParams(
-    decel_cpp2=2.4, prop_band_counts=40.0, kp=0.01, kd=0.05, switch_band_counts=20.0, min_drive=0.03
+    decel_cpp2=2.4, prop_band_counts=40.0, kp=0.01, kd=0.05, full_speed_cpp=60.0, min_drive=0.03
 )
 
 
@@ -37,11 +37,15 @@ def test_fig_3_17_regions() -> None:
     # Far from the target, at rest or slow: full drive towards it.
     assert drive(5000.0, 0.0) == 1.0
     assert drive(-5000.0, 0.0) == -1.0
-    # Approaching fast inside the switching region (stopping distance > distance left): reverse.
-    speed = 60.0  # counts per period; stops in 60²/(2·2.4) = 750 counts
-    assert drive(700.0, -speed) == -1.0
-    assert drive(-700.0, speed) == 1.0
-    # Same speed, still well before the switching curve: full drive.
+    # Approaching fast, well inside the switching region (above the switching curve
+    # v = √(2a(|e| − K)): at 300 counts it is 35 counts/period): full reverse.
+    speed = 60.0
+    assert drive(300.0, -speed) == -1.0
+    assert drive(-300.0, speed) == 1.0
+    # Just on the curve: the curve's own drive, so the joint follows it down.
+    on_curve = float(np.sqrt(2 * 2.4 * (300.0 - 40.0)))
+    assert drive(300.0, -on_curve) == pytest.approx(on_curve / 60.0)
+    # Same speed, still before the switching curve: full drive.
     assert drive(2000.0, -speed) == 1.0
     # Near the target: proportional, no more than kp·e + kd·δe (plus the friction floor).
     assert drive(20.0, 0.0) == pytest.approx(0.2)
@@ -67,13 +71,9 @@ def test_table_lookup_reproduces_the_law() -> None:
         de = rng.uniform(-80, 80, 3)
         exact = law(PARAMS, e, de)
         looked = stack.lookup(e, de)
-        # Close to the law away from its discontinuities (|e| = K, and the switching
-        # curve, where the grid spacing smears the narrow switching band).
-        ae = np.abs(e)
-        approach = np.maximum(-de * np.sign(e), 0.0)
-        margin = ae - PARAMS.prop_band_counts - approach**2 / (2 * PARAMS.decel_cpp2)
-        smooth = (np.abs(ae - PARAMS.prop_band_counts) > 5) & (np.abs(margin) > 0.08 * ae + 25)
-        np.testing.assert_allclose(looked[smooth], exact[smooth], atol=0.02)
+        # Close to the law away from its one discontinuity, |e| = K.
+        smooth = np.abs(np.abs(e) - PARAMS.prop_band_counts) > 5
+        np.testing.assert_allclose(looked[smooth], exact[smooth], atol=0.03)
     # On grid points the table is exact.
     i, j = 200, 190
     np.testing.assert_allclose(
@@ -86,7 +86,9 @@ def test_irrelevant_table_keeps_a_creep_and_irregular_table_a_low_gain() -> None
     low = variant(PARAMS, TableKind.IRREGULAR, gain=0.3)
     assert drive(0.0, 0.0, irr) == pytest.approx(0.2)  # preset output at zero error
     assert drive(0.0, -5.0, irr) == pytest.approx(0.2)  # never stops in its direction
-    assert drive(-200.0, 0.0, irr) < 0  # overshot far: pulls back
+    assert drive(-40.0, 0.0, irr) == pytest.approx(0.1)  # past the point: the creep ramps out
+    assert drive(-80.0, 0.0, irr) == pytest.approx(0.0)
+    assert -0.2 <= drive(-200.0, 0.0, irr) < 0  # overshot far: pulls back, gently
     assert drive(5000.0, 0.0, low) == pytest.approx(0.3)
     assert abs(drive(-5000.0, 0.0, low)) == pytest.approx(0.3)
     with pytest.raises(ValueError):

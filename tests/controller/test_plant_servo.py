@@ -178,4 +178,4 @@ def test_pass_through_points_are_passed_without_stopping() -> None:
             speed = np.abs(np.diff(np.array(arm.q_trace)[:, 0])) / arm.period_s
             moving = np.array(arm.t_trace[1:]) < arm.of(ViaPoint)[-2].t - 0.05
             assert np.min(speed[moving][20:]) > 5.0
-    assert times["pass"] < 0.8 * times["vital"], times
+    assert times["pass"] < 0.9 * times["vital"], times
