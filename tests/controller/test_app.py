@@ -250,3 +250,27 @@ async def test_calibration_stall_faults_and_zeroes_the_dacs() -> None:
         assert rig.plant.t_s < 2.0  # stopped within the rule's readings, not after 320° of travel
         assert rig.plant.dacs == ZERO
         assert rig.app.supervisor.mode.value == "fault"
+
+
+async def test_telemetry_rate_and_a_full_outbox_drops_telemetry_first() -> None:
+    cfg = make_config()
+    async with open_rig(cfg) as rig:
+        await rig.sim_sleep(0.1)
+        n0, t0 = len(rig.received(State)), rig.t_s
+        await rig.sim_sleep(2.0)
+        rate = (len(rig.received(State)) - n0) / (rig.t_s - t0)
+        assert 10.0 <= rate <= 20.0  # ~15 Hz
+    app = rig.app
+    # The outbox is bounded: when it is full, STATE is what gives way, never a marker.
+    while not app.outbox.empty():
+        app.outbox.get_nowait()
+    state = State(0.0, (0.0, 0.0, 180.0), (0.0, 0.0, 180.0), ZERO, "holding", 0, 0)
+    for _ in range(cfg.telemetry.outbox_size):
+        app.outbox.put_nowait(state)
+    dropped = app.stats.outbox_dropped
+    app._emit(state)  # telemetry into a full queue: dropped
+    via = ViaPoint(1, 0, MoveFlags.VITAL, (0.0, 0.0, 180.0), 0.0)
+    app._emit(via)  # a marker: the oldest entry goes instead
+    assert app.stats.outbox_dropped == dropped + 2
+    items = [app.outbox.get_nowait() for _ in range(app.outbox.qsize())]
+    assert len(items) == cfg.telemetry.outbox_size and items[-1] is via
