@@ -14,6 +14,7 @@ import logging
 import os
 import pty
 import tty
+from collections.abc import Callable
 from types import TracebackType
 
 log = logging.getLogger(__name__)
@@ -25,10 +26,17 @@ class PtyPair:
     """Two tty devices `a_path` and `b_path`; bytes written to one are read from the other.
 
     Use as `async with PtyPair(name) as cable:`; the relay runs on the running loop.
+
+    Args:
+        name: for the log.
+        tap: a line monitor: gets ("a>b" or "b>a", bytes) for everything relayed.
     """
 
-    def __init__(self, name: str = "cable") -> None:
+    def __init__(
+        self, name: str = "cable", tap: Callable[[str, bytes], None] | None = None
+    ) -> None:
         self.name = name
+        self.tap = tap
         self._fds: list[int] = []
         self.a_path = ""
         self.b_path = ""
@@ -46,8 +54,8 @@ class PtyPair:
             os.set_blocking(fd, False)
         self.a_path, self.b_path = os.ttyname(slave_a), os.ttyname(slave_b)
         # The slave ends stay open here so a daemon can close and reopen its end.
-        self._loop.add_reader(master_a, self._relay, master_a, master_b)
-        self._loop.add_reader(master_b, self._relay, master_b, master_a)
+        self._loop.add_reader(master_a, self._relay, master_a, master_b, "a>b")
+        self._loop.add_reader(master_b, self._relay, master_b, master_a, "b>a")
         log.info("%s: %s <-> %s", self.name, self.a_path, self.b_path)
         return self
 
@@ -56,7 +64,7 @@ class PtyPair:
         path = self.a_path if end == "a" else self.b_path
         return f"serial://{path}?baud={baud}"
 
-    def _relay(self, src: int, dst: int) -> None:
+    def _relay(self, src: int, dst: int, way: str) -> None:
         try:
             data = os.read(src, _CHUNK_BYTES)
         except (BlockingIOError, InterruptedError):
@@ -68,6 +76,8 @@ class PtyPair:
         except (BlockingIOError, OSError):
             written = 0  # the far side is not reading: a real line loses bytes too
         self.bytes_relayed += written
+        if self.tap is not None and written:
+            self.tap(way, data[:written])
         if written < len(data):
             log.debug("%s: dropped %d bytes", self.name, len(data) - written)
 

@@ -21,10 +21,15 @@ from pathlib import Path
 from typing import Any
 
 from protocol.bus import Bus
+from protocol.codec import decode
 from protocol.codes import Code
+from protocol.errors import DecodeError
+from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
+from protocol.transport.framing import FrameDecoder, MessageFrame, parse_content
+from protocol.transport.serial import MAX_FRAME_BYTES
 from services.cellup.commands import (
     DAEMONS,
     DEFAULT_SCENARIO,
@@ -136,6 +141,8 @@ class Cell:
         self._bridge_url = ""
         self._waiters: list[Callable[[Code, Message], None]] = []
         self._tasks: list[asyncio.Task[None]] = []
+        self._trajectories = TransferReceiver(CONTENT_TRAJECTORY)
+        self._blocked = TransferReceiver(CONTENT_BLOCKED)
 
     # -- start and stop ---------------------------------------------------------------
     async def __aenter__(self) -> Cell:
@@ -188,7 +195,8 @@ class Cell:
         cmd = replace(self.command, extra=extra)
         if self.options.serial_links:
             for left, right in LINKS:
-                cable = await self._stack.enter_async_context(PtyPair(f"{left}-{right}"))
+                name = f"{left}-{right}"
+                cable = await self._stack.enter_async_context(PtyPair(name, self._tap(name)))
                 links.setdefault(left, {})[right] = cable.url("a")
                 links.setdefault(right, {})[left] = cable.url("b")
                 self.console.line("cell", f"cable {left} {cable.a_path} <-> {right} {cable.b_path}")
@@ -262,31 +270,44 @@ class Cell:
     async def _observe(self) -> None:
         """Decode every message of the cell for the console, the recorder and waiters."""
         assert self.bus is not None
-        trajectories = TransferReceiver(CONTENT_TRAJECTORY)
-        blocked = TransferReceiver(CONTENT_BLOCKED)
         async with self.bus.subscribe(
             *_OBSERVED, sender="*", recipient="*", maxsize=8192
         ) as envelopes:
             async for envelope in envelopes:
-                key, msg, rx_t = envelope.key, envelope.message, time.time()
-                self.console.event(key, msg)
-                self.recorder.offer(key, msg, rx_t)
-                if key.code in (
-                    Code.START_OF_FILE,
-                    Code.TRAJECTORY,
-                    Code.BLOCKED,
-                    Code.END_OF_FILE,
-                ):
-                    if key.sender == "planner" and key.recipient == "controller":
-                        body = trajectories.offer(msg)
-                        if body is not None:
-                            self._on_locus(body)
-                    elif key.sender == "vision" and key.recipient == "planner":
-                        body = blocked.offer(msg)
-                        if body is not None:
-                            self._on_blocked(body)
-                for waiter in list(self._waiters):
-                    waiter(key.code, msg)
+                self._on_message(envelope.key, envelope.message)
+
+    def _on_message(self, key: Key, msg: Message) -> None:
+        """One message seen on the network or tapped off a cable."""
+        self.console.event(key, msg)
+        self.recorder.offer(key, msg, time.time())
+        if key.code in (Code.START_OF_FILE, Code.TRAJECTORY, Code.BLOCKED, Code.END_OF_FILE):
+            if key.sender == "planner" and key.recipient == "controller":
+                body = self._trajectories.offer(msg)
+                if body is not None:
+                    self._on_locus(body)
+            elif key.sender == "vision" and key.recipient == "planner":
+                body = self._blocked.offer(msg)
+                if body is not None:
+                    self._on_blocked(body)
+        for waiter in list(self._waiters):
+            waiter(key.code, msg)
+
+    def _tap(self, cable: str) -> Callable[[str, bytes], None]:
+        """A line monitor for one cable: decode the frames going each way, as `_observe` does."""
+        decoders = {way: FrameDecoder(MAX_FRAME_BYTES) for way in ("a>b", "b>a")}
+
+        def tap(way: str, data: bytes) -> None:
+            for content in decoders[way].feed(data):
+                try:
+                    parsed = parse_content(content)
+                    if isinstance(parsed, MessageFrame):
+                        self._on_message(
+                            parsed.key, decode(parsed.payload, expected=parsed.key.code)
+                        )
+                except DecodeError as err:  # the daemons' own receivers count and drop it too
+                    log.debug("%s: undecodable frame on the line: %s", cable, err)
+
+        return tap
 
     def _on_locus(self, body: bytes) -> None:
         if not body:

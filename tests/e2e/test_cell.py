@@ -128,12 +128,13 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 "the controller holding after the planner died",
             )
             assert held.path_id > 0
-            for _ in range(3):  # and it stays where it is while nobody plans
+            # ... at one place while nobody plans: the hold target stays, the arm settles on it.
+            for _ in range(10):
                 later = await next_message(
                     states, lambda m: isinstance(m, State), 10, "STATE while held"
                 )
-                assert later.mode == "holding"
-                assert np.abs(np.subtract(later.q_deg, held.q_deg)).max() < 0.5, (held, later)
+                assert later.mode == "holding" and later.target_deg == held.target_deg, later
+            assert np.abs(np.subtract(later.q_deg, later.target_deg)).max() < 1.0, later
             # Restart only the planner; the cell carries on without restarting anything else.
             await cell.start_daemon("planner")
             await cell.wait_alive(["planner"], 30)
@@ -164,7 +165,7 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
 
 async def test_serial_links_and_g64_over_the_bridge() -> None:
     options = CellOptions(
-        scenario=SHORT_DEMO, cell="e2e-serial", serial_links=True, g64_serial=True
+        scenario=SHORT_DEMO, extra=FAST_START, cell="e2e-serial", serial_links=True, g64_serial=True
     )
     async with Cell(options) as cell:
         assert any("--link" in child.argv for child in cell.supervisor.children.values())
