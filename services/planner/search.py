@@ -265,16 +265,36 @@ class GridSearch:
         buckets: dict[int, list[tuple[IntArray, FloatArray]]] = {}
         heap: list[int] = []
 
+        # Per-axis heuristic terms (|Δ| in node steps → degrees or seconds), so a node's h is
+        # three table look-ups instead of an unravel and a norm.
+        axis_terms = [
+            self.cost.norm(np.outer(np.abs(np.arange(n) - goal_p[j]) * step, np.eye(3)[j]))
+            for j, n in enumerate(pshape)
+        ]
+        combine = np.add if self.cost.metric is Metric.L1 else np.maximum
+        s0, s1 = int(self._strides[0]), int(self._strides[1])
+        p1, p2 = pshape[1], pshape[2]
+
         def push(nodes: IntArray, g_nodes: FloatArray) -> None:
-            ijk = np.stack(np.unravel_index(nodes, pshape), axis=1)
-            h = self.cost.norm((ijk - goal_p) * step)
+            h = combine(
+                combine(axis_terms[0][nodes // s0], axis_terms[1][(nodes // s1) % p1]),
+                axis_terms[2][nodes % p2],
+            )
             key = np.floor((g_nodes + h + eps) / f_width).astype(np.int64) * _KEY_SPAN + np.floor(
                 h / h_width + 1e-9
             ).astype(np.int64)
-            order = np.argsort(key, kind="stable")
-            cuts = np.flatnonzero(np.diff(key[order])) + 1
-            for part in np.split(order, cuts):
-                k = int(key[part[0]])
+            if len(key) == 1 or key.min() == key.max():
+                groups: list[tuple[int, IntArray | slice]] = [(int(key[0]), slice(None))]
+            else:
+                order = np.argsort(key, kind="stable")
+                ks = key[order]
+                starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+                ends = np.append(starts[1:], len(ks))
+                groups = [
+                    (int(ks[a]), order[a:b])
+                    for a, b in zip(starts.tolist(), ends.tolist(), strict=True)
+                ]
+            for k, part in groups:
                 if k not in buckets:
                     buckets[k] = []
                     heapq.heappush(heap, k)
