@@ -41,7 +41,12 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from cell.collision import moving_segment_bounds, radii_mm, segment_distance_bounds
+from cell.collision import (
+    moving_segment_bounds,
+    point_distance,
+    radii_mm,
+    segment_distance_bounds,
+)
 from cell.grid import DEFAULT_GRID, JointGrid
 from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
 from cell.robot import (
@@ -141,8 +146,9 @@ def box_bounds(
     hi_deg: FloatArray,
     model: RobotModel,
     bounding: Sphere | None = None,
-) -> tuple[BoolArray, BoolArray, BoolArray]:
-    """Classify joint boxes, each result shape (n,).
+    known_clear: BoolArray | None = None,
+) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray]:
+    """Classify joint boxes.
 
     Args:
         obstacle: the obstacle.
@@ -150,50 +156,63 @@ def box_bounds(
         hi_deg: upper corners. Shape (n, 3).
         model: the robot's radii.
         bounding: a sphere containing the obstacle, for a cheap first test.
+        known_clear: parts (upper arm, forearm, gripper) already proven clear over an
+            enclosing box, which need no new test. Shape (n, 3).
 
     Returns:
         (clear: no configuration of the box touches, touching: every configuration
-        touches, centre: the box's centre configuration touches).
+        touches, centre: the box's centre configuration touches), each shape (n,), and
+        the parts proven clear over the box, shape (n, 3).
     """
     n = lo_deg.shape[0]
+    part_clear = np.zeros((n, 3), dtype=np.bool_) if known_clear is None else known_clear.copy()
     if n == 0:
         empty = np.zeros(0, dtype=np.bool_)
-        return empty, empty, empty
+        return empty, empty, empty, part_clear
     centre = (lo_deg + hi_deg) / 2.0
     elbow, tip = elbow_and_foretip(centre)
     g = part_motion_mm(lo_deg, hi_deg)
-    # the three parts stacked into one batch of 3n segments (the gripper: a point)
-    a = np.concatenate([np.zeros_like(elbow), elbow, tip])
-    b = np.concatenate([elbow, tip, tip])
-    g0 = np.concatenate([np.zeros(n), g[:, 1], g[:, 2]])
-    g1 = np.concatenate([g[:, 0], g[:, 2], g[:, 2]])
-    radius = np.repeat(radii_mm(model), n)
-    # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
-    need = (
-        GOLDEN_SLACK_FRACTION
-        * max(float(g[:, 2].min()), 0.5 * REFINE_STOP_MM)
-        / (REACH_MM + float(g.max()))
-    )
-    iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
-    part_clear = np.ones(3 * n, dtype=np.bool_)
-    part_touching = np.zeros(3 * n, dtype=np.bool_)
-    part_at_centre = np.zeros(3 * n, dtype=np.bool_)
-    todo = np.ones(3 * n, dtype=np.bool_)
+    radii = radii_mm(model)
+    touching = np.zeros((n, 3), dtype=np.bool_)
+    at_centre = np.zeros((n, 3), dtype=np.bool_)
+    # the two links stacked into one batch of 2n segments
+    a = np.concatenate([np.zeros_like(elbow), elbow])
+    b = np.concatenate([elbow, tip])
+    g0 = np.concatenate([np.zeros(n), g[:, 1]])
+    g1 = np.concatenate([g[:, 0], g[:, 2]])
+    radius = np.repeat(radii[:2], n)
+    todo = ~part_clear[:, :2].T.reshape(-1)
     if bounding is not None:  # far from the bounding sphere: clear without the search
         far, _ = segment_distance_bounds(bounding, a, b)
-        todo = far - np.maximum(g0, g1) - radius <= 0.0
+        near = far - np.maximum(g0, g1) - radius <= 0.0
+        part_clear[:, :2] |= (todo & ~near).reshape(2, n).T
+        todo &= near
     idx = np.flatnonzero(todo)
     if idx.size:
+        # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
+        need = (
+            GOLDEN_SLACK_FRACTION
+            * max(float(g[:, 2].min()), 0.5 * REFINE_STOP_MM)
+            / (REACH_MM + float(g.max()))
+        )
+        iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
         lower, upper, g_at = moving_segment_bounds(
             obstacle, a[idx], b[idx], g0[idx], g1[idx], iterations
         )
-        part_clear[idx] = lower - radius[idx] > 0.0
-        part_touching[idx] = upper + g_at - radius[idx] <= 0.0
-        part_at_centre[idx] = upper - radius[idx] <= 0.0
-    clear = part_clear.reshape(3, n).all(axis=0)
-    touching = part_touching.reshape(3, n).any(axis=0)
-    at_centre = part_at_centre.reshape(3, n).any(axis=0)
-    return clear, touching & ~clear, at_centre & ~clear
+        rows, part = idx % n, idx // n
+        part_clear[rows, part] = lower - radius[idx] > 0.0
+        touching[rows, part] = upper + g_at - radius[idx] <= 0.0
+        at_centre[rows, part] = upper - radius[idx] <= 0.0
+    grip = np.flatnonzero(~part_clear[:, 2])  # the gripper sphere: one distance per box
+    if grip.size:
+        lower_p, upper_p = point_distance(obstacle, tip[grip])
+        part_clear[grip, 2] = lower_p - g[grip, 2] - radii[2] > 0.0
+        touching[grip, 2] = upper_p + g[grip, 2] - radii[2] <= 0.0
+        at_centre[grip, 2] = upper_p - radii[2] <= 0.0
+    clear = np.asarray(part_clear.all(axis=1))
+    touch = np.asarray(touching.any(axis=1) & ~clear)
+    centre_touch = np.asarray(at_centre.any(axis=1) & ~clear)
+    return clear, touch, centre_touch, np.asarray(part_clear)
 
 
 def _xy_disc(obstacle: Obstacle) -> tuple[FloatArray, float] | None:
@@ -247,22 +266,24 @@ def _transform(
     lo = np.stack([edges[k][a[:, k]] for k in range(3)], axis=1)
     hi = np.stack([edges[k][b[:, k]] for k in range(3)], axis=1)
     depth = np.zeros(a.shape[0], dtype=np.int64)
+    known = np.zeros((a.shape[0], 3), dtype=np.bool_)  # parts proven clear over the box
     stats = {"evaluated": 0, "undecided": 0}
     bounding = None if isinstance(obstacle, HalfSpace) else enclosing_sphere(obstacle)
     while a.shape[0]:
         single = np.all(b - a == 1, axis=1)
         if np.any(single):  # drop sub-boxes of units already known to be BLOCKED
             keep = ~single | ~blocked[a[:, 0], a[:, 1], a[:, 2]]
-            a, b, lo, hi, depth, single = (
+            a, b, lo, hi, depth, single, known = (
                 a[keep],
                 b[keep],
                 lo[keep],
                 hi[keep],
                 depth[keep],
                 single[keep],
+                known[keep],
             )
         stats["evaluated"] += a.shape[0]
-        clear, touching, at_centre = box_bounds(obstacle, lo, hi, model, bounding)
+        clear, touching, at_centre, known = box_bounds(obstacle, lo, hi, model, bounding, known)
         # a box of several units must touch everywhere; within one unit one contact is enough
         inside = np.where(single, at_centre, touching)
         settled = (depth >= MAX_REFINE_DEPTH) | (part_motion_mm(lo, hi)[:, 2] <= REFINE_STOP_MM)
@@ -274,9 +295,10 @@ def _transform(
         unit = full & single
         blocked[a[unit, 0], a[unit, 1], a[unit, 2]] = True
         split = ~clear & ~full
-        a, b, lo, hi, depth = _children(
+        a, b, lo, hi, depth, parent = _children(
             a[split], b[split], lo[split], hi[split], depth[split], edges
         )
+        known = known[split][parent]  # a part clear over a box is clear over its halves
     return blocked, stats
 
 
@@ -287,9 +309,10 @@ def _children(
     hi: FloatArray,
     depth: IntArray,
     edges: tuple[FloatArray, FloatArray, FloatArray],
-) -> tuple[IntArray, IntArray, FloatArray, FloatArray, IntArray]:
-    """Halve boxes: a box of several units along every axis wider than one unit (at
-    the middle unit); a single unit in angle, along the joint that moves the fore-tip most."""
+) -> tuple[IntArray, IntArray, FloatArray, FloatArray, IntArray, IntArray]:
+    """Halve boxes: a box of several units along every axis wider than one unit (at the
+    middle unit); a single unit in angle, along the joint that moves the fore-tip most.
+    Returns the children and, for each, the index of its parent."""
     single = np.all(b - a == 1, axis=1)
     # several units: up to 8 children
     ma, mb = a[~single], b[~single]
@@ -297,6 +320,7 @@ def _children(
     ca = np.where(_SPLITS[None] == 1, mid[:, None], ma[:, None])
     cb = np.where(_SPLITS[None] == 1, mb[:, None], mid[:, None])
     ok = (ca < cb).all(axis=2)
+    m_parent = np.broadcast_to(np.flatnonzero(~single)[:, None], ok.shape)[ok]
     ca, cb = ca[ok], cb[ok]
     m_lo = np.stack([edges[k][ca[:, k]] for k in range(3)], axis=1)
     m_hi = np.stack([edges[k][cb[:, k]] for k in range(3)], axis=1)
@@ -314,12 +338,14 @@ def _children(
     first_hi[rows, axis] = half
     second_lo[rows, axis] = half
     s_depth = depth[single] + 1
+    s_parent = np.flatnonzero(single)
     return (
         np.concatenate([ca, sa, sa]),
         np.concatenate([cb, sb, sb]),
         np.concatenate([m_lo, s_lo, second_lo]),
         np.concatenate([m_hi, first_hi, s_hi]),
         np.concatenate([m_depth, s_depth, s_depth]),
+        np.concatenate([m_parent, s_parent, s_parent]),
     )
 
 

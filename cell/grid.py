@@ -72,12 +72,12 @@ class JointGrid:
         """Configurations (n, 3) in degrees → index of the nearest node, clipped into the grid."""
         q = as_configurations(q_deg)
         idx = np.rint((q - np.asarray(self.lower_deg)) / self.step_deg).astype(np.int64)
-        return np.clip(idx, 0, np.asarray(self.shape) - 1)
+        return np.asarray(np.clip(idx, 0, np.asarray(self.shape) - 1))
 
     def flat(self, index: npt.ArrayLike) -> IntArray:
         """Node indices (n, 3) → flat C-order indices (n,)."""
         idx = np.asarray(index, dtype=np.int64).reshape(-1, 3)
-        return np.ravel_multi_index(tuple(idx.T), self.shape).astype(np.int64)
+        return np.asarray(np.ravel_multi_index(tuple(idx.T), self.shape), dtype=np.int64)
 
     def unflat(self, flat: npt.ArrayLike) -> IntArray:
         """Flat indices (n,) → node indices (n, 3)."""

@@ -72,7 +72,7 @@ def in_limits(q_deg: npt.ArrayLike, tol_deg: float = 1e-9) -> npt.NDArray[np.boo
     q = as_configurations(q_deg)
     lo = np.asarray(LOWER_DEG) - tol_deg
     hi = np.asarray(UPPER_DEG) + tol_deg
-    return np.all((q >= lo) & (q <= hi), axis=1)
+    return np.asarray(np.all((q >= lo) & (q <= hi), axis=1))
 
 
 def elbow_and_foretip(q_deg: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
