@@ -76,7 +76,7 @@ over-blocked shell is about this thick in the workspace, whatever the grid step.
 MAX_REFINE_DEPTH = 16
 """A cap on the halvings inside one unit (REFINE_STOP_MM is reached first)."""
 
-GOLDEN_SLACK_FRACTION = 0.2
+GOLDEN_SLACK_FRACTION = 0.1
 """Golden-section steps per link are chosen so that the search's own slack is at most
 this fraction of the smallest motion bound of the batch (a coarse box needs few)."""
 
@@ -147,7 +147,7 @@ def box_bounds(
     model: RobotModel,
     bounding: Sphere | None = None,
     known_clear: BoolArray | None = None,
-) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray]:
+) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray, FloatArray]:
     """Classify joint boxes.
 
     Args:
@@ -161,14 +161,14 @@ def box_bounds(
 
     Returns:
         (clear: no configuration of the box touches, touching: every configuration
-        touches, centre: the box's centre configuration touches), each shape (n,), and
-        the parts proven clear over the box, shape (n, 3).
+        touches, centre: the box's centre configuration touches), each shape (n,), the
+        parts proven clear over the box, shape (n, 3), and the fore-tip's motion bound (n,).
     """
     n = lo_deg.shape[0]
     part_clear = np.zeros((n, 3), dtype=np.bool_) if known_clear is None else known_clear.copy()
     if n == 0:
         empty = np.zeros(0, dtype=np.bool_)
-        return empty, empty, empty, part_clear
+        return empty, empty, empty, part_clear, np.zeros(0)
     centre = (lo_deg + hi_deg) / 2.0
     elbow, tip = elbow_and_foretip(centre)
     g = part_motion_mm(lo_deg, hi_deg)
@@ -212,7 +212,7 @@ def box_bounds(
     clear = np.asarray(part_clear.all(axis=1))
     touch = np.asarray(touching.any(axis=1) & ~clear)
     centre_touch = np.asarray(at_centre.any(axis=1) & ~clear)
-    return clear, touch, centre_touch, np.asarray(part_clear)
+    return clear, touch, centre_touch, np.asarray(part_clear), np.asarray(g[:, 2])
 
 
 def _xy_disc(obstacle: Obstacle) -> tuple[FloatArray, float] | None:
@@ -283,10 +283,12 @@ def _transform(
                 known[keep],
             )
         stats["evaluated"] += a.shape[0]
-        clear, touching, at_centre, known = box_bounds(obstacle, lo, hi, model, bounding, known)
+        clear, touching, at_centre, known, tip_motion = box_bounds(
+            obstacle, lo, hi, model, bounding, known
+        )
         # a box of several units must touch everywhere; within one unit one contact is enough
         inside = np.where(single, at_centre, touching)
-        settled = (depth >= MAX_REFINE_DEPTH) | (part_motion_mm(lo, hi)[:, 2] <= REFINE_STOP_MM)
+        settled = (depth >= MAX_REFINE_DEPTH) | (tip_motion <= REFINE_STOP_MM)
         undecided = ~clear & ~inside & single & settled
         stats["undecided"] += int(np.count_nonzero(undecided))
         full = inside | undecided
