@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import socket
 import time
 from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from contextlib import AsyncExitStack
@@ -71,7 +72,7 @@ class CellOptions:
         g64_serial: the controller's G64 over a pty cable and `workcell bridge`.
         ready_timeout_s: how long the daemons may take to announce themselves.
         verbose: -v flags passed to every daemon.
-        extra: per daemon, further arguments (tests shorten timeouts this way).
+        extra: per daemon, further arguments (e.g. the controller's `--no-calibrate`).
         embedded_router: start `workcell router`; False = join the router already on `port`
             (a second cell on the same network).
         daemons: which daemons to run (default all four).
@@ -90,8 +91,6 @@ class CellOptions:
 
 
 def _free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -402,10 +401,22 @@ class Cell:
                     )
         raise TimeoutError(f"the planner did not answer task {task.task_id}")
 
-    async def run_tasks(self, tasks: Sequence[tuple[float, Task]]) -> None:
-        """Send each (at_s, task) at `at_s` seconds of the scenario (from the sim's start)."""
+    async def run_tasks(
+        self, tasks: Sequence[tuple[float, Task]], ready_timeout_s: float = 120.0
+    ) -> None:
+        """Send each (at_s, task) at `at_s` seconds of the scenario (from the sim's start),
+        but not before the controller has calibrated: the planner plans from the arm's
+        position, which is unknown until then."""
         for at_s, task in sorted(tasks, key=lambda item: item[0]):
             await asyncio.sleep(max(0.0, self.sim_up_t + at_s - time.time()))
+            if self.recorder.controller_mode in ("", "calibrating"):
+                self.console.line(
+                    "cell", f"task {task.task_id} waits for the controller's calibration"
+                )
+                await self.wait_until(
+                    lambda: self.recorder.controller_mode not in ("", "calibrating"),
+                    ready_timeout_s,
+                )
             result = await self.request_task(task)
             verdict = "accepted" if result.ok else f"refused: {result.reason}"
             self.console.line("cell", f"task {task.task_id} {verdict} ({result.plan_ms:.1f} ms)")
