@@ -295,7 +295,8 @@ def bench_replan(scenario: Path) -> list[Row]:
 
     with open(os.devnull, "w") as quiet:
         report = asyncio.run(run(Console(quiet)))
-    latencies = [r["latency_ms"] for r in report["replans"] if r["latency_ms"] is not None]
+    done = [r for r in report["replans"] if r["latency_ms"] is not None]
+    latencies = [r["latency_ms"] for r in done]
     if not latencies:
         return [
             Row(
@@ -308,7 +309,13 @@ def bench_replan(scenario: Path) -> list[Row]:
                 "no re-plan completed",
             )
         ]
-    worst_ms = max(latencies)
+    worst = max(done, key=lambda r: r["latency_ms"])
+    worst_ms = worst["latency_ms"]
+    stages = (
+        f"frame → ENVIRONMENT-CHANGED {1e3 * (worst['changed_t'] - worst['frame_t']):.0f} ms,"
+        f" → BLOCKED transfer {1e3 * (worst['world_t'] - worst['frame_t']):.0f} ms,"
+        f" → locus {worst['eof_latency_ms']:.0f} ms"
+    )
     verdict = "meets" if worst_ms < REPLAN_TARGET_MS else "misses"
     return [
         Row(
@@ -319,7 +326,7 @@ def bench_replan(scenario: Path) -> list[Row]:
             worst_ms / 1e3,
             "s",
             f"whole cell, worst of {len(latencies)} ({', '.join(f'{v:.0f}' for v in latencies)} ms)"
-            f" {verdict} the {REPLAN_TARGET_MS:.0f} ms target;"
+            f" {verdict} the {REPLAN_TARGET_MS:.0f} ms target; worst: {stages};"
             f" collisions {len(report['collisions'])}",
         )
     ]

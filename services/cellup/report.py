@@ -51,6 +51,7 @@ class Replan:
     reason: str
     frame_t: float
     old_path_id: int
+    changed_t: float = 0.0
     world_t: float | None = None
     new_path_id: int | None = None
     latency_ms: float | None = None
@@ -140,7 +141,9 @@ class Recorder:
         name = f"{key.sender}>{key.recipient}:{key.code.value}"
         self.counts[name] = self.counts.get(name, 0) + 1
         if isinstance(msg, EnvironmentChanged) and key.recipient == "planner":
-            self.replans.append(Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id))
+            self.replans.append(
+                Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id, rx_t)
+            )
         elif isinstance(msg, AllClear) and key.recipient == "controller":
             self.all_clear_t.append(msg.frame_t)
         elif isinstance(msg, EndOfFile) and key.sender == "vision" and key.recipient == "planner":
