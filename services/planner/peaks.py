@@ -41,23 +41,26 @@ class PeakConfig:
     Args:
         gradient_a: kg, the gradient constant over four samples, amperes.
         level_a: |VLevel|, the set current level for collisions, amperes.
-        level_count: Rtotalcount, readings above the level before a collision is assumed.
+        level_s: how long the current must stay above the level before a collision is
+            assumed; Rtotalcount, the number of readings, is this × the sample rate.  The
+            defaults suit the sim's RM-501 (1 kHz, 3 A amplifier limit): full-drive starts and
+            reversals stay above 2 A for up to ~50 ms, a jammed joint for as long as it is driven.
         demand_window_s: how long after a NEW-DEMAND transients are expected.
         demand_level_factor: the level is this much higher inside the demand window.
         demand_lead_s: the window opens this long before the marker's time stamp (the
             marker and the currents travel separately).
     """
 
-    gradient_a: float = 0.25
-    level_a: float = 1.5
-    level_count: int = 5
+    gradient_a: float = 0.4
+    level_a: float = 2.0
+    level_s: float = 0.1
     demand_window_s: float = 0.25
-    demand_level_factor: float = 2.0
+    demand_level_factor: float = 1.4
     demand_lead_s: float = 0.02
 
     def __post_init__(self) -> None:
-        if self.gradient_a <= 0 or self.level_a <= 0 or self.level_count < 1:
-            raise ValueError("gradient_a and level_a must be > 0 and level_count >= 1")
+        if self.gradient_a <= 0 or self.level_a <= 0 or self.level_s <= 0:
+            raise ValueError("gradient_a, level_a and level_s must be > 0")
         if self.demand_window_s < 0 or self.demand_level_factor < 1:
             raise ValueError("demand_window_s must be >= 0 and demand_level_factor >= 1")
 
@@ -124,17 +127,19 @@ class PeakDetector:
         if not np.all(np.isfinite(s)):
             raise ValueError("motor currents must be finite")
         t_new = t0 + np.arange(len(s)) / rate_hz
-        events = self._levels(t_new, s) + self._transients(t_new, s)
+        count = max(1, int(round(self.cfg.level_s * rate_hz)))
+        events = self._levels(t_new, s, count) + self._transients(t_new, s)
         keep = min(3, len(self._tail) + len(s))
         self._tail = np.vstack([self._tail, s])[-keep:] if keep else self._tail
         self._tail_t = np.concatenate([self._tail_t, t_new])[-keep:] if keep else self._tail_t
         for e in events:
             self.counts[e.kind] += 1
             if e.kind == "collision":
-                log.warning("collision on joint %d at t=%.3f: %s", e.joint, e.t, e.reason)
+                level = logging.WARNING if e.reason == "level" else logging.INFO
+                log.log(level, "collision on joint %d at t=%.3f: %s", e.joint, e.t, e.reason)
         return sorted(events, key=lambda e: e.t)
 
-    def _levels(self, t: FloatArray, s: FloatArray) -> list[PeakEvent]:
+    def _levels(self, t: FloatArray, s: FloatArray, count: int) -> list[PeakEvent]:
         level = np.where(
             self._expected(t), self.cfg.level_a * self.cfg.demand_level_factor, self.cfg.level_a
         )
@@ -142,7 +147,7 @@ class PeakDetector:
         events: list[PeakEvent] = []
         for j in range(self.joints):
             runs = _run_lengths(over[:, j], int(self._level_run[j]))
-            for i in np.flatnonzero(runs == self.cfg.level_count):
+            for i in np.flatnonzero(runs == count):
                 events.append(PeakEvent("collision", j, float(t[i]), 0, self._move, "level"))
             if len(runs):
                 self._level_run[j] = int(runs[-1])

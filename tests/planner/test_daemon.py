@@ -144,8 +144,8 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(
 
                 # A jammed joint: the Peak Detector sees the current level and sends STOP.
                 await sim.wait_matched("planner", Code.MOTOR_CURRENTS, TIMEOUT_S)
-                samples = tuple((0.3, 2.5 if 10 <= i < 30 else 0.3, 0.3) for i in range(40))
-                await sim.send("planner", MotorCurrents(100.0, 200.0, samples))
+                samples = tuple((0.3, 2.9 if 50 <= i < 350 else 0.3, 0.3) for i in range(400))
+                await sim.send("planner", MotorCurrents(100.0, 1000.0, samples))
                 async with asyncio.timeout(TIMEOUT_S):
                     stop = (await anext(stops)).message
                 assert isinstance(stop, Stop) and "level" in stop.reason

@@ -96,7 +96,7 @@ async def test_repeated_task_learns_lut_changes() -> None:
                         ),
                     )
                     await asyncio.sleep(0.05)
-                    await sim.send("planner", currents_with_transient(t, 2, 0.8))
+                    await sim.send("planner", currents_with_transient(t, 2, 1.6))
                     await asyncio.sleep(0.05)
                 await controller.send(
                     "planner", ViaPoint(first.path_id, last, MoveFlags.VITAL, goal, 3.0)

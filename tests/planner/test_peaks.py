@@ -8,7 +8,7 @@ import pytest
 from services.planner.peaks import PeakConfig, PeakDetector, PeakEvent
 
 RATE_HZ = 200.0
-CFG = PeakConfig(gradient_a=0.25, level_a=1.5, level_count=5, demand_window_s=0.25)
+CFG = PeakConfig(gradient_a=0.25, level_a=1.5, level_s=5 / RATE_HZ, demand_window_s=0.25, demand_level_factor=2.0)
 
 
 def trace(duration_s: float, rng: np.random.Generator, noise_a: float = 0.02) -> np.ndarray:
@@ -75,7 +75,7 @@ def test_hard_collision_by_level_with_the_counter() -> None:
     events = run(x, [(1, 0.2)])
     level = [e for e in events if e.reason == "level"]
     assert len(level) == 1 and level[0].joint == 1
-    assert level[0].t == pytest.approx((300 + CFG.level_count - 1) / RATE_HZ)
+    assert level[0].t == pytest.approx((300 + 5 - 1) / RATE_HZ)
 
 
 def test_a_short_spike_above_the_level_is_not_a_collision() -> None:
