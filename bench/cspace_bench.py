@@ -142,6 +142,8 @@ def main(argv: list[str]) -> int:
         cells = [m, int(b5.sum()), f"{w5 * 1e3:.1f}", f"{c5 * 1e3:.1f}"]
         cells += [int(b1.sum()), f"{w1 * 1e3:.0f}", f"{c1 * 1e3:.0f}"]
         print("| " + " | ".join(map(str, cells)) + " |")
+    b1c, w1c, c1c = timed(lambda: blocked_units(can, g1, MODEL, "exact", refine_stop_mm=6.0), 1)
+    print(f"| exact, refine 6 mm | | | | {int(b1c.sum())} | {w1c * 1e3:.0f} | {c1c * 1e3:.0f} |")
     print(
         "\nDissertation fig 4.5 (QuickBASIC, 1990, 5° nodes): "
         + "; ".join(f"{k} {t} s / {n}" for k, (t, n) in FIG_4_5.items())

@@ -1,7 +1,7 @@
 """`workcell cspace`: transform a scene into BLOCKED units of joint space.
 
     workcell cspace --scene FILE [--step DEG] [--method exact|slices|spheres]
-                    [--static] [--out BLOCKED.npy] [--json]
+                    [--refine-mm MM] [--static] [--out BLOCKED.npy] [--json]
 
 Writes a boolean array with axes (θ1, θ2, θ3), nodes from each lower limit to each
 upper limit inclusive (`numpy.load` reads it), and prints the BLOCKED count and the
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.cspace import METHODS, blocked_units
+from cell.cspace import METHODS, REFINE_STOP_MM, blocked_units
 from cell.grid import JointGrid
 from cell.scene import load_scene
 from cell.static_env import static_blocked
@@ -32,6 +32,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", type=Path, required=True, help="scene TOML file")
     p.add_argument("--step", type=float, default=5.0, help="grid step in degrees (default 5)")
     p.add_argument("--method", choices=METHODS, default="exact", help="transform (default exact)")
+    p.add_argument(
+        "--refine-mm",
+        type=float,
+        default=REFINE_STOP_MM,
+        help=f"exact refinement stop in mm (default {REFINE_STOP_MM:g}; larger: faster, coarser)",
+    )
     p.add_argument(
         "--static",
         action="store_true",
@@ -58,7 +64,9 @@ def main(argv: list[str]) -> int:
         return 2
     start = time.perf_counter()
     try:
-        blocked = blocked_units(scene.obstacles, grid, method=args.method)
+        blocked = blocked_units(
+            scene.obstacles, grid, method=args.method, refine_stop_mm=args.refine_mm
+        )
     except ValueError as err:  # a model that cannot represent an obstacle
         print(f"workcell cspace: {err}", file=sys.stderr)
         return 2

@@ -147,6 +147,7 @@ def box_bounds(
     model: RobotModel,
     bounding: Sphere | None = None,
     known_clear: BoolArray | None = None,
+    refine_stop_mm: float = REFINE_STOP_MM,
 ) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray, FloatArray]:
     """Classify joint boxes.
 
@@ -158,6 +159,7 @@ def box_bounds(
         bounding: a sphere containing the obstacle, for a cheap first test.
         known_clear: parts (upper arm, forearm, gripper) already proven clear over an
             enclosing box, which need no new test. Shape (n, 3).
+        refine_stop_mm: the refinement's stopping motion (sets the search precision).
 
     Returns:
         (clear: no configuration of the box touches, touching: every configuration
@@ -192,7 +194,7 @@ def box_bounds(
         # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
         need = (
             GOLDEN_SLACK_FRACTION
-            * max(float(g[:, 2].min()), 0.5 * REFINE_STOP_MM)
+            * max(float(g[:, 2].min()), 0.5 * refine_stop_mm)
             / (REACH_MM + float(g.max()))
         )
         iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
@@ -258,6 +260,7 @@ def _transform(
     edges: tuple[FloatArray, FloatArray, FloatArray],
     model: RobotModel,
     t1_units: BoolArray,
+    refine_stop_mm: float,
 ) -> tuple[BoolArray, dict[str, int]]:
     """The exact method for one obstacle on the units given by their edges."""
     shape = (edges[0].size - 1, edges[1].size - 1, edges[2].size - 1)
@@ -284,11 +287,11 @@ def _transform(
             )
         stats["evaluated"] += a.shape[0]
         clear, touching, at_centre, known, tip_motion = box_bounds(
-            obstacle, lo, hi, model, bounding, known
+            obstacle, lo, hi, model, bounding, known, refine_stop_mm
         )
         # a box of several units must touch everywhere; within one unit one contact is enough
         inside = np.where(single, at_centre, touching)
-        settled = (depth >= MAX_REFINE_DEPTH) | (tip_motion <= REFINE_STOP_MM)
+        settled = (depth >= MAX_REFINE_DEPTH) | (tip_motion <= refine_stop_mm)
         undecided = ~clear & ~inside & single & settled
         stats["undecided"] += int(np.count_nonzero(undecided))
         full = inside | undecided
@@ -351,21 +354,24 @@ def _children(
     )
 
 
-def _exact(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
+def _exact(
+    obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
+) -> BoolArray:
     edges = _unit_edges(grid)
     reach = float(radii_mm(model).max())
     blocked = grid.empty()
     for obstacle in obstacles:
         if isinstance(obstacle, HalfSpace):  # the same for every base angle: one plane, copied
+            plane_edges = (np.zeros(2), edges[1], edges[2])
             plane, stats = _transform(
-                obstacle, (np.zeros(2), edges[1], edges[2]), model, np.ones(1, np.bool_)
+                obstacle, plane_edges, model, np.ones(1, np.bool_), refine_stop_mm
             )
             one = np.broadcast_to(plane, grid.shape)
         else:
             disc = _xy_disc(obstacle)
             assert disc is not None  # every other shape is bounded
             t1_units = _near_plane(edges[0], disc[0], disc[1] + reach)
-            one, stats = _transform(obstacle, edges, model, t1_units)
+            one, stats = _transform(obstacle, edges, model, t1_units, refine_stop_mm)
         log.debug("exact %s: %d blocked, %s", obstacle, int(one.sum()), stats)
         blocked |= one
     return blocked
@@ -421,7 +427,9 @@ def slice_model(obstacle: Obstacle) -> Slice:
     return Slice(t1_lo, t1_hi, d_min, max(d_max, d_min + pad), height, name=obstacle.name)
 
 
-def _slices(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
+def _slices(
+    obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
+) -> BoolArray:
     edges = _unit_edges(grid)
     reach = float(radii_mm(model).max())
     blocked = grid.empty()
@@ -434,7 +442,7 @@ def _slices(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -
         rectangles = [Box((mid, 0.0), size), Box((-mid, 0.0), size)]  # in the plane θ1 = 0
         plane = np.zeros((1, *grid.shape[1:]), dtype=np.bool_)
         for rect in rectangles:
-            plane |= _transform(rect, plane_edges, model, np.ones(1, np.bool_))[0]
+            plane |= _transform(rect, plane_edges, model, np.ones(1, np.bool_), refine_stop_mm)[0]
         if s.d_min_mm <= reach:
             t1_units = np.ones(grid.shape[0], dtype=np.bool_)
         else:
@@ -449,8 +457,10 @@ def _slices(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -
     return blocked
 
 
-def _spheres(obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel) -> BoolArray:
-    return _exact([enclosing_sphere(o) for o in obstacles], grid, model)
+def _spheres(
+    obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
+) -> BoolArray:
+    return _exact([enclosing_sphere(o) for o in obstacles], grid, model, refine_stop_mm)
 
 
 def blocked_units(
@@ -458,6 +468,8 @@ def blocked_units(
     grid: JointGrid = DEFAULT_GRID,
     model: RobotModel = DEFAULT_MODEL,
     method: Method | str = "exact",
+    *,
+    refine_stop_mm: float = REFINE_STOP_MM,
 ) -> BoolArray:
     """BLOCKED units of the grid for the obstacles.
 
@@ -466,6 +478,8 @@ def blocked_units(
         grid: the joint grid.
         model: the robot's radii (margin included).
         method: "exact" (conservative, gap-free, default), "slices" (§4.7) or "spheres" (§4.6).
+        refine_stop_mm: stop halving a unit when no point can move more than this in a
+            sub-box (larger: faster, a thicker shell of over-blocked units; > 0).
 
     Returns:
         Boolean array of `grid.shape`, axes (θ1, θ2, θ3); True = BLOCKED.
@@ -473,10 +487,12 @@ def blocked_units(
     Raises:
         ValueError: unknown method, or a model that cannot represent an obstacle.
     """
+    if not refine_stop_mm > 0:
+        raise ValueError(f"refine_stop_mm must be > 0, got {refine_stop_mm}")
     if method == "exact":
-        return _exact(obstacles, grid, model)
+        return _exact(obstacles, grid, model, refine_stop_mm)
     if method == "slices":
-        return _slices(obstacles, grid, model)
+        return _slices(obstacles, grid, model, refine_stop_mm)
     if method == "spheres":
-        return _spheres(obstacles, grid, model)
+        return _spheres(obstacles, grid, model, refine_stop_mm)
     raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")

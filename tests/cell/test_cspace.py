@@ -148,3 +148,14 @@ def test_motion_bound_holds_for_every_point_of_the_arm() -> None:
         fore_bound = (1 - t)[None, :] * g[:, 1:2] + t[None, :] * g[:, 2:3]
         assert np.all(moved[:, :20] <= upper_bound + 1e-9)
         assert np.all(moved[:, 20:] <= fore_bound + 1e-9)
+
+
+def test_coarser_refinement_is_faster_to_decide_and_still_conservative() -> None:
+    obstacles = list(load_scene(ROOT / "fig4_5_upright_cylinder.toml").obstacles)
+    ref = sampled_blocked_units(obstacles, COARSE, MODEL, per_axis=4)
+    fine = blocked_units(obstacles, COARSE, refine_stop_mm=2.0)
+    coarse = blocked_units(obstacles, COARSE, refine_stop_mm=8.0)
+    assert not (ref & ~coarse).any() and not (ref & ~fine).any()
+    assert coarse.sum() >= fine.sum()
+    with pytest.raises(ValueError, match="refine_stop_mm"):
+        blocked_units(obstacles, COARSE, refine_stop_mm=0.0)
