@@ -135,7 +135,7 @@ class PeakDetector:
         for e in events:
             self.counts[e.kind] += 1
             if e.kind == "collision":
-                level = logging.WARNING if e.reason == "level" else logging.INFO
+                level = logging.WARNING if e.reason == "level" else logging.DEBUG
                 log.log(level, "collision on joint %d at t=%.3f: %s", e.joint, e.t, e.reason)
         return sorted(events, key=lambda e: e.t)
 

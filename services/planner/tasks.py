@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import FOREARM_MM, UPPER_ARM_MM, elbow_and_foretip
+from cell.robot import FOREARM_MM, LOWER_DEG, UPPER_ARM_MM, UPPER_DEG, elbow_and_foretip
 from protocol.messages import MoveFlags, Q, Task
 from protocol.transfer import Locus, LocusMove
 from services.planner.adapter import Adaption, apply_rules
@@ -163,7 +163,7 @@ class TaskPlanner:
         point_vital: list[bool] = []
         lead = 0
         if current_deg is not None:
-            points.append(np.asarray(current_deg, dtype=np.float64))
+            points.append(_arm_in_limits(current_deg))
             names.append("the arm's configuration")
         if task.start_deg is not None:
             start = np.asarray(task.start_deg, dtype=np.float64)
@@ -232,6 +232,23 @@ class TaskPlanner:
             plan_ms=1e3 * (time.perf_counter() - t0),
             lead=lead,
         )
+
+
+ARM_LIMIT_SLACK_DEG = 2.0
+"""How far past a joint limit a reported arm configuration is taken as servo overshoot."""
+
+
+def _arm_in_limits(q_deg: Q) -> FloatArray:
+    """The arm's reported configuration, clipped into the joint limits.
+
+    The servo settles within its tolerance of a target on a limit (GOAL at θ1 = 150°
+    reads 150.01°); the arm is there, so the plan starts from the nearest in-limit point.
+    """
+    q = np.asarray(q_deg, dtype=np.float64)
+    lo, hi = np.asarray(LOWER_DEG), np.asarray(UPPER_DEG)
+    if np.any(q < lo - ARM_LIMIT_SLACK_DEG) or np.any(q > hi + ARM_LIMIT_SLACK_DEG):
+        raise Infeasible(f"the arm's configuration {tuple(q.tolist())} is outside the joint limits")
+    return np.clip(q, lo, hi)
 
 
 def _remap(stops: list[int], before: FloatArray, after: FloatArray) -> list[int]:

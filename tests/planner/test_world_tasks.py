@@ -216,3 +216,9 @@ def test_task_refusals_name_the_reason(static_units: np.ndarray) -> None:
         planner.plan(Task(1, (90.0, 0.0, 180.0), vital=(True, True, True)), (0.0, 0.0, 180.0))
     with pytest.raises(Infeasible, match="GOAL .* collides"):
         planner.plan(Task(1, (0.0, -30.0, 90.0)), (0.0, 0.0, 180.0))
+    # Servo overshoot past a limit (GOAL at 150° reads 150.01°) is the arm at the limit ...
+    plan = planner.plan(Task(1, (90.0, 0.0, 180.0)), (150.0125, 4.6, 99.8))
+    assert np.allclose(plan.path_deg[0], (150.0, 4.6, 99.8))
+    # ... far past it is a fault, refused.
+    with pytest.raises(Infeasible, match="arm's configuration .* outside the joint limits"):
+        planner.plan(Task(1, (90.0, 0.0, 180.0)), (155.0, 4.6, 99.8))
