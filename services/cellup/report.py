@@ -70,6 +70,7 @@ class Move:
     start_t: float | None = None
     end_t: float | None = None
     final_q_deg: tuple[float, float, float] | None = None
+    last_q_deg: tuple[float, float, float] | None = None
     goal_reached: bool = False
     superseded_by: int | None = None
 
@@ -180,6 +181,8 @@ class Recorder:
         self.trace.add_state(msg)
         self.controller_mode = msg.mode
         current = self.moves.get(msg.path_id)
+        if current is not None:
+            current.last_q_deg = msg.q_deg
         for replan in self.replans:
             if replan.latency_ms is None and replan.answer is not None and current is not None:
                 # the answering locus, or one sent after it (path_ids restart with the planner)
@@ -211,11 +214,7 @@ class Recorder:
         for move in self.history:
             if move.path_id <= 0 or move.start_t is None:
                 continue  # path 0 is the controller's own simulated task (§6.5)
-            error = None
-            if move.goal_deg is not None and move.final_q_deg is not None:
-                error = max(
-                    abs(a - b) for a, b in zip(move.goal_deg, move.final_q_deg, strict=True)
-                )
+            error = _max_error(move.goal_deg, move.final_q_deg)
             moves.append(
                 {
                     "path_id": move.path_id,
@@ -225,6 +224,7 @@ class Recorder:
                     "goal_reached": move.goal_reached,
                     "duration_s": move.duration_s,
                     "goal_error_deg": error,
+                    "last_error_deg": _max_error(move.goal_deg, move.last_q_deg),
                     "superseded_by": move.superseded_by,
                 }
             )
@@ -240,3 +240,10 @@ class Recorder:
             "task_results": self.task_results,
             "message_counts": dict(sorted(self.counts.items())),
         }
+
+
+def _max_error(goal: Sequence[float] | None, q: Sequence[float] | None) -> float | None:
+    """Largest joint error in degrees (None when either is unknown)."""
+    if goal is None or q is None:
+        return None
+    return max(abs(a - b) for a, b in zip(goal, q, strict=True))

@@ -53,7 +53,11 @@ async def run_demonstration(cell: Cell) -> dict[str, object]:
             40,
             "all-clear and a re-plan after the beer can was removed",
         )
-        await until(cell, lambda: goal_reached(cell), 40, "the goal reached")
+        try:
+            await until(cell, lambda: goal_reached(cell), 40, "the goal reached")
+        except AssertionError as err:
+            last = [(m["path_id"], m["last_error_deg"]) for m in cell.report()["moves"]]
+            raise AssertionError(f"{err}; (path, last error °): {last}") from None
     return cell.report()
 
 
