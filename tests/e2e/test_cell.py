@@ -45,16 +45,16 @@ async def run_demonstration(cell: Cell) -> dict[str, object]:
     async with asyncio.TaskGroup() as tg:
         tg.create_task(cell.run_tasks(TASKS), name="test.tasks")
         await until(
-            cell, lambda: replanned(cell, "appeared"), 40, "a re-plan after the beer can appeared"
+            cell, lambda: replanned(cell, "appeared"), 20, "a re-plan after the beer can appeared"
         )
         await until(
             cell,
             lambda: replanned(cell, "removed") and bool(cell.recorder.all_clear_t),
-            40,
+            25,
             "all-clear and a re-plan after the beer can was removed",
         )
         try:
-            await until(cell, lambda: goal_reached(cell), 40, "the goal reached")
+            await until(cell, lambda: goal_reached(cell), 25, "the goal reached")
         except AssertionError as err:
             last = [(m["path_id"], m["last_error_deg"]) for m in cell.report()["moves"]]
             raise AssertionError(f"{err}; (path, last error °): {last}") from None
@@ -161,7 +161,7 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 30,
                 "the controller following the new planner's path",
             )
-            await until(cell, lambda: goal_reached(cell), 40, "the goal reached after the restart")
+            await until(cell, lambda: goal_reached(cell), 25, "the goal reached after the restart")
         for name in ("sim", "vision", "controller"):
             assert len(cell.supervisor.children[name].exits) == 0, f"{name} was restarted or died"
     assert cell.report()["collisions"] == []
