@@ -44,6 +44,8 @@ class PlannerConfig:
         stop_on_unexpected_transient: also STOP on a transient no NEW-DEMAND explains (§7.4c);
             off by default because noise caused false stops (§7.5).
         reply_timeout_s: deadline of every bus wait (task CLI, sends).
+        world_wait_s: after ENVIRONMENT-CHANGED, how long a re-plan waits for vision's new
+            world model before it plans in the last one.
         robot: the collision model.
         timing: the time model.
         peaks: Peak Detector thresholds.
@@ -61,6 +63,7 @@ class PlannerConfig:
     adapt_rules: bool = True
     stop_on_unexpected_transient: bool = False
     reply_timeout_s: float = 5.0
+    world_wait_s: float = 2.0
     robot: RobotModel = field(default_factory=RobotModel)
     timing: TimingConfig = field(default_factory=TimingConfig)
     peaks: PeakConfig = field(default_factory=PeakConfig)
@@ -70,7 +73,7 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ValueError(f"planner.planner must be one of {PLANNERS}, got {self.planner!r}")
-        for name in ("step_deg", "intermediate_step_deg", "reply_timeout_s"):
+        for name in ("step_deg", "intermediate_step_deg", "reply_timeout_s", "world_wait_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"planner.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.approach_speed <= 1:

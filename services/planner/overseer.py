@@ -53,6 +53,9 @@ from services.planner.world import Infeasible, WorldModel
 
 log = logging.getLogger(__name__)
 
+GOAL_REACHED_DEG = 0.5
+"""An arm this close to the GOAL (every joint) has nothing left to re-plan."""
+
 
 @dataclass
 class ActiveTask:
@@ -100,6 +103,7 @@ class Overseer:
         self._path_ids = 0
         self._demand_move = -1
         self.world_changed = asyncio.Condition()
+        self._env_pending = False
 
     def _reject(self, reason: str, detail: object) -> None:
         self.stats.rejected[reason] += 1
@@ -114,6 +118,7 @@ class Overseer:
             async for env in inbox:
                 if isinstance(env.message, EnvironmentChanged):
                     log.info("environment changed (%s): re-planning", env.message.reason)
+                    self._env_pending = True  # vision's new world model is on its way
                     self._replan.set()
                     continue
                 body = self._receiver.offer(env.message)
@@ -141,6 +146,7 @@ class Overseer:
         self.stats.worlds += 1
         log.info("world model %d: %d dynamic BLOCKED units", self.world.version, int(units.sum()))
         async with self.world_changed:
+            self._env_pending = False
             self.world_changed.notify_all()
         self._replan.set()
 
@@ -222,11 +228,17 @@ class Overseer:
         while True:
             await self._replan.wait()
             self._replan.clear()
+            if self._env_pending:
+                await self._await_world()
             active = self.active
             if active is None or self.current_deg is None:
                 continue
             remaining = _remaining(active)
-            if remaining is None:
+            if remaining is None or (
+                not remaining.via_deg
+                and np.abs(np.subtract(self.current_deg, remaining.goal_deg)).max()
+                <= GOAL_REACHED_DEG
+            ):
                 continue  # the GOAL is reached; nothing left to re-plan
             planner = TaskPlanner(self.cfg, self.world)
             try:
@@ -239,6 +251,19 @@ class Overseer:
                 self.active = None
                 continue
             await self._send_plan(plan, active.passed)
+
+    async def _await_world(self) -> None:
+        """After ENVIRONMENT-CHANGED, plan in the world vision is sending, not the stale one
+        (a stale locus could cross the new obstacle); give up waiting after `world_wait_s`."""
+        try:
+            async with asyncio.timeout(self.cfg.world_wait_s), self.world_changed:
+                await self.world_changed.wait_for(lambda: not self._env_pending)
+        except TimeoutError:
+            log.warning(
+                "no world model within %.1f s of ENVIRONMENT-CHANGED: re-planning in the last one",
+                self.cfg.world_wait_s,
+            )
+            self._env_pending = False
 
     # ----------------------------------------------------------------- controller
 

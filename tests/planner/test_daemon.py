@@ -124,12 +124,13 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(
                 await vision.send_transfer(
                     "planner", CONTENT_BLOCKED, encode_blocked(GRID.step_deg, second)
                 )
-                async with asyncio.timeout(TIMEOUT_S):
-                    while True:
-                        replanned = await next_locus(loci, receiver)
-                        moved = locus_path(replanned, start)
-                        if segments_clear(second, GRID, moved[:-1], moved[1:]).all():
-                            break
+                # The re-plan waits for the new world: its very first locus avoids the new obstacle.
+                replanned = await next_locus(loci, receiver)
+                moved = locus_path(replanned, start)
+                assert segments_clear(second, GRID, moved[:-1], moved[1:]).all()
+                assert not segments_clear(
+                    second, GRID, locus_path(locus, start)[:-1], locus_path(locus, start)[1:]
+                ).all()
                 assert replanned.path_id > locus.path_id and replanned.task_id == 41
 
                 # An unreachable GOAL is refused with the reason, and the daemon keeps running.
