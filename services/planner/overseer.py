@@ -53,8 +53,6 @@ from services.planner.world import Infeasible, WorldModel
 
 log = logging.getLogger(__name__)
 
-GOAL_REACHED_DEG = 0.5
-"""An arm this close to the GOAL (every joint) has nothing left to re-plan."""
 
 
 @dataclass
@@ -230,15 +228,12 @@ class Overseer:
             self._replan.clear()
             if self._env_pending:
                 await self._await_world()
+                self._replan.clear()  # the transfer waited for asked for this same re-plan
             active = self.active
             if active is None or self.current_deg is None:
                 continue
             remaining = _remaining(active)
-            if remaining is None or (
-                not remaining.via_deg
-                and np.abs(np.subtract(self.current_deg, remaining.goal_deg)).max()
-                <= GOAL_REACHED_DEG
-            ):
+            if remaining is None:
                 continue  # the GOAL is reached; nothing left to re-plan
             planner = TaskPlanner(self.cfg, self.world)
             try:
