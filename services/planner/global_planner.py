@@ -55,13 +55,17 @@ class GlobalPlanner:
         self._search = GridSearch(world.blocked, world.grid.step_deg, self.cost)
 
     def plan(
-        self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None
+        self,
+        waypoints_deg: Sequence[npt.ArrayLike],
+        names: Sequence[str] | None = None,
+        from_arm: bool = False,
     ) -> PlanResult:
         """A path through the task's configurations in order.
 
         Args:
             waypoints_deg: START, via points…, GOAL (at least two).
             names: labels for error messages (default START, via point i, GOAL).
+            from_arm: the first configuration is where the arm is (`WorldModel.anchor` escape).
 
         Raises:
             Infeasible: a configuration is refused (§6.1 i).
@@ -71,9 +75,11 @@ class GlobalPlanner:
             raise ValueError("a task needs at least START and GOAL")
         labels = list(names) if names else _labels(len(waypoints_deg))
         t0 = self.clock()
-        qs = self.world.check_all(waypoints_deg, labels)
+        escape = [from_arm] + [False] * (len(waypoints_deg) - 1)
+        qs = self.world.check_all(waypoints_deg, labels, escape)
         anchors = [
-            self.world.anchor(q, label, checked=True) for q, label in zip(qs, labels, strict=True)
+            self.world.anchor(q, label, checked=True, escape=e)
+            for q, label, e in zip(qs, labels, escape, strict=True)
         ]
         timings = {"feasibility": 1e3 * (self.clock() - t0), "search": 0.0, "smoothing": 0.0}
         pieces: list[FloatArray] = []

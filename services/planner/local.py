@@ -113,13 +113,17 @@ class LocalPlanner:
         return first[:-1] + self._leg(d, b, depth + 1)
 
     def plan(
-        self, waypoints_deg: Sequence[npt.ArrayLike], names: Sequence[str] | None = None
+        self,
+        waypoints_deg: Sequence[npt.ArrayLike],
+        names: Sequence[str] | None = None,
+        from_arm: bool = False,
     ) -> PlanResult:
         """A path through the task's configurations; raises NoPath when the heuristic fails.
 
         Args:
             waypoints_deg: START, via points…, GOAL.
             names: labels for error messages.
+            from_arm: unused (the local planner has exact geometry for everything).
         """
         pts = [np.asarray(q, dtype=np.float64).reshape(3) for q in waypoints_deg]
         if len(pts) < 2:

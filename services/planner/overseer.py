@@ -54,7 +54,6 @@ from services.planner.world import Infeasible, WorldModel
 log = logging.getLogger(__name__)
 
 
-
 @dataclass
 class ActiveTask:
     """The task being executed: what was asked, the plan in force, and what is learned."""

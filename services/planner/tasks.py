@@ -192,7 +192,7 @@ class TaskPlanner:
             points.append(goal)
             names.append("GOAL")
         point_vital += vital
-        planned = self._planner().plan(points, names)
+        planned = self._planner().plan(points, names, from_arm=current_deg is not None)
         path = planned.path_deg
         stops = list(planned.task_points)
         adaption = None

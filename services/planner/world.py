@@ -157,16 +157,22 @@ class WorldModel:
         idx = self.grid.nearest(q_deg)
         return np.asarray(self.unknown[idx[:, 0], idx[:, 1], idx[:, 2]])
 
-    def segment_free(self, a_deg: npt.ArrayLike, b_deg: npt.ArrayLike) -> bool:
+    def segment_free(
+        self, a_deg: npt.ArrayLike, b_deg: npt.ArrayLike, escape: bool = False
+    ) -> bool:
         """Whether the straight segment a → b is free on the exact geometry (sampled at 0.25°)
-        and crosses no unit that vision BLOCKED."""
+        and crosses no unit that vision BLOCKED (`escape`: except those, see `anchor`)."""
         a = as_configurations(a_deg)[0]
         b = as_configurations(b_deg)[0]
         n = max(2, int(np.ceil(np.abs(b - a).max() / CHECK_STEP_DEG)) + 1)
         q = a + np.linspace(0.0, 1.0, n)[:, np.newaxis] * (b - a)
         if not np.all(in_limits(q)) or np.any(self.clearance_mm(q) <= 0.0):
             return False
-        if self.unknown is not None and not segments_clear(self.unknown, self.grid, a, b)[0]:
+        if (
+            not escape
+            and self.unknown is not None
+            and not segments_clear(self.unknown, self.grid, a, b)[0]
+        ):
             return False
         return True
 
@@ -178,8 +184,14 @@ class WorldModel:
         """
         return np.asarray(self.check_all([q_deg], [what])[0])
 
-    def check_all(self, qs_deg: Sequence[npt.ArrayLike], names: Sequence[str]) -> FloatArray:
+    def check_all(
+        self, qs_deg: Sequence[npt.ArrayLike], names: Sequence[str], escape: Sequence[bool] = ()
+    ) -> FloatArray:
         """`check` for several configurations with one exact-geometry query (~10 ms a call).
+
+        Args:
+            escape: per configuration, True for where the arm *is* (see `anchor`): a unit
+                vision BLOCKED does not refuse it.
 
         Returns:
             The configurations (n, 3).
@@ -205,8 +217,9 @@ class WorldModel:
                 label = near.name or type(near).__name__
                 raise Infeasible(f"{what} {tuple(q.tolist())} collides with {label} ({gap:.1f} mm)")
         unknown = self._in_unknown(q_all)
-        for q, what, bad in zip(q_all, names, unknown, strict=True):
-            if bad:
+        lenient = list(escape) + [False] * (len(q_all) - len(escape))
+        for q, what, bad, ok in zip(q_all, names, unknown, lenient, strict=True):
+            if bad and not ok:
                 raise Infeasible(
                     f"{what} {tuple(q.tolist())} lies in a unit BLOCKED by vision "
                     "(obstacle geometry unknown)"
@@ -214,7 +227,12 @@ class WorldModel:
         return q_all
 
     def anchor(
-        self, q_deg: npt.ArrayLike, what: str, max_ring: int = 3, checked: bool = False
+        self,
+        q_deg: npt.ArrayLike,
+        what: str,
+        max_ring: int = 3,
+        checked: bool = False,
+        escape: bool = False,
     ) -> Anchor:
         """Check a configuration and join it to the grid.
 
@@ -224,6 +242,10 @@ class WorldModel:
 
         Args:
             checked: the configuration already passed `check` / `check_all`.
+            escape: the configuration is where the arm is.  Vision's units are conservative
+                (a unit is BLOCKED if the robot meets an obstacle anywhere in it), so an arm
+                that is free on the exact static geometry may sit in one; it must be able to
+                leave, so its join segment is checked on the exact geometry only.
 
         Raises:
             Infeasible: the configuration is refused, or no CLEAR node can be joined.
@@ -239,7 +261,7 @@ class WorldModel:
         cand = cand[~self.blocked[cand[:, 0], cand[:, 1], cand[:, 2]]]
         order = np.argsort(np.abs(self.grid.angles(cand) - q).sum(axis=1), kind="stable")
         for c in cand[order]:
-            if self.segment_free(q, self.grid.angles(c)[0]):
+            if self.segment_free(q, self.grid.angles(c)[0], escape=escape):
                 log.debug("%s %s joined to CLEAR node %s", what, q, c)
                 return Anchor(q, c, joined=True)
         raise Infeasible(

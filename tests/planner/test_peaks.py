@@ -8,7 +8,9 @@ import pytest
 from services.planner.peaks import PeakConfig, PeakDetector, PeakEvent
 
 RATE_HZ = 200.0
-CFG = PeakConfig(gradient_a=0.25, level_a=1.5, level_s=5 / RATE_HZ, demand_window_s=0.25, demand_level_factor=2.0)
+CFG = PeakConfig(
+    gradient_a=0.25, level_a=1.5, level_s=5 / RATE_HZ, demand_window_s=0.25, demand_level_factor=2.0
+)
 
 
 def trace(duration_s: float, rng: np.random.Generator, noise_a: float = 0.02) -> np.ndarray:

@@ -222,3 +222,21 @@ def test_task_refusals_name_the_reason(static_units: np.ndarray) -> None:
     # ... far past it is a fault, refused.
     with pytest.raises(Infeasible, match="arm's configuration .* outside the joint limits"):
         planner.plan(Task(1, (90.0, 0.0, 180.0)), (155.0, 4.6, 99.8))
+
+
+def test_the_arm_inside_a_unit_vision_blocked_can_leave_it(static_units: np.ndarray) -> None:
+    """Vision's units are conservative: the arm may sit in one and must still get a path out;
+    a START chosen by the operator there is refused."""
+    arm = np.array([30.0, 5.0, 100.0])
+    vision = GRID.empty()
+    node = GRID.nearest(arm)[0]
+    vision[node[0] - 1 : node[0] + 2, node[1] - 1 : node[1] + 2, node[2] - 1 : node[2] + 2] = True
+    world = WorldModel.static_only(GRID, static_units).with_vision(vision, 1)
+    planner = TaskPlanner(PlannerConfig(), world)
+    plan = planner.plan(Task(1, (140.0, 5.0, 105.0)), (30.0, 5.0, 100.0))
+    path = plan.path_deg
+    assert np.allclose(path[0], arm) and np.allclose(path[-1], (140, 5, 105))
+    assert segments_clear(world.blocked, GRID, path[1:-1], path[2:]).all()  # all but the way out
+    assert not world.blocked[tuple(GRID.nearest(path[1])[0])]
+    with pytest.raises(Infeasible, match="BLOCKED by vision"):
+        planner.plan(Task(2, (140.0, 5.0, 105.0), start_deg=(30.0, 5.0, 100.0)), None)
