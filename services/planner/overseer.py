@@ -238,11 +238,14 @@ class Overseer:
             try:
                 plan = await asyncio.to_thread(planner.plan, remaining, self.current_deg)
             except (Infeasible, NoPath) as err:
-                log.warning("re-plan of task %d failed: %s", active.task.task_id, err)
+                # No locus: the controller keeps holding (ENVIRONMENT-CHANGED hold). The task
+                # stays active, so the next world model (the obstacle moving on) re-plans it.
+                self.stats.refused += 1
+                log.warning("re-plan of task %d failed, holding: %s", active.task.task_id, err)
                 await self._send(
-                    active.sender, TaskResult(active.task.task_id, False, f"re-plan failed: {err}")
+                    active.sender,
+                    TaskResult(active.task.task_id, False, f"re-plan failed, holding: {err}"),
                 )
-                self.active = None
                 continue
             await self._send_plan(plan, active.passed)
 
