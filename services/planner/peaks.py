@@ -44,7 +44,8 @@ class PeakConfig:
         level_s: how long the current must stay above the level before a collision is
             assumed; Rtotalcount, the number of readings, is this × the sample rate.  The
             defaults suit the sim's RM-501 (1 kHz, 3 A amplifier limit): full-drive starts and
-            reversals stay above 2 A for up to ~50 ms, a jammed joint for as long as it is driven.
+            reversals stay above 2 A for up to ~50 ms (longer with a slow servo link), a jammed
+            joint for as long as it is driven.
         demand_window_s: how long after a NEW-DEMAND transients are expected.
         demand_level_factor: the level is this much higher inside the demand window.
         demand_lead_s: the window opens this long before the marker's time stamp (the
@@ -53,7 +54,7 @@ class PeakConfig:
 
     gradient_a: float = 0.4
     level_a: float = 2.0
-    level_s: float = 0.1
+    level_s: float = 0.25
     demand_window_s: float = 0.25
     demand_level_factor: float = 1.4
     demand_lead_s: float = 0.02
