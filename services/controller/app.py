@@ -8,7 +8,9 @@
 
 The arm is reached only through a `RegisterMap` (`--g64 URL`, or handed in by a test).
 Whatever ends the daemon — SIGINT/SIGTERM, cancellation, an unhandled fault — the
-`finally` writes zero drive (0x80) to every DAC before the register map closes.
+`finally` writes zero drive (0x80) to every DAC before the register map closes.  On
+SIGINT/SIGTERM the arm is parked first when that is safe (bounded by
+`safety.park_on_shutdown_s`); a second signal skips the park.
 """
 
 from __future__ import annotations
@@ -143,13 +145,37 @@ class ControllerApp:
                     tg.create_task(self._watchdog(), name="controller.watchdog")
                     tg.create_task(self._servo_loop(), name="controller.servo")
                     if signals:
-                        tg.create_task(wait_for_signals(), name="controller.signals")
+                        tg.create_task(self._signals(), name="controller.signals")
         except BaseException as err:
             if not _is_shutdown(err):
                 self.supervisor.fault(repr(err))
             raise
         finally:
             await self._zero_drive()
+
+    async def _signals(self) -> None:
+        """SIGINT/SIGTERM: park (if safe, within the configured time), then end the daemon."""
+        try:
+            await wait_for_signals()
+        except Shutdown:
+            await self.park_for_shutdown()
+            raise
+
+    async def park_for_shutdown(self) -> bool:
+        """Drive to park while the servo loop runs; True when the arm got there in time."""
+        limit_s = self.cfg.safety.park_on_shutdown_s
+        if limit_s == 0 or not self.ready.is_set() or not self.supervisor.park_for_shutdown():
+            return False
+        log.info("shutting down: parking first (at most %.1f s)", limit_s)
+        try:
+            async with asyncio.timeout(limit_s):
+                while self.supervisor.mode is not Mode.PARKED:
+                    await asyncio.sleep(self.cfg.servo.period_s)
+        except TimeoutError:
+            log.warning("shutting down: not parked within %.1f s, zeroing the drive here", limit_s)
+            return False
+        log.info("parked")
+        return True
 
     async def _zero_drive(self) -> None:
         """Zero drive on every DAC; best effort, bounded in time."""

@@ -179,6 +179,8 @@ class SafetyConfig:
         large_error_counts: and "large error" above this error.
         readings: consecutive low-velocity, large-error readings that mean a collision (§7.4: 3).
         watch_planner: finish the current move and hold when the planner's liveliness goes.
+        park_on_shutdown_s: on SIGINT/SIGTERM, park first (at most this long), then zero the
+            DACs; 0 = zero the DACs at once.
     """
 
     reading_period_s: float = 0.05
@@ -186,12 +188,15 @@ class SafetyConfig:
     large_error_counts: int = 400
     readings: int = 3
     watch_planner: bool = True
+    park_on_shutdown_s: float = 10.0
 
     def __post_init__(self) -> None:
         _positive(self, "reading_period_s")
         _positive(self, "low_speed_deg_s")
         if self.readings < 1 or self.large_error_counts < 1:
             raise ValueError("safety.readings and safety.large_error_counts must be >= 1")
+        if self.park_on_shutdown_s < 0:
+            raise ValueError("safety.park_on_shutdown_s must be >= 0")
 
 
 @dataclass(frozen=True, slots=True)

@@ -205,6 +205,7 @@ class Supervisor:
         self._in_area = False
         self._idle_number = 0
         self._idle_side = 1
+        self._shutting_down = False
         self.counts = np.zeros(3, dtype=np.int64)
         self.dacs: tuple[int, int, int] = ZERO_DACS
 
@@ -319,6 +320,32 @@ class Supervisor:
                     "planner lost mid-path: finishing move %d, then holding", self._move.number
                 )
                 self._finish_then_hold = True
+
+    def park_for_shutdown(self) -> bool:
+        """Shutdown: drive straight to park and stay there; False (hold) when that is unsafe.
+
+        Unsafe: the arm is stopped, faulted or calibrating, or the straight joint-space move
+        to park would cross the camera's area (where obstacles are) outside the waist range
+        of the idle task (which is free of obstacles by design, §6.5).
+        """
+        if self._stopped or self.mode in (Mode.CALIBRATING, Mode.FAULT):
+            return False
+        park = to_counts(PARK_DEG)
+        along = self.counts + np.linspace(0.0, 1.0, 33)[:, np.newaxis] * (park - self.counts)
+        q = along / CPD
+        waist = self._cfg.idle.waist_deg
+        risky = self._work_area(q) & ((q[:, 0] < waist[0]) | (q[:, 0] > waist[1]))
+        if np.any(risky):
+            self._hold_here("shutdown: the way to park crosses the camera area")
+            return False
+        self._shutting_down = True
+        self._finish_then_hold = False
+        self._env_hold = False
+        self._plan.clear()
+        self._move = None
+        self._plan.append(Move(park, MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK))
+        self._next_move()
+        return True
 
     def fault(self, reason: str) -> None:
         """An unhandled fault: zero drive, mode fault (the app writes the DACs)."""
@@ -483,7 +510,7 @@ class Supervisor:
 
     def _plan_idle(self) -> None:
         idle = self._cfg.idle
-        if not idle.enabled or self._env_hold and self._in_area:
+        if not idle.enabled or self._shutting_down or self._env_hold and self._in_area:
             return
         self._idle_side = -self._idle_side
         waist = idle.waist_deg[0] if self._idle_side < 0 else idle.waist_deg[1]

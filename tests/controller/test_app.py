@@ -73,6 +73,26 @@ async def test_shutdown_leaves_every_dac_at_zero_drive() -> None:
     assert rig.plant.dacs == ZERO
 
 
+async def test_shutdown_parks_the_arm_first_then_zeroes_the_dacs() -> None:
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((-40.0, 30.0, 120.0),)))
+        await rig.until(lambda: any(v.path_id == 1 for v in rig.received(ViaPoint)))
+        assert await rig.app.park_for_shutdown()
+        park_error = np.rint(np.multiply(rig.plant.q_deg, CPD)) - np.rint(np.multiply((0, 0, 180), CPD))
+        assert np.max(np.abs(park_error)) <= 80
+        assert rig.app.supervisor.mode.value == "parked"
+    assert rig.plant.dacs == ZERO
+
+
+async def test_shutdown_does_not_park_across_the_camera_area() -> None:
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((90.0, 30.0, 120.0),)))  # over the bench, under the camera
+        await rig.until(lambda: any(v.path_id == 1 for v in rig.received(ViaPoint)))
+        assert not await rig.app.park_for_shutdown()
+        assert rig.app.supervisor.mode.value == "holding"
+    assert rig.plant.dacs == ZERO
+
+
 class FailingMap:
     """A register map whose bus cycles raise an unexpected error after `after` cycles."""
 
