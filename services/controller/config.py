@@ -188,7 +188,7 @@ class SafetyConfig:
     large_error_counts: int = 400
     readings: int = 3
     watch_planner: bool = True
-    park_on_shutdown_s: float = 10.0
+    park_on_shutdown_s: float = 6.0
 
     def __post_init__(self) -> None:
         _positive(self, "reading_period_s")
