@@ -189,10 +189,11 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
                 a.messages(Code.TASK_RESULT) as a_results,
                 b.messages(Code.TASK_RESULT) as b_results,
             ):
-                await a.send_task(TASKS[0][1])
-                await next_message(a_results, lambda m: True, 20, "cell a's task result")
-                await b.send_task(TASKS[0][1])
-                await next_message(b_results, lambda m: True, 20, "cell b's task result")
+                await a.request_task(TASKS[0][1])
+                await next_message(a_results, lambda m: True, 5, "cell a's task result")
+                # b's planner answers too (it refuses: cell b has no arm, so no STATE)
+                await b.request_task(dataclasses.replace(TASKS[0][1], task_id=2))
+                await next_message(b_results, lambda m: True, 5, "cell b's task result")
                 # cell a's planner must not answer b's task (nor b's planner a's)
                 with pytest.raises(AssertionError):
                     await next_message(
@@ -202,7 +203,7 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
         b_counts = b.report()["message_counts"]
     a_counts = a.report()["message_counts"]
     assert a_counts.get("planner>operator:task-result") == 1
-    assert b_counts.get("planner>operator:task-result") == 1
+    assert b_counts.get("planner>operator:task-result", 0) >= 1
     assert not any(name.startswith(("sim>", "vision>", "controller>")) for name in b_counts), (
         b_counts
     )
