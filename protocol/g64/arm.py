@@ -66,6 +66,10 @@ class G64Arm:
         )
         return parse_reading(await self.regmap.exchange(writes, READ_CYCLE))
 
+    async def write_dacs(self, dacs: tuple[int, int, int]) -> None:
+        """Write the three DACs in one bus cycle (no read)."""
+        await self.regmap.write(dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True)))
+
 
 class EncoderUnwrapper:
     """Raw 16-bit counts → continuous counts, one reading at a time.

@@ -29,7 +29,6 @@ from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.errors import DecodeError, RegisterError, TransportError
 from protocol.g64 import EncoderUnwrapper, G64Arm, RegisterMap, open_register_map
-from protocol.g64.registers import DAC_ADDRESSES
 from protocol.messages import (
     CONTENT_TRAJECTORY,
     AllClear,
@@ -126,6 +125,7 @@ class ControllerApp:
         self.unwrapper = EncoderUnwrapper()
         self.stats = AppStats()
         self.ready = asyncio.Event()
+        self.parked = asyncio.Event()
         self._on_cycle = on_cycle
         self._dacs: tuple[int, int, int] = ZERO_DACS
 
@@ -168,9 +168,9 @@ class ControllerApp:
             return False
         log.info("shutting down: parking first (at most %.1f s)", limit_s)
         try:
+            self.parked.clear()
             async with asyncio.timeout(limit_s):
-                while self.supervisor.mode is not Mode.PARKED:
-                    await asyncio.sleep(self.cfg.servo.period_s)
+                await self.parked.wait()
         except TimeoutError:
             log.warning("shutting down: not parked within %.1f s, zeroing the drive here", limit_s)
             return False
@@ -181,7 +181,7 @@ class ControllerApp:
         """Zero drive on every DAC; best effort, bounded in time."""
         try:
             async with asyncio.timeout(SHUTDOWN_TIMEOUT_S):
-                await self.arm.regmap.write(dict(zip(DAC_ADDRESSES, ZERO_DACS, strict=True)))
+                await self.arm.write_dacs(ZERO_DACS)
             self._dacs = ZERO_DACS
             log.info("DACs at zero drive")
         except (TimeoutError, TransportError, RegisterError) as err:
@@ -244,7 +244,12 @@ class ControllerApp:
         while True:
             dt = await self.clock.tick()
             try:
-                counts, _ = await self._read(self._dacs)
+                # Read, decide, write at once: the drive acts on this reading.  Writing it with
+                # the next cycle's read instead would add a whole period of dead time, which
+                # makes the phase-plane law chatter round the target on a remote (real-time) arm.
+                counts, _ = await self._read(None)
+                dacs = self.supervisor.cycle(counts, dt)
+                await self.arm.write_dacs(dacs)
             except (TransportError, RegisterError) as err:
                 failures += 1
                 self.stats.link_failures += 1
@@ -255,7 +260,9 @@ class ControllerApp:
                 continue
             failures = 0
             self.stats.cycles += 1
-            self._dacs = self.supervisor.cycle(counts, dt)
+            self._dacs = dacs
+            if self.supervisor.mode is Mode.PARKED:
+                self.parked.set()
             if self._on_cycle is not None:
                 self._on_cycle(self.supervisor)
 

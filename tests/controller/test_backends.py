@@ -19,7 +19,7 @@ import pytest
 
 from protocol.bus import Bus
 from protocol.codes import Code
-from protocol.messages import CONTENT_TRAJECTORY, State, ViaPoint
+from protocol.messages import CONTENT_TRAJECTORY, Q, State, ViaPoint
 from protocol.transfer import encode_locus
 from protocol.transport.zenoh import ZenohTransport
 from tests.controller.helpers import CPD, FIG_7_6, locus
@@ -53,12 +53,21 @@ async def daemon(
             await proc.wait()
 
 
-async def follow_fig_7_6(tcp_port: int, tmp_path: Path, serial: bool) -> None:
+async def follow_fig_7_6(
+    tcp_port: int,
+    tmp_path: Path,
+    serial: bool,
+    lockstep: bool = True,
+    path: tuple[Q, ...] = FIG_7_6,
+    start_deg: Q | None = None,
+) -> None:
     scenario = tmp_path / "sc.toml"
-    scenario.write_text(SCENARIO)
+    start = "" if start_deg is None else f"[plant]\nstart_deg = {list(start_deg)}\n"
+    scenario.write_text(SCENARIO + start)
     endpoint = f"tcp/127.0.0.1:{tcp_port}"
     bus_args = ["--mode", "client", "--connect", endpoint]
-    sim_args = ["--scenario", str(scenario), "--lockstep", "--lockstep-dt", "0.01", *bus_args]
+    timing = ["--lockstep", "--lockstep-dt", "0.01"] if lockstep else []
+    sim_args = ["--scenario", str(scenario), *timing, *bus_args]
     async with AsyncExitStack() as stack:
         await stack.enter_async_context(ZenohTransport("router", listen=[endpoint]))
         t = await stack.enter_async_context(ZenohTransport("client", connect=[endpoint]))
@@ -80,7 +89,8 @@ async def follow_fig_7_6(tcp_port: int, tmp_path: Path, serial: bool) -> None:
             g64 = f"serial://{device}?baud=115200"
         else:
             g64 = f"zenoh:?mode=client&connect={endpoint}"
-        ctl_args = ["--g64", g64, "--no-calibrate", "--no-idle", "--unthrottled", *bus_args]
+        pace = ["--unthrottled"] if lockstep else []
+        ctl_args = ["--g64", g64, "--no-calibrate", "--no-idle", *pace, *bus_args]
         ctl = await stack.enter_async_context(
             daemon("controller", ctl_args, tmp_path / "controller.log")
         )
@@ -88,14 +98,14 @@ async def follow_fig_7_6(tcp_port: int, tmp_path: Path, serial: bool) -> None:
             first = (await anext(states)).message  # the controller is up and cycling
             assert isinstance(first, State)
             await planner.send_transfer(
-                "controller", CONTENT_TRAJECTORY, encode_locus(locus(21, FIG_7_6))
+                "controller", CONTENT_TRAJECTORY, encode_locus(locus(21, path))
             )
-            passed = [(await anext(vias)).message for _ in range(3)]
-        assert [v.move for v in passed] == [0, 1, 2]  # type: ignore[attr-defined]
+            passed = [(await anext(vias)).message for _ in path]
+        assert [v.move for v in passed] == list(range(len(path)))  # type: ignore[attr-defined]
         final = passed[-1]
         assert isinstance(final, ViaPoint) and final.path_id == 21
         error_counts = np.rint(np.multiply(final.q_deg, CPD)) - np.rint(
-            np.multiply(FIG_7_6[-1], CPD)
+            np.multiply(path[-1], CPD)
         )
         assert np.max(np.abs(error_counts)) <= 4
         for name, proc in (("controller", ctl), ("sim", sim)):
@@ -118,3 +128,21 @@ async def test_fig_7_6_path_through_the_serial_bridge_on_a_pty(
     tcp_port: int, tmp_path: Path
 ) -> None:
     await follow_fig_7_6(tcp_port, tmp_path, serial=True)
+
+
+@pytest.mark.slow
+async def test_fig_7_6_path_in_real_time_through_the_sim_daemon(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    await follow_fig_7_6(tcp_port, tmp_path, serial=False, lockstep=False)
+
+
+@pytest.mark.slow
+async def test_demo_moves_settle_in_real_time_through_the_sim_daemon(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    """Real time, the §6.6 task: writing the drive one period late made it chatter at the goal."""
+    demo = ((150.0, 5.0, 100.0), (30.0, 5.0, 100.0))
+    await follow_fig_7_6(
+        tcp_port, tmp_path, serial=False, lockstep=False, path=demo, start_deg=demo[1]
+    )
