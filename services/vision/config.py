@@ -126,7 +126,9 @@ class EventsConfig:
     """When a change is real (§5.5 movement limits, §3.4 all-clear) and how the arm is hidden.
 
     Args:
-        debounce_frames: a change must persist over this many consecutive frames.
+        debounce_frames: a change must persist over this many consecutive frames (2: the
+            median filter already removes spot noise; each extra frame costs a frame period
+            of re-plan latency).
         move_limit_mm: an object whose centre shifted more than this has moved.
         match_radius_mm: farther than this from every previous object = a new object.
         noise_factor: background noise level = noise_factor × the worst dark-pixel count of
@@ -137,7 +139,7 @@ class EventsConfig:
             controller says the arm is under the camera, the picture is then frozen.
     """
 
-    debounce_frames: int = 3
+    debounce_frames: int = 2
     move_limit_mm: float = 5.0
     match_radius_mm: float = 60.0
     noise_factor: float = 2.0
