@@ -41,23 +41,17 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from cell.collision import (
-    moving_segment_bounds,
-    point_distance,
-    radii_mm,
-    segment_distance_bounds,
-)
+from cell.collision import radii_mm
 from cell.grid import DEFAULT_GRID, JointGrid
 from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
 from cell.robot import (
     BENCH_Z_MM,
     DEFAULT_MODEL,
     FOREARM_MM,
-    REACH_MM,
     UPPER_ARM_MM,
     RobotModel,
-    elbow_and_foretip,
 )
+from cell.support import Vec, gradient, support_plane
 
 log = logging.getLogger(__name__)
 
@@ -76,9 +70,9 @@ over-blocked shell is about this thick in the workspace, whatever the grid step.
 MAX_REFINE_DEPTH = 16
 """A cap on the halvings inside one unit (REFINE_STOP_MM is reached first)."""
 
-GOLDEN_SLACK_FRACTION = 0.1
-"""Golden-section steps per link are chosen so that the search's own slack is at most
-this fraction of the smallest motion bound of the batch (a coarse box needs few)."""
+CLOSEST_ITERATIONS = 3
+"""Alternating projections towards a link's point nearest the obstacle (any point gives
+a valid half-space; a nearer one a tighter bound)."""
 
 ROOT_UNITS = 8
 """Edge of the first boxes, in units."""
@@ -140,6 +134,68 @@ def part_motion_mm(lo_deg: FloatArray, hi_deg: FloatArray) -> FloatArray:
     return np.stack([elbow_upper, elbow_fore, tip], axis=1)
 
 
+def _plane_slack_mm(
+    h1: FloatArray, h2: FloatArray, h3: FloatArray, reach: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Taylor remainders of n·P over a box (half-widths h, radians) for the elbow and fore-tip.
+
+    For a fixed unit n, n·P(q) is a trigonometric polynomial whose second derivatives
+    are bounded by distances from the joint axes: |∂²/∂θi∂θj| <= the distance of P from
+    the later joint's axis (220 mm for the elbow; reach, reach and 160 mm for the
+    fore-tip).  So n·P(q) >= n·P(c) + ∇(n·P)(c)·(q − c) − ½ Σ M_ij h_i h_j.
+    """
+    s12 = (h1 + h2) ** 2
+    elbow = 0.5 * UPPER_ARM_MM * s12
+    tip = 0.5 * (reach * s12 + FOREARM_MM * ((h1 + h2 + h3) ** 2 - s12))
+    return elbow, tip
+
+
+def _closest_on_link(
+    obstacle: Obstacle, a: Vec, b: Vec, iterations: int
+) -> tuple[FloatArray, Vec, Vec, FloatArray]:
+    """The link's point nearest the obstacle and a supporting half-space there.
+
+    The signed distance is convex along the link, so its slope ∇sd·(b − a) is
+    increasing: its root is bracketed in [0, 1] and found by false position (Illinois).
+    Returns (t of the point, the point, n, b) with {y: n·y <= b} containing the
+    obstacle; the plane is valid whatever the accuracy of t, which only makes it tight.
+    """
+    d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+
+    def slope(t: FloatArray, rows: IntArray | slice) -> FloatArray:
+        x = (a[0][rows] + t * d[0][rows], a[1][rows] + t * d[1][rows], a[2][rows] + t * d[2][rows])
+        n = gradient(obstacle, x)
+        return n[0] * d[0][rows] + n[1] * d[1][rows] + n[2] * d[2][rows]
+
+    m = a[0].size
+    everything = slice(None)
+    f_lo, f_hi = slope(np.zeros(m), everything), slope(np.ones(m), everything)
+    t = np.where(f_lo >= 0.0, 0.0, 1.0)
+    inner = np.flatnonzero((f_lo < 0.0) & (f_hi > 0.0))
+    if inner.size:
+        lo, hi, f_lo, f_hi = np.zeros(inner.size), np.ones(inner.size), f_lo[inner], f_hi[inner]
+        for _ in range(iterations):
+            span = f_hi - f_lo  # opposite signs, unless the root was hit exactly
+            c = hi - f_hi * (hi - lo) / np.where(span == 0.0, 1.0, span)
+            f_c = slope(c, inner)
+            same = f_c * f_hi > 0.0  # the root stays on the lo side: halve f_lo (Illinois)
+            lo, f_lo = np.where(same, lo, hi), np.where(same, 0.5 * f_lo, f_hi)
+            hi, f_hi = c, f_c
+        t[inner] = hi
+    x = (a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2])
+    n, off = support_plane(obstacle, x)
+    return t, x, n, off
+
+
+def _arm(t1: FloatArray, t2: FloatArray, t3: FloatArray) -> tuple[Vec, Vec, Vec]:
+    """Forward kinematics by components (radians): in-plane (r, z) of the elbow and the
+    fore-tip, and (cos θ1, sin θ1); see cell/robot.py."""
+    r_e, z_e = UPPER_ARM_MM * np.cos(t2), UPPER_ARM_MM * np.sin(t2)
+    fore = t2 + t3 - np.pi
+    r_t, z_t = r_e + FOREARM_MM * np.cos(fore), z_e + FOREARM_MM * np.sin(fore)
+    return (r_e, z_e, r_t), (z_t, np.cos(t1), np.sin(t1)), (r_e, z_e, z_t)
+
+
 def box_bounds(
     obstacle: Obstacle,
     lo_deg: FloatArray,
@@ -147,74 +203,147 @@ def box_bounds(
     model: RobotModel,
     bounding: Sphere | None = None,
     known_clear: BoolArray | None = None,
-    refine_stop_mm: float = REFINE_STOP_MM,
-) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray, FloatArray]:
-    """Classify joint boxes.
+) -> tuple[BoolArray, BoolArray, FloatArray, BoolArray, FloatArray]:
+    """Classify joint boxes against one convex obstacle.
+
+    Each part (upper arm, forearm, gripper) is first tested against the obstacle's
+    enclosing sphere with the motion bound (`part_motion_mm`), which clears far boxes
+    cheaply.  A near part gets a supporting half-space of the obstacle, tight at the
+    part's point nearest the obstacle in the box's centre configuration
+    (`cell.support`); its plane distance is linear along the link, so the smallest
+    over the box is at one of the link's ends, and for each end it is bounded below by
+    the plane distance at the centre minus the smaller of the point's motion bound and
+    the first-order change plus the Taylor remainder (`_plane_slack_mm`).  The
+    first-order term only counts motion towards the plane, so boxes moving the arm
+    along the obstacle's surface are decided without subdivision.  The clearance is
+    also evaluated (exactly, at one point of the part: an attained value) at the
+    centre and at the corner where the first-order model is smallest.
 
     Args:
-        obstacle: the obstacle.
+        obstacle: a convex obstacle (a `Slice` is transformed piece by piece).
         lo_deg: lower corners. Shape (n, 3).
         hi_deg: upper corners. Shape (n, 3).
         model: the robot's radii.
-        bounding: a sphere containing the obstacle, for a cheap first test.
-        known_clear: parts (upper arm, forearm, gripper) already proven clear over an
-            enclosing box, which need no new test. Shape (n, 3).
-        refine_stop_mm: the refinement's stopping motion (sets the search precision).
+        bounding: a sphere containing the obstacle, for the cheap first test.
+        known_clear: parts already proven clear over an enclosing box. Shape (n, 3).
 
     Returns:
         (clear: no configuration of the box touches, touching: every configuration
-        touches, centre: the box's centre configuration touches), each shape (n,), the
-        parts proven clear over the box, shape (n, 3), and the fore-tip's motion bound (n,).
+        touches), each shape (n,); the smallest clearance attained at a configuration
+        of the box by a part not proven clear (n,) (+inf if none; <= 0: a configuration
+        touches); the parts proven clear over the box, shape (n, 3); and the fore-tip's
+        motion bound (n,).
     """
     n = lo_deg.shape[0]
     part_clear = np.zeros((n, 3), dtype=np.bool_) if known_clear is None else known_clear.copy()
-    if n == 0:
-        empty = np.zeros(0, dtype=np.bool_)
-        return empty, empty, empty, part_clear, np.zeros(0)
-    centre = (lo_deg + hi_deg) / 2.0
-    elbow, tip = elbow_and_foretip(centre)
+    touching = np.zeros(n, dtype=np.bool_)
+    attained = np.full(n, np.inf)
+    lo, hi = np.radians(lo_deg), np.radians(hi_deg)
+    q0 = [(lo[:, k] + hi[:, k]) / 2.0 for k in range(3)]
+    h = [(hi[:, k] - lo[:, k]) / 2.0 for k in range(3)]
+    (r_e, z_e, r_t), (z_t, c1, s1), _ = _arm(*q0)
     g = part_motion_mm(lo_deg, hi_deg)
+    rem_e, rem_t = _plane_slack_mm(h[0], h[1], h[2], _foretip_reach_mm(hi_deg[:, 2]))
     radii = radii_mm(model)
-    touching = np.zeros((n, 3), dtype=np.bool_)
-    at_centre = np.zeros((n, 3), dtype=np.bool_)
-    # the two links stacked into one batch of 2n segments
-    a = np.concatenate([np.zeros_like(elbow), elbow])
-    b = np.concatenate([elbow, tip])
-    g0 = np.concatenate([np.zeros(n), g[:, 1]])
-    g1 = np.concatenate([g[:, 0], g[:, 2]])
-    radius = np.repeat(radii[:2], n)
-    todo = ~part_clear[:, :2].T.reshape(-1)
-    if bounding is not None:  # far from the bounding sphere: clear without the search
-        far, _ = segment_distance_bounds(bounding, a, b)
-        near = far - np.maximum(g0, g1) - radius <= 0.0
-        part_clear[:, :2] |= (todo & ~near).reshape(2, n).T
-        todo &= near
-    idx = np.flatnonzero(todo)
-    if idx.size:
-        # 0.618^(k+1)·(link + motion) <= fraction·min(motion): a coarse batch needs few steps
-        need = (
-            GOLDEN_SLACK_FRACTION
-            * max(float(g[:, 2].min()), 0.5 * refine_stop_mm)
-            / (REACH_MM + float(g.max()))
+    centre = np.zeros(3) if bounding is None else np.asarray(bounding.centre_mm)
+
+    for part in range(3):
+        rows = np.flatnonzero(~part_clear[:, part])
+        if rows.size == 0:
+            continue
+        cos1, sin1 = c1[rows], s1[rows]
+        # the link's ends in the arm's plane (r, z): origin → elbow, elbow → fore-tip, fore-tip
+        ends = [
+            ((0.0 * r_e[rows], 0.0 * r_e[rows]), (r_e[rows], z_e[rows])),
+            ((r_e[rows], z_e[rows]), (r_t[rows], z_t[rows])),
+            ((r_t[rows], z_t[rows]), (r_t[rows], z_t[rows])),
+        ][part]
+        (ra, za), (rb, zb) = ends
+        g0 = np.zeros(rows.size) if part == 0 else g[rows, 1 if part == 1 else 2]
+        g1 = g[rows, 0 if part == 0 else 2]
+        radius = float(radii[part])
+        # the link point nearest the bounding sphere's centre (in the arm's plane coordinates)
+        cu, cv = centre[0] * cos1 + centre[1] * sin1, centre[1] * cos1 - centre[0] * sin1
+        dr, dz = rb - ra, zb - za
+        t = np.clip(
+            ((cu - ra) * dr + (centre[2] - za) * dz) / np.maximum(dr * dr + dz * dz, 1e-300), 0, 1
         )
-        iterations = int(np.clip(math.ceil(math.log(need) / math.log(0.618)) - 1, 4, 20))
-        lower, upper, g_at = moving_segment_bounds(
-            obstacle, a[idx], b[idx], g0[idx], g1[idx], iterations
-        )
-        rows, part = idx % n, idx // n
-        part_clear[rows, part] = lower - radius[idx] > 0.0
-        touching[rows, part] = upper + g_at - radius[idx] <= 0.0
-        at_centre[rows, part] = upper - radius[idx] <= 0.0
-    grip = np.flatnonzero(~part_clear[:, 2])  # the gripper sphere: one distance per box
-    if grip.size:
-        lower_p, upper_p = point_distance(obstacle, tip[grip])
-        part_clear[grip, 2] = lower_p - g[grip, 2] - radii[2] > 0.0
-        touching[grip, 2] = upper_p + g[grip, 2] - radii[2] <= 0.0
-        at_centre[grip, 2] = upper_p - radii[2] <= 0.0
+        if bounding is not None:
+            pr, pz = ra + t * dr - cu, za + t * dz - centre[2]
+            far = (
+                np.sqrt(pr * pr + pz * pz + cv * cv)
+                - bounding.radius_mm
+                - np.maximum(g0, g1)
+                - radius
+                > 0.0
+            )
+            part_clear[rows[far], part] = True
+            near = ~far
+            rows, cos1, sin1, t, g0, g1 = (
+                rows[near],
+                cos1[near],
+                sin1[near],
+                t[near],
+                g0[near],
+                g1[near],
+            )
+            ra, za, rb, zb, dr, dz = ra[near], za[near], rb[near], zb[near], dr[near], dz[near]
+            if rows.size == 0:
+                continue
+
+        a, b = (ra * cos1, ra * sin1, za), (rb * cos1, rb * sin1, zb)
+        if isinstance(obstacle, HalfSpace):  # linear: the lower end is nearest
+            t = (zb < za).astype(np.float64)
+            x = ((ra + t * dr) * cos1, (ra + t * dr) * sin1, za + t * dz)
+            nvec, off = support_plane(obstacle, x)
+        elif part == 2:  # the gripper sphere's centre
+            t, x = np.zeros(rows.size), a
+            nvec, off = support_plane(obstacle, x)
+        else:
+            t, x, nvec, off = _closest_on_link(obstacle, a, b, CLOSEST_ITERATIONS)
+        nu = nvec[0] * cos1 + nvec[1] * sin1  # n along the arm's plane
+        nv = nvec[1] * cos1 - nvec[0] * sin1  # n across it
+        nz = nvec[2]
+        # first derivatives of n·P for the link's end P (the elbow or the fore-tip)
+        if part == 0:
+            d1, d2, d3 = rb * nv, rb * nz - zb * nu, 0.0 * rb
+            slack = np.minimum(np.abs(d1) * h[0][rows] + np.abs(d2) * h[1][rows] + rem_e[rows], g1)
+            low_b = rb * nu + zb * nz - off - slack
+            low = np.minimum(-off, low_b)
+        else:
+            d1, d2 = rb * nv, rb * nz - zb * nu
+            d3 = (rb - r_e[rows]) * nz - (zb - z_e[rows]) * nu
+            first = np.abs(d1) * h[0][rows] + np.abs(d2) * h[1][rows] + np.abs(d3) * h[2][rows]
+            low = rb * nu + zb * nz - off - np.minimum(first + rem_t[rows], g1)
+            if part == 1:
+                e1, e2 = ra * nv, ra * nz - za * nu
+                slack_e = np.abs(e1) * h[0][rows] + np.abs(e2) * h[1][rows] + rem_e[rows]
+                low_a = ra * nu + za * nz - off - np.minimum(slack_e, np.minimum(g0, g[rows, 0]))
+                use_a = low_a < low
+                low = np.minimum(low, low_a)
+                d1, d2, d3 = (
+                    np.where(use_a, e1, d1),
+                    np.where(use_a, e2, d2),
+                    np.where(use_a, 0.0, d3),
+                )
+        part_clear[rows, part] = low - radius > 0.0
+        # attained clearances: the centre, and the corner where the first-order model is least
+        upper = obstacle.signed_distance(np.stack(x, axis=-1))
+        touching[rows] |= upper + g0 + t * (g1 - g0) - radius <= 0.0
+        q_w = [q0[k][rows] - np.sign(d) * h[k][rows] for k, d in enumerate((d1, d2, d3))]
+        (re_w, ze_w, rt_w), (zt_w, c_w, s_w), _ = _arm(*q_w)
+        pa, pb = [
+            ((0.0, 0.0), (re_w, ze_w)),
+            ((re_w, ze_w), (rt_w, zt_w)),
+            ((rt_w, zt_w), (rt_w, zt_w)),
+        ][part]
+        r_w = pa[0] + t * (pb[0] - pa[0])
+        z_w = pa[1] + t * (pb[1] - pa[1])
+        corner = obstacle.signed_distance(np.stack([r_w * c_w, r_w * s_w, z_w], axis=-1))
+        attained[rows] = np.minimum(attained[rows], np.minimum(upper, corner) - radius)
     clear = np.asarray(part_clear.all(axis=1))
-    touch = np.asarray(touching.any(axis=1) & ~clear)
-    centre_touch = np.asarray(at_centre.any(axis=1) & ~clear)
-    return clear, touch, centre_touch, np.asarray(part_clear), np.asarray(g[:, 2])
+    attained[clear] = np.inf
+    return clear, np.asarray(touching & ~clear), attained, part_clear, np.asarray(g[:, 2])
 
 
 def _xy_disc(obstacle: Obstacle) -> tuple[FloatArray, float] | None:
@@ -286,12 +415,17 @@ def _transform(
                 known[keep],
             )
         stats["evaluated"] += a.shape[0]
-        clear, touching, at_centre, known, tip_motion = box_bounds(
-            obstacle, lo, hi, model, bounding, known, refine_stop_mm
+        clear, touching, attained, known, tip_motion = box_bounds(
+            obstacle, lo, hi, model, bounding, known
         )
         # a box of several units must touch everywhere; within one unit one contact is enough
-        inside = np.where(single, at_centre, touching)
-        settled = (depth >= MAX_REFINE_DEPTH) | (tip_motion <= refine_stop_mm)
+        inside = np.where(single, attained <= 0.0, touching)
+        # a unit with a configuration within refine_stop_mm of contact is not refined further
+        settled = (
+            (depth >= MAX_REFINE_DEPTH)
+            | (attained <= refine_stop_mm)
+            | (tip_motion <= refine_stop_mm)
+        )
         undecided = ~clear & ~inside & single & settled
         stats["undecided"] += int(np.count_nonzero(undecided))
         full = inside | undecided
@@ -354,13 +488,18 @@ def _children(
     )
 
 
+def _convex(obstacles: Sequence[Obstacle]) -> list[Obstacle]:
+    """The obstacles with each `Slice` replaced by its convex pieces (BLOCKED is their union)."""
+    return [p for o in obstacles for p in (o.convex_pieces() if isinstance(o, Slice) else (o,))]
+
+
 def _exact(
     obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
 ) -> BoolArray:
     edges = _unit_edges(grid)
     reach = float(radii_mm(model).max())
     blocked = grid.empty()
-    for obstacle in obstacles:
+    for obstacle in _convex(obstacles):
         if isinstance(obstacle, HalfSpace):  # the same for every base angle: one plane, copied
             plane_edges = (np.zeros(2), edges[1], edges[2])
             plane, stats = _transform(
