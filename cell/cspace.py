@@ -70,12 +70,12 @@ over-blocked shell is about this thick in the workspace, whatever the grid step.
 MAX_REFINE_DEPTH = 16
 """A cap on the halvings inside one unit (REFINE_STOP_MM is reached first)."""
 
-CLOSEST_ITERATIONS = 3
+CLOSEST_ITERATIONS = 6
 """Alternating projections towards a link's point nearest the obstacle (any point gives
 a valid half-space; a nearer one a tighter bound)."""
 
-ROOT_UNITS = 8
-"""Edge of the first boxes, in units."""
+ROOT_DEG = 8.0
+"""Edge of the first boxes, in degrees (rounded to whole units, at least one)."""
 
 _SPLITS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)
 
@@ -187,13 +187,23 @@ def _closest_on_link(
     return t, x, n, off
 
 
-def _arm(t1: FloatArray, t2: FloatArray, t3: FloatArray) -> tuple[Vec, Vec, Vec]:
-    """Forward kinematics by components (radians): in-plane (r, z) of the elbow and the
-    fore-tip, and (cos θ1, sin θ1); see cell/robot.py."""
+def _arm(
+    t1: FloatArray, t2: FloatArray, t3: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Forward kinematics by components (radians; cell/robot.py): the elbow's and the
+    fore-tip's (r, z) in the arm's vertical plane, and cos θ1, sin θ1 of that plane."""
     r_e, z_e = UPPER_ARM_MM * np.cos(t2), UPPER_ARM_MM * np.sin(t2)
     fore = t2 + t3 - np.pi
     r_t, z_t = r_e + FOREARM_MM * np.cos(fore), z_e + FOREARM_MM * np.sin(fore)
-    return (r_e, z_e, r_t), (z_t, np.cos(t1), np.sin(t1)), (r_e, z_e, z_t)
+    return r_e, z_e, r_t, z_t, np.cos(t1), np.sin(t1)
+
+
+# per part (upper arm, forearm, gripper): weights of the elbow and the fore-tip in the
+# part's two ends (the origin has neither)
+_START_ELBOW = np.array([0.0, 1.0, 0.0])
+_START_TIP = np.array([0.0, 0.0, 1.0])
+_END_ELBOW = np.array([1.0, 0.0, 0.0])
+_END_TIP = np.array([0.0, 1.0, 1.0])
 
 
 def box_bounds(
@@ -203,21 +213,23 @@ def box_bounds(
     model: RobotModel,
     bounding: Sphere | None = None,
     known_clear: BoolArray | None = None,
+    nodes_deg: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[BoolArray, BoolArray, FloatArray, BoolArray, FloatArray]:
     """Classify joint boxes against one convex obstacle.
 
-    Each part (upper arm, forearm, gripper) is first tested against the obstacle's
-    enclosing sphere with the motion bound (`part_motion_mm`), which clears far boxes
-    cheaply.  A near part gets a supporting half-space of the obstacle, tight at the
-    part's point nearest the obstacle in the box's centre configuration
-    (`cell.support`); its plane distance is linear along the link, so the smallest
-    over the box is at one of the link's ends, and for each end it is bounded below by
-    the plane distance at the centre minus the smaller of the point's motion bound and
+    The parts (upper arm, forearm, gripper) not yet proven clear form one batch of
+    segments (the gripper's centre is a segment of length 0).  Each is first tested
+    against the obstacle's enclosing sphere with the motion bound (`part_motion_mm`),
+    which clears far boxes cheaply.  A near segment gets a supporting half-space of the
+    obstacle, tight at its point nearest the obstacle in the box's centre configuration
+    (`cell.support`); the plane distance is linear along the segment, so its smallest
+    value over the box is at one of the ends, and for each end it is bounded below by
+    the plane distance at the centre minus the smaller of the end's motion bound and
     the first-order change plus the Taylor remainder (`_plane_slack_mm`).  The
-    first-order term only counts motion towards the plane, so boxes moving the arm
+    first-order term counts only motion towards the plane, so boxes that move the arm
     along the obstacle's surface are decided without subdivision.  The clearance is
-    also evaluated (exactly, at one point of the part: an attained value) at the
-    centre and at the corner where the first-order model is smallest.
+    also evaluated exactly at one point of the part (an attained value) at the centre
+    and at the corner where the first-order model is smallest.
 
     Args:
         obstacle: a convex obstacle (a `Slice` is transformed piece by piece).
@@ -226,124 +238,122 @@ def box_bounds(
         model: the robot's radii.
         bounding: a sphere containing the obstacle, for the cheap first test.
         known_clear: parts already proven clear over an enclosing box. Shape (n, 3).
+        nodes_deg: the corners (lo, hi) of the box spanned by the grid nodes inside
+            each box (default: the boxes themselves), for `touching`.
 
     Returns:
         (clear: no configuration of the box touches, touching: every configuration
-        touches), each shape (n,); the smallest clearance attained at a configuration
-        of the box by a part not proven clear (n,) (+inf if none; <= 0: a configuration
-        touches); the parts proven clear over the box, shape (n, 3); and the fore-tip's
-        motion bound (n,).
+        of the nodes' box touches, so every unit of a box of units does), each shape
+        (n,); the smallest clearance attained at a configuration of the box by a part
+        not proven clear (n,) (+inf if none; <= 0: a configuration touches); the parts
+        proven clear over the box, shape (n, 3); and the fore-tip's motion bound (n,).
     """
     n = lo_deg.shape[0]
     part_clear = np.zeros((n, 3), dtype=np.bool_) if known_clear is None else known_clear.copy()
-    touching = np.zeros(n, dtype=np.bool_)
-    attained = np.full(n, np.inf)
     lo, hi = np.radians(lo_deg), np.radians(hi_deg)
-    q0 = [(lo[:, k] + hi[:, k]) / 2.0 for k in range(3)]
-    h = [(hi[:, k] - lo[:, k]) / 2.0 for k in range(3)]
-    (r_e, z_e, r_t), (z_t, c1, s1), _ = _arm(*q0)
+    q0 = (lo + hi) / 2.0
+    h = (hi - lo) / 2.0
     g = part_motion_mm(lo_deg, hi_deg)
-    rem_e, rem_t = _plane_slack_mm(h[0], h[1], h[2], _foretip_reach_mm(hi_deg[:, 2]))
-    radii = radii_mm(model)
-    centre = np.zeros(3) if bounding is None else np.asarray(bounding.centre_mm)
-
-    for part in range(3):
-        rows = np.flatnonzero(~part_clear[:, part])
-        if rows.size == 0:
-            continue
-        cos1, sin1 = c1[rows], s1[rows]
-        # the link's ends in the arm's plane (r, z): origin → elbow, elbow → fore-tip, fore-tip
-        ends = [
-            ((0.0 * r_e[rows], 0.0 * r_e[rows]), (r_e[rows], z_e[rows])),
-            ((r_e[rows], z_e[rows]), (r_t[rows], z_t[rows])),
-            ((r_t[rows], z_t[rows]), (r_t[rows], z_t[rows])),
-        ][part]
-        (ra, za), (rb, zb) = ends
-        g0 = np.zeros(rows.size) if part == 0 else g[rows, 1 if part == 1 else 2]
-        g1 = g[rows, 0 if part == 0 else 2]
-        radius = float(radii[part])
-        # the link point nearest the bounding sphere's centre (in the arm's plane coordinates)
-        cu, cv = centre[0] * cos1 + centre[1] * sin1, centre[1] * cos1 - centre[0] * sin1
+    g_nodes = g if nodes_deg is None else part_motion_mm(*nodes_deg)
+    box, part = np.nonzero(~part_clear)  # the batch of segments
+    touching = np.zeros(n, dtype=np.bool_)
+    attained = np.full((n, 3), np.inf)
+    if box.size:
+        q, hb = q0[box], h[box]
+        r_e, z_e, r_t, z_t, c1, s1 = _arm(q[:, 0], q[:, 1], q[:, 2])
+        ae, at, be, bt = _START_ELBOW[part], _START_TIP[part], _END_ELBOW[part], _END_TIP[part]
+        ra, za = ae * r_e + at * r_t, ae * z_e + at * z_t
+        rb, zb = be * r_e + bt * r_t, be * z_e + bt * z_t
+        gb = g[box, np.minimum(2, 2 * part)]  # upper arm: elbow; forearm, gripper: fore-tip
+        ga = np.where(part == 0, 0.0, g[box, np.minimum(2, part)])  # origin, elbow, fore-tip
+        radius = radii_mm(model)[part]
         dr, dz = rb - ra, zb - za
-        t = np.clip(
-            ((cu - ra) * dr + (centre[2] - za) * dz) / np.maximum(dr * dr + dz * dz, 1e-300), 0, 1
-        )
-        if bounding is not None:
-            pr, pz = ra + t * dr - cu, za + t * dz - centre[2]
-            far = (
-                np.sqrt(pr * pr + pz * pz + cv * cv)
-                - bounding.radius_mm
-                - np.maximum(g0, g1)
-                - radius
-                > 0.0
+        near = np.ones(box.size, dtype=np.bool_)
+        if bounding is not None:  # the segment point nearest the sphere's centre, in-plane
+            cx, cy, cz = bounding.centre_mm
+            cu, cv = cx * c1 + cy * s1, cy * c1 - cx * s1
+            t = np.clip(
+                ((cu - ra) * dr + (cz - za) * dz) / np.maximum(dr * dr + dz * dz, 1e-300), 0, 1
             )
-            part_clear[rows[far], part] = True
-            near = ~far
-            rows, cos1, sin1, t, g0, g1 = (
-                rows[near],
-                cos1[near],
-                sin1[near],
-                t[near],
-                g0[near],
-                g1[near],
+            pr, pz = ra + t * dr - cu, za + t * dz - cz
+            gap = np.sqrt(pr * pr + pz * pz + cv * cv) - bounding.radius_mm - np.maximum(ga, gb)
+            near = gap - radius <= 0.0
+            part_clear[box[~near], part[~near]] = True
+            # a cheap attained value there: a box it shows touching needs no search
+            i = np.flatnonzero(near)
+            r0, z0 = ra[i] + t[i] * dr[i], za[i] + t[i] * dz[i]
+            sd0 = obstacle.signed_distance(np.stack([r0 * c1[i], r0 * s1[i], z0], axis=-1))
+            attained[box[i], part[i]] = sd0 - radius[i]
+            hit = np.zeros(n, dtype=np.bool_)
+            hit[box[i][sd0 - radius[i] <= 0.0]] = True
+            na = np.where(part[i] == 0, 0.0, g_nodes[box[i], np.minimum(2, part[i])])
+            nb = g_nodes[box[i], np.minimum(2, 2 * part[i])]
+            touching[box[i][sd0 + na + t[i] * (nb - na) - radius[i] <= 0.0]] = True
+            near &= ~hit[box]
+        s = np.flatnonzero(near)
+        if s.size:
+            box, part = box[s], part[s]
+            c1, s1, ra, za, rb, zb, dr, dz = (v[s] for v in (c1, s1, ra, za, rb, zb, dr, dz))
+            ga, gb, radius, r_e, z_e, q, hb = (v[s] for v in (ga, gb, radius, r_e, z_e, q, hb))
+            ae, at, be, bt = (v[s] for v in (ae, at, be, bt))
+            a = (ra * c1, ra * s1, za)
+            b = (rb * c1, rb * s1, zb)
+            if isinstance(obstacle, HalfSpace):  # linear: the lower end is nearest
+                t = (zb < za).astype(np.float64)
+                x = tuple(a[k] + t * (b[k] - a[k]) for k in range(3))
+                nvec, off = support_plane(obstacle, x)  # type: ignore[arg-type]
+            else:
+                t, x, nvec, off = _closest_on_link(obstacle, a, b, CLOSEST_ITERATIONS)
+            nu = nvec[0] * c1 + nvec[1] * s1  # n along the arm's plane
+            nv = nvec[1] * c1 - nvec[0] * s1  # n across it
+            nz = nvec[2]
+            rem_e, rem_t = _plane_slack_mm(
+                hb[:, 0], hb[:, 1], hb[:, 2], _foretip_reach_mm(np.degrees(q[:, 2] + hb[:, 2]))
             )
-            ra, za, rb, zb, dr, dz = ra[near], za[near], rb[near], zb[near], dr[near], dz[near]
-            if rows.size == 0:
-                continue
 
-        a, b = (ra * cos1, ra * sin1, za), (rb * cos1, rb * sin1, zb)
-        if isinstance(obstacle, HalfSpace):  # linear: the lower end is nearest
-            t = (zb < za).astype(np.float64)
-            x = ((ra + t * dr) * cos1, (ra + t * dr) * sin1, za + t * dz)
-            nvec, off = support_plane(obstacle, x)
-        elif part == 2:  # the gripper sphere's centre
-            t, x = np.zeros(rows.size), a
-            nvec, off = support_plane(obstacle, x)
-        else:
-            t, x, nvec, off = _closest_on_link(obstacle, a, b, CLOSEST_ITERATIONS)
-        nu = nvec[0] * cos1 + nvec[1] * sin1  # n along the arm's plane
-        nv = nvec[1] * cos1 - nvec[0] * sin1  # n across it
-        nz = nvec[2]
-        # first derivatives of n·P for the link's end P (the elbow or the fore-tip)
-        if part == 0:
-            d1, d2, d3 = rb * nv, rb * nz - zb * nu, 0.0 * rb
-            slack = np.minimum(np.abs(d1) * h[0][rows] + np.abs(d2) * h[1][rows] + rem_e[rows], g1)
-            low_b = rb * nu + zb * nz - off - slack
-            low = np.minimum(-off, low_b)
-        else:
-            d1, d2 = rb * nv, rb * nz - zb * nu
-            d3 = (rb - r_e[rows]) * nz - (zb - z_e[rows]) * nu
-            first = np.abs(d1) * h[0][rows] + np.abs(d2) * h[1][rows] + np.abs(d3) * h[2][rows]
-            low = rb * nu + zb * nz - off - np.minimum(first + rem_t[rows], g1)
-            if part == 1:
-                e1, e2 = ra * nv, ra * nz - za * nu
-                slack_e = np.abs(e1) * h[0][rows] + np.abs(e2) * h[1][rows] + rem_e[rows]
-                low_a = ra * nu + za * nz - off - np.minimum(slack_e, np.minimum(g0, g[rows, 0]))
-                use_a = low_a < low
-                low = np.minimum(low, low_a)
-                d1, d2, d3 = (
-                    np.where(use_a, e1, d1),
-                    np.where(use_a, e2, d2),
-                    np.where(use_a, 0.0, d3),
+            def end_bound(
+                r: FloatArray, z: FloatArray, tip: FloatArray, elbow: FloatArray, motion: FloatArray
+            ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+                """Lower bound over the box of n·P − b at an end P = (r, z) (tip, elbow:
+                its weights of the fore-tip and the elbow)."""
+                d1, d2 = r * nv, r * nz - z * nu
+                d3 = tip * ((r - r_e) * nz - (z - z_e) * nu)
+                first = np.abs(d1) * hb[:, 0] + np.abs(d2) * hb[:, 1] + np.abs(d3) * hb[:, 2]
+                low = (
+                    r * nu + z * nz - off - np.minimum(first + tip * rem_t + elbow * rem_e, motion)
                 )
-        part_clear[rows, part] = low - radius > 0.0
-        # attained clearances: the centre, and the corner where the first-order model is least
-        upper = obstacle.signed_distance(np.stack(x, axis=-1))
-        touching[rows] |= upper + g0 + t * (g1 - g0) - radius <= 0.0
-        q_w = [q0[k][rows] - np.sign(d) * h[k][rows] for k, d in enumerate((d1, d2, d3))]
-        (re_w, ze_w, rt_w), (zt_w, c_w, s_w), _ = _arm(*q_w)
-        pa, pb = [
-            ((0.0, 0.0), (re_w, ze_w)),
-            ((re_w, ze_w), (rt_w, zt_w)),
-            ((rt_w, zt_w), (rt_w, zt_w)),
-        ][part]
-        r_w = pa[0] + t * (pb[0] - pa[0])
-        z_w = pa[1] + t * (pb[1] - pa[1])
-        corner = obstacle.signed_distance(np.stack([r_w * c_w, r_w * s_w, z_w], axis=-1))
-        attained[rows] = np.minimum(attained[rows], np.minimum(upper, corner) - radius)
+                return low, d1, d2, d3
+
+            low_a, a1, a2, a3 = end_bound(ra, za, at, ae, ga)
+            low_b, b1, b2, b3 = end_bound(rb, zb, bt, be, gb)
+            use_a = low_a < low_b
+            part_clear[box, part] = np.minimum(low_a, low_b) - radius > 0.0
+            upper = obstacle.signed_distance(np.stack(x, axis=-1))
+            na = np.where(part == 0, 0.0, g_nodes[box, np.minimum(2, part)])
+            nb = g_nodes[box, np.minimum(2, 2 * part)]
+            touching[box[upper + na + t * (nb - na) - radius <= 0.0]] = True
+            # the corner where the first-order model of the nearer end is least
+            q_w = (
+                q
+                - np.sign(
+                    np.stack(
+                        [np.where(use_a, a1, b1), np.where(use_a, a2, b2), np.where(use_a, a3, b3)],
+                        axis=1,
+                    )
+                )
+                * hb
+            )
+            re_w, ze_w, rt_w, zt_w, c_w, s_w = _arm(q_w[:, 0], q_w[:, 1], q_w[:, 2])
+            r_w = (1.0 - t) * (ae * re_w + at * rt_w) + t * (be * re_w + bt * rt_w)
+            z_w = (1.0 - t) * (ae * ze_w + at * zt_w) + t * (be * ze_w + bt * zt_w)
+            corner = obstacle.signed_distance(np.stack([r_w * c_w, r_w * s_w, z_w], axis=-1))
+            attained[box, part] = np.minimum(
+                attained[box, part], np.minimum(upper, corner) - radius
+            )
     clear = np.asarray(part_clear.all(axis=1))
-    attained[clear] = np.inf
-    return clear, np.asarray(touching & ~clear), attained, part_clear, np.asarray(g[:, 2])
+    least = attained.min(axis=1)
+    least[clear] = np.inf
+    return clear, np.asarray(touching & ~clear), least, part_clear, np.asarray(g[:, 2])
 
 
 def _xy_disc(obstacle: Obstacle) -> tuple[FloatArray, float] | None:
@@ -365,23 +375,24 @@ def _near_plane(edges1: FloatArray, centre_xy: FloatArray, reach_mm: float) -> B
     return np.asarray(contains | (perp <= reach_mm + 1e-9))
 
 
-def _root_boxes(shape: tuple[int, int, int], t1_units: BoolArray) -> tuple[IntArray, IntArray]:
-    """Boxes of ROOT_UNITS³ units tiling the runs of relevant θ1 units."""
+def _root_boxes(
+    shape: tuple[int, int, int], t1_units: BoolArray, size: int
+) -> tuple[IntArray, IntArray]:
+    """Boxes of size³ units tiling the runs of relevant θ1 units: (first, stop) indices."""
     idx = np.flatnonzero(t1_units)
     if idx.size == 0:
         return np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
     breaks = np.flatnonzero(np.diff(idx) > 1)
     starts = np.concatenate([[idx[0]], idx[breaks + 1]])
     stops = np.concatenate([idx[breaks], [idx[-1]]]) + 1
-    t1 = [
-        (s, min(s + ROOT_UNITS, e))
-        for s, e in zip(starts, stops, strict=True)
-        for s in range(s, e, ROOT_UNITS)
-    ]
-    t2 = [(s, min(s + ROOT_UNITS, shape[1])) for s in range(0, shape[1], ROOT_UNITS)]
-    t3 = [(s, min(s + ROOT_UNITS, shape[2])) for s in range(0, shape[2], ROOT_UNITS)]
-    boxes = np.array([[i, j, k] for i in t1 for j in t2 for k in t3], dtype=np.int64)  # (n, 3, 2)
-    return boxes[:, :, 0], boxes[:, :, 1]
+    t1 = np.concatenate([np.arange(s, e, size) for s, e in zip(starts, stops, strict=True)])
+    t1_stop = np.minimum(t1 + size, stops[np.searchsorted(stops, t1, side="right")])
+    first = [t1, np.arange(0, shape[1], size), np.arange(0, shape[2], size)]
+    stop = [t1_stop, np.minimum(first[1] + size, shape[1]), np.minimum(first[2] + size, shape[2])]
+    i, j, k = (m.ravel() for m in np.meshgrid(*(np.arange(f.size) for f in first), indexing="ij"))
+    a = np.stack([first[0][i], first[1][j], first[2][k]], axis=1)
+    b = np.stack([stop[0][i], stop[1][j], stop[2][k]], axis=1)
+    return a, b
 
 
 def _transform(
@@ -394,7 +405,13 @@ def _transform(
     """The exact method for one obstacle on the units given by their edges."""
     shape = (edges[0].size - 1, edges[1].size - 1, edges[2].size - 1)
     blocked = np.zeros(shape, dtype=np.bool_)
-    a, b = _root_boxes(shape, t1_units)
+    step_deg = float(edges[1][2] - edges[1][1])  # an unclipped unit
+    first_node = np.array([edges[k][0] for k in range(3)])
+
+    def node_deg(index: IntArray) -> FloatArray:
+        return np.asarray(first_node + step_deg * index)
+
+    a, b = _root_boxes(shape, t1_units, max(1, round(ROOT_DEG / step_deg)))
     lo = np.stack([edges[k][a[:, k]] for k in range(3)], axis=1)
     hi = np.stack([edges[k][b[:, k]] for k in range(3)], axis=1)
     depth = np.zeros(a.shape[0], dtype=np.int64)
@@ -415,8 +432,9 @@ def _transform(
                 known[keep],
             )
         stats["evaluated"] += a.shape[0]
+        nodes = (node_deg(a), node_deg(b - 1))
         clear, touching, attained, known, tip_motion = box_bounds(
-            obstacle, lo, hi, model, bounding, known
+            obstacle, lo, hi, model, bounding, known, nodes
         )
         # a box of several units must touch everywhere; within one unit one contact is enough
         inside = np.where(single, attained <= 0.0, touching)
@@ -464,27 +482,24 @@ def _children(
     m_lo = np.stack([edges[k][ca[:, k]] for k in range(3)], axis=1)
     m_hi = np.stack([edges[k][cb[:, k]] for k in range(3)], axis=1)
     m_depth = np.zeros(ca.shape[0], dtype=np.int64)
-    # one unit: two children
-    sa, sb, s_lo, s_hi = a[single], b[single], lo[single], hi[single]
+    # one unit: halve every joint whose motion is at least half the largest one's
+    s_lo, s_hi = lo[single], hi[single]
     reach = _foretip_reach_mm(s_hi[:, 2])
-    weight = np.radians(s_hi - s_lo) * np.stack(
-        [reach, reach, np.full(reach.shape, FOREARM_MM)], axis=1
-    )
-    axis = np.argmax(weight, axis=1)
-    rows = np.arange(axis.size)
-    half = (s_lo[rows, axis] + s_hi[rows, axis]) / 2.0
-    first_hi, second_lo = s_hi.copy(), s_lo.copy()
-    first_hi[rows, axis] = half
-    second_lo[rows, axis] = half
-    s_depth = depth[single] + 1
-    s_parent = np.flatnonzero(single)
+    weight = (s_hi - s_lo) * np.stack([reach, reach, np.full(reach.shape, FOREARM_MM)], axis=1)
+    halve = weight >= 0.5 * weight.max(axis=1, keepdims=True)  # (m, 3)
+    upper_half = _SPLITS[None] == 1  # (1, 8, 3)
+    valid = ~(upper_half & ~halve[:, None, :]).any(axis=2)  # (m, 8)
+    mid = ((s_lo + s_hi) / 2.0)[:, None, :]
+    c_lo = np.where(upper_half & halve[:, None, :], mid, s_lo[:, None, :])[valid]
+    c_hi = np.where(~upper_half & halve[:, None, :], mid, s_hi[:, None, :])[valid]
+    s_parent = np.broadcast_to(np.flatnonzero(single)[:, None], valid.shape)[valid]
     return (
-        np.concatenate([ca, sa, sa]),
-        np.concatenate([cb, sb, sb]),
-        np.concatenate([m_lo, s_lo, second_lo]),
-        np.concatenate([m_hi, first_hi, s_hi]),
-        np.concatenate([m_depth, s_depth, s_depth]),
-        np.concatenate([m_parent, s_parent, s_parent]),
+        np.concatenate([ca, a[s_parent]]),
+        np.concatenate([cb, b[s_parent]]),
+        np.concatenate([m_lo, c_lo]),
+        np.concatenate([m_hi, c_hi]),
+        np.concatenate([m_depth, depth[s_parent] + 1]),
+        np.concatenate([m_parent, s_parent]),
     )
 
 

@@ -35,18 +35,18 @@ def support_mm(obstacle: Obstacle, n: Vec) -> FloatArray:
         return np.asarray(nx * cx + ny * cy + nz * cz + obstacle.radius_mm)
     if isinstance(obstacle, Box):
         centre, rot, half = obstacle._frame
-        out = nx * centre[0] + ny * centre[1] + nz * centre[2]
+        out: FloatArray = nx * centre[0] + ny * centre[1] + nz * centre[2]
         for k in range(3):
             out = out + half[k] * np.abs(nx * rot[0, k] + ny * rot[1, k] + nz * rot[2, k])
         return np.asarray(out)
     if isinstance(obstacle, Cylinder):
-        centre, k, r, half = obstacle._frame
+        centre, k, r, half_len = obstacle._frame
         along = n[k]
         return np.asarray(
             nx * centre[0]
             + ny * centre[1]
             + nz * centre[2]
-            + half * np.abs(along)
+            + half_len * np.abs(along)
             + r * np.sqrt(np.maximum(1.0 - along * along, 0.0))
         )
     if isinstance(obstacle, Polyhedron):
@@ -111,7 +111,7 @@ def gradient(obstacle: Obstacle, p: Vec) -> Vec:
             ml[0] * rot[2, 0] + ml[1] * rot[2, 1] + ml[2] * rot[2, 2],
         )
     elif isinstance(obstacle, Cylinder):
-        centre, k, r, half = obstacle._frame
+        centre, k, r, half_len = obstacle._frame
         i, j = [m for m in range(3) if m != k]
         d = (x - centre[0], y - centre[1], z - centre[2])
         di, dj, da = d[i], d[j], d[k]
@@ -119,14 +119,14 @@ def gradient(obstacle: Obstacle, p: Vec) -> Vec:
         flat = rho < _TINY
         inv = 1.0 / np.where(flat, 1.0, rho)
         ui, uj = np.where(flat, 1.0, di * inv), dj * inv
-        q_r, q_a = rho - r, np.abs(da) - half
+        q_r, q_a = rho - r, np.abs(da) - half_len
         sign_a = np.where(da < 0.0, -1.0, 1.0)
         outside = np.maximum(q_r, q_a) > 0.0
         m_r = np.where(outside, np.maximum(q_r, 0.0), (q_r >= q_a).astype(np.float64))
         m_a = np.where(outside, np.maximum(q_a, 0.0), (q_r < q_a).astype(np.float64)) * sign_a
         norm = np.sqrt(m_r * m_r + m_a * m_a)
         m_r, m_a = m_r / norm, m_a / norm
-        comp = [np.zeros_like(x)] * 3
+        comp: list[FloatArray] = [np.zeros_like(x)] * 3
         comp[i], comp[j], comp[k] = m_r * ui, m_r * uj, m_a
         n = (comp[0], comp[1], comp[2])
     elif isinstance(obstacle, Polyhedron):

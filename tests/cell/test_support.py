@@ -1,0 +1,59 @@
+"""Supporting half-spaces (cell/support.py): they contain the obstacle, and outside it
+they are tight (plane distance = signed distance), which the exact transform relies on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cell.cspace import blocked_units
+from cell.grid import JointGrid
+from cell.obstacles import Box, Cylinder, Obstacle, Polyhedron, Slice, Sphere
+from cell.reference import sampled_blocked_units
+from cell.robot import RobotModel
+from cell.support import support_plane
+
+SHAPES: list[Obstacle] = [
+    Sphere((20.0, 300.0, -100.0), 40.0),
+    Box((-30.0, 280.0), (110.0, 55.0, 35.0), yaw_deg=25.0),
+    Cylinder((10.0, 310.0), 60.0, 140.0),
+    Cylinder((0.0, 250.0), 60.0, 140.0, axis="x"),
+    Polyhedron(((0, 200, -225), (80, 200, -225), (0, 280, -225), (0, 200, -120), (60, 260, -150))),
+]
+
+
+def _inside_samples(obstacle: Obstacle, rng: np.random.Generator) -> np.ndarray:
+    lo, hi = obstacle.bounds()
+    p = rng.uniform(lo, hi, size=(20000, 3))
+    return p[obstacle.signed_distance(p) <= 0.0]
+
+
+@pytest.mark.parametrize("obstacle", SHAPES, ids=lambda o: type(o).__name__)
+def test_half_space_contains_the_obstacle_and_is_tight_outside(obstacle: Obstacle) -> None:
+    rng = np.random.default_rng(7)
+    lo, hi = obstacle.bounds()
+    x = rng.uniform(lo - 150.0, hi + 150.0, size=(500, 3))
+    n, b = support_plane(obstacle, (x[:, 0], x[:, 1], x[:, 2]))
+    n = np.stack(n, axis=1)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    inside = _inside_samples(obstacle, rng)
+    assert inside.shape[0] > 100
+    # every sampled point of the solid lies in every half-space
+    assert (inside @ n.T - b[None, :]).max() <= 1e-6
+    sd = obstacle.signed_distance(x)
+    out = sd > 1.0
+    plane = np.sum(n * x, axis=1) - b
+    assert np.all(plane <= sd + 1e-6)  # never above the distance (the certificate is sound)
+    np.testing.assert_allclose(plane[out], sd[out], atol=1e-3)  # and tight outside
+
+
+def test_slice_and_polyhedron_transform_conservatively() -> None:
+    """A Slice is transformed as the union of its convex pieces; a polyhedron uses the
+    numerical gradient: both without false-CLEAR units against the brute force."""
+    grid = JointGrid(10.0)
+    model = RobotModel()
+    for obstacles in ([Slice(60.0, 100.0, 250.0, 330.0, 120.0)], [SHAPES[-1]]):
+        ref = sampled_blocked_units(obstacles, grid, model, per_axis=3)
+        ours = blocked_units(obstacles, grid, model)
+        assert ref.any() and not (ref & ~ours).any()
+        assert (ours & ~ref).sum() / ours.sum() < 0.25
