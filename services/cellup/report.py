@@ -9,7 +9,9 @@ anything.  Definitions (where the issue was silent, these are our decisions):
   may re-plan at ENVIRONMENT-CHANGED already, on the old world: that locus does not avoid
   the new obstacle, so it does not count).  It closes at the first controller STATE with
   that path_id (or a later one): `latency_ms` = STATE.t − frame_t.  `eof_latency_ms` is
-  measured to the moment the operator saw that locus complete on the wire.
+  measured to the moment the operator saw that locus complete on the wire.  A change that
+  comes while no task is running is answered by the next TASK's plan, not by a re-plan:
+  it is kept with `by_task` true and no latency.
 - a **move** is one trajectory locus (path_id > 0) the controller started: from the
   NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
   `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
@@ -36,6 +38,7 @@ from protocol.messages import (
     NewDemand,
     SimEvent,
     State,
+    Task,
     TaskResult,
     ViaPoint,
 )
@@ -56,6 +59,7 @@ class Replan:
     new_path_id: int | None = None
     latency_ms: float | None = None
     eof_latency_ms: float | None = None
+    by_task: bool = False
     answer: Move | None = field(default=None, repr=False, compare=False)
 
 
@@ -133,7 +137,7 @@ class Recorder:
         move.path_deg = tuple(path_deg)
         move.moves, move.goal_deg = len(move.path_deg), move.path_deg[-1]
         for replan in self.replans:
-            if replan.world_t is not None and replan.answer is None:
+            if replan.world_t is not None and replan.answer is None and not replan.by_task:
                 replan.answer, replan.new_path_id = move, path_id
                 replan.eof_latency_ms = (rx_t - replan.frame_t) * 1e3
 
@@ -145,6 +149,10 @@ class Recorder:
             self.replans.append(
                 Replan(msg.seq, msg.reason, msg.frame_t, self.controller_path_id, rx_t)
             )
+        elif isinstance(msg, Task):
+            for replan in self.replans:
+                if replan.answer is None:  # the next locus answers this task, not the change
+                    replan.by_task = True
         elif isinstance(msg, AllClear) and key.recipient == "controller":
             self.all_clear_t.append(msg.frame_t)
         elif isinstance(msg, EndOfFile) and key.sender == "vision" and key.recipient == "planner":

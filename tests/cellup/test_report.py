@@ -14,6 +14,7 @@ from protocol.messages import (
     NewDemand,
     SimEvent,
     State,
+    Task,
     ViaPoint,
 )
 from services.cellup.console import Console, describe
@@ -186,3 +187,20 @@ def test_a_restarted_planner_reusing_a_path_id_is_a_new_move() -> None:
     first, second = rec.report()["moves"]
     assert first["goal_reached"] is False and first["goal_deg"] == (30.0, 5.0, 100.0)
     assert second["goal_reached"] is True and abs(second["duration_s"] - 3.0) < 1e-9
+
+
+def test_a_change_before_any_task_is_answered_by_the_task_not_a_replan() -> None:
+    rec = Recorder()
+    rec.offer(
+        k("vision", "planner", Code.ENVIRONMENT_CHANGED),
+        EnvironmentChanged(1, "appeared", 5.0),
+        5.1,
+    )
+    rec.offer(k("vision", "planner", Code.END_OF_FILE), EndOfFile(2), 5.2)
+    rec.offer(k("operator", "planner", Code.TASK), Task(1, (150.0, 5.0, 100.0)), 20.0)
+    rec.locus(1, [(0.0, 0.0, 180.0), (150.0, 5.0, 100.0)], 20.01)
+    rec.offer(k("controller", "planner", Code.STATE), state(20.02, 1), 20.02)
+    (replan,) = rec.report()["replans"]
+    assert (
+        replan["by_task"] is True and replan["latency_ms"] is None and replan["new_path_id"] is None
+    )
