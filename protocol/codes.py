@@ -6,10 +6,10 @@ Each code has a one-byte number for the serial framing; the numbers are stable.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 
-class Code(str, Enum):
+class Code(StrEnum):
     """Every message of the cell; the value is the last part of its key-expression."""
 
     START_OF_FILE = "start-of-file"

@@ -11,7 +11,7 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "up": ("services.cellup.cli", "run the whole cell: embedded router, sim, vision, planner, controller"),
+    "up": ("services.cellup.cli", "run the whole cell: router, sim, vision, planner, controller"),
     "router": ("protocol.cli", "run an embedded Zenoh router"),
     "send": ("protocol.cli", "publish one protocol message"),
     "watch": ("protocol.cli", "print decoded protocol traffic"),

@@ -78,7 +78,8 @@ async def test_shutdown_parks_the_arm_first_then_zeroes_the_dacs() -> None:
         await rig.send_locus(locus(1, ((-40.0, 30.0, 120.0),)))
         await rig.until(lambda: any(v.path_id == 1 for v in rig.received(ViaPoint)))
         assert await rig.app.park_for_shutdown()
-        park_error = np.rint(np.multiply(rig.plant.q_deg, CPD)) - np.rint(np.multiply((0, 0, 180), CPD))
+        park = np.rint(np.multiply((0, 0, 180), CPD))
+        park_error = np.rint(np.multiply(rig.plant.q_deg, CPD)) - park
         assert np.max(np.abs(park_error)) <= 80
         assert rig.app.supervisor.mode.value == "parked"
     assert rig.plant.dacs == ZERO
