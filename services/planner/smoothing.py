@@ -1,17 +1,21 @@
 """Post-processing of a grid path (§6.4) and the controller's intermediate configurations (§6.5).
 
-Every step here only ever replaces a piece of path by a straight joint-space segment that
-is checked CLEAR on the grid, so it can never make a path invalid; and because both costs
-are norms of the joint displacement, a straight segment is never longer than the piece it
-replaces (triangle inequality), so it can never make a path longer.
+Every step here only ever replaces a piece of path by straight joint-space segments that
+are checked CLEAR on the grid, so it can never make a path invalid; a straight segment is
+never longer than the piece it replaces (both costs are norms of the joint displacement:
+triangle inequality), and a moved via point is kept only if it lowers the cost, so no step
+can make a path longer.
 
 * `merge_diagonals`: the §6.4 diagonal routine — drop a node when its two neighbours on the
   path are themselves 26-neighbours (one diagonal move instead of two single-joint moves).
 * `remove_constant_steps`: the §6.4 routine that removes the nodes inside runs of constant
   joint motion.
+* `segments_clear`: exact unit traversal of many straight segments in a few numpy calls.
 * `string_pull`: shortcutting (Dupont 1988 as in §6.4): from each kept point, jump to the
-  farthest later point that is joined to it by a CLEAR straight segment; `shortcut` repeats
-  it on the path resampled every node step, alternating direction, while the cost falls.
+  farthest later point that is joined to it by a CLEAR straight segment.
+  `cheapest_subsequence` checks every pair of points at once and keeps the cheapest CLEAR
+  sub-sequence; `shortcut` then optimises the via points on the continuous path (corner
+  cuts, pulls towards the chord, partial shortcuts between random points on the path).
 * `intermediate`: §6.5 — configurations close together along each segment, so the
   controller's own interpolation cannot stray from the checked segment.
 """
@@ -63,15 +67,23 @@ def remove_constant_steps(path: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return np.asarray(p[keep])
 
 
+_T_EPS = 5e-10
+"""Where a unit is read after each boundary crossing, in segment parameter t: a piece shorter
+than 2·_T_EPS (rounding between crossings that coincide at an edge or corner of units) lies on
+the shared boundary, which belongs to the closed units on both sides."""
+
+
 def segments_clear(
     blocked: BoolArray, grid: JointGrid, a_deg: npt.ArrayLike, b_deg: npt.ArrayLike
 ) -> BoolArray:
     """Whether each straight joint-space segment a → b crosses only CLEAR units.
 
-    Every unit the segment passes through is visited exactly: the segment is cut where it
-    crosses a unit boundary (half a step from a node) in any joint, and the middle of each
-    piece names the one unit that piece lies in.  A point on a boundary belongs to the
-    (closed) units on both sides, so if the pieces' units are CLEAR, the whole segment is.
+    Every unit the segment passes through is visited exactly: the segment starts in one unit
+    and enters a new one wherever it crosses a unit boundary (half a step from a node) in any
+    joint; the unit just after each crossing (at t + `_T_EPS`) is the one the next piece lies
+    in.  No sort is needed, so all the segments of a batch are checked in a few numpy calls.
+    A point on a boundary belongs to the (closed) units on both sides, so if the pieces'
+    units are CLEAR, the whole segment is.
 
     Args:
         blocked: BLOCKED units of `grid`.
@@ -91,39 +103,38 @@ def segments_clear(
         (a >= lo - 1e-9) & (a <= hi + 1e-9) & (b >= lo - 1e-9) & (b <= hi + 1e-9), axis=1
     )
     ua = (a - lo) / grid.step_deg
-    ub = (b - lo) / grid.step_deg
-    d = ub - ua
-    seg_ids = [np.arange(m), np.arange(m)]
-    ts = [np.zeros(m), np.ones(m)]
-    for j in range(3):
-        first = np.ceil(np.minimum(ua[:, j], ub[:, j]) - 0.5)
-        last = np.floor(np.maximum(ua[:, j], ub[:, j]) - 0.5)
-        moving = np.abs(d[:, j]) > 1e-12
-        count = np.where(moving, np.maximum(last - first + 1, 0), 0).astype(np.int64)
-        total = int(count.sum())
-        if total == 0:
-            continue
-        seg = np.repeat(np.arange(m), count)
-        start = np.cumsum(count) - count
-        k = first[seg] + (np.arange(total) - start[seg]) + 0.5
-        seg_ids.append(seg)
-        ts.append((k - ua[seg, j]) / d[seg, j])
-    seg_all = np.concatenate(seg_ids)
-    t_all = np.clip(np.concatenate(ts), 0.0, 1.0)
-    order = np.lexsort((t_all, seg_all))
-    seg_all, t_all = seg_all[order], t_all[order]
-    # Pieces shorter than 1e-9 are rounding between crossings that coincide (a segment
-    # through an edge or corner of units): those points lie on the shared boundary.
-    same = (seg_all[1:] == seg_all[:-1]) & (t_all[1:] - t_all[:-1] > 1e-9)
-    mid_seg = seg_all[1:][same]
-    mid_t = 0.5 * (t_all[1:][same] + t_all[:-1][same])
-    pts = ua[mid_seg] + mid_t[:, np.newaxis] * d[mid_seg]
-    idx = np.clip(np.rint(pts).astype(np.int64), 0, np.asarray(grid.shape) - 1)
+    d = (b - lo) / grid.step_deg - ua
+    u_min = np.minimum(ua, ua + d)
+    first = np.ceil(u_min - 0.5)
+    moving = np.abs(d) > 1e-12
+    count = np.where(moving, np.maximum(np.floor(u_min + np.abs(d) - 0.5) - first + 1, 0), 0)
+    count = count.astype(np.int64).ravel()  # (m·3,) crossings per segment and joint
+    seg_all = np.arange(m)
+    t_all = np.full(m, _T_EPS)
+    total = int(count.sum())
+    if total:
+        flat = np.repeat(np.arange(3 * m), count)  # segment·3 + joint of each crossing
+        k = first.ravel()[flat] + (np.arange(total) - (np.cumsum(count) - count)[flat]) + 0.5
+        step = d.ravel()[flat]
+        t = (k - ua.ravel()[flat]) / step + _T_EPS
+        keep = t < 1.0 - _T_EPS  # a crossing at the very end starts no piece
+        flat, k, step = flat[keep], k[keep], step[keep]
+        seg_all = np.concatenate([seg_all, flat // 3])
+        t_all = np.concatenate([t_all, t[keep]])
+    pts = ua[seg_all] + np.minimum(t_all, 1.0)[:, np.newaxis] * d[seg_all]
+    idx = np.rint(pts).astype(np.int64)
+    # A start on a boundary lies in the unit it moves into (same reason as below).
+    edge = moving & (np.abs(ua - np.floor(ua) - 0.5) < 1e-12)
+    idx[:m] = np.where(edge, np.rint(ua + np.where(d > 0, 0.5, -0.5)), idx[:m])
+    if total:
+        # The crossing joint enters the unit beyond the boundary, even if t + _T_EPS does
+        # not move it off the boundary in floating point (a very slow joint).
+        idx[m + np.arange(len(k)), flat % 3] = (k + np.where(step > 0, 0.5, -0.5)).astype(
+            np.int64
+        )
+    idx = np.clip(idx, 0, np.asarray(grid.shape) - 1)
     hit = blocked[idx[:, 0], idx[:, 1], idx[:, 2]]
-    hits = np.bincount(mid_seg[hit], minlength=m) > 0
-    # A zero-length segment has no pieces: its one point's unit decides.
-    end_idx = grid.nearest(a)
-    hits |= blocked[end_idx[:, 0], end_idx[:, 1], end_idx[:, 2]]
+    hits = np.bincount(seg_all[hit], minlength=m) > 0
     return np.asarray(inside & ~hits)
 
 
@@ -151,50 +162,118 @@ def string_pull(path_deg: npt.ArrayLike, blocked: BoolArray, grid: JointGrid) ->
     return p[keep]
 
 
+def cheapest_subsequence(
+    path_deg: npt.ArrayLike,
+    blocked: BoolArray,
+    grid: JointGrid,
+    norm: Callable[[FloatArray], FloatArray],
+) -> FloatArray:
+    """The cheapest sub-sequence of the points whose straight segments are all CLEAR.
+
+    Every pair of points is checked in one `segments_clear` call, then a shortest path over
+    that visibility graph (points in path order, so a forward scan) picks the sub-sequence:
+    never worse than greedy string pulling, which is one of the candidates.
+
+    Args:
+        path_deg: a valid path (n, 3): every consecutive segment CLEAR on the grid.
+        norm: cost of straight moves, (n, 3) displacements → (n,) (`CostModel.norm`).
+    """
+    p = np.asarray(path_deg, dtype=np.float64).reshape(-1, 3)
+    n = len(p)
+    if n < 3:
+        return p.copy()
+    i, j = np.triu_indices(n, 1)
+    clear = segments_clear(blocked, grid, p[i], p[j])
+    clear[j == i + 1] = True  # valid input: its own segments stay usable whatever the rounding
+    w = np.full((n, n), np.inf)
+    w[i[clear], j[clear]] = norm(p[j[clear]] - p[i[clear]])
+    best = np.full(n, np.inf)
+    best[0] = 0.0
+    prev = np.zeros(n, dtype=np.int64)
+    for k in range(1, n):
+        c = best[:k] + w[:k, k]
+        prev[k] = int(np.argmin(c))
+        best[k] = c[prev[k]]
+    chain = [n - 1]
+    while chain[-1] != 0:
+        chain.append(int(prev[chain[-1]]))
+    return p[chain[::-1]]
+
+
 def shortcut(
     path_deg: npt.ArrayLike,
     blocked: BoolArray,
     grid: JointGrid,
     norm: Callable[[FloatArray], FloatArray],
-    passes: int = 3,
-    rounds: int = 12,
+    rounds: int = 6,
     tries: int = 64,
     seed: int = 0,
 ) -> FloatArray:
-    """String pulling that may also cut from and to the middle of segments.
+    """Shortcutting on the continuous path, not only at its points.
 
-    First `string_pull`, then passes on the path resampled one node step apart (alternating
-    direction), then rounds of partial shortcuts between random points on the path (as
-    OMPL's PathSimplifier does, but `tries` candidates checked at once; seeded, so the
-    result is reproducible).  Each step is kept only if it lowers the cost, so the result
-    is never longer than a plain `string_pull` and every segment stays CLEAR.
+    First the cheapest CLEAR sub-sequence of the points (`cheapest_subsequence`, after a
+    greedy `string_pull` when the input is long), then local optimisation of the via points
+    (`_local`: cut each corner between points on its two segments, or move the vertex
+    towards the chord of its neighbours, then the sub-sequence search again, while the cost
+    falls), then seeded partial shortcuts between random points of the path
+    (`_partial_shortcuts`) and the local optimisation once more.  Every change replaces a
+    piece of path by straight CLEAR segments and is kept only if it lowers the cost, so the
+    result is never longer than the input and every segment stays CLEAR.
 
     Args:
         norm: cost of straight moves, (n, 3) displacements → (n,) (`CostModel.norm`).
+        rounds: at most this many rounds of each local optimisation.
+        tries: partial shortcut candidates per round (checked in one call).
+        seed: of the partial shortcuts' random points.
     """
+    p = np.asarray(path_deg, dtype=np.float64).reshape(-1, 3)
+    if len(p) > _DP_MAX_POINTS:
+        p = string_pull(p, blocked, grid)
+    best = _local(cheapest_subsequence(p, blocked, grid, norm), blocked, grid, norm, rounds)
+    if len(best) < 3:
+        return best  # a straight segment cannot shorten
+    cand = _partial_shortcuts(best, blocked, grid, norm, tries, seed)
+    if _cost(cand, norm) < _cost(best, norm) - 1e-6:
+        best = _local(cand, blocked, grid, norm, rounds)
+    return best
 
-    def cost(p: FloatArray) -> float:
-        return float(norm(np.diff(p, axis=0)).sum()) if len(p) > 1 else 0.0
 
-    best = string_pull(path_deg, blocked, grid)
-    best_cost = cost(best)
-    for k in range(passes):
-        dense, _ = intermediate(best, grid.step_deg)
-        cand = (
-            string_pull(dense, blocked, grid)
-            if k % 2
-            else string_pull(dense[::-1], blocked, grid)[::-1]
-        )
-        c = cost(cand)
-        if c >= best_cost - 1e-9:
+def _local(
+    best: FloatArray,
+    blocked: BoolArray,
+    grid: JointGrid,
+    norm: Callable[[FloatArray], FloatArray],
+    rounds: int,
+) -> FloatArray:
+    """`_refine` then `cheapest_subsequence`, while the cost falls (at most `rounds` times)."""
+    best_cost = _cost(best, norm)
+    for _ in range(rounds):
+        if len(best) < 3:
             break
-        best, best_cost = np.ascontiguousarray(cand), c
+        cand = cheapest_subsequence(_refine(best, blocked, grid, norm), blocked, grid, norm)
+        c = _cost(cand, norm)
+        if c >= best_cost - 1e-6:
+            break
+        best, best_cost = cand, c
+    return best
+
+
+def _partial_shortcuts(
+    best: FloatArray,
+    blocked: BoolArray,
+    grid: JointGrid,
+    norm: Callable[[FloatArray], FloatArray],
+    tries: int,
+    seed: int,
+    rounds: int = 12,
+) -> FloatArray:
+    """Rounds of shortcuts between random points anywhere on the path, as OMPL's
+    PathSimplifier does, but `tries` candidates checked at once; seeded (reproducible).
+    Each round takes the CLEAR candidate with the largest gain; two rounds without one stop."""
     rng = np.random.default_rng(seed)
     misses = 0
     for _ in range(rounds):
-        if (
-            len(best) < 3 or misses >= 2
-        ):  # a straight segment cannot shorten; or nothing left to gain
+        if len(best) < 3 or misses >= 2:
             break
         seg_cost = norm(np.diff(best, axis=0))
         cum = np.concatenate([[0.0], np.cumsum(seg_cost)])
@@ -217,57 +296,93 @@ def shortcut(
         best = np.vstack([best[: a + 1], pts[i, 0], pts[i, 1], best[b + 1 :]])
         keep = np.concatenate([[True], np.any(np.abs(np.diff(best, axis=0)) > 1e-9, axis=1)])
         best = best[keep]
-        best_cost = cost(best)
-    return _pull_vertices(best, blocked, grid, norm)
+    return best
 
 
-def _pull_vertices(
+_DP_MAX_POINTS = 48
+"""Above this, greedy string pulling thins the points before the all-pairs check (n² segments)."""
+
+_CUT_FRACTIONS = np.array([0.9, 0.7, 0.5, 0.3, 0.15, 0.05])
+"""Where corner cuts leave and rejoin a vertex's two segments (fraction from the vertex)."""
+
+_PULL_FRACTIONS = np.array([1.0, 0.6, 0.3, 0.1])
+"""How far a vertex moves towards the middle of its neighbours' chord."""
+
+
+def _cost(p: FloatArray, norm: Callable[[FloatArray], FloatArray]) -> float:
+    return float(norm(np.diff(p, axis=0)).sum()) if len(p) > 1 else 0.0
+
+
+def _refine(
     path: FloatArray,
     blocked: BoolArray,
     grid: JointGrid,
     norm: Callable[[FloatArray], FloatArray],
-    rounds: int = 4,
 ) -> FloatArray:
-    """Move each interior vertex part of the way towards the chord of its neighbours, where
-    both new segments stay CLEAR and the cost falls (all vertices and fractions at once)."""
-    fractions = np.array([1.0, 0.75, 0.5, 0.25, 0.1])
-    p = path.copy()
-    for _ in range(rounds):
-        if len(p) < 3:
-            break
-        a, v, b = p[:-2], p[1:-1], p[2:]
-        target = (a + b) / 2
-        cand = v[:, None, :] + fractions[None, :, None] * (target - v)[:, None, :]  # (m, f, 3)
-        m, f = cand.shape[:2]
-        old = norm(v - a) + norm(b - v)
-        new = (
-            norm((cand - a[:, None]).reshape(-1, 3)) + norm((b[:, None] - cand).reshape(-1, 3))
-        ).reshape(m, f)
-        gain = old[:, None] - new
-        flat = cand.reshape(-1, 3)
-        ok = gain.ravel() > 1e-6
-        if ok.any():
-            aa = np.repeat(a, f, axis=0)[ok]
-            bb = np.repeat(b, f, axis=0)[ok]
-            ok[ok] = segments_clear(blocked, grid, aa, flat[ok]) & segments_clear(
-                blocked, grid, flat[ok], bb
-            )
-        ok = ok.reshape(m, f)
-        if not ok.any():
-            break
-        # Odd and even vertices take turns, so two neighbours never move against each other.
-        changed = False
-        for parity in (0, 1):
-            for i in range(parity, m, 2):
-                if ok[i].any():
-                    j = int(np.argmax(np.where(ok[i], gain[i], -np.inf)))
-                    p[i + 1] = cand[i, j]
-                    changed = True
-            if parity == 0 and changed:
-                break  # re-evaluate with the moved vertices before the odd ones move
-        if not changed:
-            break
-    return p
+    """One round of local moves of the interior vertices, all candidates checked at once.
+
+    For vertex v between a and b: a corner cut replaces v by a' on a–v and b' on v–b
+    (fractions `_CUT_FRACTIONS` from v, all pairs); a pull replaces v by a point towards the
+    middle of a–b (`_PULL_FRACTIONS`).  Each vertex takes its best CLEAR candidate that
+    lowers the cost; only every other vertex moves (alternately odd and even ones, chosen by
+    the larger total gain), so no two moves share a segment and the gains add up.
+    """
+    a, v, b = path[:-2], path[1:-1], path[2:]
+    m = len(v)
+    f = _CUT_FRACTIONS
+    # corner cuts: (m, f, f) pairs of points
+    ca = v[:, None, :] + f[None, :, None] * (a - v)[:, None, :]  # (m, f, 3)
+    cb = v[:, None, :] + f[None, :, None] * (b - v)[:, None, :]
+    old = norm(v - a) + norm(b - v)
+    na = norm((ca - a[:, None]).reshape(-1, 3)).reshape(m, -1)
+    nb = norm((b[:, None] - cb).reshape(-1, 3)).reshape(m, -1)
+    cut_from = np.broadcast_to(ca[:, :, None, :], (m, len(f), len(f), 3)).reshape(m, -1, 3)
+    cut_to = np.broadcast_to(cb[:, None, :, :], (m, len(f), len(f), 3)).reshape(m, -1, 3)
+    cut_new = (
+        na[:, :, None]
+        + nb[:, None, :]
+        + norm((cut_to - cut_from).reshape(-1, 3)).reshape(m, len(f), len(f))
+    ).reshape(m, -1)
+    # pulls: one point each
+    pull = v[:, None, :] + _PULL_FRACTIONS[None, :, None] * ((a + b) / 2 - v)[:, None, :]
+    pull_new = (
+        norm((pull - a[:, None]).reshape(-1, 3)) + norm((b[:, None] - pull).reshape(-1, 3))
+    ).reshape(m, -1)
+    gain = old[:, None] - np.concatenate([cut_new, pull_new], axis=1)  # (m, c)
+    n_cut = cut_new.shape[1]
+    ok = gain > 1e-6
+    vi, ci = np.nonzero(ok)
+    if vi.size == 0:
+        return path
+    is_cut = ci < n_cut
+    # segments to check: cut → a'–b'; pull → a–p and p–b
+    cvi, cci = vi[is_cut], ci[is_cut]
+    pvi, pci = vi[~is_cut], ci[~is_cut] - n_cut
+    pp = pull[pvi, pci]
+    starts = np.vstack([cut_from[cvi, cci], a[pvi], pp])
+    ends = np.vstack([cut_to[cvi, cci], pp, b[pvi]])
+    clear = segments_clear(blocked, grid, starts, ends)
+    nc, npl = len(cvi), len(pvi)
+    good = np.empty(len(vi), dtype=np.bool_)
+    good[is_cut] = clear[:nc]
+    good[~is_cut] = clear[nc : nc + npl] & clear[nc + npl :]
+    score = np.full(gain.shape, -np.inf)
+    score[vi[good], ci[good]] = gain[vi[good], ci[good]]
+    choice = np.argmax(score, axis=1)
+    best_gain = np.where(np.isfinite(score.max(axis=1)), score.max(axis=1), 0.0)
+    parity = 0 if best_gain[0::2].sum() >= best_gain[1::2].sum() else 1
+    out = [path[0]]
+    for i in range(m):
+        if i % 2 == parity and best_gain[i] > 0:
+            c = int(choice[i])
+            if c < n_cut:
+                out += [cut_from[i, c], cut_to[i, c]]
+            else:
+                out.append(pull[i, c - n_cut])
+        else:
+            out.append(v[i])
+    out.append(path[-1])
+    return np.vstack(out)
 
 
 def intermediate(

@@ -8,6 +8,7 @@ import pytest
 from cell.grid import JointGrid
 from services.planner.search import CostModel, Metric, NoPath, search
 from services.planner.smoothing import (
+    cheapest_subsequence,
     intermediate,
     merge_diagonals,
     remove_constant_steps,
@@ -58,6 +59,19 @@ def test_segments_clear_visits_exactly_the_units_crossed() -> None:
         assert segments_clear(blocked, grid, a, b)[0]
 
 
+@pytest.mark.parametrize("move", [1e-7, 0.3, 2.0])
+def test_segments_from_a_unit_boundary_check_the_side_they_enter(move: float) -> None:
+    """A point on a boundary belongs to both closed units: leaving into the CLEAR one is
+    clear, entering the BLOCKED one is not, however little (a slow joint)."""
+    grid = JointGrid(5.0, (0.0, 0.0, 90.0), (40.0, 40.0, 130.0))
+    blocked = grid.empty()
+    blocked[2, 3, 4] = True  # unit θ1 ∈ [7.5, 12.5]
+    a = np.array([7.5, 15.0, 110.0])  # on the boundary between units 1 and 2 of θ1
+    assert segments_clear(blocked, grid, a, a - [move, 0.0, 0.0])[0]
+    assert not segments_clear(blocked, grid, a, a + [move, 0.0, 0.0])[0]
+    assert not segments_clear(blocked, grid, a - [move, 0.0, 0.0], a + [move, 0.0, 0.0])[0]
+
+
 def test_segments_outside_the_limits_are_not_clear() -> None:
     grid = JointGrid(5.0)
     assert not segments_clear(grid.empty(), grid, (0, 0, 180), (0, 0, 185))[0]
@@ -87,7 +101,10 @@ def test_post_processing_never_invalid_never_longer(metric: Metric) -> None:
         stages = [raw]
         stages.append(grid.angles(merge_diagonals(grid.nearest(raw))))
         stages.append(remove_constant_steps(stages[-1]))
-        stages.append(string_pull(stages[-1], blocked, grid))
+        pulled = string_pull(stages[-1], blocked, grid)
+        best = cheapest_subsequence(stages[-1], blocked, grid, cost.norm)
+        assert cost.path_cost(best) <= cost.path_cost(pulled) + 1e-9  # greedy is a candidate
+        stages.append(best)
         stages.append(shortcut(stages[-1], blocked, grid, cost.norm))
         for before, after in zip(stages[:-1], stages[1:], strict=True):
             assert cost.path_cost(after) <= cost.path_cost(before) + 1e-9
