@@ -189,7 +189,7 @@ class ControllerApp:
 
     # ------------------------------------------------------------------ servo
 
-    async def _read(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches]:
+    async def _read(self, dacs: tuple[int, int, int] | None) -> tuple[IntArray, Switches]:
         reading = await self.arm.cycle(dacs)
         counts = np.asarray(self.unwrapper.update(reading.counts), dtype=np.int64)
         return counts, reading.limits
