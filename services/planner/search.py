@@ -44,6 +44,9 @@ STENCIL: IntArray = np.array(
 )
 """The 26 neighbour moves in node steps (6 faces, 12 edges, 8 corners)."""
 
+_TABLE_MAX_NODES = 400_000
+"""Grids up to this many (padded) nodes get h tabulated per query (~0.1 ms at 5°; 1° has 4 M)."""
+
 _KEY_SPAN = 1 << 24
 """Secondary-key range of the bucket key (h buckets); far above any grid's h in steps."""
 
@@ -119,12 +122,12 @@ class SearchResult:
     iterations: int
 
 
-_WORKSPACES: dict[int, list[tuple[FloatArray, IntArray]]] = {}
+_WORKSPACES: dict[int, list[tuple[FloatArray, IntArray, IntArray]]] = {}
 _WORKSPACE_LOCK = threading.Lock()
 
 
-def _take_workspace(size: int) -> tuple[FloatArray, IntArray]:
-    """Cost and parent arrays of `size`, all inf / -1.
+def _take_workspace(size: int) -> tuple[FloatArray, IntArray, IntArray]:
+    """Cost and parent arrays of `size`, all inf / -1, and a scratch array for `_dedupe`.
 
     Allocating and first touching 2 × 4 M entries costs ~150 ms at 1°, more than a search;
     a search resets what it wrote and returns them, so a new world model reuses them.
@@ -133,12 +136,12 @@ def _take_workspace(size: int) -> tuple[FloatArray, IntArray]:
         pool = _WORKSPACES.setdefault(size, [])
         if pool:
             return pool.pop()
-    return np.full(size, np.inf), np.full(size, -1, dtype=np.int64)
+    return np.full(size, np.inf), np.full(size, -1, dtype=np.int64), np.zeros(size, np.int64)
 
 
-def _give_workspace(g: FloatArray, parent: IntArray) -> None:
+def _give_workspace(g: FloatArray, parent: IntArray, stamp: IntArray) -> None:
     with _WORKSPACE_LOCK:
-        _WORKSPACES.setdefault(g.size, []).append((g, parent))
+        _WORKSPACES.setdefault(g.size, []).append((g, parent, stamp))
 
 
 class GridSearch:
@@ -238,14 +241,14 @@ class GridSearch:
         start = int((s3 + 1) @ self._strides)
         goal = int((g3 + 1) @ self._strides)
         touched: list[IntArray] = [np.array([start], dtype=np.int64)]
-        g, parent = _take_workspace(self._free.size)
+        g, parent, stamp = _take_workspace(self._free.size)
         try:
-            return self._run(start, goal, s3, g3, touched, g, parent)
+            return self._run(start, goal, s3, g3, touched, g, parent, stamp)
         finally:
             for t in touched:  # reset only what this query wrote, then hand the arrays back
                 g[t] = np.inf
                 parent[t] = -1
-            _give_workspace(g, parent)
+            _give_workspace(g, parent, stamp)
 
     def _run(
         self,
@@ -256,6 +259,7 @@ class GridSearch:
         touched: list[IntArray],
         g: FloatArray,
         parent: IntArray,
+        stamp: IntArray,
     ) -> SearchResult:
         free = self._free
         offsets, move_cost, eps = self._offsets, self._move_cost, self._eps
@@ -266,7 +270,8 @@ class GridSearch:
         heap: list[int] = []
 
         # Per-axis heuristic terms (|Δ| in node steps → degrees or seconds), so a node's h is
-        # three table look-ups instead of an unravel and a norm.
+        # three table look-ups instead of an unravel and a norm; on a small grid (5°) h and
+        # its bucket are tabulated for every node at once (one look-up per push).
         axis_terms = [
             self.cost.norm(np.outer(np.abs(np.arange(n) - goal_p[j]) * step, np.eye(3)[j]))
             for j, n in enumerate(pshape)
@@ -274,27 +279,37 @@ class GridSearch:
         combine = np.add if self.cost.metric is Metric.L1 else np.maximum
         s0, s1 = int(self._strides[0]), int(self._strides[1])
         p1, p2 = pshape[1], pshape[2]
+        h_all: FloatArray | None = None
+        hkey_all: IntArray | None = None
+        if free.size <= _TABLE_MAX_NODES:
+            h_all = combine.outer(combine.outer(axis_terms[0], axis_terms[1]), axis_terms[2]).ravel()
+            hkey_all = np.floor(h_all / h_width + 1e-9).astype(np.int64)
 
         def push(nodes: IntArray, g_nodes: FloatArray) -> None:
-            h = combine(
-                combine(axis_terms[0][nodes // s0], axis_terms[1][(nodes // s1) % p1]),
-                axis_terms[2][nodes % p2],
-            )
-            key = np.floor((g_nodes + h + eps) / f_width).astype(np.int64) * _KEY_SPAN + np.floor(
-                h / h_width + 1e-9
-            ).astype(np.int64)
-            if len(key) == 1 or key.min() == key.max():
-                groups: list[tuple[int, IntArray | slice]] = [(int(key[0]), slice(None))]
+            if h_all is not None and hkey_all is not None:
+                h = h_all[nodes]
+                hkey = hkey_all[nodes]
             else:
-                order = np.argsort(key, kind="stable")
-                ks = key[order]
-                starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
-                ends = np.append(starts[1:], len(ks))
-                groups = [
-                    (int(ks[a]), order[a:b])
-                    for a, b in zip(starts.tolist(), ends.tolist(), strict=True)
-                ]
-            for k, part in groups:
+                h = combine(
+                    combine(axis_terms[0][nodes // s0], axis_terms[1][(nodes // s1) % p1]),
+                    axis_terms[2][nodes % p2],
+                )
+                hkey = np.floor(h / h_width + 1e-9).astype(np.int64)
+            key = np.floor((g_nodes + h + eps) / f_width).astype(np.int64) * _KEY_SPAN + hkey
+            k0 = int(key[0])
+            if len(key) == 1 or (key == k0).all():
+                if k0 not in buckets:
+                    buckets[k0] = []
+                    heapq.heappush(heap, k0)
+                buckets[k0].append((nodes, g_nodes))
+                return
+            order = np.argsort(key, kind="stable")
+            ks = key[order]
+            cut = np.flatnonzero(ks[1:] != ks[:-1]) + 1
+            bounds = [0, *cut.tolist(), len(ks)]
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                k = int(ks[a])
+                part = order[a:b]
                 if k not in buckets:
                     buckets[k] = []
                     heapq.heappush(heap, k)
@@ -327,25 +342,32 @@ class GridSearch:
                 more = buckets.pop(heapq.heappop(heap))
                 parts += more
                 size += sum(len(p[0]) for p in more)
-            nodes = np.concatenate([p[0] for p in parts])
-            g_ins = np.concatenate([p[1] for p in parts])
-            batch = np.unique(nodes[g[nodes] >= g_ins - eps])  # drop superseded entries
+            if len(parts) == 1:
+                nodes, g_ins = parts[0]
+            else:
+                nodes = np.concatenate([p[0] for p in parts])
+                g_ins = np.concatenate([p[1] for p in parts])
+            batch = nodes[g[nodes] >= g_ins - eps]  # drop superseded entries
             if batch.size == 0:
                 continue
+            if batch.size > 1:
+                batch = _dedupe(batch, stamp)
             iterations += 1
             expanded += batch.size
             nbr = batch[:, np.newaxis] + offsets
             cand = g[batch][:, np.newaxis] + move_cost
-            ok = free[nbr] & (cand < g[nbr] - eps)
-            if not ok.any():
+            ok = free[nbr]
+            ok &= cand < g[nbr] - eps
+            row, col = np.nonzero(ok)
+            if row.size == 0:
                 continue
-            tgt = nbr[ok]
-            val = cand[ok]
-            src = np.broadcast_to(batch[:, np.newaxis], nbr.shape)[ok]
+            tgt = nbr[row, col]
+            val = cand[row, col]
             np.minimum.at(g, tgt, val)
             win = val <= g[tgt]
-            parent[tgt[win]] = src[win]  # ties: any winner is a cheapest parent
-            improved = np.unique(tgt[win])
+            tgt = tgt[win]
+            parent[tgt] = batch[row[win]]  # ties: any winner is a cheapest parent
+            improved = _dedupe(tgt, stamp) if tgt.size > 1 else tgt
             touched.append(improved)
             push(improved, g[improved])
 
@@ -363,6 +385,18 @@ class GridSearch:
         return SearchResult(
             path_idx=path, cost=float(g[goal]), expanded=expanded, iterations=iterations
         )
+
+
+def _dedupe(nodes: IntArray, stamp: IntArray) -> IntArray:
+    """The distinct entries of `nodes`, without sorting (np.unique costs ~30 µs a call here).
+
+    Each entry writes its position into `stamp` (any stale content is overwritten first);
+    the entry whose position survived (its last occurrence) is kept, in that order.  Stale
+    content needs no reset, so the scratch array travels with the pooled workspace.
+    """
+    pos = np.arange(nodes.size)
+    stamp[nodes] = pos
+    return nodes[stamp[nodes] == pos]
 
 
 def search(
