@@ -156,7 +156,10 @@ class GridSearch:
         step_deg: node spacing, to express costs in degrees or seconds.
         cost: the metric (default L1).
         h_band: width of the secondary (heuristic) bucket key in node steps; wider buckets
-            mean bigger numpy batches and fewer iterations (bench: 10 is best at 1°).
+            mean bigger numpy batches and fewer iterations.  Default: 10 (best at 1°) on
+            grids above `_TABLE_MAX_NODES`; none (a bucket is a whole f level) on smaller
+            grids, where flooding a plateau of equal f is cheaper than more numpy rounds
+            (bench at 5°: worst query 14 → 6 ms, the median unchanged).
         min_batch: after `merge_after` iterations, a batch smaller than this takes in
             further buckets of at most `f_slack` f levels above the lowest (measured at 1°:
             the worst query fell from 1.2 s to 0.17 s, easy ones keep their speed).
@@ -170,7 +173,7 @@ class GridSearch:
         blocked: BoolArray,
         step_deg: float,
         cost: CostModel | None = None,
-        h_band: float = 10.0,
+        h_band: float | None = None,
         component_check_after: int = 50_000,
         min_batch: int = 128,
         f_slack: int = 2,
@@ -194,6 +197,8 @@ class GridSearch:
         self._free = free.ravel()
         self._f_width = float(self._move_cost.min())
         axis_moves = self.cost.norm(np.eye(3) * self.step_deg)
+        if h_band is None:
+            h_band = 10.0 if self._free.size > _TABLE_MAX_NODES else np.inf
         self._h_width = h_band * float(axis_moves.min())
         self._eps = 1e-9 * float(self._move_cost.max())
         self._component_check_after = component_check_after
