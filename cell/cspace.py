@@ -4,21 +4,32 @@ A unit (node ± step/2, clipped to the limits; cell/grid.py) is BLOCKED if the r
 model meets an obstacle at *any* configuration inside it (§4.5).  Three methods:
 
 ``exact`` (default) — conservative and gap-free.  Joint space is cut into boxes of
-units, coarse first.  For a box with centre c and half-widths h the clearance of
-each part of the robot at c (cell/collision.py, never over-estimated) is compared
-with a bound D(c, h) of how far any point of that part can move inside the box
-(`part_motion_mm`: each joint turns the points beyond it about its axis).  If
-clearance − D > 0 for every part the whole box is CLEAR.  A box of several units
-is BLOCKED as a whole if some point stays inside the obstacle everywhere in it
-(signed distance + D ≤ 0); a unit is BLOCKED as soon as one configuration in it
-touches.  Otherwise the box is halved: a box of several units at its middle units,
-a single unit in angle, along the joint that moves the fore-tip most, until no point
-can move more than `REFINE_STOP_MM` in a sub-box; a unit still undecided then is
-BLOCKED.  So no unit is CLEAR in which the robot can touch the obstacle, and only
-units whose worst configuration comes within about `REFINE_STOP_MM` of it may be
-over-blocked.  Work is restricted to the base angles whose vertical arm plane
-comes within the robot's radius of the obstacle; the bench half-space is the same
-for every base angle, so one (θ2, θ3) plane is computed and copied.
+units, coarse first (`ROOT_DEG`).  For a box with centre c and half-widths h, each
+part of the robot (upper-arm capsule, forearm capsule, gripper sphere) is certified
+clear of the convex obstacle by a supporting half-space {n·y <= b} of the obstacle
+(cell/support.py): n·x − b is linear along a link, so its least value over the box is
+at one of the link's two ends, and for each end it is bounded below by its value at c
+minus the smaller of (i) `part_motion_mm` (how far the end can move in the box: each
+joint turns the points beyond it about its axis) and (ii) the first-order change
+Σ|∂(n·P)/∂θi|·hi plus a Taylor remainder (`_plane_slack_mm`).  The plane is taken
+at the part's point nearest the obstacle in configuration c (false position on the
+slope of the signed distance along the link), where it is tight; any plane is
+valid, so the search's accuracy only affects speed.  Far boxes are cleared first
+against the obstacle's enclosing sphere with the motion bound alone.  If the bound
+exceeds the part's radius for every part the whole box is CLEAR.  The clearance is
+also evaluated exactly at one point of each part (an attained value) in the centre
+configuration and at the corner where the first-order model is least; if it is <= 0 a
+unit is BLOCKED; a box of several units is
+BLOCKED as a whole if a point stays inside the obstacle at every node of the box.
+Otherwise the box is split: a box of several units at its middle units, a single unit
+into halves along every joint whose motion is at least half the largest, until one of
+its configurations comes within `REFINE_STOP_MM` of the obstacle (or no point can move
+more than that in a sub-box); a unit still undecided then is BLOCKED.  So no unit is
+CLEAR in which the robot can touch the obstacle, and an over-blocked unit has a
+configuration within about `REFINE_STOP_MM` of it.  Work is restricted to the base
+angles whose vertical arm plane comes within the robot's radius of the obstacle; the
+bench half-space is the same for every base angle, so one (θ2, θ3) plane is computed
+and copied; a `Slice` (not convex) is transformed as the union of its convex pieces.
 
 ``slices`` — the dissertation's similar 2-D slices (§4.4, §4.7): the obstacle is
 replaced by the rectangle [Dmin, Dmax] × [bench, top] of its footprint's bounding
@@ -62,13 +73,14 @@ IntArray = npt.NDArray[np.int64]
 Method = Literal["exact", "slices", "spheres"]
 METHODS: tuple[str, ...] = ("exact", "slices", "spheres")
 
-REFINE_STOP_MM = 3.0
-"""Halving inside a unit (one joint at a time) stops when no point of the arm can move
-more than this within a sub-box; a unit still undecided then is BLOCKED.  So the
-over-blocked shell is about this thick in the workspace, whatever the grid step."""
+REFINE_STOP_MM = 2.0
+"""Splitting inside a unit stops when one of the sub-box's configurations comes within
+this of the obstacle (or no point of the arm can move more than this within it); a unit
+still undecided then is BLOCKED.  So the over-blocked shell is about this thick in the
+workspace, whatever the grid step."""
 
 MAX_REFINE_DEPTH = 16
-"""A cap on the halvings inside one unit (REFINE_STOP_MM is reached first)."""
+"""A cap on the splits inside one unit (REFINE_STOP_MM is reached first)."""
 
 CLOSEST_ITERATIONS = 6
 """Alternating projections towards a link's point nearest the obstacle (any point gives
@@ -432,7 +444,7 @@ def _transform(
                 known[keep],
             )
         stats["evaluated"] += a.shape[0]
-        nodes = (node_deg(a), node_deg(b - 1))
+        nodes = None if single.all() else (node_deg(a), node_deg(b - 1))  # only whole boxes
         clear, touching, attained, known, tip_motion = box_bounds(
             obstacle, lo, hi, model, bounding, known, nodes
         )
@@ -632,8 +644,9 @@ def blocked_units(
         grid: the joint grid.
         model: the robot's radii (margin included).
         method: "exact" (conservative, gap-free, default), "slices" (§4.7) or "spheres" (§4.6).
-        refine_stop_mm: stop halving a unit when no point can move more than this in a
-            sub-box (larger: faster, a thicker shell of over-blocked units; > 0).
+        refine_stop_mm: stop splitting a unit when a configuration in a sub-box comes
+            within this of the obstacle, or no point can move more than this in it
+            (larger: a thicker shell of over-blocked units, a little faster; > 0).
 
     Returns:
         Boolean array of `grid.shape`, axes (θ1, θ2, θ3); True = BLOCKED.
