@@ -18,6 +18,7 @@ import pytest
 
 from cell.collision import clearance_mm
 from cell.obstacles import Cylinder
+from cell.robot import RobotModel
 from protocol.codes import Code
 from protocol.messages import State
 from services.cellup.commands import DAEMONS, daemon_argv
@@ -28,6 +29,8 @@ from tests.e2e.conftest import FAST_START, SHORT_DEMO, next_message, until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
 
+REAL_ARM = RobotModel(upper_arm_radius_mm=70.0, forearm_radius_mm=50.0, gripper_radius_mm=50.0)
+"""The arm itself: the default model less its 10 mm safety margin (§3.6), as the sim's truth."""
 CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
 TASKS = load_scenario(SHORT_DEMO).task_messages
 
@@ -79,6 +82,8 @@ async def test_demonstration_replans_around_the_can_and_back(tmp_path: Path) -> 
                 daemon_argv(cell.command, name)
             )
         report = await run_demonstration(cell)
+        # where the arm was when it got the task: the start of the first locus
+        first_start = next(m.path_deg[0] for m in cell.recorder.history if m.path_deg)
         avoiding = [
             m
             for m in cell.recorder.moves.values()
@@ -92,10 +97,13 @@ async def test_demonstration_replans_around_the_can_and_back(tmp_path: Path) -> 
     assert_demonstration(report)
     assert report["exits"]["controller"] == [0], "the controller parked and exited cleanly"
     # The path planned with the can on the bench keeps clear of it; the one after the
-    # all-clear is the direct one, straight through where the can stood.
+    # all-clear is direct: straight joint-space legs that turn only at task configurations.
     assert avoiding and direct
     assert _min_clearance(avoiding[0].path_deg) > 0
-    assert _min_clearance(direct[0].path_deg) < _min_clearance(avoiding[0].path_deg)
+    task = TASKS[0][1]
+    task_points = np.array([first_start, *task.via_deg, task.goal_deg])
+    for corner in _corners(direct[0].path_deg):
+        assert np.abs(task_points - corner).max(axis=1).min() < 1.0, (corner, direct[0].path_deg)
 
 
 def _path_after(cell: Cell, reason: str) -> int | None:
@@ -105,12 +113,23 @@ def _path_after(cell: Cell, reason: str) -> int | None:
     return None
 
 
+def _corners(path_deg: tuple[tuple[float, float, float], ...]) -> np.ndarray:
+    """Interior points of a path where its direction in joint space turns by more than 3°."""
+    path = np.asarray(path_deg, dtype=np.float64)
+    d = np.diff(path, axis=0)
+    d = d[np.linalg.norm(d, axis=1) > 1e-6]
+    path = path[np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-6])]
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    turn = np.degrees(np.arccos(np.clip((u[:-1] * u[1:]).sum(axis=1), -1.0, 1.0)))
+    return path[1:-1][turn > 3.0]
+
+
 def _min_clearance(path_deg: tuple[tuple[float, float, float], ...]) -> float:
     """Smallest gap to the can along the straight joint-space segments of a path, mm."""
     path = np.asarray(path_deg, dtype=np.float64)
     t = np.linspace(0.0, 1.0, 50)[:, None, None]
     samples = (path[:-1][None] + t * (path[1:] - path[:-1])[None]).reshape(-1, 3)
-    return float(clearance_mm(samples, [CAN]).min())
+    return float(clearance_mm(samples, [CAN], REAL_ARM).min())
 
 
 async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> None:
