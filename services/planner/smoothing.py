@@ -183,8 +183,8 @@ def cheapest_subsequence(
     if n < 3:
         return p.copy()
     i, j = np.triu_indices(n, 1)
-    clear = segments_clear(blocked, grid, p[i], p[j])
-    clear[j == i + 1] = True  # valid input: its own segments stay usable whatever the rounding
+    clear = j == i + 1  # valid input: its own segments need no check
+    clear[~clear] = segments_clear(blocked, grid, p[i[~clear]], p[j[~clear]])
     w = np.full((n, n), np.inf)
     w[i[clear], j[clear]] = norm(p[j[clear]] - p[i[clear]])
     best = np.full(n, np.inf)
