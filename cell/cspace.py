@@ -272,7 +272,8 @@ def box_bounds(
     attained = np.full((n, 3), np.inf)
     if box.size:
         q, hb = q0[box], h[box]
-        r_e, z_e, r_t, z_t, c1, s1 = _arm(q[:, 0], q[:, 1], q[:, 2])
+        arm = _arm(q0[:, 0], q0[:, 1], q0[:, 2])  # per box, then per segment
+        r_e, z_e, r_t, z_t, c1, s1 = (v[box] for v in arm)
         ae, at, be, bt = _START_ELBOW[part], _START_TIP[part], _END_ELBOW[part], _END_TIP[part]
         ra, za = ae * r_e + at * r_t, ae * z_e + at * z_t
         rb, zb = be * r_e + bt * r_t, be * z_e + bt * z_t
