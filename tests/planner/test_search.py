@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from cell.grid import JointGrid
+import services.planner.search as search_module
 from services.planner.search import STENCIL, CostModel, GridSearch, Metric, NoPath, search
 
 
@@ -48,9 +49,16 @@ def check_chain(blocked: np.ndarray, path: np.ndarray) -> None:
     assert np.abs(np.diff(path, axis=0)).max(initial=0) <= 1, "a move is not to a 26-neighbour"
 
 
+@pytest.mark.parametrize("large", [False, True], ids=["small-grid-mode", "large-grid-mode"])
 @pytest.mark.parametrize("merge", [False, True], ids=["buckets", "merged-batches"])
 @pytest.mark.parametrize("metric", [Metric.L1, Metric.TIME])
-def test_cost_equals_brute_force_on_small_grids(metric: Metric, merge: bool) -> None:
+def test_cost_equals_brute_force_on_small_grids(
+    metric: Metric, merge: bool, large: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both modes of the search: small grids (h tabulated, whole f levels per bucket) and
+    large ones (three look-ups per h, (f, h) buckets), forced here on small grids."""
+    if large:
+        monkeypatch.setattr(search_module, "_TABLE_MAX_NODES", 0)
     rng = np.random.default_rng(42)
     found = missing = 0
     for _ in range(60):
