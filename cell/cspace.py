@@ -230,7 +230,8 @@ def box_bounds(
     """Classify joint boxes against one convex obstacle.
 
     The parts (upper arm, forearm, gripper) not yet proven clear form one batch of
-    segments (the gripper's centre is a segment of length 0).  Each is first tested
+    segments (the gripper's centre is a segment of length 0; a gripper no larger than
+    the forearm's radius lies inside the forearm capsule and is not tested).  Each is first tested
     against the obstacle's enclosing sphere with the motion bound (`part_motion_mm`),
     which clears far boxes cheaply.  A near segment gets a supporting half-space of the
     obstacle, tight at its point nearest the obstacle in the box's centre configuration
@@ -262,6 +263,10 @@ def box_bounds(
     """
     n = lo_deg.shape[0]
     part_clear = np.zeros((n, 3), dtype=np.bool_) if known_clear is None else known_clear.copy()
+    if model.gripper_radius_mm <= model.forearm_radius_mm:
+        # the gripper sphere lies inside the forearm capsule (centred on its end): the
+        # forearm's decisions cover it
+        part_clear[:, 2] = True
     lo, hi = np.radians(lo_deg), np.radians(hi_deg)
     q0 = (lo + hi) / 2.0
     h = (hi - lo) / 2.0
