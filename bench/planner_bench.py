@@ -17,7 +17,8 @@ Processor's job in the cell) are reported separately.  The machine is shared wit
 other engineers' test runs (load average 10–20 on 2 cores), so wall time is meaningless:
 every figure is CPU time of the planning thread (`time.thread_time`), each query is run
 three times and the fastest run counts.  OMPL gets RRTConnect with a 1 s
-budget, then PathSimplifier.simplifyMax, three times per query (RRT is random): the run
+budget, then PathSimplifier.simplifyMax, three times per query (RRT is random; OMPL's RNG is
+seeded with 42 so runs are reproducible): the run
 with the median L1 is compared; its time is CPU time of planning + simplifying
 (the same clock as our "whole plan CPU ms" column: feasibility + search + smoothing).
 
@@ -163,6 +164,7 @@ def bench_scene(
     rng = np.random.default_rng(42)
     qs = queries(world, scene, n_queries, rng)
     ours_ms, cpu_ms, feas_ms, ompl_ms, ratio = [], [], [], [], []
+    search_ms, smooth_ms = [], []
     wins = touched = ompl_touched = failed = 0
     planner = GlobalPlanner(world, clock=time.thread_time)
     for q in qs:
@@ -175,7 +177,10 @@ def bench_scene(
         except (NoPath, Infeasible):
             failed += 1
             continue
-        ours_ms.append(min(r.timings_ms["search"] + r.timings_ms["smoothing"] for r in runs))
+        fastest = min(runs, key=lambda r: r.timings_ms["search"] + r.timings_ms["smoothing"])
+        ours_ms.append(fastest.timings_ms["search"] + fastest.timings_ms["smoothing"])
+        search_ms.append(fastest.timings_ms["search"])
+        smooth_ms.append(fastest.timings_ms["smoothing"])
         cpu_ms.append(min(cpu))
         if verbose:
             print(
@@ -204,6 +209,7 @@ def bench_scene(
     worst = max(ours_ms, default=float("nan"))
     line = (
         f"| {name} | {step:g}° | {1e3 * (t1 - t0):.0f} | {len(ours_ms)} | {med:.2f} | "
+        f"{_median(search_ms):.2f} | {_median(smooth_ms):.2f} | "
         f"{_median(cpu_ms):.2f} | {worst:.1f} | {_median(feas_ms):.1f} | {touched} |"
     )
     if with_ompl:
@@ -267,8 +273,10 @@ def main() -> int:
         from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_ERROR)
+        ou.RNG.setSeed(42)  # reproducible RRT runs, so two bench runs compare the same OMPL paths
     header = (
-        "| scene | grid | static load ms | plans | ours median ms | whole plan ms | ours max ms "
+        "| scene | grid | static load ms | plans | ours median ms | search median ms "
+        "| smoothing median ms | whole plan ms | ours max ms "
         "| feasibility ms | ours touching |"
         + (
             ""
