@@ -57,3 +57,32 @@ def test_slice_and_polyhedron_transform_conservatively() -> None:
         ours = blocked_units(obstacles, grid, model)
         assert ref.any() and not (ref & ~ours).any()
         assert (ours & ~ref).sum() / ours.sum() < 0.25
+
+
+@pytest.mark.parametrize("obstacle", SHAPES[:4], ids=lambda o: type(o).__name__)
+def test_boxes_proven_clear_are_clear_everywhere(obstacle: Obstacle) -> None:
+    """box_bounds' CLEAR (half-space + first-order + Taylor remainder) holds at every
+    sampled configuration of random joint boxes, from 0.1° to 16° wide, and a box whose
+    attained clearance is <= 0 is never CLEAR."""
+    from cell.collision import clearance_mm
+    from cell.cspace import box_bounds, enclosing_sphere
+
+    rng = np.random.default_rng(11)
+    n = 3000
+    lim_lo, lim_hi = np.array([-150.0, -30.0, 90.0]), np.array([150.0, 110.0, 180.0])
+    # base angles towards the obstacle, so that many boxes are near it
+    lo_b, hi_b = obstacle.bounds()
+    phi = np.degrees(np.arctan2((lo_b[1] + hi_b[1]) / 2, (lo_b[0] + hi_b[0]) / 2))
+    centre = rng.uniform(lim_lo, lim_hi, size=(n, 3))
+    centre[:, 0] = phi + rng.uniform(-30.0, 30.0, size=n)
+    half = rng.uniform(0.05, 8.0, size=(n, 3))
+    lo, hi = np.maximum(centre - half, lim_lo), np.minimum(centre + half, lim_hi)
+    model = RobotModel()
+    clear, _, attained, _, _ = box_bounds(obstacle, lo, hi, model, enclosing_sphere(obstacle))
+    s = np.linspace(0.0, 1.0, 4)
+    frac = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)
+    q = lo[:, None, :] + frac[None] * (hi - lo)[:, None, :]
+    gap = clearance_mm(q.reshape(-1, 3), [obstacle], model).reshape(n, -1)
+    assert 0 < clear.sum() < n and (gap.min(axis=1) <= 0.0).any()
+    assert (gap[clear] > 0.0).all()
+    assert np.isinf(attained[clear]).all() and (attained <= 0.0).any()
