@@ -36,7 +36,7 @@ def _parser() -> argparse.ArgumentParser:
         "--refine-mm",
         type=float,
         default=REFINE_STOP_MM,
-        help=f"exact refinement stop in mm (default {REFINE_STOP_MM:g}; larger: faster, coarser)",
+        help=f"exact: stop refining a unit this close (default {REFINE_STOP_MM:g} mm)",
     )
     p.add_argument(
         "--static",
