@@ -396,7 +396,8 @@ def _dedupe(nodes: IntArray, stamp: IntArray) -> IntArray:
     """The distinct entries of `nodes`, without sorting (np.unique costs ~30 µs a call here).
 
     Each entry writes its position into `stamp` (any stale content is overwritten first);
-    the entry whose position survived (its last occurrence) is kept, in that order.  Stale
+    for repeated entries exactly one write survives (numpy does not say which, and it does
+    not matter), and the entry whose position survived is kept, in input order.  Stale
     content needs no reset, so the scratch array travels with the pooled workspace.
     """
     pos = np.arange(nodes.size)
