@@ -134,3 +134,12 @@ def test_diagonal_moves_cut_corners_the_six_neighbour_search_cannot() -> None:
     blocked[0, 0, 0] = blocked[1, 1, 0] = False
     r = search(blocked, (0, 0, 0), (1, 1, 0), 5.0, CostModel(Metric.TIME, (10.0, 10.0, 10.0)))
     assert len(r.path_idx) == 2 and r.cost == pytest.approx(0.5)
+
+
+def test_dedupe_keeps_each_distinct_node_once() -> None:
+    rng = np.random.default_rng(5)
+    stamp = rng.integers(0, 50, size=200)  # stale content must not matter
+    for _ in range(20):
+        nodes = rng.integers(0, 200, size=int(rng.integers(1, 300)))
+        out = search_module._dedupe(nodes, stamp)
+        assert sorted(out.tolist()) == np.unique(nodes).tolist()
