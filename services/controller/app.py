@@ -284,6 +284,10 @@ class ControllerApp:
             try:
                 async with asyncio.timeout(SEND_TIMEOUT_S):
                     await self.bus.send(recipient_of(msg), msg)
+                    if isinstance(msg, State) and "vision" in self.bus.links:
+                        # On a fig 3.12 cable vision cannot overhear STATE to the planner;
+                        # it needs the arm's pose to mask the arm out of the picture.
+                        await self.bus.send("vision", msg)
             except (TimeoutError, TransportError) as err:
                 self.stats.send_failures += 1
                 log.warning("could not send %s: %s", msg.code.value, err)

@@ -167,7 +167,9 @@ class Overseer:
             log.info("task %d refused: %s", task.task_id, err)
             await self._send(sender, TaskResult(task.task_id, False, str(err)))
             return
-        start = self.current_deg if task.start_deg is None else task.start_deg
+        # A repetition starts where this plan started: the arm's configuration as planned,
+        # i.e. clipped into the joint limits (a servo overshoot past a limit reads 180.01°).
+        start = _q(plan.path_deg[0]) if task.start_deg is None else task.start_deg
         vital = tuple(task.vital) if task.vital else (True,) * (len(task.via_deg) + 1)
         self.active = ActiveTask(
             task, sender, plan, 0, 0, (), CurrentAdapter(vital, self.cfg.adaption), 0, start
