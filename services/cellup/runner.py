@@ -46,6 +46,9 @@ from services.cellup.supervisor import Supervisor, workcell_argv
 
 log = logging.getLogger(__name__)
 
+STATE_KEY = "controller>planner:state"
+"""The recorder's count of the controller's STATEs (see `Recorder.counts`)."""
+
 LINKS: tuple[tuple[str, str], ...] = (
     ("vision", "planner"),
     ("planner", "controller"),
@@ -178,9 +181,13 @@ class Cell:
         if self.options.g64_serial:
             await self.supervisor.start("bridge", workcell_argv(self._bridge_argv()))
         await self.wait_alive(self.options.daemons, self.options.ready_timeout_s)
-        if "controller" in self.options.daemons:  # the planner needs the arm's position for a task
+        if "controller" in self.options.daemons:
+            # The planner needs the arm's position for a task: wait for STATEs sent after
+            # every daemon was up (a token can reach the router before the subscriptions).
+            seen = self.recorder.counts.get(STATE_KEY, 0)
             await self.wait_until(
-                lambda: bool(self.recorder.controller_mode), self.options.ready_timeout_s
+                lambda: self.recorder.counts.get(STATE_KEY, 0) >= seen + 3,
+                self.options.ready_timeout_s,
             )
         self.console.line("cell", f"all daemons up on {self.endpoint} (cell {self.options.cell!r})")
 
