@@ -44,13 +44,14 @@ def open_register_map(
     cell: str = DEFAULT_CELL,
     party: str = "controller",
     timeout_s: float = DEFAULT_TIMEOUT_S,
+    retries: int = 2,
 ) -> RegisterMap:
     """The register map a `--g64 URL` names (use as `async with open_register_map(url) as regmap`).
 
     URLs: `memory://` (an in-process MemoryRegisterMap); any transport URL
     (`zenoh[:?…]`, `serial:///dev/ttyX?baud=…`, `memory://NAME`) for a remote map
     served over that transport, with `server=PARTY` in the query naming who serves
-    it (default "sim").
+    it (default "sim").  `timeout_s` and `retries` apply to each remote cycle.
     """
     if url in ("memory://", "memory:"):
         return MemoryRegisterMap()
@@ -59,5 +60,11 @@ def open_register_map(
     server = query.pop("server", ["sim"])[-1]
     transport_url = urlunsplit(parts._replace(query=urlencode(query, doseq=True, safe="/:,")))
     return RemoteRegisterMap(
-        open_transport(transport_url), cell, server, timeout_s, party=party, owns_transport=True
+        open_transport(transport_url),
+        cell,
+        server,
+        timeout_s,
+        party=party,
+        retries=retries,
+        owns_transport=True,
     )

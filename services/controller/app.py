@@ -197,7 +197,15 @@ class ControllerApp:
     async def _cycle(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches, float]:
         """Wait for the next cycle, then one bus cycle (used by the calibration)."""
         dt = await self.clock.tick()
-        counts, limits = await self._read(dacs)
+        for attempt in range(1, LINK_FAILURES_TO_STOP + 1):
+            try:
+                counts, limits = await self._read(dacs)
+                break
+            except (TransportError, RegisterError) as err:
+                self.stats.link_failures += 1
+                log.warning("G64 cycle failed during calibration (%d in a row): %s", attempt, err)
+                if attempt == LINK_FAILURES_TO_STOP:
+                    raise
         self.stats.cycles += 1
         self._dacs = dacs
         self.supervisor.counts, self.supervisor.dacs = counts, dacs
@@ -360,7 +368,9 @@ class RunOptions:
 async def run(cfg: ControllerConfig, options: RunOptions) -> None:
     """The daemon: open the bus and the register map, run until SIGINT/SIGTERM."""
     async with open_bus(options.bus, "controller") as bus:
-        async with open_register_map(options.g64_url, cell=bus.cell) as regmap:
+        async with open_register_map(
+            options.g64_url, cell=bus.cell, timeout_s=cfg.servo.g64_timeout_s, retries=0
+        ) as regmap:
             app = ControllerApp(cfg, bus, regmap, throttled=options.throttled)
             try:
                 await app.run(signals=True)

@@ -97,6 +97,9 @@ class ServoConfig:
         via_tol_counts: a via point is passed within this many counts (§6.5: 80).
         goal_tol_counts: the goal is reached within this many counts (§6.5: 4).
         settle_cpp: at the goal the joint must also move less than this per period.
+        g64_timeout_s: deadline of one remote register-map cycle, not retried: a late reply
+            costs a cycle (three in a row stop the arm) instead of leaving the last drive on
+            the DACs for the transport's usual, longer timeouts.
         joints: base, shoulder, elbow.
     """
 
@@ -104,6 +107,7 @@ class ServoConfig:
     via_tol_counts: int = 80
     goal_tol_counts: int = 4
     settle_cpp: float = 1.0
+    g64_timeout_s: float = 0.05
     joints: tuple[JointConfig, JointConfig, JointConfig] = (
         JointConfig(),
         JointConfig(kd=0.1),  # more damping: gravity and the spring pull the shoulder
@@ -112,6 +116,7 @@ class ServoConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "rate_hz")
+        _positive(self, "g64_timeout_s")
         if not 0 < self.goal_tol_counts <= self.via_tol_counts:
             raise ValueError("need 0 < goal_tol_counts <= via_tol_counts")
         if len(self.joints) != 3:
