@@ -69,20 +69,35 @@ def detection_json(d: Detection) -> dict[str, Any]:
     }
 
 
+def _pose(text: str) -> tuple[float, float, float]:
+    """`t1,t2,t3` in degrees; ValueError (a clear message) otherwise."""
+    try:
+        t1, t2, t3 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--pose must be three angles t1,t2,t3 in degrees, got {text!r}") from None
+    return (t1, t2, t3)
+
+
 def _detect_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="workcell detect", description="detect obstacles in one image"
     )
     parser.add_argument("image", type=Path)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--pose",
+        metavar="T1,T2,T3",
+        help="the arm's joint angles (deg) in the image: mask its silhouette out",
+    )
     _common(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose - 1)
     try:
         cfg = _config(args)
+        pose = None if args.pose is None else _pose(args.pose)
         image = read_image(args.image)
         reference = None if args.reference is None else read_image(args.reference)
-        detections, took_s = detect_image(image, cfg, reference)
+        detections, took_s = detect_image(image, cfg, reference, arm_deg=pose)
     except (FrameError, ValueError, OSError) as err:
         print(f"workcell detect: {err}", file=sys.stderr)
         return 2

@@ -213,6 +213,7 @@ def detect_image(
     cfg: VisionConfig,
     reference: Image | None = None,
     recogniser: Recogniser | None = None,
+    arm_deg: Sequence[float] | None = None,
 ) -> tuple[tuple[Detection, ...], float]:
     """Objects in one image (calibration scaled to its size) and the time taken in s.
 
@@ -221,6 +222,9 @@ def detect_image(
         cfg: pipeline and recognition settings.
         reference: the empty bench; None = the bench level estimated from the image itself.
         recogniser: None = the configured template file.
+        arm_deg: the arm's configuration when the image was taken: its silhouette is masked
+            out (one image has no earlier picture to fill the mask from, so whatever lies
+            under the arm is not seen).
     """
     rec = build_recogniser(cfg) if recogniser is None else recogniser
     start = time.perf_counter()
@@ -232,5 +236,9 @@ def detect_image(
     else:
         ref = calibration_scan([reference], cfg.pipeline, window)
     finder = RegionFinder(calibration, cfg.pipeline)
-    detections = describe(segment(img, ref, cfg.pipeline), finder, rec)
+    picture = segment(img, ref, cfg.pipeline)
+    if arm_deg is not None:
+        hidden = ArmMasker(calibration, RobotModel(), cfg.events.arm_margin_mm).mask(arm_deg)
+        picture = np.where(hidden, 0, picture).astype(picture.dtype)
+    detections = describe(picture, finder, rec)
     return detections, time.perf_counter() - start

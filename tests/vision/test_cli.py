@@ -64,6 +64,21 @@ def test_unknown_objects_have_null_height_in_json(tmp_path: Path, camera: Camera
     assert obj["name"] == "unknown" and obj["model"]["height_mm"] is None
 
 
+def test_detect_masks_the_arm_given_its_pose(tmp_path: Path, camera: Camera, capsys) -> None:
+    pose = (140.0, 20.0, 140.0)  # over the left of the field, clear of the can and the box
+    scene = save_png(tmp_path / "arm.png", camera.render([CAN, BOX], q_deg=pose))
+    empty = save_png(tmp_path / "empty.png", camera.render([]))
+    assert main(["detect", str(scene), "--json", "--reference", str(empty)]) == 0
+    unmasked = json.loads(capsys.readouterr().out)["objects"]
+    assert len(unmasked) > 2 or any(o["name"] == "unknown" for o in unmasked)  # the arm shows
+    args = ["detect", str(scene), "--json", "--reference", str(empty)]
+    assert main([*args, "--pose", ",".join(map(str, pose))]) == 0
+    masked = json.loads(capsys.readouterr().out)["objects"]
+    assert {o["name"] for o in masked} == {CAN.name, BOX.name}
+    assert main(["detect", str(scene), "--pose", "60,20"]) == 2
+    assert "--pose must be three angles" in capsys.readouterr().err
+
+
 def test_detect_unreadable_image_is_a_clear_error(tmp_path: Path, capsys) -> None:
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not an image")
