@@ -26,7 +26,7 @@ def test_the_required_scenarios_ship() -> None:
 def test_demo_follows_section_6_6() -> None:
     sc = load_scenario(ROOT / "scenarios" / "demo_beer_can.toml")
     assert sc.obstacles_at(0.0) == ()
-    (can,) = sc.obstacles_at(30.0)
+    (can,) = sc.obstacles_at(10.0)
     assert isinstance(can, Cylinder) and can.axis == "z"
     assert (can.diameter_mm, can.height_mm, can.centre_mm) == (60.0, 140.0, (0.0, 310.0))
     assert sc.camera.calibration.covers_xy(np.array(can.footprint_xy())).all()
