@@ -26,7 +26,7 @@ import numpy as np
 from cell.cspace import METHODS, blocked_units
 from cell.grid import JointGrid
 from cell.obstacles import Box, Cylinder, Obstacle
-from cell.reference import sampled_blocked_units
+from cell.reference import rotation_z_to, sampled_blocked_units
 from cell.robot import RobotModel, elbow_and_foretip
 from cell.scene import load_scene
 from cell.static_env import static_blocked
@@ -74,24 +74,13 @@ def fcl_node_check(obstacles: list[Obstacle], grid: JointGrid) -> np.ndarray:
     """Node-by-node collision with python-fcl: capsules + sphere vs the obstacle shapes."""
     import fcl  # the optional `bench` extra
 
-    def rot_z_to(v: np.ndarray) -> np.ndarray:
-        z = np.array([0.0, 0.0, 1.0])
-        u = v / np.linalg.norm(v)
-        axis = np.cross(z, u)
-        s, c = np.linalg.norm(axis), float(z @ u)
-        if s < 1e-12:
-            return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-        k = axis / s
-        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        return np.eye(3) + s * kx + (1 - c) * kx @ kx
-
     objs = []
     for o in obstacles:
         if isinstance(o, Cylinder):
             centre, k, r, half = o._frame
             objs.append(
                 fcl.CollisionObject(
-                    fcl.Cylinder(r, 2 * half), fcl.Transform(rot_z_to(np.eye(3)[k]), centre)
+                    fcl.Cylinder(r, 2 * half), fcl.Transform(rotation_z_to(np.eye(3)[k]), centre)
                 )
             )
         elif isinstance(o, Box):
@@ -108,8 +97,8 @@ def fcl_node_check(obstacles: list[Obstacle], grid: JointGrid) -> np.ndarray:
     req = fcl.CollisionRequest()
     for i in range(idx.shape[0]):
         e, t = elbow[i], tip[i]
-        up.setTransform(fcl.Transform(rot_z_to(e), e / 2))
-        fore.setTransform(fcl.Transform(rot_z_to(t - e), (e + t) / 2))
+        up.setTransform(fcl.Transform(rotation_z_to(e), e / 2))
+        fore.setTransform(fcl.Transform(rotation_z_to(t - e), (e + t) / 2))
         grip.setTransform(fcl.Transform(t))
         out[i] = any(
             fcl.collide(part, o, req, fcl.CollisionResult())

@@ -74,3 +74,22 @@ def sampled_blocked_units(
         )
         blocked[near[sl]] = (c <= 0.0).any(axis=1)
     return blocked.reshape(grid.shape)
+
+
+def rotation_z_to(v: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """A rotation matrix taking +Z onto the direction `v` (Rodrigues).
+
+    Reference libraries (python-fcl) place capsules and cylinders along their local Z;
+    the cross-checks in tests and benchmarks orient them with this.
+    """
+    z = np.array([0.0, 0.0, 1.0])
+    u = np.asarray(v, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    axis = np.cross(z, u)
+    s, c = float(np.linalg.norm(axis)), float(z @ u)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    rot: npt.NDArray[np.float64] = np.eye(3) + s * kx + (1 - c) * kx @ kx
+    return rot

@@ -16,22 +16,10 @@ from cell.collision import (
     segment_distance_bounds,
 )
 from cell.obstacles import Box, Cylinder, Obstacle, Polyhedron, Slice, Sphere
+from cell.reference import rotation_z_to
 from cell.robot import BENCH_Z_MM, LOWER_DEG, UPPER_DEG, RobotModel, elbow_and_foretip
 
 MODEL = RobotModel()
-
-
-def _rotation_z_to(v: np.ndarray) -> np.ndarray:
-    """A rotation taking +Z onto the direction v (Rodrigues)."""
-    z = np.array([0.0, 0.0, 1.0])
-    u = v / np.linalg.norm(v)
-    axis = np.cross(z, u)
-    s, c = np.linalg.norm(axis), float(z @ u)
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    k = axis / s
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * kx + (1 - c) * kx @ kx
 
 
 def _fcl_object(obstacle: Obstacle) -> fcl.CollisionObject:
@@ -44,7 +32,7 @@ def _fcl_object(obstacle: Obstacle) -> fcl.CollisionObject:
         return fcl.CollisionObject(fcl.Box(*(2 * half)), fcl.Transform(rot, centre))
     if isinstance(obstacle, Cylinder):
         centre, k, r, half = obstacle._frame
-        rot = _rotation_z_to(np.eye(3)[k])
+        rot = rotation_z_to(np.eye(3)[k])
         return fcl.CollisionObject(fcl.Cylinder(r, 2 * half), fcl.Transform(rot, centre))
     raise TypeError(obstacle)
 
@@ -54,7 +42,7 @@ def _fcl_capsule_distance(
 ) -> float:
     d = b - a
     cap = fcl.CollisionObject(
-        fcl.Capsule(radius, float(np.linalg.norm(d))), fcl.Transform(_rotation_z_to(d), (a + b) / 2)
+        fcl.Capsule(radius, float(np.linalg.norm(d))), fcl.Transform(rotation_z_to(d), (a + b) / 2)
     )
     return float(fcl.distance(cap, obj, fcl.DistanceRequest(), fcl.DistanceResult()))
 
