@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import signal
-import sys
-from collections.abc import AsyncIterator
-from contextlib import AsyncExitStack, asynccontextmanager
+from contextlib import AsyncExitStack
 from pathlib import Path
 
 import numpy as np
@@ -23,34 +21,13 @@ from protocol.messages import CONTENT_TRAJECTORY, Q, State, ViaPoint
 from protocol.transfer import encode_locus
 from protocol.transport.zenoh import ZenohTransport
 from tests.controller.helpers import CPD, FIG_7_6, locus
+from tests.processes import workcell_process
 
-ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 40.0
 SCENARIO = "seed = 5\n[camera]\nfps = 2\n[plant.joints]\nrandom_zero = false\n"
 
 
-@asynccontextmanager
-async def daemon(
-    command: str, args: list[str], log_path: Path
-) -> AsyncIterator[asyncio.subprocess.Process]:
-    """`workcell COMMAND ARGS` as a subprocess, stderr to `log_path`; killed if still running."""
-    with log_path.open("wb") as log_file:
-        proc = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "services.cli",
-            command,
-            *args,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=log_file,
-            cwd=ROOT,
-        )
-        try:
-            yield proc
-        finally:
-            if proc.returncode is None:
-                proc.kill()
-            await proc.wait()
+daemon = workcell_process
 
 
 async def follow_fig_7_6(
@@ -104,9 +81,7 @@ async def follow_fig_7_6(
         assert [v.move for v in passed] == list(range(len(path)))  # type: ignore[attr-defined]
         final = passed[-1]
         assert isinstance(final, ViaPoint) and final.path_id == 21
-        error_counts = np.rint(np.multiply(final.q_deg, CPD)) - np.rint(
-            np.multiply(path[-1], CPD)
-        )
+        error_counts = np.rint(np.multiply(final.q_deg, CPD)) - np.rint(np.multiply(path[-1], CPD))
         assert np.max(np.abs(error_counts)) <= 4
         for name, proc in (("controller", ctl), ("sim", sim)):
             proc.send_signal(signal.SIGTERM)

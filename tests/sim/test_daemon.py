@@ -5,11 +5,11 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import sys
 import time
 import tomllib
+from asyncio.subprocess import Process
 from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
 
 import cv2
@@ -25,6 +25,7 @@ from protocol.messages import Frame, MotorCurrents, SimEvent
 from protocol.transport.zenoh import ZenohTransport
 from sim.daemon import CurrentsBatch, FrameJob, OutputSink, SimWorld, WorldEvent, WorldRegisterMap
 from sim.scenario import Scenario, parse_scenario
+from tests.processes import workcell_process
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 20.0
@@ -161,26 +162,9 @@ async def router(port: int) -> AsyncIterator[ZenohTransport]:
         yield r
 
 
-@asynccontextmanager
-async def sim_process(args: list[str], log_path: Path) -> AsyncIterator[asyncio.subprocess.Process]:
+def sim_process(args: list[str], log_path: Path) -> AbstractAsyncContextManager[Process]:
     """`workcell sim ARGS` as a subprocess: logs (stderr) to `log_path`, stdout piped."""
-    with log_path.open("wb") as log_file:
-        proc = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "services.cli",
-            "sim",
-            *args,
-            stdout=asyncio.subprocess.PIPE,
-            stderr=log_file,
-            cwd=ROOT,
-        )
-        try:
-            yield proc
-        finally:
-            if proc.returncode is None:
-                proc.kill()
-            await proc.wait()
+    return workcell_process("sim", args, log_path)
 
 
 async def test_daemon_publishes_frames_and_answers_g64_then_exits_0_on_sigterm(

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -15,21 +13,10 @@ from protocol.g64.registers import (
     LIMIT_SWITCH_ADDRESS,
     RegisterMap,
 )
-from sim.params import CurrentSensorParams, JointRangeParams, PlantParams
+from sim.params import PlantParams
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
-
-ENCODERS = [a for pair in ENCODER_ADDRESSES for a in pair]
-
-
-def quiet_plant(start_deg: tuple[float, float, float] = (0.0, 0.0, 180.0)) -> Plant:
-    params = dataclasses.replace(
-        PlantParams(),
-        start_deg=start_deg,
-        current=CurrentSensorParams(noise_a=0.0),
-        joints=JointRangeParams(random_zero=False),
-    )
-    return Plant(params)
+from tests.sim.helpers import ENCODERS, quiet_plant
 
 
 async def test_golden_bytes_of_encoders_switches_and_dacs() -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import os
 import stat
 
@@ -12,22 +11,9 @@ import pytest
 from protocol.errors import RegisterError
 from protocol.g64 import G64Arm, open_register_map
 from protocol.g64.registers import ENCODER_ADDRESSES
-from sim.params import CurrentSensorParams, JointRangeParams, PlantParams
-from sim.plant import Plant
 from sim.registers import PlantRegisterMap
 from sim.serial_bridge import SerialBridge
-
-ENCODERS = [a for pair in ENCODER_ADDRESSES for a in pair]
-
-
-def quiet_plant(start_deg: tuple[float, float, float] = (0.0, 0.0, 180.0)) -> Plant:
-    params = dataclasses.replace(
-        PlantParams(),
-        start_deg=start_deg,
-        current=CurrentSensorParams(noise_a=0.0),
-        joints=JointRangeParams(random_zero=False),
-    )
-    return Plant(params)
+from tests.sim.helpers import ENCODERS, quiet_plant
 
 
 async def test_bridge_serves_the_plant_over_a_pty_and_survives_bad_cycles() -> None:
