@@ -20,7 +20,7 @@ from cell.collision import clearance_mm
 from cell.obstacles import Cylinder
 from cell.robot import RobotModel
 from protocol.codes import Code
-from protocol.messages import State
+from protocol.messages import Message, State, TaskResult
 from services.cellup.commands import DAEMONS, daemon_argv
 from services.cellup.runner import Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
@@ -196,9 +196,20 @@ async def test_serial_links_and_g64_over_the_bridge() -> None:
     assert_demonstration(report)
 
 
+def task_results(queue: asyncio.Queue[Message]) -> list[TaskResult]:
+    """Every TASK-RESULT queued so far."""
+    drained = [queue.get_nowait() for _ in range(queue.qsize())]
+    return [msg for msg in drained if isinstance(msg, TaskResult)]
+
+
 async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
     """Cell a runs whole; cell b (its own planner) shares a's router.  Each planner answers
-    only the task sent in its own cell, and nothing of one cell shows up in the other."""
+    only the task sent in its own cell, and nothing of one cell shows up in the other.
+
+    Cell a's planner may send further results for its own task 1 (a re-plan that fails
+    while the short demo's can stands in the arm's way): the test judges task ids, not
+    how many results cell a's own task produced.
+    """
     async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="a")) as a:
         options_b = CellOptions(
             scenario=SHORT_DEMO, cell="b", port=a.port, embedded_router=False, daemons=("planner",)
@@ -208,20 +219,18 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
                 a.messages(Code.TASK_RESULT) as a_results,
                 b.messages(Code.TASK_RESULT) as b_results,
             ):
-                await a.request_task(TASKS[0][1])
-                await next_message(a_results, lambda m: True, 5, "cell a's task result")
+                a_task, b_task = TASKS[0][1], dataclasses.replace(TASKS[0][1], task_id=2)
+                await a.request_task(a_task)
                 # b's planner answers too (it refuses: cell b has no arm, so no STATE)
-                await b.request_task(dataclasses.replace(TASKS[0][1], task_id=2))
-                await next_message(b_results, lambda m: True, 5, "cell b's task result")
-                # cell a's planner must not answer b's task (nor b's planner a's)
-                with pytest.raises(AssertionError):
-                    await next_message(
-                        a_results, lambda m: True, 3, "a second task result in cell a"
-                    )
-                assert b_results.empty()
+                await b.request_task(b_task)
+                await asyncio.sleep(3.0)  # time for a stray answer to cross between cells
+                a_seen, b_seen = task_results(a_results), task_results(b_results)
         b_counts = b.report()["message_counts"]
     a_counts = a.report()["message_counts"]
-    assert a_counts.get("planner>operator:task-result") == 1
+    assert {r.task_id for r in a_seen} == {a_task.task_id}, a_seen
+    assert {r.task_id for r in b_seen} == {b_task.task_id}, b_seen
+    assert not any(r.ok for r in b_seen), b_seen
+    assert a_counts.get("planner>operator:task-result", 0) >= 1
     assert b_counts.get("planner>operator:task-result", 0) >= 1
     assert not any(name.startswith(("sim>", "vision>", "controller>")) for name in b_counts), (
         b_counts
