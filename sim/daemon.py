@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.collision import clearance_mm
 from cell.obstacles import Obstacle
 from protocol.bus import Bus
 from protocol.errors import TransportError
@@ -127,15 +128,27 @@ class SimWorld:
         scenario: what happens on the bench.
         rate_hz: physics steps per simulated second (the plant sub-steps further if needed).
         currents_per_batch: samples per MOTOR-CURRENTS message (50 at 1 kHz = 20 messages/s).
+
+    An obstacle the timeline adds is put down only where the physical arm is at least the
+    scenario's `place_clearance_mm` from it; until then it is *held* off the bench, as a
+    person waits for the arm to pass before putting a can down (a timeline cannot know
+    where the arm will be).  Its SIM-EVENT "obstacle-added" comes when it is really put
+    down, where the timeline has it then; a removal while it is held cancels it.  Moves
+    are not held: pushing an obstacle into the arm is a collision the sim must record.
     """
 
     def __init__(
-        self, scenario: Scenario, rate_hz: float = 1000.0, currents_per_batch: int = 50
+        self,
+        scenario: Scenario,
+        rate_hz: float = 1000.0,
+        currents_per_batch: int = 50,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         if currents_per_batch < 1:
             raise ValueError(f"currents_per_batch must be >= 1, got {currents_per_batch}")
+        self.held: dict[str, ObstacleEvent] = {}
+        """Added obstacles waiting for the arm to move away, by name."""
         self.scenario = scenario
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
@@ -176,28 +189,68 @@ class SimWorld:
         self._next_frame_s += self._frame_period_s
         self.frames += 1
         # A gliding obstacle is drawn where it is now, not where truth last updated it.
-        bench = (
-            self.scenario.obstacles_at(self.t_s)
-            if self.scenario.moving_at(self.t_s)
-            else self.obstacles
-        )
+        bench = self._bench_at(self.t_s) if self.scenario.moving_at(self.t_s) else self.obstacles
         return [FrameJob(self.frames, self.t_s, bench, self.plant.q_deg)]
+
+    def _bench_at(self, t_s: float) -> tuple[Obstacle, ...]:
+        """The timeline's bench at `t_s` less the obstacles held off it."""
+        return tuple(o for n, o in self.scenario.bench_at(t_s).items() if n not in self.held)
+
+    def _too_close(self, obstacle: Obstacle) -> bool:
+        """Whether the physical arm, where it is now, is within the placing clearance."""
+        q = np.asarray(self.plant.q_deg, dtype=np.float64).reshape(1, 3)
+        return (
+            float(clearance_mm(q, [obstacle], self.truth.model)[0])
+            < self.scenario.place_clearance_mm
+        )
+
+    def _hold_or_release(self, started: Sequence[ObstacleEvent], t_s: float) -> list[Output]:
+        """Hold new obstacles that would land on the arm; put held ones down once it is clear.
+
+        Returns the SIM-EVENTs of the events that really happen: `started` less the held
+        additions (and the moves and removals of held obstacles), plus the releases.
+        """
+        announced: list[Output] = []
+        for ev in started:
+            if ev.action == "add" and self._too_close(ev.obstacle):
+                self.held[ev.name] = ev
+                log.info("t=%.3f s: %s held: the arm is in the way", t_s, ev.name)
+            elif ev.name in self.held:
+                if ev.action == "remove":
+                    del self.held[ev.name]
+                    log.info("t=%.3f s: %s, still held, is not put down", t_s, ev.name)
+            else:
+                log.info("t=%.3f s: %s %s", ev.t_s, ev.action, ev.name)
+                announced.append(timeline_event(ev))
+        if self.held:
+            now = self.scenario.bench_at(t_s)
+            for name in [n for n in self.held if not self._too_close(now[n])]:
+                del self.held[name]
+                log.info("t=%.3f s: %s put down, the arm is clear", t_s, name)
+                announced.append(
+                    WorldEvent(
+                        t_s,
+                        "obstacle-added",
+                        {"name": name, "t_sim_s": t_s, "obstacle": obstacle_detail(now[name])},
+                    )
+                )
+        return announced
 
     def _apply_timeline(self, t0_s: float, t1_s: float) -> list[Output]:
         """Bring the bench (and collision truth) up to t1_s; announce the events in (t0_s, t1_s]."""
         started = self.scenario.events_between(t0_s, t1_s)
+        was_held = set(self.held)
+        announced = self._hold_or_release(started, t1_s) if started or self.held else []
         gliding = self.scenario.moving_at(t1_s)
         finished = any(
             ev.action == "move" and t0_s < ev.end_s <= t1_s for ev in self.scenario.events
         )
         due = gliding and t1_s - self._last_motion_update_s >= MOTION_UPDATE_S
-        if started or finished or due:
-            self.obstacles = self.scenario.obstacles_at(t1_s)
+        if started or finished or due or set(self.held) != was_held:
+            self.obstacles = self._bench_at(t1_s)
             self.truth.set_obstacles(self.obstacles)
             self._last_motion_update_s = t1_s
-        for ev in started:
-            log.info("t=%.3f s: %s %s", ev.t_s, ev.action, ev.name)
-        return [timeline_event(ev) for ev in started]
+        return announced
 
     def advance(self, dt_s: float) -> list[Output]:
         """Step the world by `dt_s` (a whole number of physics steps, at least one)."""

@@ -35,6 +35,9 @@ log = logging.getLogger(__name__)
 OBSTACLE_KEY = "obstacle"
 """The scene files' array of obstacle tables, `[[obstacle]]`."""
 
+PLACE_CLEARANCE_MM = 30.0
+"""An added obstacle is put down only this far from the physical arm (see `sim.daemon`)."""
+
 Action = Literal["add", "move", "remove"]
 ACTIONS: tuple[Action, ...] = ("add", "move", "remove")
 
@@ -49,6 +52,7 @@ _TOP_KEYS = {
     "task",
     "camera",
     "plant",
+    "place_clearance_mm",
 }
 _EVENT_KEYS = {"t_s", "add", "move", "remove", "to_mm", "by_mm", "duration_s"}
 _TASK_KEYS = {"goal_deg", "start_deg", "via_deg", "vital", "repeat", "at_s", "approach_mm"}
@@ -129,9 +133,14 @@ class Scenario:
     seed: int = 0
     duration_s: float | None = None
     description: str = ""
+    place_clearance_mm: float = PLACE_CLEARANCE_MM
 
     def obstacles_at(self, t_s: float) -> tuple[Obstacle, ...]:
         """What stands on the bench at simulated time `t_s` (events at exactly t_s included)."""
+        return tuple(self.bench_at(t_s).values())
+
+    def bench_at(self, t_s: float) -> dict[str, Obstacle]:
+        """`obstacles_at` by name (an unnamed initial obstacle is "obstacle-<index>")."""
         bench: dict[str, Obstacle] = {obstacle_name(o, i): o for i, o in enumerate(self.initial)}
         for ev in self.events:
             if ev.t_s > t_s:
@@ -146,7 +155,7 @@ class Scenario:
                 fraction = (t_s - ev.t_s) / ev.duration_s
                 back = (ev.by_mm[0] * (fraction - 1.0), ev.by_mm[1] * (fraction - 1.0))
                 bench[ev.name] = translate_xy(ev.obstacle, back)
-        return tuple(bench.values())
+        return bench
 
     def events_between(self, t0_s: float, t1_s: float) -> tuple[ObstacleEvent, ...]:
         """Events that start in the half-open interval (t0_s, t1_s]."""
@@ -439,6 +448,11 @@ def parse_scenario(data: Mapping[str, Any], base_dir: Path | None = None) -> Sce
         seed=seed,
         duration_s=None if duration is None else _number("duration_s", duration, positive=True),
         description=description,
+        place_clearance_mm=_number(
+            "place_clearance_mm",
+            data.get("place_clearance_mm", PLACE_CLEARANCE_MM),
+            minimum=0.0,
+        ),
     )
 
 

@@ -287,7 +287,9 @@ class GridSearch:
         h_all: FloatArray | None = None
         hkey_all: IntArray | None = None
         if free.size <= _TABLE_MAX_NODES:
-            h_all = combine.outer(combine.outer(axis_terms[0], axis_terms[1]), axis_terms[2]).ravel()
+            h_all = combine.outer(
+                combine.outer(axis_terms[0], axis_terms[1]), axis_terms[2]
+            ).ravel()
             hkey_all = np.floor(h_all / h_width + 1e-9).astype(np.int64)
 
         def push(nodes: IntArray, g_nodes: FloatArray) -> None:

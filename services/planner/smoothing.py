@@ -129,9 +129,7 @@ def segments_clear(
     if total:
         # The crossing joint enters the unit beyond the boundary, even if t + _T_EPS does
         # not move it off the boundary in floating point (a very slow joint).
-        idx[m + np.arange(len(k)), flat % 3] = (k + np.where(step > 0, 0.5, -0.5)).astype(
-            np.int64
-        )
+        idx[m + np.arange(len(k)), flat % 3] = (k + np.where(step > 0, 0.5, -0.5)).astype(np.int64)
     idx = np.clip(idx, 0, np.asarray(grid.shape) - 1)
     hit = blocked[idx[:, 0], idx[:, 1], idx[:, 2]]
     hits = np.bincount(seg_all[hit], minlength=m) > 0

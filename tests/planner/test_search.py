@@ -7,8 +7,8 @@ import heapq
 import numpy as np
 import pytest
 
-from cell.grid import JointGrid
 import services.planner.search as search_module
+from cell.grid import JointGrid
 from services.planner.search import STENCIL, CostModel, GridSearch, Metric, NoPath, search
 
 

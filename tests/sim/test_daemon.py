@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import os
 import signal
 import time
@@ -105,6 +106,53 @@ def test_a_collision_is_recorded_and_a_free_run_records_none() -> None:
     out = run_world(free, 1.0, (0xFF, 0x80, 0x80))
     assert not [o for o in out if isinstance(o, WorldEvent) and o.kind == "collision"]
     assert free.plant.q_deg[0] > 40.0
+
+
+POST_ON_THE_ARM = (
+    "[[event]]\nt_s = 0.1\n"
+    'add = { shape = "cylinder", name = "post", centre = [300.0, 0.0], diameter = 60, '
+    "height = 300 }\n"
+)
+"""A tall post put down at 0.1 s right under the parked arm's forearm (it lies along +X)."""
+
+
+def test_an_obstacle_waits_until_the_arm_is_out_of_the_way() -> None:
+    world = SimWorld(scenario(POST_ON_THE_ARM))
+    out = run_world(world, 0.3)  # the arm stays parked: the post is held
+    assert "post" in world.held and world.obstacles == ()
+    assert not [o for o in out if isinstance(o, WorldEvent)]
+    frames = [o for o in out if isinstance(o, FrameJob)]
+    assert frames and all(f.obstacles == () for f in frames)
+    world.plant.set_dacs((0xFF, 0x80, 0x80))  # swing the base away
+    out = []
+    while world.t_s < 1.5:
+        out += world.advance(0.01)
+    (placed,) = [o for o in out if isinstance(o, WorldEvent) and o.kind == "obstacle-added"]
+    assert placed.detail["name"] == "post" and placed.t_sim_s > 0.3
+    assert world.held == {} and [o.name for o in world.obstacles] == ["post"]
+    assert world.truth.clearances_mm(world.plant.q_deg)["post"] > 0.0
+    assert not [o for o in out if isinstance(o, WorldEvent) and o.kind == "collision"]
+    assert world.truth.contacts == []
+
+
+def test_a_held_obstacle_removed_before_it_is_put_down_never_appears() -> None:
+    world = SimWorld(scenario(POST_ON_THE_ARM + '[[event]]\nt_s = 0.2\nremove = "post"\n'))
+    out = run_world(world, 0.4)
+    assert world.held == {} and world.obstacles == ()
+    assert not [o for o in out if isinstance(o, WorldEvent)]
+
+
+def test_the_placing_clearance_is_the_scenarios() -> None:
+    # A can 140 mm tall under the parked forearm: ~15 mm below it, so held at the default
+    # 30 mm, put down at once when the scenario only asks that it not touch the arm.
+    can = POST_ON_THE_ARM.replace("height = 300", "height = 140")
+    world = SimWorld(scenario(can))
+    run_world(world, 0.3)
+    assert "post" in world.held
+    world = SimWorld(dataclasses.replace(scenario(can), place_clearance_mm=0.0))
+    out = run_world(world, 0.3)
+    assert [o.kind for o in out if isinstance(o, WorldEvent)] == ["obstacle-added"]
+    assert 0 < world.truth.clearances_mm(world.plant.q_deg)["post"] < 30.0
 
 
 async def test_lockstep_register_map_advances_the_world_per_encoder_read() -> None:

@@ -140,6 +140,7 @@ def with_changes(path: str, value: Any) -> dict[str, Any]:
         ("bogus", 1, "unknown field"),
         ("seed", -1, "seed"),
         ("seed", 1.5, "seed"),
+        ("place_clearance_mm", -1.0, "place_clearance_mm.*>= 0"),
         ("camera.fps", 0, r"fps.*> 0"),
         ("camera.width_px", 0, "resolution"),
         ("camera.noise", {"sensor_sigma": -1.0}, "sensor_sigma"),
