@@ -14,6 +14,10 @@ COPY protocol ./protocol
 COPY services ./services
 COPY sim ./sim
 RUN pip install --no-cache-dir .
+# Compile the C-space kernel (numba) once into the image's cache, not at each daemon's start.
+ENV NUMBA_CACHE_DIR=/workcell/.numba-cache
+RUN python -c "from cell.cspace import blocked_units; from cell.obstacles import Cylinder; \
+    blocked_units([Cylinder((0.0, 310.0), 60.0, 140.0)])"
 COPY scenarios ./scenarios
 COPY scenes ./scenes
 

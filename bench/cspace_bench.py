@@ -115,6 +115,11 @@ def main(argv: list[str]) -> int:
     repeat = 1 if args.quick else 3
     g5, g1 = JointGrid(5.0), JointGrid(1.0)
     can = list(load_scene(SCENES / "fig4_5_upright_cylinder.toml").obstacles)
+    _, first_s, _ = timed(lambda: blocked_units(can, g5, MODEL), 1)
+    print(
+        f"First call in this process (numba kernel compiled, or loaded from its cache): "
+        f"{first_s:.2f} s; not counted below.\n"
+    )
 
     print(
         "## One obstacle: the fig 4.5 upright cylinder at X = 0, Y = 310 (beer can 60 × 140 mm)\n"

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.cspace import METHODS, blocked_units, enclosing_sphere, part_motion_mm, slice_model
+from cell.cspace import METHODS, blocked_units, enclosing_sphere, slice_model
 from cell.grid import JointGrid
+from cell.kernel import part_motion_mm
 from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Sphere
 from cell.reference import sampled_blocked_units
 from cell.robot import RobotModel, link_points

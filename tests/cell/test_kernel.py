@@ -1,17 +1,19 @@
-"""Supporting half-spaces (cell/support.py): they contain the obstacle, and outside it
-they are tight (plane distance = signed distance), which the exact transform relies on."""
+"""The exact transform's compiled kernel (cell/kernel.py): its supporting half-spaces
+contain the obstacle and are tight outside it (plane distance = signed distance), its
+signed distances are the obstacle models', and a box it certifies CLEAR is clear."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cell.cspace import blocked_units
+from cell import kernel
+from cell.collision import radii_mm
+from cell.cspace import blocked_units, enclosing_sphere
 from cell.grid import JointGrid
-from cell.obstacles import Box, Cylinder, Obstacle, Polyhedron, Slice, Sphere
+from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
 from cell.reference import sampled_blocked_units
 from cell.robot import RobotModel
-from cell.support import support_plane
 
 SHAPES: list[Obstacle] = [
     Sphere((20.0, 300.0, -100.0), 40.0),
@@ -33,8 +35,7 @@ def test_half_space_contains_the_obstacle_and_is_tight_outside(obstacle: Obstacl
     rng = np.random.default_rng(7)
     lo, hi = obstacle.bounds()
     x = rng.uniform(lo - 150.0, hi + 150.0, size=(500, 3))
-    n, b = support_plane(obstacle, (x[:, 0], x[:, 1], x[:, 2]))
-    n = np.stack(n, axis=1)
+    n, b = kernel.support_planes(kernel.encode(obstacle), x)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
     inside = _inside_samples(obstacle, rng)
     assert inside.shape[0] > 100
@@ -61,11 +62,10 @@ def test_slice_and_polyhedron_transform_conservatively() -> None:
 
 @pytest.mark.parametrize("obstacle", SHAPES[:4], ids=lambda o: type(o).__name__)
 def test_boxes_proven_clear_are_clear_everywhere(obstacle: Obstacle) -> None:
-    """box_bounds' CLEAR (half-space + first-order + Taylor remainder) holds at every
+    """classify_box's CLEAR (half-space + first-order + Taylor remainder) holds at every
     sampled configuration of random joint boxes, from 0.1° to 16° wide, and a box whose
     attained clearance is <= 0 is never CLEAR."""
     from cell.collision import clearance_mm
-    from cell.cspace import box_bounds, enclosing_sphere
 
     rng = np.random.default_rng(11)
     n = 3000
@@ -78,7 +78,11 @@ def test_boxes_proven_clear_are_clear_everywhere(obstacle: Obstacle) -> None:
     half = rng.uniform(0.05, 8.0, size=(n, 3))
     lo, hi = np.maximum(centre - half, lim_lo), np.minimum(centre + half, lim_hi)
     model = RobotModel()
-    clear, _, attained, _, _ = box_bounds(obstacle, lo, hi, model, enclosing_sphere(obstacle))
+    sphere = enclosing_sphere(obstacle)
+    bounding = np.array([*sphere.centre_mm, sphere.radius_mm])
+    clear, attained = kernel.classify_boxes(
+        kernel.encode(obstacle), bounding, radii_mm(model), lo, hi
+    )
     s = np.linspace(0.0, 1.0, 4)
     frac = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)
     q = lo[:, None, :] + frac[None] * (hi - lo)[:, None, :]
@@ -86,3 +90,20 @@ def test_boxes_proven_clear_are_clear_everywhere(obstacle: Obstacle) -> None:
     assert 0 < clear.sum() < n and (gap.min(axis=1) <= 0.0).any()
     assert (gap[clear] > 0.0).all()
     assert np.isinf(attained[clear]).all() and (attained <= 0.0).any()
+
+
+@pytest.mark.parametrize("obstacle", [*SHAPES, HalfSpace()], ids=lambda o: type(o).__name__)
+def test_the_kernels_signed_distance_is_the_models(obstacle: Obstacle) -> None:
+    """One geometry, two implementations (numpy for the models, compiled for the kernel):
+    they must agree everywhere, inside and out."""
+    rng = np.random.default_rng(3)
+    lo, hi = obstacle.bounds()
+    lo, hi = np.maximum(lo, -600.0), np.minimum(hi, 600.0)
+    x = rng.uniform(lo - 100.0, hi + 100.0, size=(2000, 3))
+    ours = kernel.signed_distances(kernel.encode(obstacle), x)
+    np.testing.assert_allclose(ours, obstacle.signed_distance(x), atol=1e-9)
+
+
+def test_encode_refuses_a_slice() -> None:
+    with pytest.raises(TypeError, match="convex"):
+        kernel.encode(Slice(60.0, 100.0, 250.0, 330.0, 120.0))
