@@ -192,9 +192,9 @@ def main(argv: list[str]) -> int:
             if m == "exact":
                 cpu.append(c)
         cells = [pos, name, ref_n, counts["exact"], counts["slices"], counts["spheres"]]
-        print("| " + " | ".join(map(str, cells)) + f" | {cpu[-1] * 1e3:.0f} |")
+        print("| " + " | ".join(map(str, cells)) + f" | {cpu[-1] * 1e3:.2f} |")
     median_ms, max_ms = statistics.median(cpu) * 1e3, max(cpu) * 1e3
-    print(f"\nexact at 5°, per obstacle: median {median_ms:.0f} ms CPU, max {max_ms:.0f} ms")
+    print(f"\nexact at 5°, per obstacle: median {median_ms:.2f} ms CPU, max {max_ms:.2f} ms")
 
     print("\n## Static environment (bench top) cached on disk\n")
     with tempfile.TemporaryDirectory() as tmp:

@@ -5,7 +5,8 @@
 
 Writes a boolean array with axes (θ1, θ2, θ3), nodes from each lower limit to each
 upper limit inclusive (`numpy.load` reads it), and prints the BLOCKED count and the
-time taken (one JSON object with ``--json``).
+time taken, apart from the once-per-process load of the compiled kernel (one JSON object
+with ``--json``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.cspace import METHODS, REFINE_STOP_MM, blocked_units
+from cell.cspace import METHODS, REFINE_STOP_MM, blocked_units, warm_up
 from cell.grid import JointGrid
 from cell.scene import load_scene
 from cell.static_env import static_blocked
@@ -62,6 +63,7 @@ def main(argv: list[str]) -> int:
     except (OSError, ValueError) as err:
         print(f"workcell cspace: {err}", file=sys.stderr)
         return 2
+    load_s = warm_up()  # reported apart: a process pays it once, a daemon at start
     start = time.perf_counter()
     try:
         blocked = blocked_units(
@@ -89,6 +91,7 @@ def main(argv: list[str]) -> int:
         "blocked": int(blocked.sum()),
         "static": bool(args.static),
         "time_s": round(elapsed_s, 6),
+        "kernel_load_s": round(load_s, 3),
         "out": None if args.out is None else str(args.out),
     }
     if args.json:
@@ -97,6 +100,7 @@ def main(argv: list[str]) -> int:
         print(
             f"{result['blocked']} of {grid.size} units BLOCKED "
             f"({args.method}, {grid.step_deg:g}°, {len(scene.obstacles)} obstacle(s)) "
-            f"in {elapsed_s * 1000:.1f} ms" + (f"; written to {args.out}" if args.out else "")
+            f"in {elapsed_s * 1000:.1f} ms (+ {load_s:.2f} s loading the compiled kernel)"
+            + (f"; written to {args.out}" if args.out else "")
         )
     return 0

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Sequence
 from typing import Literal
 
@@ -269,6 +270,15 @@ def _spheres(
     obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
 ) -> BoolArray:
     return _exact([enclosing_sphere(o) for o in obstacles], grid, model, refine_stop_mm)
+
+
+def warm_up() -> float:
+    """Load the compiled kernel now (compile it, the first time on a machine): a daemon
+    calls this at start so that its first real transform is not the one that waits.
+    Returns the seconds it took."""
+    start = time.perf_counter()
+    blocked_units([Sphere((0.0, 300.0, 0.0), 10.0)], JointGrid(10.0))
+    return time.perf_counter() - start
 
 
 def blocked_units(

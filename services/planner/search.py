@@ -404,7 +404,8 @@ def _dedupe(nodes: IntArray, stamp: IntArray) -> IntArray:
     """
     pos = np.arange(nodes.size)
     stamp[nodes] = pos
-    return nodes[stamp[nodes] == pos]
+    kept: IntArray = nodes[stamp[nodes] == pos]
+    return kept
 
 
 def search(

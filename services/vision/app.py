@@ -23,6 +23,7 @@ import time
 from collections import Counter
 from contextlib import AsyncExitStack
 
+from cell.cspace import warm_up
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.errors import TransportError
@@ -209,6 +210,9 @@ async def run(cfg: VisionConfig, core: VisionCore | None = None) -> None:
     """
     if core is None:
         core = await asyncio.to_thread(build_core, cfg)
+    # the Data Processor's transform is compiled code: load it before the first frame
+    load_s = await asyncio.to_thread(warm_up)
+    log.info("C-space kernel loaded in %.2f s", load_s)
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(open_bus(cfg.bus, "vision"))
         await stack.enter_async_context(bus.announce())
