@@ -6,6 +6,16 @@ import socket
 
 import pytest
 
+from cell.cspace import warm_up
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernel() -> None:
+    """Compile (first run on a machine) or load the C-space kernel once, in this process,
+    before any test starts a daemon: the subprocesses then load it from numba's cache
+    instead of each compiling it against its own start-up timeout."""
+    warm_up()
+
 
 def free_tcp_port() -> int:
     """A loopback TCP port that is free right now."""

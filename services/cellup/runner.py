@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from cell.cspace import warm_up
 from protocol.bus import Bus
 from protocol.codec import decode
 from protocol.codes import Code
@@ -159,6 +160,14 @@ class Cell:
         await self._stack.aclose()
 
     async def _start(self) -> None:
+        if "vision" in self.options.daemons:
+            # Vision's transform is compiled code cached on disk: compile it here, once, on
+            # a machine's first run, rather than inside the daemon against its start-up.
+            self.console.line(
+                "cell", "loading the C-space kernel (a machine's first run compiles it, ~15 s)"
+            )
+            load_s = await asyncio.to_thread(warm_up)
+            self.console.line("cell", f"C-space kernel ready in {load_s:.1f} s")
         # Unwound in reverse: daemons stop first (the console still watches the controller
         # park), then the watchers, the operator's session, the cables, and the router last.
         if self.options.embedded_router:
