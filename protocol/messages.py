@@ -8,7 +8,7 @@ seconds (Unix epoch unless noted), currents amperes.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntFlag
+from enum import IntFlag, StrEnum
 from typing import ClassVar
 
 from protocol.codes import Code
@@ -199,12 +199,26 @@ class Collision(Message):
     reason: str
 
 
+class ArmMode(StrEnum):
+    """What the controller is doing: STATE's `mode`."""
+
+    CALIBRATING = "calibrating"
+    PARKED = "parked"
+    IDLE = "idle-task"
+    FOLLOWING = "following"
+    HOLDING = "holding"
+    STOPPED = "stopped"
+    FAULT = "fault"
+
+
 @dataclass(frozen=True, slots=True)
 class State(Message):
     """Controller telemetry.
 
     Args:
-        mode: "calibrating", "parked", "idle-task", "following", "holding", "stopped", "fault".
+        q_deg: the arm's configuration; not yet meaningful while `mode` is
+            `ArmMode.CALIBRATING` (the encoders' zero is unknown until the limit switches).
+        mode: an `ArmMode` value.
         path_id: the locus being followed (0 = none).
         move: current move number.
     """

@@ -32,6 +32,7 @@ from protocol.g64 import EncoderUnwrapper, G64Arm, RegisterMap, open_register_ma
 from protocol.messages import (
     CONTENT_TRAJECTORY,
     AllClear,
+    ArmMode,
     EndOfFile,
     EnvironmentChanged,
     LutChange,
@@ -48,7 +49,7 @@ from protocol.transfer import Locus, TransferReceiver, decode_locus
 from services.controller.calibration import Calibrator, Switches
 from services.controller.config import ControllerConfig
 from services.controller.servo import ZERO_DACS, CycleClock
-from services.controller.supervisor import Mode, Supervisor, WorkArea
+from services.controller.supervisor import Supervisor, WorkArea
 
 log = logging.getLogger(__name__)
 
@@ -231,7 +232,7 @@ class ControllerApp:
     async def _servo_loop(self) -> None:
         counts, limits = await self._first_reading()
         if self.cfg.calibration.enabled:
-            self.supervisor.mode = Mode.CALIBRATING
+            self.supervisor.mode = ArmMode.CALIBRATING
             calibrator = Calibrator(
                 self.cfg.calibration,
                 self.supervisor.servo,
@@ -269,7 +270,7 @@ class ControllerApp:
             failures = 0
             self.stats.cycles += 1
             self._dacs = dacs
-            if self.supervisor.mode is Mode.PARKED:
+            if self.supervisor.mode is ArmMode.PARKED:
                 self.parked.set()
             if self._on_cycle is not None:
                 self._on_cycle(self.supervisor)

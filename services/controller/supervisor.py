@@ -35,6 +35,7 @@ import numpy.typing as npt
 
 from cell.robot import COUNTS_PER_DEG, PARK_DEG, in_limits
 from protocol.messages import (
+    ArmMode,
     Collision,
     LutChange,
     Message,
@@ -61,18 +62,6 @@ WorkArea = Callable[[FloatArray], BoolArray]
 
 CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 _LOOKAHEAD_SAMPLES = 6
-
-
-class Mode(StrEnum):
-    """The STATE message's `mode`."""
-
-    CALIBRATING = "calibrating"
-    PARKED = "parked"
-    IDLE = "idle-task"
-    FOLLOWING = "following"
-    HOLDING = "holding"
-    STOPPED = "stopped"
-    FAULT = "fault"
 
 
 class Purpose(StrEnum):
@@ -189,7 +178,7 @@ class Supervisor:
         self.state_every = max(1, round(servo.rate_hz / cfg.telemetry.state_rate_hz))
         self._cycles = 0
 
-        self.mode = Mode.CALIBRATING
+        self.mode = ArmMode.CALIBRATING
         self.path_id = 0
         self._task_id: int | None = None
         self._locus: Locus | None = None
@@ -328,7 +317,7 @@ class Supervisor:
         to park would cross the camera's area (where obstacles are) outside the waist range
         of the idle task (which is free of obstacles by design, §6.5).
         """
-        if self._stopped or self.mode in (Mode.CALIBRATING, Mode.FAULT):
+        if self._stopped or self.mode in (ArmMode.CALIBRATING, ArmMode.FAULT):
             return False
         park = to_counts(PARK_DEG)
         along = self.counts + np.linspace(0.0, 1.0, 33)[:, np.newaxis] * (park - self.counts)
@@ -351,7 +340,7 @@ class Supervisor:
         """An unhandled fault: zero drive, mode fault (the app writes the DACs)."""
         log.error("fault: %s", reason)
         self._stopped = True
-        self.mode = Mode.FAULT
+        self.mode = ArmMode.FAULT
         self.dacs = ZERO_DACS
 
     # ------------------------------------------------------------------ the cycle
@@ -455,11 +444,11 @@ class Supervisor:
             self._plan_idle()
         if not self._plan:
             self.mode = (
-                Mode.PARKED
+                ArmMode.PARKED
                 if np.all(
                     np.abs(self.counts - to_counts(PARK_DEG)) <= self._cfg.servo.via_tol_counts
                 )
-                else Mode.HOLDING
+                else ArmMode.HOLDING
             )
             self._hold_counts = self.counts.copy()
             return
@@ -470,10 +459,10 @@ class Supervisor:
         self._direction = np.where(delta >= 0, 1.0, -1.0)
         self._select_tables(move)
         self.mode = {
-            Purpose.PARK: Mode.CALIBRATING,
-            Purpose.PATH: Mode.FOLLOWING,
-            Purpose.RETRACE: Mode.IDLE,
-            Purpose.IDLE: Mode.IDLE,
+            Purpose.PARK: ArmMode.CALIBRATING,
+            Purpose.PATH: ArmMode.FOLLOWING,
+            Purpose.RETRACE: ArmMode.IDLE,
+            Purpose.IDLE: ArmMode.IDLE,
         }[move.purpose]
         self._emit(NewDemand(move.path_id, move.number, move.flags, move.target_deg, self._now()))
 
@@ -528,7 +517,7 @@ class Supervisor:
         self._hold_counts = counts.copy()
         self._move = None
         self._plan.clear()
-        self.mode = Mode.HOLDING
+        self.mode = ArmMode.HOLDING
 
     def _stop(self, why: str) -> None:
         log.warning("arm stopped: %s", why)
@@ -536,7 +525,7 @@ class Supervisor:
         self._move = None
         self._plan.clear()
         self._hold_counts = None
-        self.mode = Mode.STOPPED
+        self.mode = ArmMode.STOPPED
         self.servo.reset()
         self.detector.reset()
         self.dacs = ZERO_DACS

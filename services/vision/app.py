@@ -30,6 +30,7 @@ from protocol.errors import TransportError
 from protocol.messages import (
     CONTENT_BLOCKED,
     AllClear,
+    ArmMode,
     EnvironmentChanged,
     RobotEntering,
     RobotLeaving,
@@ -188,8 +189,11 @@ class VisionApp:
             Code.STATE, sender=CONTROLLER, recipient="*", maxsize=4, latest_only=True
         ) as envelopes:
             async for env in envelopes:
-                if isinstance(env.message, State):
-                    self.core.arm_state(env.message.q_deg, time.monotonic())
+                # while calibrating the angles are uncalibrated: a mask there would hide
+                # the wrong pixels and leave the arm's own in the picture's memory
+                msg = env.message
+                if isinstance(msg, State) and msg.mode != ArmMode.CALIBRATING:
+                    self.core.arm_state(msg.q_deg, time.monotonic())
 
     async def serve(self) -> None:
         """Run every loop until one fails or Shutdown is raised (by wait_for_signals)."""

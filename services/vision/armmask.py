@@ -6,6 +6,15 @@ model (two capsules and the gripper sphere, cell.robot.RobotModel) is projected 
 down through the camera calibration and only those pixels are hidden; obstacles
 elsewhere in the picture stay visible while the arm works above them.
 
+The telemetry lags the picture (a State message is ~70 ms old, and the controller may
+pause it for longer), so the arm can show a little outside its predicted silhouette.
+Because it moves continuously and by less than its own width between reports, that
+part always touches the predicted silhouette: `leakage` finds the dark blobs outside
+the mask that touch it, and the picture holds those too.  This keeps the arm out of
+the picture's memory — once arm pixels were remembered, they came back as a phantom
+"unknown" object wherever the mask later covered them (seen near the field's edge and
+while the arm held still over a remembered piece of itself).
+
 Seen from above a capsule is a stadium (the convex hull of its two end circles); the
 polygons are built in mm, mapped to pixels and filled with cv2.fillPoly (sub-pixel
 vertices), so anisotropic pixels cost nothing.  Several configurations (the arm between
@@ -29,6 +38,8 @@ FloatArray = npt.NDArray[np.float64]
 _CIRCLE_POINTS = 48
 _SHIFT_BITS = 4
 """Fractional bits of the fixed-point vertices handed to cv2.fillPoly (1/16 px)."""
+_RIM_KERNEL = np.ones((3, 3), np.uint8)
+"""A blob one pixel from the mask touches it (8-connected)."""
 
 
 def _circle(centre_xy: FloatArray, radius_mm: float) -> FloatArray:
@@ -81,3 +92,18 @@ class ArmMasker:
         for pts in fixed:  # one at a time: several polygons in one call fill by parity
             cv2.fillPoly(out, [pts], 1, cv2.LINE_8, _SHIFT_BITS)
         return out.astype(np.bool_)
+
+
+def leakage(dark: Mask, hidden: Mask) -> Mask:
+    """Dark pixels outside `hidden` in blobs (8-connected) that touch it: the part of the
+    arm the lagging telemetry did not cover.  An obstacle touching the arm's silhouette
+    is held with it, i.e. seen as it was before the arm came (never made to vanish)."""
+    outside = (dark & ~hidden).astype(np.uint8)
+    count, labels = cv2.connectedComponents(outside, connectivity=8)
+    if count <= 1:
+        return np.zeros_like(hidden)
+    rim = cv2.dilate(hidden.astype(np.uint8), _RIM_KERNEL).astype(np.bool_) & (outside == 1)
+    touching = np.zeros(count, dtype=np.bool_)
+    touching[labels[rim]] = True
+    touching[0] = False
+    return np.asarray(touching[labels])

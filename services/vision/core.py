@@ -3,8 +3,9 @@
     frame ─▶ calibration scan (first frames) ─▶ segment ─▶ hide the arm ─▶ regions
           ─▶ recognise + model ─▶ movement / debounce ─▶ Change, all-clear
 
-While the arm is under the camera the pixels of its silhouette keep the state they had
-before it came (the picture's memory); everywhere else the picture is live.  When the
+While the arm is under the camera the pixels of its silhouette (and of any dark blob
+touching it: the part the lagging telemetry missed, `armmask.leakage`) keep the state
+they had before it came (the picture's memory); everywhere else the picture is live.  When the
 arm's position is not known (ROBOT-ENTERING without fresh State messages) the whole
 picture is held, as the 1990 cell did (§3.4c).
 """
@@ -22,7 +23,7 @@ import numpy.typing as npt
 
 from cell.camera import CameraCalibration
 from cell.robot import RobotModel
-from services.vision.armmask import ArmMasker
+from services.vision.armmask import ArmMasker, leakage
 from services.vision.config import VisionConfig
 from services.vision.pipeline import (
     Image,
@@ -185,6 +186,8 @@ class VisionCore:
         start = time.perf_counter()
         live = segment(img, self.reference, self.cfg.pipeline)
         hidden = self.arm_mask(time.monotonic() if now_s is None else now_s)
+        if hidden is not None:
+            hidden = hidden | leakage(live, hidden)
         picture = live if hidden is None else np.where(hidden, self._memory, live)
         self._memory = picture
         detections = describe(picture, self.finder, self.recogniser)

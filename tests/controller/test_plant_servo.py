@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.messages import Collision, LutChange, MoveFlags, NewDemand, State, ViaPoint
-from services.controller.supervisor import Mode
+from protocol.messages import ArmMode, Collision, LutChange, MoveFlags, NewDemand, State, ViaPoint
 from tests.controller.helpers import CPD, FIG_7_6, lockstep, locus, make_config
 
 GOAL_TOL = 4
@@ -89,7 +88,7 @@ def test_jammed_joint_triggers_collision_stop_within_three_readings() -> None:
     assert hit.joint == 0 and hit.detector == "controller"
     # The rule: three consecutive low-velocity readings; the first may straddle the jam.
     assert hit.t - t_jam <= (safety.readings + 1) * safety.reading_period_s + 1e-6
-    assert arm.supervisor.mode is Mode.STOPPED
+    assert arm.supervisor.mode is ArmMode.STOPPED
     arm.run(0.1)
     assert arm.dacs_trace[-1] == (0x80, 0x80, 0x80)
 
@@ -99,7 +98,7 @@ def test_no_false_collision_on_the_fig_7_6_path_and_idle_task() -> None:
     arm.supervisor.accept_locus(locus(1, FIG_7_6))
     arm.run(9.0)
     assert not arm.of(Collision)
-    assert arm.supervisor.mode is Mode.IDLE
+    assert arm.supervisor.mode is ArmMode.IDLE
 
 
 def test_stop_zeroes_the_drive_until_a_new_locus() -> None:

@@ -7,6 +7,7 @@ import pytest
 
 from cell.obstacles import Box, Cylinder
 from services.vision.config import VisionConfig
+from services.vision.core import FrameResult, VisionCore
 from services.vision.pipeline import FrameError
 from sim.camera import Camera
 from tests.vision.helpers import calibrated_core, feed
@@ -136,7 +137,60 @@ def test_a_moving_arm_is_covered_between_state_messages(cfg: VisionConfig, camer
     core.arm_state(q1, now_s=0.0)
     moving = feed(core, camera, [], cfg.events.debounce_frames, t0=10.0, q_deg=q2)
     assert all(not r.detections and r.change is None for r in moving)
-    # With only the last State the arm, 8° further on, sticks out of its mask.
+    # With only the last State the arm, 8° further on, sticks out of its mask: that part
+    # touches the mask, so the leakage rule holds it (a phantom otherwise).
     lagging = calibrated_core(cfg, camera)
     lagging.arm_state(q1, now_s=0.0)
-    assert feed(lagging, camera, [], 1, t0=10.0, q_deg=q2)[0].detections
+    (result,) = feed(lagging, camera, [], 1, t0=10.0, q_deg=q2)
+    assert not result.detections
+    assert result.arm_hidden_px > lagging.masker.mask(np.asarray(q1)).sum()
+
+
+def _turn_back(core: VisionCore, camera: Camera) -> tuple[list[FrameResult], list[FrameResult]]:
+    """The telemetry says the arm is moving on (70° → 80°, extrapolated to 90°) but it
+    turned back to 62° (a new locus during a gap in the State messages, as recorded in a
+    whole-cell run), so part of it shows outside the mask, for three frames; then the
+    telemetry catches up and the arm holds still there for twelve.  The box stands apart."""
+    reported, actual = ((70.0, 45.0, 146.0), (80.0, 45.0, 146.0)), (62.0, 45.0, 146.0)
+    for q in reported:
+        core.arm_state(q, now_s=0.0)
+    lagging = feed(core, camera, [BOX], 3, t0=10.0, q_deg=actual)
+    core.arm_state(actual, now_s=0.0)
+    core.arm_state(actual, now_s=0.0)
+    return lagging, feed(core, camera, [BOX], 12, t0=20.0, q_deg=actual)
+
+
+def test_the_arm_outside_its_lagging_mask_is_never_remembered(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    """The part outside the mask touches it, so it is held too: not reported, and not
+    remembered, so no phantom appears when the mask later covers where it was seen."""
+    lagging, holding = _turn_back(calibrated_core(cfg, camera), camera)
+    for r in lagging:  # the box touches the extrapolated mask: held, not yet known
+        assert {d.name for d in r.detections} <= {"matchbox flat"}, r.detections
+    for r in holding:
+        assert [d.name for d in r.detections] == ["matchbox flat"], r.detections
+
+
+def test_without_the_leakage_rule_the_same_run_leaves_a_phantom(
+    cfg: VisionConfig, camera: Camera, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The run above is a real test of the rule: with it switched off, the phantom comes."""
+    import services.vision.core as core_module
+
+    monkeypatch.setattr(core_module, "leakage", lambda dark, hidden: np.zeros_like(hidden))
+    _, holding = _turn_back(calibrated_core(cfg, camera), camera)
+    assert all(len(r.detections) == 2 for r in holding)
+
+
+def test_an_obstacle_beside_the_arm_is_still_seen(cfg: VisionConfig, camera: Camera) -> None:
+    """Leakage is only what touches the arm's silhouette: a box beside the still arm
+    appears (and goes) as usual."""
+    arm = (60.0, 20.0, 150.0)
+    core = calibrated_core(cfg, camera)
+    core.arm_state(arm, now_s=0.0)
+    core.arm_state(arm, now_s=0.0)
+    assert not feed(core, camera, [], 3, t0=10.0, q_deg=arm)[-1].detections
+    seen = feed(core, camera, [BOX], cfg.events.debounce_frames, t0=20.0, q_deg=arm)
+    assert [d.name for d in seen[-1].detections] == ["matchbox flat"]
+    assert seen[-1].change is not None and seen[-1].change.reason == "appeared"
