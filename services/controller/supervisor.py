@@ -15,7 +15,11 @@ The work, in order of precedence:
 * **following** a locus: move by move; NEW-DEMAND as each destination is generated,
   VIA-POINT as each is passed (the goal too, within the goal tolerance);
 * **idle task** (§6.5): the waist swings across its range; after a path the arm first
-  retraces the path (known to be clear) back to where it began, then resumes the swing.
+  retraces its trail — every configuration it passed since it set out, through every
+  locus it followed (a task's repetitions and re-plans) — back to the first one inside
+  the idle task's waist range, then resumes the swing.  The straight move into the swing
+  is made only if it stays out of the camera's area or inside that waist range (the idle
+  region is free of obstacles by design); otherwise the arm holds.
 
 Moves of the idle task and of the retrace are announced with NEW-DEMAND too (path_id
 0), because the overseer takes any current transient without a new demand for a
@@ -62,6 +66,8 @@ WorkArea = Callable[[FloatArray], BoolArray]
 
 CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 _LOOKAHEAD_SAMPLES = 6
+_IDLE_ENTRY_MARGIN_DEG = 2.0
+"""A retrace ends at the first trail point this far inside the idle waist range."""
 
 
 class Purpose(StrEnum):
@@ -194,6 +200,9 @@ class Supervisor:
         self._in_area = False
         self._idle_number = 0
         self._idle_side = 1
+        # configurations (counts) the arm passed since it left the idle task, in order:
+        # reversed, the way back to it (empty while in the idle task)
+        self._trail: list[IntArray] = []
         self._shutting_down = False
         self.counts = np.zeros(3, dtype=np.int64)
         self.dacs: tuple[int, int, int] = ZERO_DACS
@@ -242,6 +251,8 @@ class Supervisor:
             self.strategic.clear_changes()
         self._task_id = locus.task_id
         self.stats.loci_accepted += 1
+        # where the arm sets out from, or leaves the superseded locus or its way back
+        self._trail.append(self.counts.copy())
         self._locus = locus
         self.path_id = locus.path_id
         self._stopped = self._env_hold = self._finish_then_hold = False
@@ -320,11 +331,7 @@ class Supervisor:
         if self._stopped or self.mode in (ArmMode.CALIBRATING, ArmMode.FAULT):
             return False
         park = to_counts(PARK_DEG)
-        along = self.counts + np.linspace(0.0, 1.0, 33)[:, np.newaxis] * (park - self.counts)
-        q = along / CPD
-        waist = self._cfg.idle.waist_deg
-        risky = self._work_area(q) & ((q[:, 0] < waist[0]) | (q[:, 0] > waist[1]))
-        if np.any(risky):
+        if not self._straight_is_safe(park):
             self._hold_here("shutdown: the way to park crosses the camera area")
             return False
         self._shutting_down = True
@@ -421,6 +428,9 @@ class Supervisor:
         if move.purpose is Purpose.PATH:
             self.stats.via_points += 1
             self._emit(ViaPoint(move.path_id, move.number, move.flags, self.q_deg, t))
+            self._trail.append(move.target_counts)
+        elif move.purpose is Purpose.RETRACE:
+            del self._trail[move.number + 1 :]  # the arm is back at trail[number]
         self._move = None
         if self._finish_then_hold:
             self._finish_then_hold = False
@@ -486,27 +496,61 @@ class Supervisor:
         same: BoolArray = (np.abs(now) > tol) & (np.abs(nxt) > tol) & (np.sign(now) == np.sign(nxt))
         return same
 
+    def _in_idle_range(self, counts: IntArray) -> bool:
+        """Inside the idle task's waist range by `_IDLE_ENTRY_MARGIN_DEG` (so the arm, which
+        passes a retrace point within the via tolerance, is still inside when it gets there)."""
+        waist, margin = self._cfg.idle.waist_deg, _IDLE_ENTRY_MARGIN_DEG
+        return bool(waist[0] + margin <= counts[0] / CPD[0] <= waist[1] - margin)
+
+    def _straight_is_safe(self, target: IntArray) -> bool:
+        """Whether the straight joint-space move from here to `target` keeps out of the
+        camera's area (where obstacles are) outside the idle task's waist range (free of
+        obstacles by design, §6.5)."""
+        along = self.counts + np.linspace(0.0, 1.0, 33)[:, np.newaxis] * (target - self.counts)
+        q = along / CPD
+        waist = self._cfg.idle.waist_deg
+        risky = self._work_area(q) & ((q[:, 0] < waist[0]) | (q[:, 0] > waist[1]))
+        return not bool(np.any(risky))
+
     def _plan_retrace(self) -> None:
-        """After the goal: back along the path (clear when planned) to where it began."""
-        if self._locus is None or not self._cfg.idle.enabled:
+        """After the goal: back along the trail (clear when planned) to the idle range.
+
+        Loops are cut: where the trail came back to a configuration it had passed before
+        (a repetition returning to its via point), the way back goes on from the earlier
+        visit.  A retrace move's number is the trail index it returns to, so a locus that
+        comes during the retrace continues the trail from where the arm got back to.
+        """
+        if not self._cfg.idle.enabled:
+            self._trail = []  # no way back is needed: the arm holds at the goal
             return
-        back = [m.q_deg for m in reversed(self._locus.moves[:-1])]
-        self._plan.extend(
-            Move(to_counts(q), MoveFlags.VITAL, 1.0, i, 0, False, Purpose.RETRACE)
-            for i, q in enumerate(back)
-        )
+        trail = np.array(self._trail, dtype=np.int64).reshape(-1, 3)
+        tol = self._cfg.servo.via_tol_counts
+        j = len(trail) - 1  # the goal: the arm is there
+        while j > 0:
+            same = np.flatnonzero(np.all(np.abs(trail[:j] - trail[j]) <= tol, axis=1))
+            if same.size:
+                j = int(same[0])  # the same configuration, visited earlier: no move
+            if j == 0 or self._in_idle_range(trail[j]):
+                break
+            j -= 1
+            self._plan.append(Move(trail[j], MoveFlags.VITAL, 1.0, j, 0, False, Purpose.RETRACE))
         self.path_id = 0
 
     def _plan_idle(self) -> None:
         idle = self._cfg.idle
         if not idle.enabled or self._shutting_down or self._env_hold and self._in_area:
             return
+        waist = idle.waist_deg[1] if self._idle_side < 0 else idle.waist_deg[0]
+        target = to_counts((waist, *idle.pose_deg))
+        if not self._straight_is_safe(target):
+            if self.mode is not ArmMode.HOLDING:
+                log.warning("no clear way into the idle task from %s: holding", self.q_deg)
+            return
         self._idle_side = -self._idle_side
-        waist = idle.waist_deg[0] if self._idle_side < 0 else idle.waist_deg[1]
         self._idle_number += 1
-        q = (waist, *idle.pose_deg)
+        self._trail = []
         self._plan.append(
-            Move(to_counts(q), MoveFlags.VITAL, 1.0, self._idle_number, 0, False, Purpose.IDLE)
+            Move(target, MoveFlags.VITAL, 1.0, self._idle_number, 0, False, Purpose.IDLE)
         )
 
     def _hold_here(self, why: str) -> None:

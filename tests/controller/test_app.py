@@ -230,7 +230,8 @@ async def test_idle_task_swings_the_waist_and_resumes_after_a_path() -> None:
         q = np.array(rig.q_trace)
         assert q[:, 0].min() < -25.0 and q[:, 0].max() > 25.0 and np.all(np.abs(q[:, 0]) < 31.0)
         assert set(rig.modes) == {"idle-task"}
-        await rig.send_locus(locus(4, ((0.0, 45.0, 120.0), (20.0, 60.0, 150.0))))
+        # the goal is outside the idle range: back along the path to its first point
+        await rig.send_locus(locus(4, ((0.0, 45.0, 120.0), (60.0, 60.0, 150.0))))
         await rig.until(lambda: len(rig.received(ViaPoint)) == 2)
         n = len(rig.q_trace)
         await rig.sim_sleep(4.0)
@@ -238,6 +239,41 @@ async def test_idle_task_swings_the_waist_and_resumes_after_a_path() -> None:
         back = np.array(rig.q_trace[n:])
         assert np.any(np.abs(back - (0.0, 45.0, 120.0)).max(axis=1) < 1.0)  # retraced the path
         assert np.abs(back[-1, 1:] - (0.0, 180.0)).max() < 1.0  # and swings the waist again
+
+
+async def test_after_a_repeated_task_the_arm_retraces_every_locus_back_to_the_idle_task() -> None:
+    """A task's repetition starts at its goal, far from the idle task: the way back is
+    the trail through both loci (as in the whole cell, the second locus arrives while the
+    arm has begun to retrace the first), not a straight move across the bench — which
+    would have crossed a can standing at base 107° in the two-obstacle scenario."""
+    cfg = make_config(idle=True)
+    there = ((30.0, 5.0, 100.0), (90.0, 5.0, 100.0), (150.0, 5.0, 100.0))
+    again = ((90.0, 5.0, 100.0), (30.0, 5.0, 100.0), (90.0, 5.0, 100.0), (150.0, 5.0, 100.0))
+    async with open_rig(cfg) as rig:
+        await rig.sim_sleep(1.0)
+        await rig.send_locus(locus(4, there))
+        await rig.until(lambda: any(v.path_id == 4 and v.move == 2 for v in rig.received(ViaPoint)))
+        await rig.send_locus(locus(5, again))
+        await rig.until(lambda: any(v.path_id == 5 and v.move == 3 for v in rig.received(ViaPoint)))
+        n = len(rig.q_trace)
+        await rig.until(lambda: rig.q_trace[-1][0] < 25.0, wall_s=60.0)
+        await rig.sim_sleep(2.0)
+        back = np.array(rig.q_trace[n:])
+        crossing = back[(back[:, 0] > 35.0) & (back[:, 0] < 145.0)]
+        assert crossing.size and np.abs(crossing[:, 1:] - (5.0, 100.0)).max() < 3.0
+        assert rig.modes[-1] == "idle-task"
+        assert np.abs(back[-1, 1:] - (0.0, 180.0)).max() < 1.0  # swinging the waist again
+
+
+async def test_no_straight_move_into_the_idle_task_across_the_camera_area() -> None:
+    """An arm that starts far outside the idle region (no calibration, no park) has no
+    known way into the idle task: a straight move would sweep the camera's area, where
+    obstacles stand, so it holds where it is."""
+    async with open_rig(make_config(idle=True), start_deg=(150.0, 5.0, 100.0)) as rig:
+        await rig.sim_sleep(2.0)
+        assert set(rig.modes) == {"holding"}
+        assert np.abs(np.array(rig.q_trace)[:, 0] - 150.0).max() < 1.0
+        assert not rig.received(NewDemand)
 
 
 async def test_calibration_against_the_limit_switches_then_park() -> None:
