@@ -201,8 +201,10 @@ class Supervisor:
         self._idle_number = 0
         self._idle_side = 1
         # configurations (counts) the arm passed since it left the idle task, in order:
-        # reversed, the way back to it (empty while in the idle task)
+        # reversed, the way back to it (empty while in the idle task); and whether the
+        # arm set out from the straight move to park (then the way back finishes that move)
         self._trail: list[IntArray] = []
+        self._trail_from_park = False
         self._shutting_down = False
         self.counts = np.zeros(3, dtype=np.int64)
         self.dacs: tuple[int, int, int] = ZERO_DACS
@@ -252,6 +254,8 @@ class Supervisor:
         self._task_id = locus.task_id
         self.stats.loci_accepted += 1
         # where the arm sets out from, or leaves the superseded locus or its way back
+        if not self._trail:
+            self._trail_from_park = self._move is not None and self._move.purpose is Purpose.PARK
         self._trail.append(self.counts.copy())
         self._locus = locus
         self.path_id = locus.path_id
@@ -430,7 +434,7 @@ class Supervisor:
             self._emit(ViaPoint(move.path_id, move.number, move.flags, self.q_deg, t))
             self._trail.append(move.target_counts)
         elif move.purpose is Purpose.RETRACE:
-            del self._trail[move.number + 1 :]  # the arm is back at trail[number]
+            del self._trail[move.number + 1 :]  # back at trail[number] (-1: at park)
         self._move = None
         if self._finish_then_hold:
             self._finish_then_hold = False
@@ -534,6 +538,10 @@ class Supervisor:
                 break
             j -= 1
             self._plan.append(Move(trail[j], MoveFlags.VITAL, 1.0, j, 0, False, Purpose.RETRACE))
+        if j == 0 and self._trail_from_park and not self._in_idle_range(trail[0]):
+            # back where the locus found it on its straight way to park: finish that move
+            park = to_counts(PARK_DEG)
+            self._plan.append(Move(park, MoveFlags.VITAL, 0.5, -1, 0, False, Purpose.RETRACE))
         self.path_id = 0
 
     def _plan_idle(self) -> None:

@@ -265,6 +265,19 @@ async def test_after_a_repeated_task_the_arm_retraces_every_locus_back_to_the_id
         assert np.abs(back[-1, 1:] - (0.0, 180.0)).max() < 1.0  # swinging the waist again
 
 
+async def test_a_locus_taken_on_the_way_to_park_returns_by_finishing_that_move() -> None:
+    """After calibration the arm drives straight to park; a task planned from where it is
+    then starts outside the idle range.  The way back retraces to that point and finishes
+    the straight move to park (the way it was already going), then the idle task."""
+    cfg = make_config(idle=True, park=True)
+    async with open_rig(cfg, start_deg=(120.0, 70.0, 180.0)) as rig:
+        await rig.until(lambda: bool(rig.q_trace) and rig.q_trace[-1][0] < 110.0)  # parking
+        await rig.send_locus(locus(7, ((100.0, 40.0, 150.0), (150.0, 5.0, 100.0))))
+        await rig.until(lambda: any(v.path_id == 7 and v.move == 1 for v in rig.received(ViaPoint)))
+        await rig.until(lambda: rig.modes[-1] == "idle-task" and rig.q_trace[-1][0] < 25.0)
+        assert np.abs(np.array(rig.q_trace[-1])[1:] - (0.0, 180.0)).max() < 2.0
+
+
 async def test_no_straight_move_into_the_idle_task_across_the_camera_area() -> None:
     """An arm that starts far outside the idle region (no calibration, no park) has no
     known way into the idle task: a straight move would sweep the camera's area, where
