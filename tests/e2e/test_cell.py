@@ -25,7 +25,7 @@ from services.cellup.commands import DAEMONS, daemon_argv
 from services.cellup.runner import Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
 from sim.scenario import load_scenario
-from tests.e2e.conftest import FAST_START, SHORT_DEMO, next_message, until
+from tests.e2e.conftest import FAST_START, HERE, SHORT_DEMO, next_message, until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
 
@@ -235,3 +235,32 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
     assert not any(name.startswith(("sim>", "vision>", "controller>")) for name in b_counts), (
         b_counts
     )
+
+
+async def test_a_repeated_task_between_two_obstacles_returns_to_the_idle_task() -> None:
+    """The cube and the can in view together; the task twice (the second locus starts at
+    its goal); then the arm goes back to the idle task along what it followed — never
+    straight across the bench, where the can stands (that was a collision once)."""
+    scenario = HERE / "two_obstacles_fast.toml"
+    async with Cell(CellOptions(scenario=scenario, extra=FAST_START, cell="e2e-two")) as cell:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(cell.run_tasks(load_scenario(scenario).task_messages))
+            await until(
+                cell,
+                lambda: sum(m.goal_reached for m in cell.recorder.moves.values()) >= 2,
+                40,
+                "both repetitions' goals reached",
+            )
+            await until(
+                cell,
+                lambda: (
+                    cell.recorder.controller_mode == "idle-task"
+                    and cell.recorder.controller_path_id == 0
+                ),
+                30,
+                "the arm back in the idle task",
+            )
+            await asyncio.sleep(2.0)  # the swing itself
+        report = cell.report()
+    assert report["collisions"] == [], report["collisions"]
+    assert [r["ok"] for r in report["task_results"]] == [True]
