@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cell.robot import RobotModel
+from cell.robot import PARK_DEG, RobotModel, in_limits
 from services.planner.adapter import CurrentAdaptionConfig
 from services.planner.peaks import PeakConfig
 from services.planner.search import Metric
@@ -43,6 +43,10 @@ class PlannerConfig:
         adapt_rules: apply the §8.6 rules to every planned path.
         stop_on_unexpected_transient: also STOP on a transient no NEW-DEMAND explains (§7.4c);
             off by default because noise caused false stops (§7.5).
+        go_home: after a task's last repetition, plan the way back to `home_deg` and send
+            it as one more locus (the controller's idle task starts there, §6.5); off: the
+            controller finds its own way back, retracing what it followed.
+        home_deg: where the arm goes after a task (default: park, inside the idle range).
         reply_timeout_s: deadline of every bus wait (task CLI, sends).
         world_wait_s: after ENVIRONMENT-CHANGED, how long a re-plan waits for vision's new
             world model before it plans in the last one.
@@ -62,6 +66,8 @@ class PlannerConfig:
     approach_speed: float = 1.0 / 3.0
     adapt_rules: bool = True
     stop_on_unexpected_transient: bool = False
+    go_home: bool = True
+    home_deg: tuple[float, float, float] = PARK_DEG
     reply_timeout_s: float = 5.0
     world_wait_s: float = 2.0
     robot: RobotModel = field(default_factory=RobotModel)
@@ -76,6 +82,10 @@ class PlannerConfig:
         for name in ("step_deg", "intermediate_step_deg", "reply_timeout_s", "world_wait_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"planner.{name} must be > 0, got {getattr(self, name)!r}")
+        if len(self.home_deg) != 3 or not bool(in_limits(self.home_deg)[0]):
+            raise ValueError(
+                f"planner.home_deg must be 3 angles in the joint limits, got {self.home_deg!r}"
+            )
         if not 0 < self.approach_speed <= 1:
             raise ValueError(
                 f"planner.approach_speed must be in (0, 1], got {self.approach_speed!r}"

@@ -6,7 +6,9 @@ It owns the planner daemon's state and reacts to five streams:
   one reference assignment on the loop); ENVIRONMENT-CHANGED and every new world model
   trigger a re-plan of the active task from the arm's current configuration;
 * operator: TASK → feasibility → plan → TASK-RESULT to the sender and a locus to the
-  controller (SOF / TRAJECTORY… / EOF);
+  controller (SOF / TRAJECTORY… / EOF); after a task's last repetition, the way home
+  (`home_deg`, where the controller's idle task starts) is planned and sent the same way,
+  as task 0;
 * controller: STATE (the arm's configuration), NEW-DEMAND (markers for the Peak Detector),
   VIA-POINT (the end of a repetition: §7.3 adaption and the next repetition), COLLISION;
 * motor currents: the Peak Detector; a collision sends STOP (§7.4 a).
@@ -52,6 +54,9 @@ from services.planner.tasks import TaskPlan, TaskPlanner
 from services.planner.world import Infeasible, WorldModel
 
 log = logging.getLogger(__name__)
+
+HOME_TASK_ID = 0
+"""The task id of the planner's own way home after a task (operators' tasks count from 1)."""
 
 
 @dataclass
@@ -158,7 +163,11 @@ class Overseer:
     async def _on_task(self, env: Envelope) -> None:
         task = env.message
         assert isinstance(task, Task)
-        sender = env.key.sender
+        await self._begin(task, env.key.sender)
+
+    async def _begin(self, task: Task, sender: str) -> None:
+        """Plan a task from where the arm is and send its first locus; answer `sender`
+        ("" for the planner's own way home: nobody to answer)."""
         planner = TaskPlanner(self.cfg, self.world)
         try:
             plan = await asyncio.to_thread(planner.plan, task, self.current_deg)
@@ -301,6 +310,8 @@ class Overseer:
                 "task %d done after %d repetition(s)", active.task.task_id, active.repetitions_done
             )
             self.active = None
+            if active.task.task_id != HOME_TASK_ID:
+                await self._go_home()
             return
         again = replace(active.task, start_deg=active.start_deg)
         planner = TaskPlanner(self.cfg, self.world)
@@ -317,6 +328,16 @@ class Overseer:
             if change.move < len(active.task_moves):
                 await self._send("controller", replace(change, move=active.task_moves[change.move]))
                 self.stats.lut_changes += 1
+
+    async def _go_home(self) -> None:
+        """After a task: the way back to `home_deg`, planned in the world as it is now."""
+        home, here = self.cfg.home_deg, self.current_deg
+        if not self.cfg.go_home or here is None:
+            return
+        if np.abs(np.subtract(here, home)).max() < 1.0:
+            return  # already there
+        log.info("planning the way home to %s", home)
+        await self._begin(Task(task_id=HOME_TASK_ID, goal_deg=home, vital=(True,)), "")
 
     async def _on_collision(self, msg: Collision) -> None:
         log.warning("collision reported by %s on joint %d: %s", msg.detector, msg.joint, msg.reason)
@@ -355,6 +376,8 @@ class Overseer:
                         )
 
     async def _send(self, recipient: str, msg: TaskResult | Stop | LutChange) -> None:
+        if not recipient:  # the planner's own way home: nobody asked
+            return
         try:
             async with asyncio.timeout(self.cfg.reply_timeout_s):
                 await self.bus.send(recipient, msg)

@@ -100,6 +100,10 @@ def test_config_parsing(tmp_path: Path) -> None:
         parse_config({"plannr": {}})
     with pytest.raises(ValueError, match="planner.planner must be one of"):
         parse_config({"planner": {"planner": "rrt"}})
+    home = parse_config({"planner": {"go_home": False, "home_deg": [10, 0, 180]}})
+    assert not home.go_home and home.home_deg == (10, 0, 180)
+    with pytest.raises(ValueError, match="home_deg must be 3 angles in the joint limits"):
+        parse_config({"planner": {"home_deg": [0, 0, 200]}})
     f = tmp_path / "p.toml"
     f.write_text("[planner]\nintermediate_step_deg = 2.5\n")
     assert load_config(f).intermediate_step_deg == 2.5

@@ -10,6 +10,7 @@ import numpy as np
 from cell.cspace import blocked_units
 from cell.grid import JointGrid
 from cell.obstacles import HalfSpace
+from cell.robot import PARK_DEG
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.messages import (
@@ -27,6 +28,7 @@ from protocol.transfer import Locus, TransferReceiver, decode_locus
 from protocol.transport.memory import MemoryTransport
 from services.planner import app
 from services.planner.config import PlannerConfig
+from services.planner.overseer import HOME_TASK_ID
 from services.planner.world import WorldModel
 
 TIMEOUT_S = 10.0
@@ -119,10 +121,19 @@ async def test_repeated_task_learns_lut_changes() -> None:
                 assert second.moves[via_move_2].flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
                 assert np.allclose(second.moves[-1].q_deg, goal)
 
-                # Repetition 2 ends: the task is done, no further locus.
+                # Repetition 2 ends: the task is done; the planner sends the way home (task 0)
                 await controller.send(
                     "planner",
                     ViaPoint(second.path_id, len(second.moves) - 1, MoveFlags.VITAL, goal, 9.0),
+                )
+                home = await next_locus()
+                assert home.task_id == HOME_TASK_ID and home.path_id > second.path_id
+                assert np.allclose(home.moves[0].q_deg, goal, atol=5.0)
+                assert np.allclose(home.moves[-1].q_deg, PlannerConfig().home_deg)
+                # ... and once the arm is home, nothing more
+                await controller.send(
+                    "planner",
+                    ViaPoint(home.path_id, len(home.moves) - 1, MoveFlags.VITAL, PARK_DEG, 12.0),
                 )
                 await asyncio.sleep(0.3)
                 assert receiver.in_progress is None
