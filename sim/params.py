@@ -19,13 +19,13 @@ Joint torques and frictions are at the joint (after the gearbox).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Self
 
 from cell.robot import COUNTS_PER_DEG, LOWER_DEG, PARK_DEG, UPPER_DEG
+from protocol.tomlconfig import override
 
 GRAVITY_M_S2 = 9.81
 
@@ -286,42 +286,4 @@ class PlantParams:
         Per-joint tables are lists of three tables (``friction = [{...}, {...}, {...}]``);
         a missing entry keeps its default.  Unknown keys raise ValueError naming the key.
         """
-        params: Self = _override(cls(), data, "plant")
-        return params
-
-
-def _override(obj: Any, data: Mapping[str, Any], where: str) -> Any:
-    """`obj` (a dataclass) with the fields in `data` replaced, recursing into nested dataclasses."""
-    if not isinstance(data, Mapping):
-        raise ValueError(f"{where}: expected a table, got {type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(obj)}
-    changes: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in names:
-            raise ValueError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(names))})")
-        current = getattr(obj, key)
-        if dataclasses.is_dataclass(current):
-            changes[key] = _override(current, value, f"{where}.{key}")
-        elif isinstance(current, tuple) and current and dataclasses.is_dataclass(current[0]):
-            if not isinstance(value, list | tuple) or len(value) != len(current):
-                raise ValueError(f"{where}.{key}: expected {len(current)} tables")
-            changes[key] = tuple(
-                _override(c, v, f"{where}.{key}[{i}]")
-                for i, (c, v) in enumerate(zip(current, value, strict=True))
-            )
-        elif isinstance(current, tuple):
-            if not isinstance(value, list | tuple) or len(value) != len(current):
-                raise ValueError(f"{where}.{key}: expected {len(current)} numbers")
-            changes[key] = tuple(type(c)(v) for c, v in zip(current, value, strict=True))
-        elif isinstance(current, bool):
-            if not isinstance(value, bool):
-                raise ValueError(f"{where}.{key}: expected true/false")
-            changes[key] = value
-        else:
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise ValueError(f"{where}.{key}: expected a number, got {value!r}")
-            changes[key] = float(value)
-    try:
-        return dataclasses.replace(obj, **changes)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{where}: {err}") from err
+        return override(cls(), data, "plant")

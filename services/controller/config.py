@@ -12,17 +12,15 @@ Every field has a default tuned against the sim plant, so an empty file is valid
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar, get_args, get_origin, get_type_hints
+from typing import Any
 
 from cell.robot import COUNTS_PER_DEG, LOWER_DEG, PARK_DEG, UPPER_DEG
+from protocol.tomlconfig import override
 from services.controller.luts import LawParams
-
-T = TypeVar("T")
 
 
 def _positive(obj: object, name: str) -> None:
@@ -300,50 +298,9 @@ class ControllerConfig:
             raise ValueError("safety.reading_period_s must be at least one servo period")
 
 
-def _build(cls: type[T], data: Any, where: str) -> T:
-    """Build dataclass `cls` from a TOML table, naming the table and field on bad input."""
-    if not isinstance(data, dict):
-        raise ValueError(f"[{where}] must be a table, got {type(data).__name__}")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f"[{where}] unknown field(s): {', '.join(sorted(unknown))}")
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        kwargs[name] = _convert(hints[name], value, f"{where}.{name}")
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"[{where}] {err}") from err
-
-
-def _convert(hint: Any, value: Any, where: str) -> Any:
-    origin = get_origin(hint)
-    if dataclasses.is_dataclass(hint):
-        return _build(hint, value, where)  # type: ignore[arg-type]
-    if origin is tuple:
-        args = get_args(hint)
-        if not isinstance(value, list) or len(value) != len(args):
-            raise ValueError(f"{where} must be a list of {len(args)}, got {value!r}")
-        return tuple(
-            _convert(a, v, f"{where}[{i}]")
-            for i, (a, v) in enumerate(zip(args, value, strict=True))
-        )
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if hint in (int, bool, str):
-        if type(value) is not hint:
-            raise ValueError(f"{where} must be {hint.__name__}, got {value!r}")
-        return value
-    raise ValueError(f"{where}: unsupported type {hint}")
-
-
 def parse_config(data: dict[str, Any]) -> ControllerConfig:
     """Build the configuration from a parsed TOML document; ValueError names the bad field."""
-    return _build(ControllerConfig, data, "controller")
+    return override(ControllerConfig(), data, "controller")
 
 
 def load_config(path: Path | None) -> ControllerConfig:

@@ -13,13 +13,13 @@ are errors naming the table and key, so a typo never passes silently.
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from cell.robot import PARK_DEG, RobotModel, in_limits
+from protocol.tomlconfig import override
 from services.planner.adapter import CurrentAdaptionConfig
 from services.planner.peaks import PeakConfig
 from services.planner.search import Metric
@@ -92,50 +92,29 @@ class PlannerConfig:
             )
 
 
-_SECTIONS: dict[str, type[Any]] = {
-    "robot": RobotModel,
-    "timing": TimingConfig,
-    "peaks": PeakConfig,
-    "adaption": CurrentAdaptionConfig,
-}
-
-
-def _build(cls: type[Any], table: dict[str, Any], where: str) -> Any:
-    names = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(table) - set(names))
-    if unknown:
-        raise ValueError(
-            f"[{where}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
-        )
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
-    try:
-        return cls(**values)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"[{where}]: {err}") from err
+_SECTIONS = ("robot", "timing", "peaks", "adaption")
+"""The tables beside `[planner]`: fields of `PlannerConfig` that are dataclasses."""
 
 
 def parse_config(data: dict[str, Any]) -> PlannerConfig:
-    """A config from a parsed TOML document; ValueError names the table and key on bad input."""
+    """A config from a parsed TOML document; ValueError names the table and key on bad input.
+
+    The document has a `[planner]` table and the `[robot]`, `[timing]`, `[peaks]` and
+    `[adaption]` tables (each a field of `PlannerConfig`).
+    """
     unknown = sorted(set(data) - {"planner", *_SECTIONS})
     if unknown:
         raise ValueError(
             f"unknown table(s) {', '.join(unknown)}; known: planner, {', '.join(_SECTIONS)}"
         )
-    top = dict(data.get("planner", {}))
-    for key in ("static_file", "cache_dir"):
-        if top.get(key) is not None:
-            top[key] = Path(top[key])
-    if "metric" in top:
-        try:
-            top["metric"] = Metric(top["metric"])
-        except ValueError:
-            raise ValueError(
-                f"[planner]: metric must be one of {[m.value for m in Metric]}"
-            ) from None
-    sections = {
-        name: _build(cls, dict(data.get(name, {})), name) for name, cls in _SECTIONS.items()
-    }
-    return _build(PlannerConfig, {**top, **sections}, "planner")  # type: ignore[no-any-return]
+    top = data.get("planner", {})
+    if not isinstance(top, dict):
+        raise ValueError("[planner] must be a table")
+    clash = sorted(set(top) & set(_SECTIONS))
+    if clash:
+        raise ValueError(f"[planner] {', '.join(clash)}: give these as tables of their own")
+    table = {**top, **{name: data[name] for name in _SECTIONS if name in data}}
+    return override(PlannerConfig(), table, "planner")
 
 
 def load_config(path: str | Path | None) -> PlannerConfig:

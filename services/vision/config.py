@@ -15,9 +15,11 @@ The bus settings (`VisionConfig.bus`) come from the command line only.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from protocol.tomlconfig import override
 
 DEFAULT_TEMPLATES = Path(__file__).with_name("templates.toml")
 """The shipped templates of the dissertation's obstacles (§5.5b)."""
@@ -205,29 +207,8 @@ class VisionConfig:
     data: DataConfig = field(default_factory=DataConfig)
 
 
-_SECTIONS: dict[str, type[Any]] = {
-    "camera": CameraConfig,
-    "pipeline": PipelineConfig,
-    "recognition": RecognitionConfig,
-    "events": EventsConfig,
-    "data": DataConfig,
-}
-_PATHS = {"reference_file", "templates_file"}
-
-
-def _section(name: str, cls: type[Any], table: object, base: Path) -> Any:
-    if not isinstance(table, dict):
-        raise ValueError(f"[{name}] must be a table")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ValueError(f"[{name}] has unknown keys {unknown}; known: {sorted(known)}")
-    values = {k: (base / Path(v) if k in _PATHS else v) for k, v in table.items()}
-    values.update({k: tuple(v) for k, v in values.items() if isinstance(v, list)})
-    try:
-        return cls(**values)
-    except TypeError as err:  # a value of the wrong type met a comparison
-        raise ValueError(f"[{name}]: a value has the wrong type ({err})") from err
+_SECTIONS = ("camera", "pipeline", "recognition", "events", "data")
+"""The TOML tables: every field of `VisionConfig` but `bus` (the command line's)."""
 
 
 def parse_config(data: dict[str, Any], base: Path = Path(".")) -> VisionConfig:
@@ -239,12 +220,7 @@ def parse_config(data: dict[str, Any], base: Path = Path(".")) -> VisionConfig:
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         raise ValueError(f"unknown tables {unknown}; known: {sorted(_SECTIONS)}")
-    parts = {
-        name: _section(name, cls, data[name], base)
-        for name, cls in _SECTIONS.items()
-        if name in data
-    }
-    return VisionConfig(**parts)
+    return override(VisionConfig(), data, "vision", base)
 
 
 def load_config(path: Path | None) -> VisionConfig:

@@ -249,7 +249,7 @@ def test_config_from_toml_and_clear_errors(tmp_path: Path) -> None:
     assert cfg.idle.waist_deg == (-20.0, 20.0)
     assert load_config(None) == ControllerConfig()
     bad = [
-        ({"servo": {"rate": 1}}, "unknown field"),
+        ({"servo": {"rate": 1}}, r"\[controller.servo\] unknown key\(s\) 'rate'"),
         ({"servo": {"rate_hz": "fast"}}, "servo.rate_hz must be a number"),
         ({"servo": {"rate_hz": -5}}, "rate_hz"),
         ({"servo": {"joints": [{}]}}, "list of 3"),

@@ -94,7 +94,7 @@ def test_config_parsing(tmp_path: Path) -> None:
     )
     assert cfg.step_deg == 1.0 and cfg.metric is Metric.TIME and cfg.peaks.level_a == 2.0
     assert cfg.timing.speed_deg_s == (50, 50, 90)
-    with pytest.raises(ValueError, match=r"\[peaks\]: unknown key\(s\) levl_a"):
+    with pytest.raises(ValueError, match=r"\[planner.peaks\] unknown key\(s\) 'levl_a'"):
         parse_config({"peaks": {"levl_a": 2.0}})
     with pytest.raises(ValueError, match="unknown table"):
         parse_config({"plannr": {}})

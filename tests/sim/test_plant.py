@@ -287,11 +287,11 @@ def test_params_from_mapping_overrides_and_rejects_unknown_keys() -> None:
     assert params.spring.peak_nm == 5.0
     assert params.friction[1].static_nm == 2.0 and params.friction[0] == PlantParams().friction[0]
     assert params.start_deg == (10.0, 20.0, 150.0)
-    with pytest.raises(ValueError, match="unknown key 'sprung'"):
+    with pytest.raises(ValueError, match=r"\[plant\] unknown key\(s\) 'sprung'"):
         PlantParams.from_mapping({"sprung": {}})
     with pytest.raises(ValueError, match=r"plant.friction\[1\]"):
         PlantParams.from_mapping({"friction": [{}, {"coulomb_nm": 9.0}, {}]})
-    with pytest.raises(ValueError, match="expected a number"):
+    with pytest.raises(ValueError, match="plant.physics_dt_s must be a number"):
         PlantParams.from_mapping({"physics_dt_s": "fast"})
 
 

@@ -151,4 +151,4 @@ def test_daemon_refuses_bad_setup_before_joining_the_bus(tmp_path: Path, capsys)
     cfg = tmp_path / "v.toml"
     cfg.write_text("[camera]\nfps = 3\n")
     assert main(["vision", "--config", str(cfg)]) == 2
-    assert "unknown keys" in capsys.readouterr().err
+    assert "unknown key(s) 'fps'" in capsys.readouterr().err

@@ -28,7 +28,7 @@ def test_defaults_and_file(tmp_path: Path) -> None:
     ("data", "message"),
     [
         ({"vision": {}}, "unknown tables"),
-        ({"camera": {"fps": 30}}, r"\[camera\] has unknown keys \['fps'\]"),
+        ({"camera": {"fps": 30}}, r"\[vision.camera\] unknown key\(s\) 'fps'"),
         ({"camera": 3}, "must be a table"),
         ({"pipeline": {"median_ksize": 4}}, "odd"),
         ({"pipeline": {"threshold": 300}}, "threshold"),
@@ -37,7 +37,7 @@ def test_defaults_and_file(tmp_path: Path) -> None:
         ({"events": {"move_limit_mm": 80}}, "move_limit_mm"),
         ({"data": {"method": "guess"}}, "method"),
         ({"camera": {"width_px": 4}}, "too small"),
-        ({"pipeline": {"threshold": "high"}}, r"\[pipeline\]: a value has the wrong type"),
+        ({"pipeline": {"threshold": "high"}}, r"vision.pipeline.threshold must be int"),
     ],
 )
 def test_bad_config_names_the_fault(data: dict, message: str) -> None:
