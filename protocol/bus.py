@@ -65,6 +65,8 @@ class Bus:
         self.links: dict[str, Transport] = links
         self.stats = TransportStats()
         self._transfers = TransferSender()
+        self._subscriptions = 0  # active `subscribe` contexts, for `announce_when_subscribed`
+        self._subscribed = asyncio.Event()
 
     def _transports(self) -> list[Transport]:
         unique: dict[int, Transport] = {id(self.transport): self.transport}
@@ -175,9 +177,12 @@ class Bus:
                 )
                 for t, src in sources
             ]
+            self._subscriptions += 1
+            self._subscribed.set()
             try:
                 yield out
             finally:
+                self._subscriptions -= 1
                 for task in tasks:
                     task.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
@@ -189,6 +194,28 @@ class Bus:
             for t in self._transports():
                 await stack.enter_async_context(t.liveliness_token(alive(self.cell, self.party)))
             yield
+
+    async def announce_when_subscribed(self, count: int, timeout_s: float = 10.0) -> None:
+        """Hold the liveliness token (as `announce`) once `count` subscriptions are active,
+        until cancelled: a party is seen UP only when it can hear what it is sent (a token
+        declared first lets a message sent at once to the new party be lost).  A daemon runs
+        this as one task of its TaskGroup, beside the loops that subscribe.  If they are not
+        all subscribed within `timeout_s` it announces anyway, with a warning."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                while self._subscriptions < count:
+                    self._subscribed.clear()
+                    await self._subscribed.wait()
+        except TimeoutError:
+            log.warning(
+                "%s: %d of %d subscriptions after %.0f s; announcing anyway",
+                self.party,
+                self._subscriptions,
+                count,
+                timeout_s,
+            )
+        async with self.announce():
+            await asyncio.Future()  # until cancelled
 
     @asynccontextmanager
     async def watch_alive(self, party: str) -> AsyncIterator[AsyncIterator[bool]]:

@@ -489,7 +489,6 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
     regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink, cfg.duration_s)
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(open_bus(cfg.bus or {}, "sim"))
-        await stack.enter_async_context(bus.announce())
         publisher = Publisher(bus, world, cfg.real_time, time.time())
         for item in world.start():
             await sink.put(item)
@@ -498,6 +497,8 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
                 tg.create_task(wait_for_signals(), name="sim.signals")
                 tg.create_task(_publish(publisher, sink), name="sim.publish")
                 tg.create_task(serve_register_map(bus, regmap), name="sim.g64")
+                # UP once the G64 server (its one subscription) hears the controller
+                tg.create_task(bus.announce_when_subscribed(1), name="sim.announce")
                 if cfg.lockstep_dt_s is None:
                     tg.create_task(_physics(cfg, world, sink), name="sim.physics")
                 else:

@@ -192,7 +192,7 @@ class Cell:
         await self.wait_alive(self.options.daemons, self.options.ready_timeout_s)
         if "controller" in self.options.daemons:
             # The planner needs the arm's position for a task: wait for STATEs sent after
-            # every daemon was up (a token can reach the router before the subscriptions).
+            # every daemon was up, which the planner has heard.
             seen = self.recorder.counts.get(STATE_KEY, 0)
             await self.wait_until(
                 lambda: self.recorder.counts.get(STATE_KEY, 0) >= seen + 3,
@@ -396,8 +396,9 @@ class Cell:
     ) -> TaskResult:
         """Send TASK until the planner answers with its TASK-RESULT.
 
-        Why retry: a daemon's liveliness token can be seen before its subscriptions reach
-        the router, so a TASK sent the moment the planner comes UP may find nobody listening.
+        Why retry: a daemon declares its token only after its subscriptions, but a TASK can
+        still be lost (a planner restarting, a link dropping).  A repeat the planner did
+        hear is planned again; its locus supersedes the first one.
         """
         async with self.messages(Code.TASK_RESULT) as results:
             for attempt in range(1, attempts + 1):

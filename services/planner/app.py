@@ -39,16 +39,24 @@ async def run(cfg: PlannerConfig, world: WorldModel | None = None) -> None:
         world: a prepared static world (default: built from cfg, off the loop).
     """
     base = world if world is not None else await asyncio.to_thread(static_world, cfg)
-    async with open_bus(cfg.bus, "planner") as bus, bus.announce():
+    async with open_bus(cfg.bus, "planner") as bus:
         overseer = Overseer(cfg, bus, base)
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(wait_for_signals(), name="planner.signals")
-                tg.create_task(overseer.run_vision(), name="planner.vision")
-                tg.create_task(overseer.run_tasks(), name="planner.tasks")
-                tg.create_task(overseer.run_controller(), name="planner.controller")
-                tg.create_task(overseer.run_currents(), name="planner.currents")
+                listeners = (
+                    overseer.run_vision(),
+                    overseer.run_tasks(),
+                    overseer.run_controller(),
+                    overseer.run_currents(),
+                )
+                names = ("vision", "tasks", "controller", "currents")
+                for name, loop in zip(names, listeners, strict=True):
+                    tg.create_task(loop, name=f"planner.{name}")  # one subscription each
                 tg.create_task(overseer.run_replan(), name="planner.replan")
+                tg.create_task(
+                    bus.announce_when_subscribed(len(listeners)), name="planner.announce"
+                )
                 log.info(
                     "planner ready (%s planner, %s metric, %g° grid)",
                     cfg.planner,

@@ -41,7 +41,7 @@ from services.vision.config import VisionConfig
 from services.vision.core import FrameResult, VisionCore, build_recogniser, default_calibration
 from services.vision.dataproc import DataProcessor
 from services.vision.pipeline import FrameError, bench_window_px, calibration_scan
-from services.vision.sources import CameraImage, Source, open_source, read_image
+from services.vision.sources import BusSource, CameraImage, Source, open_source, read_image
 
 log = logging.getLogger(__name__)
 
@@ -202,6 +202,9 @@ class VisionApp:
             tg.create_task(self.robot_loop(), name="vision.robot")
             tg.create_task(self.state_loop(), name="vision.state")
             tg.create_task(self.frame_loop(), name="vision.frames")
+            # UP once it hears the controller (two loops) and, from the sim, its frames
+            frames = 1 if isinstance(self.source, BusSource) else 0
+            tg.create_task(self.bus.announce_when_subscribed(2 + frames), name="vision.announce")
 
 
 async def run(cfg: VisionConfig, core: VisionCore | None = None) -> None:
@@ -219,7 +222,6 @@ async def run(cfg: VisionConfig, core: VisionCore | None = None) -> None:
     log.info("C-space kernel loaded in %.2f s", load_s)
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(open_bus(cfg.bus, "vision"))
-        await stack.enter_async_context(bus.announce())
         app = VisionApp(cfg, bus, open_source(cfg.camera, bus), core, DataProcessor(cfg.data))
         log.info(
             "vision: camera %s, %dx%d, %d templates",

@@ -158,6 +158,49 @@ async def test_liveliness_announce_and_watch() -> None:
                 assert await anext(late) is True  # already alive when the watch starts
 
 
+async def test_a_party_is_up_only_once_it_is_subscribed() -> None:
+    """announce_when_subscribed(2): no token while one subscription is open; the token
+    with the second, so a message sent on seeing the party UP is heard; gone when the
+    task is cancelled."""
+    async with MemoryTransport("alive-subscribed") as t:
+        controller, vision = Bus(t, party="controller"), Bus(t, party="vision")
+        seen: asyncio.Queue[bool] = asyncio.Queue()
+
+        async def watch() -> None:
+            async with controller.watch_alive("vision") as states:
+                async for up in states:
+                    seen.put_nowait(up)
+
+        async with asyncio.TaskGroup() as tg:
+            watcher = tg.create_task(watch())
+            announcing = tg.create_task(vision.announce_when_subscribed(2))
+            async with vision.subscribe(Code.ROBOT_ENTERING, sender="controller"):
+                await asyncio.sleep(0.2)
+                assert seen.empty()  # one of two subscriptions: not UP yet
+                async with vision.subscribe(Code.ALL_CLEAR, sender="controller") as inbox:
+                    async with asyncio.timeout(TIMEOUT_S):
+                        assert await seen.get() is True
+                    await controller.send("vision", AllClear(1.0))
+                    assert (await _next(inbox)).message == AllClear(1.0)
+            announcing.cancel()
+            async with asyncio.timeout(TIMEOUT_S):
+                assert await seen.get() is False
+            watcher.cancel()
+
+
+async def test_announcing_gives_up_waiting_for_subscriptions_with_a_warning(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    async with MemoryTransport("alive-timeout") as t:
+        controller, vision = Bus(t, party="controller"), Bus(t, party="vision")
+        async with controller.watch_alive("vision") as states, asyncio.TaskGroup() as tg:
+            announcing = tg.create_task(vision.announce_when_subscribed(3, timeout_s=0.1))
+            async with asyncio.timeout(TIMEOUT_S):
+                assert await anext(states) is True
+            announcing.cancel()
+    assert "0 of 3 subscriptions" in caplog.text
+
+
 def test_bus_rejects_unknown_parties() -> None:
     with pytest.raises(ValueError, match="unknown party 'toaster'"):
         Bus(MemoryTransport("x"), party="toaster")
