@@ -27,6 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cell.camera import CameraCalibration  # noqa: E402
+from cell.cspace import warm_up  # noqa: E402
 from cell.obstacles import Obstacle  # noqa: E402
 from cell.scene import load_scene  # noqa: E402
 from protocol.bus import Bus  # noqa: E402
@@ -147,6 +148,7 @@ def main() -> None:
     parser.add_argument("--methods", default="exact,slices", help="Data Processor methods")
     args = parser.parse_args()
     names = list(FIG_5_15_MS)
+    print(f"C-space kernel loaded (once per process) in {warm_up():.2f} s; not counted below.\n")
 
     print("Recognition: frame → obstacle list (fig 5.15), median ms")
     print(f"{'obstacle':22s} {'1990':>7s} {'256x160':>9s} {'640x480':>9s}  verdict")
