@@ -42,29 +42,20 @@ def radii_mm(model: RobotModel) -> FloatArray:
 
 
 def _golden(
-    obstacle: Obstacle,
-    a: FloatArray,
-    b: FloatArray,
-    g0: FloatArray | None = None,
-    g1: FloatArray | None = None,
-    iterations: int = GOLDEN_ITERATIONS,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Bounds of min over t in [0, 1] of sd(a + t(b − a)) − g(t), g linear from g0 to g1.
+    obstacle: Obstacle, a: FloatArray, b: FloatArray, iterations: int = GOLDEN_ITERATIONS
+) -> tuple[FloatArray, FloatArray]:
+    """Bounds of min over t in [0, 1] of sd(a + t(b − a)) for a convex obstacle.
 
-    Both terms are convex in t, so a golden-section search brackets the minimiser.
-    Returns (lower bound of that minimum, sd at the best point found, g there): with g
-    the motion bound of each point of a link, the first is the link's worst-case gap
-    over a box of configurations; sd + g is a depth every configuration reaches.
+    The signed distance is convex along the segment, so a golden-section search brackets
+    the minimiser.  Returns (lower bound of that minimum, sd at the best point found).
     """
     d = b - a
     n = a.shape[0]
-    g0 = np.zeros(n) if g0 is None else g0
-    slope = np.zeros(n) if g1 is None else g1 - g0
 
     def f(t: FloatArray) -> FloatArray:
-        return obstacle.signed_distance(a + t[:, None] * d) - g0 - slope * t
+        return obstacle.signed_distance(a + t[:, None] * d)
 
-    lipschitz = np.linalg.norm(d, axis=-1) + np.abs(slope)
+    lipschitz = np.linalg.norm(d, axis=-1)
     lo = np.zeros(n)
     hi = np.ones(n)
     x1 = hi - _INV_PHI
@@ -79,53 +70,8 @@ def _golden(
         f_new = f(x_new)
         x1, x2 = np.where(left, x_new, x2), np.where(left, x1, x_new)
         f1, f2 = np.where(left, f_new, f2), np.where(left, f1, f_new)
-    f_a, f_b = f(np.zeros(n)), f(np.ones(n))
-    candidates = np.stack([f1, f2, f_a, f_b])
-    pick = np.argmin(candidates, axis=0)
-    best = np.take_along_axis(candidates, pick[None], axis=0)[0]
-    t_best = np.choose(pick, [x1, x2, np.zeros(n), np.ones(n)])
-    g_best = g0 + slope * t_best
-    return best - lipschitz * (hi - lo), best + g_best, g_best
-
-
-def moving_segment_bounds(
-    obstacle: Obstacle,
-    a: FloatArray,
-    b: FloatArray,
-    g0: FloatArray,
-    g1: FloatArray,
-    iterations: int = GOLDEN_ITERATIONS,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Signed-distance bounds for a link whose points may each move by up to g (linear a→b).
-
-    Args:
-        obstacle: any obstacle model.
-        a: link starts. Shape (n, 3).
-        b: link ends. Shape (n, 3).
-        g0: largest displacement of the start point. Shape (n,).
-        g1: largest displacement of the end point. Shape (n,).
-        iterations: golden-section steps (fewer: faster, a looser lower bound).
-
-    Returns:
-        (lower, upper, g_at): lower <= sd of every point of the link at every displaced
-        position; upper is the sd of one point of the undisplaced link (so >= its
-        minimum), and g_at that point's displacement bound (upper + g_at: a depth the
-        point keeps at every displaced position).
-    """
-    if isinstance(obstacle, HalfSpace):  # linear in t: the minimum is at an end
-        lower = np.minimum(a[:, 2] - g0, b[:, 2] - g1) - obstacle.z_mm
-        first = a[:, 2] <= b[:, 2]
-        upper = np.where(first, a[:, 2], b[:, 2]) - obstacle.z_mm
-        return lower, upper, np.where(first, g0, g1)
-    if isinstance(obstacle, Slice):
-        pieces = [_golden(piece, a, b, g0, g1, iterations)[0] for piece in obstacle.convex_pieces()]
-        samples = ((a, g0), ((a + b) / 2, (g0 + g1) / 2), (b, g1))
-        sd = np.stack([obstacle.signed_distance(p) for p, _ in samples])
-        pick = np.argmin(sd, axis=0)
-        upper = np.take_along_axis(sd, pick[None], axis=0)[0]
-        g_at = np.choose(pick, [g for _, g in samples])
-        return np.minimum(np.minimum.reduce(pieces), upper - g_at), upper, g_at
-    return _golden(obstacle, a, b, g0, g1, iterations)
+    best = np.minimum.reduce([f1, f2, f(np.zeros(n)), f(np.ones(n))])
+    return best - lipschitz * (hi - lo), best
 
 
 def segment_distance_bounds(
@@ -152,9 +98,14 @@ def segment_distance_bounds(
         rx, ry, rz = ex - t * dx, ey - t * dy, ez - t * dz
         exact = np.sqrt(rx * rx + ry * ry + rz * rz) - obstacle.radius_mm
         return exact, exact
-    zero = np.zeros(a.shape[0])
-    lower, upper, _ = moving_segment_bounds(obstacle, a, b, zero, zero)
-    return lower, upper
+    if isinstance(obstacle, HalfSpace):  # linear along the segment: the lower end
+        exact = np.minimum(a[:, 2], b[:, 2]) - obstacle.z_mm
+        return exact, exact
+    if isinstance(obstacle, Slice):  # the union of convex pieces; attained at a sample
+        pieces = [_golden(piece, a, b)[0] for piece in obstacle.convex_pieces()]
+        upper = np.minimum.reduce([obstacle.signed_distance(p) for p in (a, (a + b) / 2, b)])
+        return np.minimum(np.minimum.reduce(pieces), upper), upper
+    return _golden(obstacle, a, b)
 
 
 def point_distance(obstacle: Obstacle, p: FloatArray) -> tuple[FloatArray, FloatArray]:
