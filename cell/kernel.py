@@ -417,6 +417,15 @@ def _weights(part: int) -> tuple[float, float, float, float]:
 
 
 @_inline
+def _ends(
+    part: int, r_e: float, z_e: float, r_t: float, z_t: float
+) -> tuple[float, float, float, float]:
+    """A part's two ends (r, z) in the arm's plane from the elbow's and the fore-tip's."""
+    ae, at, be, bt = _weights(part)
+    return ae * r_e + at * r_t, ae * z_e + at * z_t, be * r_e + bt * r_t, be * z_e + bt * z_t
+
+
+@_inline
 def _end_motions(part: int, g: Vec3) -> tuple[float, float]:
     """The motion bounds of a part's two ends from `_motion`'s three."""
     if part == 0:
@@ -502,9 +511,7 @@ def classify_box(
     for part in range(3):
         if cleared >> part & 1:
             continue
-        ae, at, be, bt = _weights(part)
-        ra, za = ae * r_e + at * r_t, ae * z_e + at * z_t
-        rb, zb = be * r_e + bt * r_t, be * z_e + bt * z_t
+        ra, za, rb, zb = _ends(part, r_e, z_e, r_t, z_t)
         ga, gb = _end_motions(part, g)
         na, nb = _end_motions(part, g_nodes)
         if bounding[3] >= 0.0:  # the part's point nearest the sphere's centre, in-plane
@@ -531,8 +538,7 @@ def classify_box(
             if not near >> part & 1:
                 continue
             ae, at, be, bt = _weights(part)
-            ra, za = ae * r_e + at * r_t, ae * z_e + at * z_t
-            rb, zb = be * r_e + bt * r_t, be * z_e + bt * z_t
+            ra, za, rb, zb = _ends(part, r_e, z_e, r_t, z_t)
             ga, gb = _end_motions(part, g)
             na, nb = _end_motions(part, g_nodes)
             a = (ra * c1, ra * s1, za)
