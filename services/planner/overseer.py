@@ -64,7 +64,7 @@ class ActiveTask:
     """The task being executed: what was asked, the plan in force, and what is learned."""
 
     task: Task
-    sender: str
+    sender: str | None  # who to answer (None: the planner's own way home)
     plan: TaskPlan
     path_id: int
     locus_moves: int
@@ -165,9 +165,9 @@ class Overseer:
         assert isinstance(task, Task)
         await self._begin(task, env.key.sender)
 
-    async def _begin(self, task: Task, sender: str) -> None:
+    async def _begin(self, task: Task, sender: str | None) -> None:
         """Plan a task from where the arm is and send its first locus; answer `sender`
-        ("" for the planner's own way home: nobody to answer)."""
+        (None for the planner's own way home: nobody to answer)."""
         planner = TaskPlanner(self.cfg, self.world)
         try:
             plan = await asyncio.to_thread(planner.plan, task, self.current_deg)
@@ -337,7 +337,7 @@ class Overseer:
         if np.abs(np.subtract(here, home)).max() < 1.0:
             return  # already there
         log.info("planning the way home to %s", home)
-        await self._begin(Task(task_id=HOME_TASK_ID, goal_deg=home, vital=(True,)), "")
+        await self._begin(Task(task_id=HOME_TASK_ID, goal_deg=home, vital=(True,)), None)
 
     async def _on_collision(self, msg: Collision) -> None:
         log.warning("collision reported by %s on joint %d: %s", msg.detector, msg.joint, msg.reason)
@@ -375,8 +375,8 @@ class Overseer:
                             Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"),
                         )
 
-    async def _send(self, recipient: str, msg: TaskResult | Stop | LutChange) -> None:
-        if not recipient:  # the planner's own way home: nobody asked
+    async def _send(self, recipient: str | None, msg: TaskResult | Stop | LutChange) -> None:
+        if recipient is None:  # the planner's own way home: nobody asked
             return
         try:
             async with asyncio.timeout(self.cfg.reply_timeout_s):
