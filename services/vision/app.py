@@ -189,11 +189,14 @@ class VisionApp:
             Code.STATE, sender=CONTROLLER, recipient="*", maxsize=4, latest_only=True
         ) as envelopes:
             async for env in envelopes:
-                # while calibrating the angles are uncalibrated: a mask there would hide
-                # the wrong pixels and leave the arm's own in the picture's memory
-                msg = env.message
-                if isinstance(msg, State) and msg.mode != ArmMode.CALIBRATING:
-                    self.core.arm_state(msg.q_deg, time.monotonic())
+                if isinstance(env.message, State):
+                    self.on_state(env.message)
+
+    def on_state(self, msg: State) -> None:
+        """Place the arm's mask; not while calibrating, whose angles are uncalibrated (a
+        mask there would hide the wrong pixels and leave the arm's own in the memory)."""
+        if msg.mode != ArmMode.CALIBRATING:
+            self.core.arm_state(msg.q_deg, time.monotonic())
 
     async def serve(self) -> None:
         """Run every loop until one fails or Shutdown is raised (by wait_for_signals)."""

@@ -172,25 +172,16 @@ async def test_what_could_not_be_sent_goes_with_the_next_frame() -> None:
             assert env.message.frame_t == 10.0
 
 
-async def test_state_while_calibrating_gives_no_arm_mask() -> None:
+def test_state_while_calibrating_gives_no_arm_mask() -> None:
     """The angles of a calibrating controller are uncalibrated: vision must not mask (and
     so remember) the wrong pixels; the first calibrated State gives the mask."""
-    hub = MemoryTransport("vision-state-test")
-    async with hub:
-        vision, controller = Bus(hub, party="vision"), Bus(hub, party="controller")
-        app = VisionApp(
-            FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
-        )
-        async with asyncio.TaskGroup() as tg:
-            task = tg.create_task(app.state_loop(), name="t.state")
-            await asyncio.sleep(0.05)
-            calibrating = State(0.0, ARM, ARM, (128, 128, 128), ArmMode.CALIBRATING, 0, 0)
-            for _ in range(3):
-                await controller.send("planner", calibrating)
-            await asyncio.sleep(0.1)
-            assert app.core.arm_mask(now_s=time.monotonic()) is None
-            following = dataclasses.replace(calibrating, mode=ArmMode.FOLLOWING)
-            await controller.send("planner", following)
-            await asyncio.sleep(0.1)  # the memory transport delivers at once
-            assert app.core.arm_mask(now_s=time.monotonic()) is not None
-            task.cancel()
+    vision = Bus(MemoryTransport("vision-state-test"), party="vision")
+    app = VisionApp(
+        FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
+    )
+    calibrating = State(0.0, ARM, ARM, (128, 128, 128), ArmMode.CALIBRATING, 0, 0)
+    for _ in range(3):
+        app.on_state(calibrating)
+    assert app.core.arm_mask(now_s=time.monotonic()) is None
+    app.on_state(dataclasses.replace(calibrating, mode=ArmMode.FOLLOWING))
+    assert app.core.arm_mask(now_s=time.monotonic()) is not None
