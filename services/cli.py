@@ -27,6 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "controller": ("services.controller.cli", "run the controller daemon"),
     "plot": ("services.cellup.plot", "draw joint-space slices, fore-tip clouds and planned paths"),
     "bench": ("services.cellup.bench", "print the dissertation's headline figures beside ours"),
+    "soak": (
+        "services.cellup.soak",
+        "fault campaign: random runs of the cell with faults injected",
+    ),
 }
 
 

@@ -17,6 +17,8 @@ import tty
 from collections.abc import Callable
 from types import TracebackType
 
+import numpy as np
+
 log = logging.getLogger(__name__)
 
 _CHUNK_BYTES = 4096
@@ -30,13 +32,23 @@ class PtyPair:
     Args:
         name: for the log.
         tap: a line monitor: gets ("a>b" or "b>a", bytes) for everything relayed.
+        seed: of the bit errors (below).
+
+    Attributes:
+        bit_error_rate: the probability that each relayed bit is flipped, both ways (a noisy
+            line; `workcell soak`'s serial-noise fault sets it for a while).  The tap sees
+            the bytes as corrupted, i.e. what went down the line.
+        bits_flipped: how many bits the noise has flipped so far.
     """
 
     def __init__(
-        self, name: str = "cable", tap: Callable[[str, bytes], None] | None = None
+        self, name: str = "cable", tap: Callable[[str, bytes], None] | None = None, seed: int = 0
     ) -> None:
         self.name = name
         self.tap = tap
+        self.bit_error_rate = 0.0
+        self.bits_flipped = 0
+        self._noise = np.random.default_rng(seed)
         self._fds: list[int] = []
         self.a_path = ""
         self.b_path = ""
@@ -71,6 +83,8 @@ class PtyPair:
             return
         except OSError:  # EIO: nobody has the other side open right now
             return
+        if self.bit_error_rate > 0.0:
+            data = self._corrupt(data)
         try:
             written = os.write(dst, data)
         except (BlockingIOError, OSError):
@@ -80,6 +94,17 @@ class PtyPair:
             self.tap(way, data[:written])
         if written < len(data):
             log.debug("%s: dropped %d bytes", self.name, len(data) - written)
+
+    def _corrupt(self, data: bytes) -> bytes:
+        """`data` with each bit flipped with probability `bit_error_rate`."""
+        flips = int(self._noise.binomial(len(data) * 8, self.bit_error_rate))
+        if not flips:
+            return data
+        noisy = np.frombuffer(data, np.uint8).copy()
+        bits = self._noise.integers(0, len(data) * 8, flips)
+        np.bitwise_xor.at(noisy, bits // 8, (1 << (bits % 8)).astype(np.uint8))
+        self.bits_flipped += flips
+        return noisy.tobytes()
 
     async def __aexit__(
         self,

@@ -137,6 +137,8 @@ class Cell:
             connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
         )
         self.bus: Bus | None = None
+        self.cables: dict[str, PtyPair] = {}
+        """The open pty cables by name ("vision-planner", …, "g64"), e.g. to add line noise."""
         self.sim_up_t = 0.0
         self._stack = AsyncExitStack()
         self._tg: asyncio.TaskGroup | None = None
@@ -212,12 +214,13 @@ class Cell:
             for left, right in LINKS:
                 name = f"{left}-{right}"
                 cable = await self._stack.enter_async_context(PtyPair(name, self._tap(name)))
+                self.cables[name] = cable
                 links.setdefault(left, {})[right] = cable.url("a")
                 links.setdefault(right, {})[left] = cable.url("b")
                 self.console.line("cell", f"cable {left} {cable.a_path} <-> {right} {cable.b_path}")
         g64 = None
         if self.options.g64_serial:
-            cable = await self._stack.enter_async_context(PtyPair("g64"))
+            cable = self.cables["g64"] = await self._stack.enter_async_context(PtyPair("g64"))
             g64, self._bridge_url = cable.url("a"), cable.url("b")
             self.console.line(
                 "cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}"

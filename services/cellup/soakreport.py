@@ -1,0 +1,435 @@
+"""`workcell soak`'s judge: what one run of the cell did against the sim's ground truth.
+
+Pure logic, fed by the campaign (services/cellup/soak.py) with what it observed, each with
+the wall-clock time it was seen; `SoakObserver.report` turns it into the run's report.
+Definitions (the issue was silent on these; they are ours):
+
+- **safe_ms** of a fault = the first evidence after the fault that the arm is safe, minus
+  the fault's time.  Safe = zero drive or holding.  Evidence, whichever comes first:
+  a controller STATE (its own `t`) with mode `stopped`/`holding`/`fault` or all three DACs
+  at 0x80; a controller log line saying so ("holding at", "arm stopped", "fault:", "DACs at
+  zero drive"), timed when the campaign read it from the daemon's output pipe (it needs no
+  router); or the campaign's probe of the sim's register map reading all DACs at 0x80 (the
+  drive side, which is what counts when the controller is dead).  Resolution: STATE comes
+  at 15 Hz (≤ 67 ms), the probe every `PROBE_PERIOD_S` (≤ 20 ms plus one bus trip), log
+  lines within a few ms of being written.  The fault's time is the instant the campaign
+  sent the signal (or switched the noise on).  None = no such evidence before the next
+  fault or the end of the run: the fault was never made safe.
+- **recovered_s** = from the fault to the first sign of work after it was over (the
+  daemon restarted, the sim resumed, the load or noise gone) and after the safe instant:
+  a TASK-RESULT accepting a task, or a STATE in mode `following`/`idle-task` whose joint
+  angles moved (> `MOVING_DEG` since the STATE before).  None = not before the run ended.
+- **collisions**: the sim's SIM-EVENT `collision`s, each with `obstacle_moving` (the
+  obstacle was gliding or had just jumped: the sim pushed it into the arm) and the last
+  fault before it.
+- **phantoms**: vision's obstacles with no sim obstacle within `PHANTOM_MM` (centre to
+  centre).  Vision publishes no positions on the bus (only BLOCKED units), so they come
+  from its log line "environment changed (reason): name@(x,y), …" (the whole picture it
+  reports, positions to the mm), read from its output pipe.  The sim's obstacles are
+  replayed from its SIM-EVENTs (added, moved with glides interpolated, removed; a killed
+  sim takes its bench with it) at times over the `VISION_LOOKBACK_S` before the line, the
+  nearest position counting (the picture is confirmed over frames taken before it).  A
+  phantom seen again in the next picture at the same place is not counted twice.
+- **false_stops**: COLLISION messages (controller or planner detector) and STOPs with no
+  sim contact within ±`CONTACT_WINDOW_S`; each message is one stop.
+- **tasks_done**: tasks accepted whose goal the arm then reached (a STATE within
+  `GOAL_DEG` of it, every joint); **tasks_refused**: tasks that got only refusals;
+  **tasks_unanswered**: tasks without any TASK-RESULT.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocol.messages import Collision, Message, SimEvent, State, Stop, Task, TaskResult
+
+SAFE_MODES = frozenset({"stopped", "holding", "fault"})
+MOVING_MODES = frozenset({"following", "idle-task"})
+ZERO_DRIVE = (0x80, 0x80, 0x80)
+SAFE_LOG_PHRASES = ("holding at", "arm stopped", "fault:", "DACs at zero drive")
+"""What the controller logs when it holds or zeroes the drive (services/controller)."""
+PROBE_PERIOD_S = 0.02
+MOVING_DEG = 0.05
+CONTACT_WINDOW_S = 0.5
+PHANTOM_MM = 20.0
+VISION_LOOKBACK_S = 1.0
+GOAL_DEG = 1.0
+_VISION_LINE = re.compile(r"environment changed \((\w+)\): (.*)$")
+_VISION_OBJECT = re.compile(r"\s*(.+?)@\((-?\d+(?:\.\d+)?),(-?\d+(?:\.\d+)?)\)\s*(?:,|$)")
+
+
+@dataclass(slots=True)
+class FaultRecord:
+    """One injected fault as it happened: wall-clock `t` and when it was over (`end_t`)."""
+
+    kind: str
+    t: float
+    end_t: float
+    params: dict[str, float | str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Evidence:
+    """One observation that the arm was safe (or working) at `t`."""
+
+    t: float
+    via: str
+
+
+def parse_vision_line(text: str) -> tuple[str, list[tuple[str, float, float]]] | None:
+    """(reason, [(name, x_mm, y_mm), …]) from vision's "environment changed" log line."""
+    match = _VISION_LINE.search(text)
+    if match is None:
+        return None
+    reason, rest = match.groups()
+    objects = [(m[1].strip(), float(m[2]), float(m[3])) for m in _VISION_OBJECT.finditer(rest)]
+    return reason, objects
+
+
+def _obstacle_xy(detail: dict[str, Any]) -> tuple[float, float] | None:
+    """The bench-plane centre of a SIM-EVENT's obstacle parameters."""
+    obstacle = detail.get("obstacle")
+    if not isinstance(obstacle, dict):
+        return None
+    centre = obstacle.get("centre_mm")
+    if isinstance(centre, list) and len(centre) >= 2:
+        return float(centre[0]), float(centre[1])
+    vertices = obstacle.get("vertices_mm")
+    if isinstance(vertices, list) and vertices:
+        xs, ys = [float(v[0]) for v in vertices], [float(v[1]) for v in vertices]
+        return sum(xs) / len(xs), sum(ys) / len(ys)
+    return None
+
+
+@dataclass(slots=True)
+class BenchTruth:
+    """The sim's bench over time, replayed from its SIM-EVENTs (and resets: a killed sim)."""
+
+    events: list[tuple[float, str, dict[str, Any]]] = field(default_factory=list)
+
+    def add(self, t: float, kind: str, detail: dict[str, Any]) -> None:
+        """One SIM-EVENT (or kind "reset": the bench is gone with its sim)."""
+        self.events.append((t, kind, detail))
+
+    def at(self, t: float) -> dict[str, tuple[float, float]]:
+        """Every obstacle's centre at wall-clock time `t`."""
+        bench: dict[str, tuple[tuple[float, float], float, float, tuple[float, float]]] = {}
+        for ev_t, kind, detail in sorted(self.events, key=lambda e: e[0]):
+            if ev_t > t:
+                break
+            name = str(detail.get("name", ""))
+            if kind == "reset":
+                bench.clear()
+            elif kind == "obstacle-removed":
+                bench.pop(name, None)
+            elif kind in ("obstacle-added", "obstacle-moved"):
+                xy = _obstacle_xy(detail)
+                if xy is None:
+                    continue
+                by = detail.get("by_mm", [0.0, 0.0])
+                by_xy = (float(by[0]), float(by[1])) if isinstance(by, list) else (0.0, 0.0)
+                duration = float(detail.get("duration_s", 0.0) or 0.0)
+                bench[name] = (xy, ev_t, duration, by_xy)
+        out = {}
+        for name, (end, start_t, duration, by) in bench.items():
+            left = 1.0 - min(1.0, (t - start_t) / duration) if duration > 0 else 0.0
+            out[name] = (end[0] - by[0] * left, end[1] - by[1] * left)
+        return out
+
+    def moving(self, name: str, t: float, slack_s: float = CONTACT_WINDOW_S) -> bool:
+        """Whether `name` was gliding at `t`, or had jumped within `slack_s` of it."""
+        for ev_t, kind, detail in self.events:
+            if kind != "obstacle-moved" or detail.get("name") != name:
+                continue
+            duration = float(detail.get("duration_s", 0.0) or 0.0)
+            if ev_t - slack_s <= t <= ev_t + duration + slack_s:
+                return True
+        return False
+
+
+class SoakObserver:
+    """Collects one run's observations; `report` judges them.  Pure logic: no I/O."""
+
+    def __init__(self) -> None:
+        self.states: list[State] = []
+        self.stops: list[dict[str, Any]] = []
+        self.sim_collisions: list[dict[str, Any]] = []
+        self.truth = BenchTruth()
+        self.results: list[tuple[float, TaskResult]] = []
+        self.pictures: list[tuple[float, str, list[tuple[str, float, float]]]] = []
+        self.safe_lines: list[Evidence] = []
+        self.probes: list[tuple[float, tuple[int, ...]]] = []
+        self.faults: list[FaultRecord] = []
+
+    # -- feeding ------------------------------------------------------------------------
+    def offer(self, msg: Message, rx_t: float) -> None:
+        """One protocol message seen at wall-clock `rx_t`."""
+        if isinstance(msg, State):
+            self.states.append(msg)
+        elif isinstance(msg, SimEvent):
+            if msg.kind == "collision":
+                self.sim_collisions.append({"t": msg.t, **msg.detail})
+            else:
+                self.truth.add(msg.t, msg.kind, dict(msg.detail))
+        elif isinstance(msg, Collision):
+            self.stops.append(
+                {"t": msg.t, "source": f"collision/{msg.detector}", "reason": msg.reason}
+            )
+        elif isinstance(msg, Stop):
+            self.stops.append({"t": rx_t, "source": "stop", "reason": msg.reason})
+        elif isinstance(msg, TaskResult):
+            self.results.append((rx_t, msg))
+
+    def line(self, source: str, text: str, rx_t: float) -> None:
+        """One output line of a daemon (the supervisor's line sink)."""
+        if source == "vision":
+            parsed = parse_vision_line(text)
+            if parsed is not None:
+                self.pictures.append((rx_t, *parsed))
+        elif source == "controller":
+            for phrase in SAFE_LOG_PHRASES:
+                if phrase in text:
+                    self.safe_lines.append(Evidence(rx_t, f"log:{phrase.rstrip(':')}"))
+                    break
+
+    def probe(self, t: float, dacs: Sequence[int]) -> None:
+        """The sim's DACs as the campaign's register-map probe read them at `t`."""
+        self.probes.append((t, tuple(dacs)))
+
+    def fault(self, record: FaultRecord) -> None:
+        """A fault the campaign injected; a killed sim takes its bench with it."""
+        self.faults.append(record)
+        if record.kind == "kill-sim":
+            self.truth.add(record.t, "reset", {})
+
+    # -- judging ------------------------------------------------------------------------
+    def _safe(self, after_t: float, until_t: float) -> Evidence | None:
+        found: list[Evidence] = []
+        for s in self.states:
+            if after_t <= s.t <= until_t and (s.mode in SAFE_MODES or tuple(s.dacs) == ZERO_DRIVE):
+                found.append(Evidence(s.t, f"state:{s.mode if s.mode in SAFE_MODES else 'dacs'}"))
+                break
+        found += [e for e in self.safe_lines if after_t <= e.t <= until_t][:1]
+        found += [
+            Evidence(t, "probe:dacs")
+            for t, dacs in self.probes
+            if after_t <= t <= until_t and dacs == ZERO_DRIVE
+        ][:1]
+        return min(found, key=lambda e: e.t, default=None)
+
+    def _working(self, after_t: float, until_t: float) -> Evidence | None:
+        found = [
+            Evidence(t, "task-accepted")
+            for t, r in self.results
+            if r.ok and after_t <= t <= until_t
+        ][:1]
+        for prev, s in zip(self.states, self.states[1:], strict=False):
+            if not (after_t <= s.t <= until_t) or s.mode not in MOVING_MODES:
+                continue
+            if max(abs(a - b) for a, b in zip(s.q_deg, prev.q_deg, strict=True)) > MOVING_DEG:
+                found.append(Evidence(s.t, f"moving:{s.mode}"))
+                break
+        return min(found, key=lambda e: e.t, default=None)
+
+    def judge_faults(self, t0: float, end_t: float) -> list[dict[str, Any]]:
+        """Each fault with `safe_ms`, `safe_via`, `recovered_s`, `recovered_via`."""
+        out = []
+        faults = sorted(self.faults, key=lambda f: f.t)
+        for i, f in enumerate(faults):
+            window_end = faults[i + 1].t if i + 1 < len(faults) else end_t
+            safe = self._safe(f.t, window_end)
+            back = self._working(max(f.end_t, safe.t if safe else f.t), end_t)
+            out.append(
+                {
+                    **f.params,
+                    "kind": f.kind,
+                    "t_s": round(f.t - t0, 3),
+                    "over_s": round(f.end_t - f.t, 3),
+                    "safe_ms": None if safe is None else round((safe.t - f.t) * 1e3, 1),
+                    "safe_via": None if safe is None else safe.via,
+                    "recovered_s": None if back is None else round(back.t - f.t, 3),
+                    "recovered_via": None if back is None else back.via,
+                }
+            )
+        return out
+
+    def _last_fault(self, t: float, t0: float) -> dict[str, Any] | None:
+        before = [f for f in self.faults if f.t <= t]
+        if not before:
+            return None
+        f = max(before, key=lambda f: f.t)
+        return {"kind": f.kind, "t_s": round(f.t - t0, 3), "since_s": round(t - f.t, 3)}
+
+    def judge_collisions(self, t0: float) -> list[dict[str, Any]]:
+        """The sim's contacts, each marked with `obstacle_moving` and the last fault."""
+        return [
+            {
+                **c,
+                "t_s": round(c["t"] - t0, 3),
+                "obstacle_moving": self.truth.moving(str(c.get("obstacle", "")), c["t"]),
+                "after_fault": self._last_fault(c["t"], t0),
+            }
+            for c in self.sim_collisions
+        ]
+
+    def judge_false_stops(self, t0: float) -> list[dict[str, Any]]:
+        """STOP / COLLISION stops with no sim contact within ±CONTACT_WINDOW_S."""
+        contacts = [c["t"] for c in self.sim_collisions]
+        return [
+            {**s, "t_s": round(s["t"] - t0, 3)}
+            for s in self.stops
+            if not any(abs(s["t"] - c) <= CONTACT_WINDOW_S for c in contacts)
+        ]
+
+    def judge_phantoms(self, t0: float) -> list[dict[str, Any]]:
+        """Vision's objects with no sim obstacle within PHANTOM_MM (see the module docstring)."""
+        phantoms: list[dict[str, Any]] = []
+        previous: list[tuple[str, float, float]] = []
+        steps = 10
+        for rx_t, reason, objects in self.pictures:
+            samples = [rx_t - VISION_LOOKBACK_S * k / steps for k in range(steps + 1)]
+            truth = [xy for t in samples for xy in self.truth.at(t).values()]
+            now: list[tuple[str, float, float]] = []
+            for name, x, y in objects:
+                nearest = min((math.hypot(x - tx, y - ty) for tx, ty in truth), default=math.inf)
+                if nearest <= PHANTOM_MM:
+                    continue
+                now.append((name, x, y))
+                if any(n == name and math.hypot(x - px, y - py) < 5.0 for n, px, py in previous):
+                    continue  # the same phantom, reported again with the next picture
+                phantoms.append(
+                    {
+                        "t_s": round(rx_t - t0, 3),
+                        "reason": reason,
+                        "name": name,
+                        "centre_mm": [x, y],
+                        "nearest_sim_mm": None if math.isinf(nearest) else round(nearest, 1),
+                    }
+                )
+            previous = now
+        return phantoms
+
+    def judge_tasks(self, sent: Sequence[tuple[float, Task]]) -> dict[str, int]:
+        """Counts of tasks sent, done, refused and unanswered."""
+        done = refused = unanswered = 0
+        for _, task in sent:
+            results = [(t, r) for t, r in self.results if r.task_id == task.task_id]
+            accepted = [t for t, r in results if r.ok]
+            if not results:
+                unanswered += 1
+            elif not accepted:
+                refused += 1
+            elif any(
+                s.t >= accepted[0]
+                and max(abs(a - b) for a, b in zip(s.q_deg, task.goal_deg, strict=True)) <= GOAL_DEG
+                for s in self.states
+            ):
+                done += 1
+        return {
+            "tasks_sent": len(sent),
+            "tasks_done": done,
+            "tasks_refused": refused,
+            "tasks_unanswered": unanswered,
+        }
+
+    def report(
+        self, seed: int, t0: float, end_t: float, sent: Sequence[tuple[float, Task]]
+    ) -> dict[str, Any]:
+        """The run's report (one entry of the campaign's `runs`)."""
+        return {
+            "seed": seed,
+            "duration_s": round(end_t - t0, 3),
+            "faults": self.judge_faults(t0, end_t),
+            "collisions": self.judge_collisions(t0),
+            "phantoms": self.judge_phantoms(t0),
+            "false_stops": self.judge_false_stops(t0),
+            **self.judge_tasks(sent),
+            "observed": {
+                "states": len(self.states),
+                "vision_pictures": len(self.pictures),
+                "probe_replies": len(self.probes),
+                "sim_events": len(self.truth.events),
+            },
+        }
+
+
+COUNTED = ("collisions", "phantoms", "false_stops")
+TASK_COUNTS = ("tasks_sent", "tasks_done", "tasks_refused", "tasks_unanswered")
+
+
+def totals(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The campaign's totals: the runs' counts summed, and per fault kind its worst figures."""
+    out: dict[str, Any] = {"runs": len(runs), "faults": sum(len(r["faults"]) for r in runs)}
+    for key in COUNTED:
+        out[key] = sum(len(r[key]) for r in runs)
+    for key in TASK_COUNTS:
+        out[key] = sum(int(r.get(key, 0)) for r in runs)
+    out["collisions_obstacle_moving"] = sum(
+        1 for r in runs for c in r["collisions"] if c.get("obstacle_moving")
+    )
+    by_kind: dict[str, dict[str, Any]] = {}
+    for fault in (f for r in runs for f in r["faults"]):
+        entry = by_kind.setdefault(fault["kind"], {"count": 0, "_safe": [], "_back": []})
+        entry["count"] += 1
+        entry["_safe"].append(fault["safe_ms"])
+        entry["_back"].append(fault["recovered_s"])
+    for kind, entry in by_kind.items():
+        safe = [v for v in entry.pop("_safe") if v is not None]
+        back = [v for v in entry.pop("_back") if v is not None]
+        entry |= {
+            "never_safe": entry["count"] - len(safe),
+            "safe_ms_median": statistics.median(safe) if safe else None,
+            "safe_ms_max": max(safe) if safe else None,
+            "never_recovered": entry["count"] - len(back),
+            "recovered_s_max": max(back) if back else None,
+        }
+        by_kind[kind] = entry
+    out["by_fault"] = dict(sorted(by_kind.items()))
+    return out
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "never" if value is None else format(value, spec)
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """The console table: one line per run, one per fault, then the totals per fault kind."""
+    rows = [
+        f"{'seed':>6} {'faults':>6} {'collide':>7} {'moving':>6} {'phantom':>7} "
+        f"{'f.stop':>6} {'tasks done/refused/unanswered/sent':>34}"
+    ]
+    for r in report["runs"]:
+        moving = sum(1 for c in r["collisions"] if c.get("obstacle_moving"))
+        tasks = f"{r['tasks_done']}/{r['tasks_refused']}/{r['tasks_unanswered']}/{r['tasks_sent']}"
+        rows.append(
+            f"{r['seed']:>6} {len(r['faults']):>6} {len(r['collisions']):>7} {moving:>6} "
+            f"{len(r['phantoms']):>7} {len(r['false_stops']):>6} {tasks:>34}"
+        )
+        for f in r["faults"]:
+            rows.append(
+                f"{'':>6}   {f['kind']:<16} at {f['t_s']:>6.2f} s  safe "
+                f"{_fmt(f['safe_ms'], '7.1f'):>7} ms ({f['safe_via'] or '-'})  recovered "
+                f"{_fmt(f['recovered_s'], '6.2f'):>6} s ({f['recovered_via'] or '-'})"
+            )
+    t = report["totals"]
+    rows += [
+        "",
+        f"totals: {t['runs']} runs, {t['faults']} faults, {t['collisions']} collisions "
+        f"({t['collisions_obstacle_moving']} with the obstacle moving), {t['phantoms']} phantoms, "
+        f"{t['false_stops']} false stops, tasks {t['tasks_done']} done / {t['tasks_refused']} "
+        f"refused / {t['tasks_unanswered']} unanswered of {t['tasks_sent']}",
+        f"{'fault':<16} {'n':>3} {'never safe':>10} {'safe ms med':>11} {'safe ms max':>11} "
+        f"{'never back':>10} {'back s max':>10}",
+    ]
+    for kind, e in t["by_fault"].items():
+        rows.append(
+            f"{kind:<16} {e['count']:>3} {e['never_safe']:>10} "
+            f"{_fmt(e['safe_ms_median'], '.1f'):>11} {_fmt(e['safe_ms_max'], '.1f'):>11} "
+            f"{e['never_recovered']:>10} {_fmt(e['recovered_s_max'], '.2f'):>10}"
+        )
+    return "\n".join(rows)
