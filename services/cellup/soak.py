@@ -24,7 +24,12 @@ How each fault is injected — the least invasive seam for each; no daemon is ch
   (1–3 s): replies come late by up to the pause, around the controller's 50 ms deadline;
 - cpu-load: one busy process per core (`python -c "while True: pass"`) for `window_s` (2–6 s);
 - serial-noise: the run's inter-daemon links on pty cables (fig 3.12); each relayed bit
-  flipped with probability `bit_error_rate` (1e-4–1e-3) for `window_s` (1–4 s).
+  flipped with probability `bit_error_rate` (1e-3–1e-2) for `window_s` (1–4 s).
+
+When a fault is over, the campaign sends that fault's recovery task (a goal drawn with the
+run) and repeats it every `RECOVERY_RETRY_S` until the planner accepts it or the next fault
+is due: `recovered_s` needs work to take up, and without it a cell that stopped at one fault
+would meet every later fault already stopped.
 
 What the campaign watches besides the bus: the daemons' output lines (through the `Cell`'s
 console: vision's picture, the controller's hold/stop lines) and, every 20 ms, the sim's DAC
@@ -80,6 +85,9 @@ OBSERVED: tuple[Code, ...] = (
 G64_DELAY_PERIOD_S = 0.1
 """g64-delay: one pause of the sim every this often."""
 RESTART_TIMEOUT_S = 30.0
+RECOVERY_TASK_ID = 1000
+"""Recovery tasks are numbered from here (the scenario's own tasks from 1)."""
+RECOVERY_RETRY_S = 1.0
 
 
 class SoakConsole(Console):
@@ -125,6 +133,16 @@ async def _probe(cell: Cell, observer: SoakObserver) -> None:
         await regmap.close()
 
 
+async def _request(cell: Cell, task: Task, attempts: int = 3) -> bool:
+    """Send `task` until the planner answers; whether it accepted (False: refused or silent)."""
+    try:
+        result = await cell.request_task(task, reply_timeout_s=1.0, attempts=attempts)
+    except TimeoutError:
+        cell.console.line("soak", f"task {task.task_id}: no answer from the planner")
+        return False
+    return result.ok
+
+
 async def _send_tasks(
     cell: Cell, t0: float, tasks: Sequence[tuple[float, Task]], sent: list[tuple[float, Task]]
 ) -> None:
@@ -132,10 +150,17 @@ async def _send_tasks(
     for at_s, task in tasks:
         await asyncio.sleep(max(0.0, t0 + at_s - time.time()))
         sent.append((time.time(), task))
-        try:
-            await cell.request_task(task, reply_timeout_s=1.0, attempts=3)
-        except TimeoutError:
-            cell.console.line("soak", f"task {task.task_id}: no answer from the planner")
+        await _request(cell, task)
+
+
+async def _recover(cell: Cell, task: Task, until_t: float, sent: list[tuple[float, Task]]) -> None:
+    """Offer `task` every RECOVERY_RETRY_S until the planner accepts it or `until_t`."""
+    sent.append((time.time(), task))
+    while time.time() < until_t:
+        started = time.monotonic()
+        if await _request(cell, task, attempts=1):
+            return
+        await asyncio.sleep(max(0.0, RECOVERY_RETRY_S - (time.monotonic() - started)))
 
 
 async def _restart(cell: Cell, name: str, down_s: float) -> None:
@@ -196,8 +221,14 @@ async def inject(cell: Cell, fault: Fault) -> None:
         raise ValueError(f"unknown fault {fault.kind!r}")
 
 
-async def _inject_all(cell: Cell, t0: float, plan: RunPlan, observer: SoakObserver) -> None:
-    for fault in plan.faults:
+async def _inject_all(
+    cell: Cell, t0: float, plan: RunPlan, observer: SoakObserver, sent: list[tuple[float, Task]]
+) -> None:
+    """Each fault at its time, then its recovery task until the next fault is due."""
+    due = [t0 + f.t_s for f in plan.faults[1:]] + [t0 + plan.duration_s]
+    for i, (fault, goal, next_t) in enumerate(
+        zip(plan.faults, plan.recovery_goals, due, strict=True)
+    ):
         await asyncio.sleep(max(0.0, t0 + fault.t_s - time.time()))
         cell.console.line("soak", f"fault {fault.kind} {fault.as_dict()}")
         started = time.time()
@@ -208,6 +239,7 @@ async def _inject_all(cell: Cell, t0: float, plan: RunPlan, observer: SoakObserv
             log.error("fault %s could not be injected or undone: %s", fault.kind, err)
             params["error"] = repr(err)
         observer.fault(FaultRecord(fault.kind, started, time.time(), params))
+        await _recover(cell, Task(RECOVERY_TASK_ID + i, goal), next_t, sent)
 
 
 async def run_plan(plan: RunPlan, workdir: Path, *, verbose: bool = False) -> dict[str, Any]:
@@ -237,7 +269,7 @@ async def run_plan(plan: RunPlan, workdir: Path, *, verbose: bool = False) -> di
                     probe = run.create_task(_probe(cell, observer), name="soak.probe")
                     sender = run.create_task(_send_tasks(cell, t0, tasks, sent), name="soak.tasks")
                     faults = run.create_task(
-                        _inject_all(cell, t0, plan, observer), name="soak.faults"
+                        _inject_all(cell, t0, plan, observer, sent), name="soak.faults"
                     )
                     await asyncio.sleep(max(0.0, t0 + plan.duration_s - time.time()))
                     await faults  # a fault still under way at the end is seen through

@@ -16,7 +16,8 @@ What is valid, and why:
   measured with `cell.collision.clearance_mm` on the planner's model (margin included).
   Otherwise a task would be unreachable, or the arm would start inside an obstacle, and
   the run would measure the generator rather than the cell;
-- task configurations are within the joint limits and `CLEAR_MM` above the bench.
+- task configurations are within the joint limits and `CLEAR_MM` above the bench; so are
+  the recovery goals (one per fault: the task the campaign sends when the fault is over).
 
 Moves are glides (1–3 s) or jumps (0 s, "picked up and put down elsewhere"), some while the
 arm moves: the sim never holds a move back (sim/README.md), so a move can push an obstacle
@@ -206,6 +207,9 @@ class RunPlan:
     placements: tuple[Placement, ...]
     tasks: tuple[TaskSpec, ...]
     faults: tuple[Fault, ...]
+    recovery_goals: tuple[tuple[float, float, float], ...] = ()
+    """One goal per fault: the task the campaign sends once the fault is over, to see the
+    cell take work again (without it a cell that stopped would stay stopped to the end)."""
     obstacles: tuple[Obstacle, ...] = field(default=(), repr=False, compare=False)
     """Every position any obstacle ever takes (what the checks were made against)."""
 
@@ -406,7 +410,7 @@ def _fault(rng: np.random.Generator, kind: str, t_s: float) -> Fault:
     if kind == "cpu-load":
         return Fault(kind, t_s, window_s=round(float(rng.uniform(2.0, 6.0)), 2))
     if kind == "serial-noise":
-        ber = float(10 ** rng.uniform(-4.0, -3.0))
+        ber = float(10 ** rng.uniform(-3.0, -2.0))
         return Fault(kind, t_s, window_s=round(float(rng.uniform(1.0, 4.0)), 2), bit_error_rate=ber)
     raise ValueError(f"unknown fault {kind!r}; expected one of {', '.join(FAULT_KINDS)}")
 
@@ -457,4 +461,13 @@ def generate_run(
     chosen = [faults[int(i)] for i in rng.permutation(len(faults))[:count]] if count else []
     times = _fault_times(rng, len(chosen), duration_s)
     injected = tuple(_fault(rng, kind, t) for kind, t in zip(chosen, times, strict=True))
-    return RunPlan(seed, duration_s, tuple(placements), tuple(tasks), injected, tuple(positions))
+    recovery = [_configuration(rng, positions, in_camera=rng.random() < 0.5) for _ in injected]
+    return RunPlan(
+        seed,
+        duration_s,
+        tuple(placements),
+        tuple(tasks),
+        injected,
+        tuple(q or PARK_DEG for q in recovery),
+        tuple(positions),
+    )

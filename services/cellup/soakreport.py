@@ -237,19 +237,23 @@ class SoakObserver:
         return min(found, key=lambda e: e.t, default=None)
 
     def judge_faults(self, t0: float, end_t: float) -> list[dict[str, Any]]:
-        """Each fault with `safe_ms`, `safe_via`, `recovered_s`, `recovered_via`."""
+        """Each fault with `safe_ms`, `safe_via`, `recovered_s`, `recovered_via`, and
+        `mode_before` (the controller's mode at its last STATE before the fault: a fault that
+        finds the arm already stopped or holding is safe at once, and says so)."""
         out = []
         faults = sorted(self.faults, key=lambda f: f.t)
         for i, f in enumerate(faults):
             window_end = faults[i + 1].t if i + 1 < len(faults) else end_t
             safe = self._safe(f.t, window_end)
             back = self._working(max(f.end_t, safe.t if safe else f.t), end_t)
+            before = [s for s in self.states if s.t < f.t]
             out.append(
                 {
                     **f.params,
                     "kind": f.kind,
                     "t_s": round(f.t - t0, 3),
                     "over_s": round(f.end_t - f.t, 3),
+                    "mode_before": before[-1].mode if before else None,
                     "safe_ms": None if safe is None else round((safe.t - f.t) * 1e3, 1),
                     "safe_via": None if safe is None else safe.via,
                     "recovered_s": None if back is None else round(back.t - f.t, 3),
@@ -412,7 +416,8 @@ def format_table(report: dict[str, Any]) -> str:
         )
         for f in r["faults"]:
             rows.append(
-                f"{'':>6}   {f['kind']:<16} at {f['t_s']:>6.2f} s  safe "
+                f"{'':>6}   {f['kind']:<16} at {f['t_s']:>6.2f} s  {f['mode_before'] or '?':<9}"
+                f"  safe "
                 f"{_fmt(f['safe_ms'], '7.1f'):>7} ms ({f['safe_via'] or '-'})  recovered "
                 f"{_fmt(f['recovered_s'], '6.2f'):>6} s ({f['recovered_via'] or '-'})"
             )

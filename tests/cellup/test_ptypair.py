@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import os
 
 from protocol.codec import encode
 from protocol.codes import Code
@@ -35,3 +37,46 @@ async def test_cable_relays_both_ways_and_the_tap_decodes_the_frames() -> None:
         seen[way] = [str(f.key) for f in frames if isinstance(f, MessageFrame)]
     assert seen == {"a>b": [k1], "b>a": [k2]}
     assert cable.bytes_relayed > 0
+
+
+async def _through(cable: PtyPair, payload: bytes) -> bytes:
+    """`payload` written into end a, as read at end b (raw tty devices, as pyserial opens them)."""
+    a = os.open(cable.a_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    b = os.open(cable.b_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    got = bytearray()
+    arrived = asyncio.Event()
+
+    def readable() -> None:
+        with contextlib.suppress(BlockingIOError):
+            got.extend(os.read(b, 65536))
+        if len(got) >= len(payload):
+            arrived.set()
+
+    loop = asyncio.get_running_loop()
+    loop.add_reader(b, readable)
+    try:
+        for i in range(0, len(payload), 256):  # in pieces a pty buffer takes
+            os.write(a, payload[i : i + 256])
+            await asyncio.sleep(0)
+        async with asyncio.timeout(5):
+            await arrived.wait()
+    finally:
+        loop.remove_reader(b)
+        os.close(a)
+        os.close(b)
+    return bytes(got)
+
+
+async def test_bit_errors_corrupt_the_line_while_set_and_only_then() -> None:
+    """`bit_error_rate` flips bits in what crosses (the soak's serial-noise fault); 0 is exact."""
+    payload = bytes(range(256)) * 8
+    async with PtyPair("noisy", seed=3) as cable:
+        for rate, exact in ((0.01, False), (0.0, True)):
+            cable.bit_error_rate = rate
+            before = cable.bits_flipped
+            got = await _through(cable, payload)
+            assert len(got) == len(payload)  # a flip changes a byte, never the length
+            assert (got == payload) is exact
+            assert (cable.bits_flipped > before) is not exact
+            wrong = sum(x != y for x, y in zip(got, payload, strict=True))
+            assert wrong <= cable.bits_flipped - before
