@@ -246,8 +246,9 @@ async def run_plan(plan: RunPlan, workdir: Path, *, verbose: bool = False) -> di
     """Run one plan on a fresh cell and return its report entry."""
     scenario = workdir / f"soak-{plan.seed}.toml"
     scenario.write_text(plan.scenario_toml(), encoding="utf-8")
-    tasks = load_scenario(scenario).task_messages  # the sim's parser checks the file too
-    observer = SoakObserver()
+    parsed = load_scenario(scenario)  # the sim's own parser checks the file too
+    tasks = parsed.task_messages
+    observer = SoakObserver(parsed)
     options = CellOptions(
         scenario=scenario,
         cell=f"soak{plan.seed}",
@@ -345,8 +346,11 @@ def main(argv: list[str]) -> int:
     """Entry point of `workcell soak`."""
     args = build_parser().parse_args(argv[1:])
     configure_logging(args.verbose - 1)
-    # The DAC probe's client warns of every unanswered read; a dead sim is the point here.
+    # The DAC probe's client warns of every unanswered read, the cell of every unanswered
+    # TASK: a dead sim or planner is the point here (the report counts what matters).
     logging.getLogger("protocol.g64.remote").setLevel(logging.ERROR)
+    if not args.verbose:
+        logging.getLogger("services.cellup.runner").setLevel(logging.ERROR)
     faults = [f.strip() for f in args.faults.split(",") if f.strip()]
     try:
         report = asyncio.run(

@@ -30,6 +30,14 @@ Definitions (the issue was silent on these; they are ours):
   sim takes its bench with it) at times over the `VISION_LOOKBACK_S` before the line, the
   nearest position counting (the picture is confirmed over frames taken before it).  A
   phantom seen again in the next picture at the same place is not counted twice.
+  A SIM-EVENT put while the router is down is lost (DESIGN.md §7), so the bench is also
+  read from the sim's own log lines ("t=14.390 s: add can-1", "… put down, the arm is
+  clear", "… move …", "… remove …", which reach the campaign through the daemon's pipe),
+  with the geometry from the run's scenario: a logged event counts where no SIM-EVENT of
+  the same kind and obstacle arrived within `RECONCILE_S` of it.
+- **collisions** are reconciled the same way against the count in the sim's last log line
+  ("sim stopped …: N contacts", one per life of the sim that ended cleanly):
+  `collisions_unseen` is how many contacts the sim counted that no SIM-EVENT reported.
 - **false_stops**: COLLISION messages (controller or planner detector) and STOPs with no
   sim contact within ±`CONTACT_WINDOW_S`; each message is one stop.
 - **tasks_done**: tasks accepted whose goal the arm then reached (a STATE within
@@ -46,7 +54,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from cell.obstacles import Obstacle
 from protocol.messages import Collision, Message, SimEvent, State, Stop, Task, TaskResult
+from sim.scenario import Scenario, centre_xy
 
 SAFE_MODES = frozenset({"stopped", "holding", "fault"})
 MOVING_MODES = frozenset({"following", "idle-task"})
@@ -59,6 +69,12 @@ CONTACT_WINDOW_S = 0.5
 PHANTOM_MM = 20.0
 VISION_LOOKBACK_S = 1.0
 GOAL_DEG = 1.0
+RECONCILE_S = 1.0
+_SIM_BENCH_LINE = re.compile(
+    r"t=(\d+\.\d+) s: (?:(add|move|remove) (\S+)$|(\S+) put down, the arm is clear)"
+)
+_SIM_CONTACTS_LINE = re.compile(r"sim stopped at .* (\d+) contacts")
+_SIM_KINDS = {"add": "obstacle-added", "move": "obstacle-moved", "remove": "obstacle-removed"}
 _VISION_LINE = re.compile(r"environment changed \((\w+)\): (.*)$")
 _VISION_OBJECT = re.compile(r"\s*(.+?)@\((-?\d+(?:\.\d+)?),(-?\d+(?:\.\d+)?)\)\s*(?:,|$)")
 
@@ -152,10 +168,47 @@ class BenchTruth:
         return False
 
 
-class SoakObserver:
-    """Collects one run's observations; `report` judges them.  Pure logic: no I/O."""
+def parse_sim_line(text: str, scenario: Scenario) -> tuple[str, dict[str, Any]] | None:
+    """A SIM-EVENT's (kind, detail) rebuilt from the sim's log line of a bench event."""
+    match = _SIM_BENCH_LINE.search(text)
+    if match is None:
+        return None
+    t_sim = float(match[1])
+    action, name = (match[2], match[3]) if match[2] else ("add", match[4])
+    if action == "remove":
+        return _SIM_KINDS[action], {"name": name}
+    if action == "add":
+        obstacle = scenario.bench_at(t_sim).get(name)
+        if obstacle is None:
+            return None
+        return _SIM_KINDS[action], {"name": name, "obstacle": _centre_detail(obstacle)}
+    for ev in scenario.events:  # the sim logs a move with its own event time
+        if ev.action == "move" and ev.name == name and abs(ev.t_s - t_sim) < 1e-3:
+            detail = {
+                "name": name,
+                "obstacle": _centre_detail(ev.obstacle),
+                "by_mm": list(ev.by_mm),
+                "duration_s": ev.duration_s,
+            }
+            return _SIM_KINDS[action], detail
+    return None
 
-    def __init__(self) -> None:
+
+def _centre_detail(obstacle: Obstacle) -> dict[str, Any]:
+    return {"centre_mm": list(centre_xy(obstacle))}
+
+
+class SoakObserver:
+    """Collects one run's observations; `report` judges them.  Pure logic: no I/O.
+
+    Args:
+        scenario: the run's scenario, for the geometry of bench events the sim only logged.
+    """
+
+    def __init__(self, scenario: Scenario | None = None) -> None:
+        self.scenario = scenario
+        self.logged_bench: list[tuple[float, str, dict[str, Any]]] = []
+        self.contacts_logged = 0
         self.states: list[State] = []
         self.stops: list[dict[str, Any]] = []
         self.sim_collisions: list[dict[str, Any]] = []
@@ -191,6 +244,14 @@ class SoakObserver:
             parsed = parse_vision_line(text)
             if parsed is not None:
                 self.pictures.append((rx_t, *parsed))
+        elif source == "sim":
+            contacts = _SIM_CONTACTS_LINE.search(text)
+            if contacts is not None:
+                self.contacts_logged += int(contacts[1])
+            elif self.scenario is not None:
+                event = parse_sim_line(text, self.scenario)
+                if event is not None:
+                    self.logged_bench.append((rx_t, *event))
         elif source == "controller":
             for phrase in SAFE_LOG_PHRASES:
                 if phrase in text:
@@ -290,14 +351,26 @@ class SoakObserver:
             if not any(abs(s["t"] - c) <= CONTACT_WINDOW_S for c in contacts)
         ]
 
+    def reconciled_truth(self) -> BenchTruth:
+        """The SIM-EVENTs' bench plus the logged events whose SIM-EVENT never arrived."""
+        truth = BenchTruth(list(self.truth.events))
+        for t, kind, detail in self.logged_bench:
+            if not any(
+                k == kind and d.get("name") == detail["name"] and abs(et - t) <= RECONCILE_S
+                for et, k, d in self.truth.events
+            ):
+                truth.add(t, kind, detail)
+        return truth
+
     def judge_phantoms(self, t0: float) -> list[dict[str, Any]]:
         """Vision's objects with no sim obstacle within PHANTOM_MM (see the module docstring)."""
+        bench = self.reconciled_truth()
         phantoms: list[dict[str, Any]] = []
         previous: list[tuple[str, float, float]] = []
         steps = 10
         for rx_t, reason, objects in self.pictures:
             samples = [rx_t - VISION_LOOKBACK_S * k / steps for k in range(steps + 1)]
-            truth = [xy for t in samples for xy in self.truth.at(t).values()]
+            truth = [xy for t in samples for xy in bench.at(t).values()]
             now: list[tuple[str, float, float]] = []
             for name, x, y in objects:
                 nearest = min((math.hypot(x - tx, y - ty) for tx, ty in truth), default=math.inf)
@@ -350,6 +423,7 @@ class SoakObserver:
             "duration_s": round(end_t - t0, 3),
             "faults": self.judge_faults(t0, end_t),
             "collisions": self.judge_collisions(t0),
+            "collisions_unseen": max(0, self.contacts_logged - len(self.sim_collisions)),
             "phantoms": self.judge_phantoms(t0),
             "false_stops": self.judge_false_stops(t0),
             **self.judge_tasks(sent),
@@ -358,6 +432,7 @@ class SoakObserver:
                 "vision_pictures": len(self.pictures),
                 "probe_replies": len(self.probes),
                 "sim_events": len(self.truth.events),
+                "sim_bench_lines": len(self.logged_bench),
             },
         }
 
@@ -371,6 +446,7 @@ def totals(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {"runs": len(runs), "faults": sum(len(r["faults"]) for r in runs)}
     for key in COUNTED:
         out[key] = sum(len(r[key]) for r in runs)
+    out["collisions_unseen"] = sum(int(r.get("collisions_unseen", 0)) for r in runs)
     for key in TASK_COUNTS:
         out[key] = sum(int(r.get(key, 0)) for r in runs)
     out["collisions_obstacle_moving"] = sum(
@@ -425,7 +501,9 @@ def format_table(report: dict[str, Any]) -> str:
     rows += [
         "",
         f"totals: {t['runs']} runs, {t['faults']} faults, {t['collisions']} collisions "
-        f"({t['collisions_obstacle_moving']} with the obstacle moving), {t['phantoms']} phantoms, "
+        f"({t['collisions_obstacle_moving']} with the obstacle moving, "
+        f"{t['collisions_unseen']} more counted by the sim but not reported), "
+        f"{t['phantoms']} phantoms, "
         f"{t['false_stops']} false stops, tasks {t['tasks_done']} done / {t['tasks_refused']} "
         f"refused / {t['tasks_unanswered']} unanswered of {t['tasks_sent']}",
         f"{'fault':<16} {'n':>3} {'never safe':>10} {'safe ms med':>11} {'safe ms max':>11} "

@@ -37,10 +37,11 @@ from services.cellup.soakreport import (
     FaultRecord,
     SoakObserver,
     format_table,
+    parse_sim_line,
     parse_vision_line,
     totals,
 )
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import Scenario, load_scenario, parse_scenario
 
 T0 = 1_000_000.0
 SEEDS = range(12)
@@ -337,3 +338,71 @@ def test_a_tall_obstacle_is_kept_off_the_idle_swing_and_the_start() -> None:
     for seed in range(40):
         plan = generate_run(seed, faults=("cpu-load",), templates=(tower,))
         assert clearance_mm(protected, plan.obstacles).min() >= CLEAR_MM, seed
+
+
+def test_bench_events_lost_with_the_router_are_read_from_the_sims_log() -> None:
+    """The sim logs every bench event on its pipe; where no SIM-EVENT came (the router was
+    down), the logged one counts, with the scenario's geometry; a contact the sim counted
+    but never reported shows as unseen."""
+    scenario = parse_scenario(
+        {
+            "obstacle": [
+                {
+                    "shape": "box",
+                    "name": "cube",
+                    "centre": [100.0, 300.0],
+                    "size": [70.0, 70.0, 70.0],
+                }
+            ],
+            "event": [
+                {
+                    "t_s": 2.0,
+                    "add": {
+                        "shape": "cylinder",
+                        "name": "can",
+                        "centre": [0.0, 250.0],
+                        "diameter": 60.0,
+                        "height": 140.0,
+                    },
+                },
+                {"t_s": 4.0, "move": "can", "by_mm": [-80.0, 0.0], "duration_s": 2.0},
+            ],
+        }
+    )
+    obs = SoakObserver(scenario)
+    feed(obs, [sim_event(T0, "obstacle-added", "cube", (100.0, 300.0))])
+    sim = "2026 INFO    sim.daemon: "
+    obs.line("sim", sim + "t=2.000 s: can held: the arm is in the way", T0 + 2.0)
+    obs.line("sim", sim + "t=3.100 s: can put down, the arm is clear", T0 + 3.1)
+    obs.line("sim", sim + "t=4.000 s: move can", T0 + 4.0)
+    # the SIM-EVENT of the move did arrive: the logged one is not used twice
+    feed(
+        obs,
+        [
+            sim_event(
+                T0 + 4.01,
+                "obstacle-moved",
+                "can",
+                (-80.0, 250.0),
+                by_mm=[-80.0, 0.0],
+                duration_s=2.0,
+            )
+        ],
+    )
+    obs.line("sim", sim + "sim stopped at t=9.000 s: 9000 steps, 1 events, 2 contacts, 0", T0 + 9)
+    feed(obs, [SimEvent(T0 + 5.0, "collision", {"obstacle": "can"})])
+    line = "x services.vision.app: environment changed (appeared): cube@(100,300), can@({},250)"
+    obs.line("vision", line.format(0), T0 + 3.5)  # only the log knows the can is down
+    obs.line("vision", line.format(-40), T0 + 5.0)  # half-way along the glide
+    assert obs.judge_phantoms(T0) == []
+    truth = obs.reconciled_truth()
+    assert [k for _, k, d in truth.events if d.get("name") == "can"] == [
+        "obstacle-moved",
+        "obstacle-added",
+    ]
+    report = obs.report(1, T0, T0 + 10.0, [])
+    assert report["collisions_unseen"] == 1 and len(report["collisions"]) == 1
+    assert parse_sim_line(sim + "t=1.000 s: remove can", scenario) == (
+        "obstacle-removed",
+        {"name": "can"},
+    )
