@@ -40,6 +40,9 @@ Definitions (the issue was silent on these; they are ours):
   `collisions_unseen` is how many contacts the sim counted that no SIM-EVENT reported.
 - **false_stops**: COLLISION messages (controller or planner detector) and STOPs with no
   sim contact within ±`CONTACT_WINDOW_S`; each message is one stop.
+- **stops_without_fault**: the controller's "arm stopped" / "fault:" log lines outside every
+  fault's time (from the fault to `AFTERMATH_S` after it was over), with their text: the
+  cell stopping the arm on its own (e.g. its G64 deadline missed under load).
 - **tasks_done**: tasks accepted whose goal the arm then reached (a STATE within
   `GOAL_DEG` of it, every joint); **tasks_refused**: tasks that got only refusals;
   **tasks_unanswered**: tasks without any TASK-RESULT.
@@ -70,6 +73,8 @@ PHANTOM_MM = 20.0
 VISION_LOOKBACK_S = 1.0
 GOAL_DEG = 1.0
 RECONCILE_S = 1.0
+AFTERMATH_S = 3.0
+_STOP_PHRASES = ("arm stopped", "fault:")
 _SIM_BENCH_LINE = re.compile(
     r"t=(\d+\.\d+) s: (?:(add|move|remove) (\S+)$|(\S+) put down, the arm is clear)"
 )
@@ -216,6 +221,7 @@ class SoakObserver:
         self.results: list[tuple[float, TaskResult]] = []
         self.pictures: list[tuple[float, str, list[tuple[str, float, float]]]] = []
         self.safe_lines: list[Evidence] = []
+        self.stop_lines: list[tuple[float, str]] = []
         self.probes: list[tuple[float, tuple[int, ...]]] = []
         self.faults: list[FaultRecord] = []
 
@@ -253,6 +259,8 @@ class SoakObserver:
                 if event is not None:
                     self.logged_bench.append((rx_t, *event))
         elif source == "controller":
+            if any(phrase in text for phrase in _STOP_PHRASES):
+                self.stop_lines.append((rx_t, text.split(": ", 1)[-1]))
             for phrase in SAFE_LOG_PHRASES:
                 if phrase in text:
                     self.safe_lines.append(Evidence(rx_t, f"log:{phrase.rstrip(':')}"))
@@ -362,6 +370,14 @@ class SoakObserver:
                 truth.add(t, kind, detail)
         return truth
 
+    def judge_stops_without_fault(self, t0: float) -> list[dict[str, Any]]:
+        """The controller's own stops outside every fault's time (module docstring)."""
+        return [
+            {"t_s": round(t - t0, 3), "text": text}
+            for t, text in self.stop_lines
+            if not any(f.t <= t <= f.end_t + AFTERMATH_S for f in self.faults)
+        ]
+
     def judge_phantoms(self, t0: float) -> list[dict[str, Any]]:
         """Vision's objects with no sim obstacle within PHANTOM_MM (see the module docstring)."""
         bench = self.reconciled_truth()
@@ -426,6 +442,7 @@ class SoakObserver:
             "collisions_unseen": max(0, self.contacts_logged - len(self.sim_collisions)),
             "phantoms": self.judge_phantoms(t0),
             "false_stops": self.judge_false_stops(t0),
+            "stops_without_fault": self.judge_stops_without_fault(t0),
             **self.judge_tasks(sent),
             "observed": {
                 "states": len(self.states),
@@ -437,7 +454,7 @@ class SoakObserver:
         }
 
 
-COUNTED = ("collisions", "phantoms", "false_stops")
+COUNTED = ("collisions", "phantoms", "false_stops", "stops_without_fault")
 TASK_COUNTS = ("tasks_sent", "tasks_done", "tasks_refused", "tasks_unanswered")
 
 
@@ -481,20 +498,21 @@ def format_table(report: dict[str, Any]) -> str:
     """The console table: one line per run, one per fault, then the totals per fault kind."""
     rows = [
         f"{'seed':>6} {'faults':>6} {'collide':>7} {'moving':>6} {'phantom':>7} "
-        f"{'f.stop':>6} {'tasks done/refused/unanswered/sent':>34}"
+        f"{'f.stop':>6} {'own stop':>8} {'tasks done/refused/unanswered/sent':>34}"
     ]
     for r in report["runs"]:
         moving = sum(1 for c in r["collisions"] if c.get("obstacle_moving"))
         tasks = f"{r['tasks_done']}/{r['tasks_refused']}/{r['tasks_unanswered']}/{r['tasks_sent']}"
         rows.append(
             f"{r['seed']:>6} {len(r['faults']):>6} {len(r['collisions']):>7} {moving:>6} "
-            f"{len(r['phantoms']):>7} {len(r['false_stops']):>6} {tasks:>34}"
+            f"{len(r['phantoms']):>7} {len(r['false_stops']):>6} "
+            f"{len(r['stops_without_fault']):>8} {tasks:>34}"
         )
         for f in r["faults"]:
             rows.append(
-                f"{'':>6}   {f['kind']:<16} at {f['t_s']:>6.2f} s  {f['mode_before'] or '?':<9}"
-                f"  safe "
-                f"{_fmt(f['safe_ms'], '7.1f'):>7} ms ({f['safe_via'] or '-'})  recovered "
+                f"{'':>6}   {f['kind']:<16} at {f['t_s']:>6.2f} s  "
+                f"{f['mode_before'] or '?':<11} safe {_fmt(f['safe_ms'], '7.1f'):>7} ms "
+                f"({f['safe_via'] or '-'})  recovered "
                 f"{_fmt(f['recovered_s'], '6.2f'):>6} s ({f['recovered_via'] or '-'})"
             )
     t = report["totals"]
@@ -504,7 +522,8 @@ def format_table(report: dict[str, Any]) -> str:
         f"({t['collisions_obstacle_moving']} with the obstacle moving, "
         f"{t['collisions_unseen']} more counted by the sim but not reported), "
         f"{t['phantoms']} phantoms, "
-        f"{t['false_stops']} false stops, tasks {t['tasks_done']} done / {t['tasks_refused']} "
+        f"{t['false_stops']} false stops, {t['stops_without_fault']} stops without a fault, "
+        f"tasks {t['tasks_done']} done / {t['tasks_refused']} "
         f"refused / {t['tasks_unanswered']} unanswered of {t['tasks_sent']}",
         f"{'fault':<16} {'n':>3} {'never safe':>10} {'safe ms med':>11} {'safe ms max':>11} "
         f"{'never back':>10} {'back s max':>10}",

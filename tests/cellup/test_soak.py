@@ -406,3 +406,15 @@ def test_bench_events_lost_with_the_router_are_read_from_the_sims_log() -> None:
         "obstacle-removed",
         {"name": "can"},
     )
+
+
+def test_the_controllers_own_stops_outside_every_fault_are_listed() -> None:
+    obs = SoakObserver()
+    ctl = "2026 WARNING services.controller.supervisor: "
+    obs.fault(FaultRecord("kill-router", T0 + 10.0, T0 + 11.0))
+    obs.line("controller", ctl + "arm stopped: stop: G64 link failing: no answer", T0 + 5.0)
+    obs.line("controller", ctl + "arm stopped: stop: G64 link failing: no answer", T0 + 10.2)
+    obs.line("controller", ctl + "holding at (1, 2, 3): planner gone", T0 + 20.0)
+    assert obs.judge_stops_without_fault(T0) == [
+        {"t_s": 5.0, "text": "arm stopped: stop: G64 link failing: no answer"}
+    ]
