@@ -13,8 +13,9 @@ Definitions (the issue was silent on these; they are ours):
   drive side, which is what counts when the controller is dead).  Resolution: STATE comes
   at 15 Hz (≤ 67 ms), the probe every `PROBE_PERIOD_S` (≤ 20 ms plus one bus trip), log
   lines within a few ms of being written.  The fault's time is the instant the campaign
-  sent the signal (or switched the noise on).  None = no such evidence before the next
-  fault or the end of the run: the fault was never made safe.
+  sent the signal (or switched the noise on).  None = no such evidence by `AFTERMATH_S`
+  after the fault was over (nor before the next fault or the end of the run): the fault
+  was never made safe (a later stop is another story: see `stops_without_fault`).
 - **recovered_s** = from the fault to the first sign of work after it was over (the
   daemon restarted, the sim resumed, the load or noise gone) and after the safe instant:
   a TASK-RESULT accepting a task, or a STATE in mode `following`/`idle-task` whose joint
@@ -312,7 +313,9 @@ class SoakObserver:
         out = []
         faults = sorted(self.faults, key=lambda f: f.t)
         for i, f in enumerate(faults):
-            window_end = faults[i + 1].t if i + 1 < len(faults) else end_t
+            window_end = min(f.end_t + AFTERMATH_S, end_t)
+            if i + 1 < len(faults):
+                window_end = min(window_end, faults[i + 1].t)
             safe = self._safe(f.t, window_end)
             back = self._working(max(f.end_t, safe.t if safe else f.t), end_t)
             before = [s for s in self.states if s.t < f.t]

@@ -418,3 +418,12 @@ def test_the_controllers_own_stops_outside_every_fault_are_listed() -> None:
     assert obs.judge_stops_without_fault(T0) == [
         {"t_s": 5.0, "text": "arm stopped: stop: G64 link failing: no answer"}
     ]
+
+
+def test_a_stop_long_after_a_short_fault_is_not_its_safe_state() -> None:
+    obs = SoakObserver()
+    feed(obs, moving_states(T0, T0 + 6.0))
+    feed(obs, [state(T0 + 6.0, "stopped")])
+    obs.fault(FaultRecord("g64-drop", T0 + 1.0, T0 + 1.2))
+    (fault,) = obs.judge_faults(T0, T0 + 10.0)
+    assert fault["safe_ms"] is None  # 4.8 s after the drop was over: not its doing
