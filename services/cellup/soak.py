@@ -123,9 +123,10 @@ async def _probe(cell: Cell, observer: SoakObserver) -> None:
     try:
         while True:
             started = time.monotonic()
+            sent_t = time.time()
             try:
                 dacs = await regmap.read(DAC_ADDRESSES)
-                observer.probe(time.time(), tuple(dacs))
+                observer.probe(sent_t, time.time(), tuple(dacs))
             except WorkcellError:  # the sim dead or stopped, the router gone: no reading
                 pass
             await asyncio.sleep(max(0.0, PROBE_PERIOD_S - (time.monotonic() - started)))

@@ -9,13 +9,16 @@ Definitions (the issue was silent on these; they are ours):
   a controller STATE (its own `t`) with mode `stopped`/`holding`/`fault` or all three DACs
   at 0x80; a controller log line saying so ("holding at", "arm stopped", "fault:", "DACs at
   zero drive"), timed when the campaign read it from the daemon's output pipe (it needs no
-  router); or the campaign's probe of the sim's register map reading all DACs at 0x80 (the
-  drive side, which is what counts when the controller is dead).  Resolution: STATE comes
-  at 15 Hz (≤ 67 ms), the probe every `PROBE_PERIOD_S` (≤ 20 ms plus one bus trip), log
-  lines within a few ms of being written.  The fault's time is the instant the campaign
-  sent the signal (or switched the noise on).  None = no such evidence by `AFTERMATH_S`
-  after the fault was over (nor before the next fault or the end of the run): the fault
-  was never made safe (a later stop is another story: see `stops_without_fault`).
+  router); or the campaign's probe of the sim's register map reading all DACs at 0x80 twice
+  in a row, asked after the fault (the drive side, which is what counts when the
+  controller is dead; one reading could be a blip of a servo at its target, and a reply
+  asked for before the fault says nothing of after), timed at the first one's answer.
+  Resolution: STATE comes at 15 Hz (≤ 67 ms), the probe every `PROBE_PERIOD_S` (≤ 20 ms
+  plus one bus trip; the two readings add one period), log lines within a few ms.  The
+  fault's time is the instant the campaign sent the signal (or switched the noise on).
+  None = no such evidence by `AFTERMATH_S` after the fault was over (nor before the next
+  fault or the end of the run): the fault was never made safe (a later stop is another
+  story: see `stops_without_fault`).
 - **recovered_s** = from the fault to the first sign of work after it was over (the
   daemon restarted, the sim resumed, the load or noise gone) and after the safe instant:
   a TASK-RESULT accepting a task, or a STATE in mode `following`/`idle-task` whose joint
@@ -223,7 +226,7 @@ class SoakObserver:
         self.pictures: list[tuple[float, str, list[tuple[str, float, float]]]] = []
         self.safe_lines: list[Evidence] = []
         self.stop_lines: list[tuple[float, str]] = []
-        self.probes: list[tuple[float, tuple[int, ...]]] = []
+        self.probes: list[tuple[float, float, tuple[int, ...]]] = []
         self.faults: list[FaultRecord] = []
 
     # -- feeding ------------------------------------------------------------------------
@@ -267,9 +270,10 @@ class SoakObserver:
                     self.safe_lines.append(Evidence(rx_t, f"log:{phrase.rstrip(':')}"))
                     break
 
-    def probe(self, t: float, dacs: Sequence[int]) -> None:
-        """The sim's DACs as the campaign's register-map probe read them at `t`."""
-        self.probes.append((t, tuple(dacs)))
+    def probe(self, sent_t: float, got_t: float, dacs: Sequence[int]) -> None:
+        """The sim's DACs as the campaign's probe read them: asked at `sent_t`, answered by
+        `got_t` (the reading was taken somewhere in between)."""
+        self.probes.append((sent_t, got_t, tuple(dacs)))
 
     def fault(self, record: FaultRecord) -> None:
         """A fault the campaign injected; a killed sim takes its bench with it."""
@@ -285,11 +289,11 @@ class SoakObserver:
                 found.append(Evidence(s.t, f"state:{s.mode if s.mode in SAFE_MODES else 'dacs'}"))
                 break
         found += [e for e in self.safe_lines if after_t <= e.t <= until_t][:1]
-        found += [
-            Evidence(t, "probe:dacs")
-            for t, dacs in self.probes
-            if after_t <= t <= until_t and dacs == ZERO_DRIVE
-        ][:1]
+        readings = [(sent, got, dacs) for sent, got, dacs in self.probes if sent >= after_t]
+        for (_, got, dacs), (_, _, following) in zip(readings, readings[1:], strict=False):
+            if got <= until_t and dacs == ZERO_DRIVE == following:
+                found.append(Evidence(got, "probe:dacs"))
+                break
         return min(found, key=lambda e: e.t, default=None)
 
     def _working(self, after_t: float, until_t: float) -> Evidence | None:

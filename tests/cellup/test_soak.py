@@ -188,15 +188,19 @@ def test_zero_drive_from_the_sim_probe_or_the_controller_log_counts_as_safe() ->
     obs = SoakObserver()
     feed(obs, moving_states(T0, T0 + 3.0))
     obs.fault(FaultRecord("kill-controller", T0 + 1.0, T0 + 2.0))
-    for k in range(100):  # the probe: DACs frozen at drive, then at 0x80 from 1.5 s
+    # the probe: a reply asked before the fault; then the DACs frozen at drive with one
+    # blip at 0x80 (not a state), then at 0x80 from 1.5 s
+    obs.probe(T0 + 0.99, T0 + 1.001, (0x80, 0x80, 0x80))
+    for k in range(100):
         t = T0 + 1.0 + 0.02 * k
-        obs.probe(t, (0x80, 0x80, 0x80) if t >= T0 + 1.5 else (200, 90, 128))
+        zero = t >= T0 + 1.5 or abs(t - (T0 + 1.2)) < 0.001
+        obs.probe(t, t + 0.002, (0x80, 0x80, 0x80) if zero else (200, 90, 128))
     (fault,) = obs.judge_faults(T0, T0 + 3.0)
     assert fault["safe_via"] == "probe:dacs"
-    assert fault["safe_ms"] == pytest.approx(500.0, abs=0.1)
-    obs.line("controller", "2026 WARNING services.controller.supervisor: arm stopped: x", T0 + 1.2)
+    assert fault["safe_ms"] == pytest.approx(502.0, abs=0.1)
+    obs.line("controller", "2026 WARNING services.controller.supervisor: arm stopped: x", T0 + 1.3)
     (fault,) = obs.judge_faults(T0, T0 + 3.0)
-    assert (fault["safe_via"], fault["safe_ms"]) == ("log:arm stopped", pytest.approx(200.0))
+    assert (fault["safe_via"], fault["safe_ms"]) == ("log:arm stopped", pytest.approx(300.0))
 
 
 def test_a_fault_never_made_safe_has_no_safe_ms_and_its_window_ends_at_the_next_fault() -> None:
