@@ -3,9 +3,21 @@
 Zenoh calls our callbacks on its own threads.  They never block and never call
 zenoh: they copy the payload and hop to the loop with `call_soon_threadsafe`
 into a bounded `Channel` (drop policy counted in `stats`); that keeps order
-(DESIGN.md §7).  Publishers use CongestionControl.BLOCK so commands are not lost
-silently under back-pressure; on loopback the put returns in microseconds.
-Sessions are closed in `close()` — an unclosed session hangs the interpreter.
+(DESIGN.md §7).  Sessions are closed in `close()` — an unclosed session hangs the
+interpreter.
+
+Sends never block the event loop (the servo loop runs on it).  How a put behaves
+under back-pressure depends on what it carries (`send_policy`):
+
+* telemetry and real-time traffic — FRAME, STATE, MOTOR-CURRENTS, G64-REQUEST,
+  G64-REPLY — use CongestionControl.DROP and are put from the loop thread, where a
+  dropping put returns at once: a late camera frame or bus cycle is worth less than
+  none (a lost G64 cycle is a missed cycle to the controller; a stale one would apply
+  old drive);  G64 cycles also go at REAL_TIME priority, ahead of bulk transfers;
+* commands and transfers use CongestionControl.BLOCK, so they are not lost under
+  back-pressure, and are put from one sender thread (which keeps their order) with a
+  deadline (`command_timeout_s`): past it the send fails with LinkTimeout instead of
+  stalling every task of the daemon.
 """
 
 from __future__ import annotations
@@ -14,18 +26,48 @@ import asyncio
 import json
 import logging
 from collections.abc import AsyncIterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from typing import cast
 
 import zenoh
 
-from protocol.errors import LinkClosed, TransportError
+from protocol.codes import Code
+from protocol.errors import LinkClosed, LinkTimeout, TransportError
 from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
 from protocol.transport.channel import Channel
 
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
+
+COMMAND_TIMEOUT_S = 2.0
+"""Deadline of a blocking (command) put under back-pressure."""
+
+DROPPABLE: frozenset[Code] = frozenset(
+    {Code.FRAME, Code.STATE, Code.MOTOR_CURRENTS, Code.G64_REQUEST, Code.G64_REPLY}
+)
+"""Messages better lost than late: put with CongestionControl.DROP."""
+
+
+@dataclass(frozen=True, slots=True)
+class SendPolicy:
+    """How the puts on one key behave under back-pressure."""
+
+    droppable: bool
+    priority: zenoh.Priority
+
+
+def send_policy(key: str) -> SendPolicy:
+    """The policy for a `workcell/<cell>/<from>/<to>/<message>` key (others: a command)."""
+    try:
+        code = Code(key.rsplit("/", 1)[-1])
+    except ValueError:
+        return SendPolicy(False, zenoh.Priority.DEFAULT)
+    if code in (Code.G64_REQUEST, Code.G64_REPLY):
+        return SendPolicy(True, zenoh.Priority.REAL_TIME)
+    return SendPolicy(code in DROPPABLE, zenoh.Priority.DEFAULT)
 
 
 class ZenohTransport(Transport):
@@ -38,6 +80,7 @@ class ZenohTransport(Transport):
         lease_s: link lease: how soon a hung peer's liveliness token expires (zenoh default 10 s).
         options: further zenoh config as {json5 path: value},
             e.g. {"transport/auth/usrpwd/user": "vision"}.
+        command_timeout_s: deadline of a blocking (command) put under back-pressure.
     """
 
     def __init__(
@@ -48,6 +91,7 @@ class ZenohTransport(Transport):
         *,
         lease_s: float | None = None,
         options: Mapping[str, object] | None = None,
+        command_timeout_s: float = COMMAND_TIMEOUT_S,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"zenoh mode must be one of {MODES}, got {mode!r}")
@@ -58,13 +102,15 @@ class ZenohTransport(Transport):
         self.listen = tuple(listen)
         self.lease_s = lease_s
         self.options = dict(options or {})
+        self.command_timeout_s = command_timeout_s
         query = "&".join(
             [f"mode={mode}", *(f"connect={e}" for e in connect), *(f"listen={e}" for e in listen)]
         )
         self.url = f"zenoh:?{query}"
         self.stats = TransportStats()
         self._session: zenoh.Session | None = None
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[str, tuple[zenoh.Publisher, SendPolicy]] = {}
+        self._sender: ThreadPoolExecutor | None = None
         self._channels: set[Channel[Sample] | Channel[tuple[str, bool]]] = set()
 
     def config(self) -> zenoh.Config:
@@ -105,27 +151,53 @@ class ZenohTransport(Transport):
         session, self._session = self._session, None
         if session is None:
             return
+        sender, self._sender = self._sender, None
+        if sender is not None:  # let queued commands go out (each bounded by zenoh itself)
+            await asyncio.to_thread(sender.shutdown, wait=True)
         publishers, self._publishers = self._publishers, {}
-        for publisher in publishers.values():
+        for publisher, _ in publishers.values():
             publisher.undeclare()  # type: ignore[no-untyped-call]
         await asyncio.to_thread(session.close)
         for channel in self._channels:  # end every iteration still waiting on this session
             channel.close()
         log.info("zenoh session closed (%s)", self.url)
 
-    def _publisher(self, key: str) -> zenoh.Publisher:
-        publisher = self._publishers.get(key)
-        if publisher is None:
-            publisher = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
+    def _publisher(self, key: str) -> tuple[zenoh.Publisher, SendPolicy]:
+        """The key's publisher, declared once (on the loop thread) with the key's policy."""
+        entry = self._publishers.get(key)
+        if entry is None:
+            policy = send_policy(key)
+            congestion = (
+                zenoh.CongestionControl.DROP if policy.droppable else zenoh.CongestionControl.BLOCK
             )
-            self._publishers[key] = publisher
-        return publisher
+            publisher = self.session.declare_publisher(
+                key,
+                congestion_control=congestion,
+                priority=policy.priority,
+                express=policy.priority == zenoh.Priority.REAL_TIME,
+            )
+            entry = self._publishers[key] = (publisher, policy)
+        return entry
 
     async def publish(self, key: str, payload: bytes) -> None:
-        """Put one payload; publishers are declared once per key and reused."""
+        """Put one payload without blocking the loop (see the module docstring).
+
+        Raises:
+            LinkTimeout: a command could not be queued within `command_timeout_s`.
+            TransportError: zenoh refused the put.
+        """
+        publisher, policy = self._publisher(key)
         try:
-            self._publisher(key).put(payload)
+            if policy.droppable:
+                publisher.put(payload)
+            else:
+                if self._sender is None:
+                    self._sender = ThreadPoolExecutor(1, thread_name_prefix="zenoh-send")
+                put = asyncio.wrap_future(self._sender.submit(publisher.put, payload))
+                async with asyncio.timeout(self.command_timeout_s):
+                    await asyncio.shield(put)
+        except TimeoutError:
+            raise LinkTimeout(f"{self.url}: put on {key}", self.command_timeout_s) from None
         except zenoh.ZError as err:
             raise TransportError(f"{self.url}: put on {key} failed: {err}") from err
         self.stats.sent += 1
@@ -133,7 +205,7 @@ class ZenohTransport(Transport):
     async def matched(self, key: str) -> bool:
         """True once a subscriber matching `key` is known to this session (routes propagated)."""
         # The stubs say bool; the object is a MatchingStatus, always truthy (STYLE.md).
-        status = cast(zenoh.MatchingStatus, self._publisher(key).matching_status)
+        status = cast(zenoh.MatchingStatus, self._publisher(key)[0].matching_status)
         return bool(status.matching)
 
     @asynccontextmanager

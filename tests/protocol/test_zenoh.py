@@ -7,6 +7,7 @@ import asyncio
 import json
 import os
 import signal
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -15,13 +16,13 @@ import pytest
 
 from protocol.bus import Bus
 from protocol.codes import Code
-from protocol.errors import LinkClosed
-from protocol.messages import CONTENT_BLOCKED, AllClear, Frame, Stop
+from protocol.errors import LinkClosed, LinkTimeout
+from protocol.messages import CONTENT_BLOCKED, AllClear, Frame, State, Stop
 from protocol.runtime import Shutdown, add_bus_arguments, open_bus, wait_for_signals
 from protocol.transfer import TransferReceiver, decode_blocked, encode_blocked
 from protocol.transport import open_transport
 from protocol.transport.base import open_retrying
-from protocol.transport.zenoh import ZenohTransport
+from protocol.transport.zenoh import ZenohTransport, send_policy
 
 TIMEOUT_S = 5.0
 
@@ -185,3 +186,62 @@ async def test_closing_the_session_ends_a_subscription(tcp_port: int) -> None:
             await t.close()
             async with asyncio.timeout(TIMEOUT_S):
                 assert [e async for e in inbox] == []
+
+
+def test_send_policy_drops_telemetry_and_late_bus_cycles_and_blocks_commands() -> None:
+    import zenoh
+
+    assert send_policy("workcell/c/sim/vision/frame").droppable
+    assert send_policy("workcell/c/controller/planner/state").droppable
+    g64 = send_policy("workcell/c/controller/sim/g64-request")
+    assert g64.droppable and g64.priority == zenoh.Priority.REAL_TIME
+    assert not send_policy("workcell/c/planner/controller/stop").droppable
+    assert not send_policy("workcell/c/vision/planner/blocked").droppable
+    assert not send_policy("not/a/workcell/key").droppable
+
+
+async def test_a_stalled_command_put_times_out_without_stalling_the_loop(tcp_port: int) -> None:
+    """Back-pressure on a command is a LinkTimeout after the deadline; telemetry and the
+    event loop go on meanwhile (the sender thread is held up here the way a full zenoh
+    queue would hold up a blocking put)."""
+    release = threading.Event()
+    async with router(tcp_port), client(tcp_port) as a, client(tcp_port) as b:
+        a.command_timeout_s = 0.3
+        sender, receiver = Bus(a, party="planner"), Bus(b, party="controller")
+        async with receiver.subscribe(Code.STOP, Code.STATE, sender="*") as inbox:
+            await sender.wait_matched("controller", Code.STOP, TIMEOUT_S)
+            await sender.send("controller", Stop("first"))
+            assert a._sender is not None
+            a._sender.submit(release.wait, TIMEOUT_S)  # the sender thread is now stuck
+            ticks = 0
+
+            async def ticker() -> None:
+                nonlocal ticks
+                while True:
+                    await asyncio.sleep(0.01)
+                    ticks += 1
+
+            async with asyncio.TaskGroup() as tg:
+                task = tg.create_task(ticker())
+                with pytest.raises(LinkTimeout):
+                    await sender.send("controller", Stop("stuck"))
+                await sender.send("controller", _state())  # telemetry does not wait
+                task.cancel()
+            assert ticks >= 5  # the loop ran while the command waited
+            release.set()
+            async with asyncio.timeout(TIMEOUT_S):
+                got = [(await anext(inbox)).message for _ in range(3)]
+            assert [type(m).__name__ for m in got].count("Stop") == 2
+            assert any(type(m).__name__ == "State" for m in got)
+
+
+def _state() -> State:
+    return State(
+        t=0.0,
+        q_deg=(0.0, 0.0, 180.0),
+        target_deg=(0.0, 0.0, 180.0),
+        dacs=(128, 128, 128),
+        mode="idle",
+        path_id=0,
+        move=0,
+    )
