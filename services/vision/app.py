@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 
 PLANNER = "planner"
 CONTROLLER = "controller"
+POSE_UNKNOWN: frozenset[str] = frozenset({ArmMode.CALIBRATING, ArmMode.FAULT})
+"""STATE modes whose angles do not say where the arm is."""
 
 
 def build_core(cfg: VisionConfig) -> VisionCore:
@@ -193,9 +195,13 @@ class VisionApp:
                     self.on_state(env.message)
 
     def on_state(self, msg: State) -> None:
-        """Place the arm's mask; not while calibrating, whose angles are uncalibrated (a
-        mask there would hide the wrong pixels and leave the arm's own in the memory)."""
-        if msg.mode != ArmMode.CALIBRATING:
+        """Place the arm's mask; while the controller calibrates (its angles are not yet
+        calibrated) or is at fault (its encoders are implausible) the arm could be anywhere,
+        so the whole picture is held instead (a mask at the wrong place would leave the
+        arm's own pixels in the memory: a phantom obstacle)."""
+        if msg.mode in POSE_UNKNOWN:
+            self.core.arm_pose_unknown(time.monotonic())
+        else:
             self.core.arm_state(msg.q_deg, time.monotonic())
 
     async def serve(self) -> None:

@@ -123,6 +123,10 @@ class VisionCore:
         # assignment: the loop writes them while a worker thread reads them.
         self._arm_reports: tuple[tuple[float, npt.NDArray[np.float64]], ...] = ()
         self._arm_entering = False
+        # the last configuration ever reported (None: no arm reported yet), and when the
+        # controller last said it cannot tell where the arm is
+        self._arm_last_q: npt.NDArray[np.float64] | None = None
+        self._pose_unknown_s = -np.inf
         if reference is not None:
             self._set_reference(reference)
 
@@ -143,19 +147,34 @@ class VisionCore:
         self.arm_state(q_deg, now_s)
 
     def robot_leaving(self) -> None:
-        """ROBOT-LEAVING: the arm has gone; the picture is live everywhere again."""
+        """ROBOT-LEAVING: the arm has gone; the picture is live everywhere again (even if its
+        telemetry then stops: the controller said the arm is clear of the field)."""
         self._arm_entering = False
+        self._arm_last_q = None
 
     def arm_state(self, q_deg: Sequence[float], now_s: float) -> None:
         """The arm's configuration from the controller's State message (time.monotonic())."""
         q = np.asarray(q_deg, dtype=np.float64).reshape(3)
         self._arm_reports = ((now_s, q), *self._arm_reports[:1])
+        self._arm_last_q = q
+
+    def arm_pose_unknown(self, now_s: float) -> None:
+        """The controller cannot say where the arm is (it calibrates, or its encoders are
+        implausible): the whole picture is held while it keeps saying so."""
+        self._pose_unknown_s = now_s
+        self._arm_reports = ()
 
     def arm_mask(self, now_s: float) -> Mask | None:
         """Pixels to hold from memory now: the arm's silhouette, everything, or None.
 
         The arm moves between State messages and frames, so the silhouette covers the last
-        two reported configurations and the next one extrapolated from them.
+        two reported configurations and the next one extrapolated from them.  Without a
+        fresh configuration the picture cannot tell the arm from an obstacle, so all of it
+        is held (a change is seen late, never invented) while: the controller said the arm
+        is entering, or that it cannot tell where the arm is, or the last configuration it
+        reported put the arm over the camera's field (its telemetry stopped with the arm
+        in view).  Only an arm never reported, or last reported clear of the field, leaves
+        the picture live.
         """
         stale_s = self.cfg.events.state_stale_s
         fresh = [q for t, q in self._arm_reports if now_s - t <= stale_s]
@@ -164,7 +183,11 @@ class VisionCore:
             configs = np.stack([q, fresh[1], 2.0 * q - fresh[1]]) if len(fresh) == 2 else q
             hidden = self.masker.mask(configs)
             return hidden if hidden.any() else None
-        if self._arm_entering:
+        unknown = now_s - self._pose_unknown_s <= stale_s
+        last_in_view = self._arm_last_q is not None and bool(
+            self.masker.mask(self._arm_last_q).any()
+        )
+        if self._arm_entering or unknown or last_in_view:
             return np.ones_like(self._memory)
         return None
 

@@ -172,9 +172,10 @@ async def test_what_could_not_be_sent_goes_with_the_next_frame() -> None:
             assert env.message.frame_t == 10.0
 
 
-def test_state_while_calibrating_gives_no_arm_mask() -> None:
+def test_state_while_calibrating_holds_the_whole_picture() -> None:
     """The angles of a calibrating controller are uncalibrated: vision must not mask (and
-    so remember) the wrong pixels; the first calibrated State gives the mask."""
+    so remember) the wrong pixels, nor take the arm for an obstacle, so it holds the whole
+    picture; the first calibrated State gives the arm's mask."""
     vision = Bus(MemoryTransport("vision-state-test"), party="vision")
     app = VisionApp(
         FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
@@ -182,6 +183,8 @@ def test_state_while_calibrating_gives_no_arm_mask() -> None:
     calibrating = State(0.0, ARM, ARM, (128, 128, 128), ArmMode.CALIBRATING, 0, 0)
     for _ in range(3):
         app.on_state(calibrating)
-    assert app.core.arm_mask(now_s=time.monotonic()) is None
+    held = app.core.arm_mask(now_s=time.monotonic())
+    assert held is not None and held.all()
     app.on_state(dataclasses.replace(calibrating, mode=ArmMode.FOLLOWING))
-    assert app.core.arm_mask(now_s=time.monotonic()) is not None
+    mask = app.core.arm_mask(now_s=time.monotonic())
+    assert mask is not None and mask.any() and not mask.all()

@@ -86,6 +86,52 @@ def test_robot_entering_without_state_freezes_the_picture(
     assert after[-1].change is not None and after[-1].change.frame_t == 20.0
 
 
+def test_telemetry_lost_with_the_arm_in_view_holds_the_picture(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    """STATE stops while the arm is over the bench (a lagging or dead controller link): the
+    arm's own pixels must not become an obstacle (a phantom, seen in whole-cell runs); the
+    picture is held until a fresh configuration places the mask again."""
+    core = calibrated_core(cfg, camera)
+    feed(core, camera, [], 1, t0=0.0)
+    core.arm_state(ARM_OVER_CAN, now_s=-10.0)  # the last report, long stale at now_s = 0
+    held = feed(core, camera, [], 6, t0=10.0, q_deg=ARM_OVER_CAN)
+    assert all(r.change is None and not r.detections for r in held)
+    core.arm_state(ARM_OVER_CAN, now_s=0.0)  # telemetry is back: the mask, and a live picture
+    live = feed(core, camera, [BOX], cfg.events.debounce_frames, t0=20.0, q_deg=ARM_OVER_CAN)
+    assert live[-1].change is not None
+    assert [d.name for d in live[-1].change.detections] == ["matchbox flat"]
+
+
+def test_telemetry_lost_with_the_arm_clear_of_the_field_leaves_the_picture_live(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    core = calibrated_core(cfg, camera)
+    park = (0.0, 0.0, 180.0)
+    assert not core.masker.mask(park).any(), "park must be outside the camera's field"
+    core.arm_state(park, now_s=-10.0)
+    seen = feed(core, camera, [CAN], cfg.events.debounce_frames, t0=10.0, q_deg=park)
+    assert seen[-1].change is not None and seen[-1].change.reason == "appeared"
+
+
+def test_an_arm_of_unknown_pose_is_never_taken_for_an_obstacle(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    """While the controller calibrates its angles say nothing: the arm, moving through the
+    field, must not be reported; once calibrated telemetry comes the picture is live again
+    around the masked arm and nothing of the arm is left in it."""
+    core = calibrated_core(cfg, camera)
+    feed(core, camera, [], 1, t0=0.0)
+    sweep = [(b, 15.0, 150.0) for b in np.linspace(40.0, 120.0, 9)]
+    for i, q in enumerate(sweep):
+        core.arm_pose_unknown(now_s=0.0)
+        (result,) = feed(core, camera, [], 1, t0=10.0 + i, q_deg=q)
+        assert result.change is None and not result.detections
+    core.arm_state(sweep[-1], now_s=0.0)
+    after = feed(core, camera, [], 4, t0=30.0, q_deg=sweep[-1])
+    assert all(r.change is None and not r.detections for r in after)
+
+
 def test_bad_frames_change_nothing(cfg: VisionConfig, camera: Camera) -> None:
     core = calibrated_core(cfg, camera)
     feed(core, camera, [CAN], 1, t0=0.0)
