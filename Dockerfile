@@ -13,11 +13,13 @@ COPY cell ./cell
 COPY protocol ./protocol
 COPY services ./services
 COPY sim ./sim
-RUN pip install --no-cache-dir .
-# Compile the C-space kernel (numba) once into the image's cache, not at each daemon's start.
+# Install, then drop the source copies: the daemons import the installed package, and numba's
+# cache is keyed by the compiled file's path, so the kernel must be compiled from there too.
+RUN pip install --no-cache-dir . && rm -rf cell protocol services sim
+# Compile the C-space kernel (numba) once into the image's cache, not at each daemon's start
+# (run from / so that the installed package, not a source tree, is what gets imported).
 ENV NUMBA_CACHE_DIR=/workcell/.numba-cache
-RUN python -c "from cell.cspace import blocked_units; from cell.obstacles import Cylinder; \
-    blocked_units([Cylinder((0.0, 310.0), 60.0, 140.0)])"
+RUN cd / && python -c "from cell.cspace import warm_up; print(f'kernel compiled in {warm_up():.0f} s')"
 COPY scenarios ./scenarios
 COPY scenes ./scenes
 

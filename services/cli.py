@@ -3,12 +3,24 @@
 A command module exposes `main(argv: list[str]) -> int` and builds its own argparse
 parser with `prog="workcell COMMAND"`.  Modules are imported only when their command runs,
 so `workcell --help` is instant and a broken optional part cannot break the rest.
+
+A bad invocation or a failure the user can act on (a malformed option, an unreadable file,
+a link that will not open: ValueError, OSError, WorkcellError, alone or in an exception
+group) is one line on stderr and exit status 1, not a traceback; `WORKCELL_TRACEBACK=1` shows
+the traceback.  Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+from importlib.metadata import PackageNotFoundError, version
+
+from protocol.errors import WorkcellError
+
+USER_ERRORS = (ValueError, OSError, WorkcellError)
+"""What a user's input or environment can cause: reported in one line."""
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.cellup.cli", "run the whole cell: router, sim, vision, planner, controller"),
@@ -32,9 +44,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def _usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: workcell COMMAND [ARGS...]", "", "commands:"]
+    lines = ["usage: workcell [--version] COMMAND [ARGS...]", "", "commands:"]
     lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    lines += ["", "`workcell help COMMAND` (or `workcell COMMAND --help`) describes one command."]
     return "\n".join(lines)
+
+
+def package_version() -> str:
+    """The installed distribution's version ("unknown" when run from a bare source tree)."""
+    try:
+        return version("workcell")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _user_error(err: BaseException) -> BaseException | None:
+    """The first user-caused error in `err` (or in its exception group), else None."""
+    if isinstance(err, BaseExceptionGroup):
+        found = [_user_error(e) for e in err.exceptions]
+        return next((e for e in found if e is not None), None)
+    return err if isinstance(err, USER_ERRORS) else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,12 +72,27 @@ def main(argv: list[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
         return 0
+    if args[0] in ("-V", "--version"):
+        print(f"workcell {package_version()}")
+        return 0
+    if args[0] == "help":
+        if len(args) == 1:
+            print(_usage())
+            return 0
+        args = [args[1], "--help"]
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         print(f"workcell: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    code: int = module.main([name, *rest])
+    try:
+        code: int = module.main([name, *rest])
+    except BaseException as err:
+        user = _user_error(err)
+        if user is None or os.environ.get("WORKCELL_TRACEBACK"):
+            raise
+        print(f"workcell {name}: {user}", file=sys.stderr)
+        return 1
     return code
 
 

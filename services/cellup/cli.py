@@ -32,6 +32,14 @@ def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
     return load_scenario(path).task_messages
 
 
+def tcp_port(text: str) -> int:
+    """An argparse type: a TCP port number, 0 (pick a free one) to 65535."""
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
+    return port
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell up` options."""
     parser = argparse.ArgumentParser(prog="workcell up", description=__doc__.split("\n\n")[0])
@@ -54,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cell", default="rm501", help="the <cell> part of every key (default rm501)"
     )
     parser.add_argument(
-        "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
+        "--port", type=tcp_port, default=0, help="router port on 127.0.0.1 (default: a free one)"
     )
     parser.add_argument(
         "--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)"
