@@ -20,6 +20,7 @@ from pathlib import Path
 
 from protocol.messages import Task
 from protocol.runtime import Shutdown, configure_logging, wait_for_signals
+from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions, default_scenario
 
 log = logging.getLogger(__name__)
@@ -98,7 +99,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
     )
-    cell = Cell(options)
+    cell = Cell(options, Console(markers=args.verbose > 0))
     try:
         # Signals are watched from the very start, so a SIGTERM while the daemons are still
         # starting stops them too (the Cell's exit stops whatever it had started).

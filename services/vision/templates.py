@@ -223,7 +223,7 @@ class Recogniser:
         model = self.model(region, match)
         if match.template is None or _holds(model, region):
             return match, model
-        log.info(
+        log.debug(  # per frame: DEBUG, or the console floods while an unknown object stays
             "%s matched at %.1f %% but its outline does not fit the region: unknown",
             match.name,
             100.0 * match.error,

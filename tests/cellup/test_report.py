@@ -162,6 +162,32 @@ def test_console_prints_events_and_summarises_streams() -> None:
     )
 
 
+def test_console_counts_move_markers_unless_asked_to_show_them() -> None:
+    marker = NewDemand(1, 0, MoveFlags.VITAL, (10.0, 0.0, 170.0), 1.0)
+    quiet_out, loud_out = io.StringIO(), io.StringIO()
+    quiet, loud = Console(quiet_out), Console(loud_out, markers=True)
+    for console in (quiet, loud):
+        for _ in range(4):
+            console.event(k("controller", "planner", Code.NEW_DEMAND), marker)
+    assert "new-demand" not in quiet_out.getvalue() and quiet.summarised["new-demand"] == 4
+    assert loud_out.getvalue().count("new-demand") == 1  # the same line thrice more: counted
+    quiet.status({"planner"})
+    assert "new-demand" in quiet_out.getvalue().splitlines()[-1]
+
+
+def test_console_collapses_a_daemon_line_repeated_word_for_word() -> None:
+    out = io.StringIO()
+    console = Console(out)
+    for ms in range(25):
+        console.line("vision", f"2026-12-16 17:27:31,{ms:03d} INFO    x: the same thing")
+    console.line("vision", "2026-12-16 17:27:32,000 INFO    x: something else")
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 3
+    assert "the same thing" in lines[0]
+    assert "repeated 24 more times" in lines[1]
+    assert "something else" in lines[2]
+
+
 def test_a_restarted_planner_reusing_a_path_id_is_a_new_move() -> None:
     rec = Recorder()
     flags = MoveFlags.VITAL
