@@ -34,8 +34,10 @@ def sampled_clearance_mm(
 ) -> FloatArray:
     """Clearance of configurations (n, 3) from points along the links. Shape (n,)."""
     pts = link_points(q_deg, per_link=per_link)  # origin .. elbow .. fore-tip
+    # The elbow ends both capsules: it carries the larger radius (the upper arm's end cap).
+    elbow_mm = max(model.upper_arm_radius_mm, model.forearm_radius_mm)
     radii = np.array(
-        [model.upper_arm_radius_mm] * per_link + [model.forearm_radius_mm] * (per_link + 1)
+        [model.upper_arm_radius_mm] * per_link + [elbow_mm] + [model.forearm_radius_mm] * per_link
     )
     out = np.full(pts.shape[0], np.inf)
     for o in obstacles:
