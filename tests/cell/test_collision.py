@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import fcl
 import numpy as np
 import pytest
 
@@ -18,6 +17,8 @@ from cell.collision import (
 from cell.obstacles import Box, Cylinder, Obstacle, Polyhedron, Slice, Sphere
 from cell.reference import rotation_z_to
 from cell.robot import BENCH_Z_MM, LOWER_DEG, UPPER_DEG, RobotModel, elbow_and_foretip
+
+fcl = pytest.importorskip("fcl", reason="python-fcl (the bench extra) is the reference here")
 
 MODEL = RobotModel()
 

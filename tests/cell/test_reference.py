@@ -1,12 +1,14 @@
-"""The brute-force reference itself: its sampled clearance agrees with the exact capsules."""
+"""The brute-force reference itself: its sampled clearance agrees with the exact capsules
+of `cell.collision` and with python-fcl's (an implementation independent of the project)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cell.collision import clearance_mm
 from cell.obstacles import Sphere
-from cell.reference import POINTS_PER_LINK, sampled_clearance_mm
+from cell.reference import POINTS_PER_LINK, rotation_z_to, sampled_clearance_mm
 from cell.robot import DEFAULT_MODEL, LOWER_DEG, UPPER_DEG, elbow_and_foretip
 
 SAMPLING_SLACK_MM = 1.0
@@ -41,3 +43,45 @@ def test_sampled_clearance_brackets_the_exact_one() -> None:
         assert np.all(sampled >= exact - 1e-6)
         near = exact > -10.0
         assert np.all(sampled[near] <= exact[near] + SAMPLING_SLACK_MM)
+
+
+def test_sampled_clearance_agrees_with_python_fcl() -> None:
+    """An implementation independent of the project: python-fcl's capsules and sphere."""
+    fcl = pytest.importorskip("fcl")
+    model = DEFAULT_MODEL
+    rng = np.random.default_rng(7)
+    q = rng.uniform(LOWER_DEG, UPPER_DEG, size=(300, 3))
+    elbow, foretip = elbow_and_foretip(q)
+    obstacle = Sphere((20.0, 300.0, -60.0), 60.0)
+    obj = fcl.CollisionObject(
+        fcl.Sphere(obstacle.radius_mm), fcl.Transform(np.array(obstacle.centre_mm))
+    )
+
+    def capsule(a: np.ndarray, b: np.ndarray, radius: float) -> float:
+        d = b - a
+        cap = fcl.CollisionObject(
+            fcl.Capsule(radius, float(np.linalg.norm(d))),
+            fcl.Transform(rotation_z_to(d), (a + b) / 2),
+        )
+        return float(fcl.distance(cap, obj, fcl.DistanceRequest(), fcl.DistanceResult()))
+
+    def gripper(c: np.ndarray) -> float:
+        ball = fcl.CollisionObject(fcl.Sphere(model.gripper_radius_mm), fcl.Transform(c))
+        return float(fcl.distance(ball, obj, fcl.DistanceRequest(), fcl.DistanceResult()))
+
+    ref = np.array(
+        [
+            min(
+                capsule(np.zeros(3), e, model.upper_arm_radius_mm),
+                capsule(e, f, model.forearm_radius_mm),
+                gripper(f),
+            )
+            for e, f in zip(elbow, foretip, strict=True)
+        ]
+    )
+    sampled = sampled_clearance_mm(q, [obstacle], model)
+    gap = ref > 0.5  # fcl reports no depth for overlaps: compare the gaps, and the contacts
+    assert gap.sum() > 100 and (~gap).sum() > 10
+    assert np.all(sampled[gap] >= ref[gap] - 1e-3)
+    assert np.all(sampled[gap] <= ref[gap] + SAMPLING_SLACK_MM)
+    assert np.all(sampled[ref <= 0.0] <= SAMPLING_SLACK_MM)
