@@ -50,6 +50,7 @@ from protocol.messages import (
     TaskResult,
     Trajectory,
     ViaPoint,
+    WorldRequest,
 )
 from protocol.transfer import (
     Locus,
@@ -118,6 +119,7 @@ __all__ = [
     "TransportStats",
     "ViaPoint",
     "WorkcellError",
+    "WorldRequest",
     "addressed_to",
     "alive",
     "decode",

@@ -34,6 +34,7 @@ class Code(StrEnum):
     SIM_EVENT = "sim-event"
     G64_REQUEST = "g64-request"
     G64_REPLY = "g64-reply"
+    WORLD_REQUEST = "world-request"
 
     @property
     def number(self) -> int:

@@ -332,3 +332,21 @@ class G64Reply(Message):
     req_id: int
     data: bytes = b""
     error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class WorldRequest(Message):
+    """Planner → vision: send me your current world again (DESIGN.md §6a, world continuity).
+
+    Sender: the planner; recipient: vision.  The planner sends it while it has no world
+    model from vision: at start, and once it sees vision again after losing it (a router
+    outage, a restarted vision), repeated until a BLOCKED transfer arrives.  Vision answers
+    with its latest BLOCKED transfer, or the empty one (SOF then EOF) when the bench is
+    clear, and with nothing before it has seen its first picture (that one goes out anyway).
+
+    Args:
+        reason: why the planner asks, for the logs ("start", "vision is back", ...).
+    """
+
+    code: ClassVar[Code] = Code.WORLD_REQUEST
+    reason: str = ""

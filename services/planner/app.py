@@ -54,6 +54,9 @@ async def run(cfg: PlannerConfig, world: WorldModel | None = None) -> None:
                 for name, loop in zip(names, listeners, strict=True):
                     tg.create_task(loop, name=f"planner.{name}")  # one subscription each
                 tg.create_task(overseer.run_replan(), name="planner.replan")
+                tg.create_task(overseer.run_vision_alive(), name="planner.vision-alive")
+                tg.create_task(overseer.run_world_requests(), name="planner.world-requests")
+                tg.create_task(overseer.run_controller_alive(), name="planner.controller-alive")
                 tg.create_task(
                     bus.announce_when_subscribed(len(listeners)), name="planner.announce"
                 )

@@ -50,6 +50,8 @@ class PlannerConfig:
         reply_timeout_s: deadline of every bus wait (task CLI, sends).
         world_wait_s: after ENVIRONMENT-CHANGED, how long a re-plan waits for vision's new
             world model before it plans in the last one.
+        world_request_s: while there is no world model from vision, how often the planner
+            asks vision for it (WORLD-REQUEST); tasks are refused until it comes.
         robot: the collision model.
         timing: the time model.
         peaks: Peak Detector thresholds.
@@ -70,6 +72,7 @@ class PlannerConfig:
     home_deg: tuple[float, float, float] = PARK_DEG
     reply_timeout_s: float = 5.0
     world_wait_s: float = 2.0
+    world_request_s: float = 1.0
     robot: RobotModel = field(default_factory=RobotModel)
     timing: TimingConfig = field(default_factory=TimingConfig)
     peaks: PeakConfig = field(default_factory=PeakConfig)
@@ -79,7 +82,13 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ValueError(f"planner.planner must be one of {PLANNERS}, got {self.planner!r}")
-        for name in ("step_deg", "intermediate_step_deg", "reply_timeout_s", "world_wait_s"):
+        for name in (
+            "step_deg",
+            "intermediate_step_deg",
+            "reply_timeout_s",
+            "world_wait_s",
+            "world_request_s",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"planner.{name} must be > 0, got {getattr(self, name)!r}")
         if len(self.home_deg) != 3 or not bool(in_limits(self.home_deg)[0]):

@@ -1,10 +1,17 @@
 """The Overseer (§3.3, fig 3.11): hands paths to the controller and watches them being followed.
 
-It owns the planner daemon's state and reacts to five streams:
+It owns the planner daemon's state and reacts to five streams and two liveliness tokens:
 
 * vision: SOF / BLOCKED… / EOF transfers build a new `WorldModel` (swapped atomically —
-  one reference assignment on the loop); ENVIRONMENT-CHANGED and every new world model
+  one reference assignment on the loop); ENVIRONMENT-CHANGED and every changed world model
   trigger a re-plan of the active task from the arm's current configuration;
+* vision's liveliness (world continuity, DESIGN.md §6a): until the first transfer from
+  vision, and again from the moment vision's token goes (its puts may be lost from then
+  on), the planner has no world model from vision: it refuses tasks with that reason and
+  sends WORLD-REQUEST to vision once a `world_request_s` while vision is there;
+* the controller's liveliness: while it is gone the arm's configuration is unknown (tasks
+  are refused); at its first STATE back (not calibrating) the active task is re-planned
+  from there, since the controller held or stopped meanwhile and waits for a new locus;
 * operator: TASK → feasibility → plan → TASK-RESULT to the sender and a locus to the
   controller (SOF / TRAJECTORY… / EOF); after a task's last repetition, the way home
   (`home_deg`, where the controller's idle task starts) is planned and sent the same way,
@@ -20,6 +27,7 @@ Bad input is logged, counted in `stats` and changes nothing.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from collections import Counter
 from dataclasses import dataclass, field, replace
@@ -32,6 +40,7 @@ from protocol.errors import DecodeError, WorkcellError
 from protocol.messages import (
     CONTENT_BLOCKED,
     CONTENT_TRAJECTORY,
+    ArmMode,
     Collision,
     EnvironmentChanged,
     LutChange,
@@ -44,6 +53,7 @@ from protocol.messages import (
     Task,
     TaskResult,
     ViaPoint,
+    WorldRequest,
 )
 from protocol.transfer import TransferReceiver, decode_blocked, encode_locus
 from services.planner.adapter import CurrentAdapter
@@ -57,6 +67,14 @@ log = logging.getLogger(__name__)
 
 HOME_TASK_ID = 0
 """The task id of the planner's own way home after a task (operators' tasks count from 1)."""
+
+VISION = "vision"
+CONTROLLER = "controller"
+NO_WORLD_YET = "no world model from vision yet: refusing to plan blind (asked vision for it)"
+VISION_LOST = (
+    "vision was lost and has not re-sent its world model since: refusing to plan in what "
+    "may be out of date (asked vision for it)"
+)
 
 
 @dataclass
@@ -105,7 +123,13 @@ class Overseer:
         self._path_ids = 0
         self._demand_move = -1
         self.world_changed = asyncio.Condition()
+        """Notified when a world model arrives or vision's liveliness changes."""
         self._env_pending = False
+        self.world_missing: str | None = NO_WORLD_YET
+        """Why there is no world model from vision to plan in (None: there is one)."""
+        self._vision_alive = False
+        self._arm_resync = False
+        """The controller was lost: re-plan the active task at its first STATE back."""
 
     def _reject(self, reason: str, detail: object) -> None:
         self.stats.rejected[reason] += 1
@@ -144,13 +168,53 @@ class Overseer:
                     f"planner grid {grid.step_deg}° {grid.shape}",
                 )
                 return
+        # A re-sent world (vision answering WORLD-REQUEST or the planner's return) that
+        # matches the one planned in changes nothing: no re-plan, no superseded locus.
+        changed = self.world_missing is not None or not np.array_equal(
+            units, self.world.dynamic_blocked
+        )
         self.world = self.world.with_vision(units, self.world.version + 1)
         self.stats.worlds += 1
-        log.info("world model %d: %d dynamic BLOCKED units", self.world.version, int(units.sum()))
+        log.info(
+            "world model %d: %d dynamic BLOCKED units%s",
+            self.world.version,
+            int(units.sum()),
+            "" if changed else " (unchanged)",
+        )
         async with self.world_changed:
             self._env_pending = False
+            self.world_missing = None
             self.world_changed.notify_all()
-        self._replan.set()
+        if changed:
+            self._replan.set()
+
+    async def run_vision_alive(self) -> None:
+        """Vision's liveliness: once it goes, its world model can no longer be trusted."""
+        async with self.bus.watch_alive(VISION) as changes:
+            async for up in changes:
+                async with self.world_changed:
+                    self._vision_alive = up
+                    if not up and self.world_missing is None:
+                        self.world_missing = VISION_LOST
+                        log.warning("vision lost: tasks are refused until it re-sends its world")
+                    self.world_changed.notify_all()
+
+    async def run_world_requests(self) -> None:
+        """While there is no world model from vision and vision is there, ask for one
+        (WORLD-REQUEST) every `world_request_s`: a request or its answer sent while the
+        router's routes are still being rebuilt can be lost."""
+        while True:
+            async with self.world_changed:
+                await self.world_changed.wait_for(
+                    lambda: self._vision_alive and self.world_missing is not None
+                )
+            log.info("asking vision for its world model")
+            await self._send(VISION, WorldRequest(reason=self.world_missing or ""))
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self.cfg.world_request_s), self.world_changed:
+                    await self.world_changed.wait_for(
+                        lambda: self.world_missing is None or not self._vision_alive
+                    )
 
     # ----------------------------------------------------------------- tasks
 
@@ -168,8 +232,10 @@ class Overseer:
     async def _begin(self, task: Task, sender: str | None) -> None:
         """Plan a task from where the arm is and send its first locus; answer `sender`
         (None for the planner's own way home: nobody to answer)."""
-        planner = TaskPlanner(self.cfg, self.world)
         try:
+            if self.world_missing is not None:
+                raise Infeasible(self.world_missing)
+            planner = TaskPlanner(self.cfg, self.world)
             plan = await asyncio.to_thread(planner.plan, task, self.current_deg)
         except (Infeasible, NoPath) as err:
             self.stats.refused += 1
@@ -180,10 +246,11 @@ class Overseer:
         # i.e. clipped into the joint limits (a servo overshoot past a limit reads 180.01°).
         start = _q(plan.path_deg[0]) if task.start_deg is None else task.start_deg
         vital = tuple(task.vital) if task.vital else (True,) * (len(task.via_deg) + 1)
-        self.active = ActiveTask(
+        active = ActiveTask(
             task, sender, plan, 0, 0, (), CurrentAdapter(vital, self.cfg.adaption), 0, start
         )
-        await self._send_plan(plan)
+        self.active = active
+        await self._send_plan(active, plan)
         await self._send(
             sender,
             TaskResult(
@@ -196,14 +263,18 @@ class Overseer:
             ),
         )
 
-    async def _send_plan(self, plan: TaskPlan, passed: int = 0) -> None:
-        """Send a plan as the controller's next locus, with the flag bytes the adapter learned.
+    async def _send_plan(self, active: ActiveTask, plan: TaskPlan, passed: int = 0) -> bool:
+        """Send a plan of `active` as the controller's next locus, with the flag bytes the
+        adapter learned; only while `active` is still the active task (planning awaits a
+        worker thread, and meanwhile a new task, a collision or the task's end may have
+        replaced it: a stale plan must not reach the controller).  True if sent.
 
         Args:
             passed: task points already behind the arm (a re-plan covers only the rest).
         """
-        active = self.active
-        assert active is not None
+        if self.active is not active:
+            log.info("plan for task %d dropped: no longer the active task", active.task.task_id)
+            return False
         self._path_ids += 1
         locus = plan.locus(self._path_ids, self.cfg.intermediate_step_deg)
         ends = plan.task_moves(self.cfg.intermediate_step_deg)[plan.lead :]
@@ -230,6 +301,7 @@ class Overseer:
             plan.motion_time_s,
             plan.plan_ms,
         )
+        return True
 
     async def run_replan(self) -> None:
         """Re-plan the active task whenever the world changes (coalescing bursts)."""
@@ -242,6 +314,10 @@ class Overseer:
             active = self.active
             if active is None or self.current_deg is None:
                 continue
+            if self.world_missing is not None:
+                # The world model from vision arrives as a transfer, which re-plans.
+                log.info("re-plan of task %d waits for vision's world", active.task.task_id)
+                continue
             remaining = _remaining(active)
             if remaining is None:
                 continue  # the GOAL is reached; nothing left to re-plan
@@ -253,12 +329,13 @@ class Overseer:
                 # stays active, so the next world model (the obstacle moving on) re-plans it.
                 self.stats.refused += 1
                 log.warning("re-plan of task %d failed, holding: %s", active.task.task_id, err)
-                await self._send(
-                    active.sender,
-                    TaskResult(active.task.task_id, False, f"re-plan failed, holding: {err}"),
-                )
+                if self.active is active:
+                    await self._send(
+                        active.sender,
+                        TaskResult(active.task.task_id, False, f"re-plan failed, holding: {err}"),
+                    )
                 continue
-            await self._send_plan(plan, active.passed)
+            await self._send_plan(active, plan, active.passed)
 
     async def _await_world(self) -> None:
         """After ENVIRONMENT-CHANGED, plan in the world vision is sending, not the stale one
@@ -283,6 +360,15 @@ class Overseer:
                 msg = env.message
                 if isinstance(msg, State):
                     self.current_deg = msg.q_deg
+                    if self._arm_resync and msg.mode != ArmMode.CALIBRATING:
+                        self._arm_resync = False
+                        if self.active is not None:
+                            log.info(
+                                "controller back at %s: re-planning task %d from there",
+                                msg.q_deg,
+                                self.active.task.task_id,
+                            )
+                            self._replan.set()
                 elif isinstance(msg, NewDemand):
                     self.detector.new_demand(msg.move, msg.t)
                     self._demand_move = (
@@ -293,6 +379,18 @@ class Overseer:
                     await self._on_via_point(msg)
                 elif isinstance(msg, Collision):
                     await self._on_collision(msg)
+
+    async def run_controller_alive(self) -> None:
+        """The controller's liveliness: when it goes (a crash, a router outage) the arm's
+        configuration is unknown until its next STATE, and the locus in progress is lost to
+        it (it holds or stops and waits for a new one), so the active task is re-planned
+        from that STATE."""
+        async with self.bus.watch_alive(CONTROLLER) as changes:
+            async for up in changes:
+                if not up:
+                    log.warning("controller lost: the arm's configuration is unknown")
+                    self.current_deg = None
+                    self._arm_resync = True
 
     async def _on_via_point(self, msg: ViaPoint) -> None:
         active = self.active
@@ -318,12 +416,15 @@ class Overseer:
         try:
             plan = await asyncio.to_thread(planner.plan, again, self.current_deg)
         except (Infeasible, NoPath) as err:
-            await self._send(
-                active.sender, TaskResult(active.task.task_id, False, f"repetition failed: {err}")
-            )
-            self.active = None
+            if self.active is active:
+                await self._send(
+                    active.sender,
+                    TaskResult(active.task.task_id, False, f"repetition failed: {err}"),
+                )
+                self.active = None
             return
-        await self._send_plan(plan)
+        if not await self._send_plan(active, plan):
+            return
         for change in changes:  # move numbers of the new locus
             if change.move < len(active.task_moves):
                 await self._send("controller", replace(change, move=active.task_moves[change.move]))
@@ -375,7 +476,9 @@ class Overseer:
                             Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"),
                         )
 
-    async def _send(self, recipient: str | None, msg: TaskResult | Stop | LutChange) -> None:
+    async def _send(
+        self, recipient: str | None, msg: TaskResult | Stop | LutChange | WorldRequest
+    ) -> None:
         if recipient is None:  # the planner's own way home: nobody asked
             return
         try:

@@ -4,6 +4,8 @@
                     thread) → ENVIRONMENT-CHANGED, SOF/BLOCKED…/EOF, ALL-CLEAR
     vision.robot    ROBOT-ENTERING / ROBOT-LEAVING from the controller
     vision.state    the controller's State telemetry: where the arm is, for its mask
+    vision.world    WORLD-REQUEST from the planner → the current world again
+    vision.planner-alive  the planner's liveliness appearing → the current world again
     vision.signals  SIGINT/SIGTERM → Shutdown
 
 What goes out (DESIGN.md §4):
@@ -11,7 +13,10 @@ What goes out (DESIGN.md §4):
 - a confirmed change → ENVIRONMENT-CHANGED(seq, reason, frame_t) to the planner and
   the controller, then the BLOCKED transfer to the planner (empty = SOF, EOF);
 - the bench has become empty (dark pixels below the background noise) → the empty
-  transfer (unless the last one already was) and ALL-CLEAR to the controller.
+  transfer (unless the last one already was) and ALL-CLEAR to the controller;
+- the planner appears (started, restarted, back after a router outage) or asks
+  (WORLD-REQUEST) → the current world again: the latest transfer (empty when the bench is
+  clear), since vision sends only on a change and a put while the router is down is lost.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from protocol.messages import (
     RobotEntering,
     RobotLeaving,
     State,
+    WorldRequest,
 )
 from protocol.runtime import Shutdown, open_bus, wait_for_signals
 from services.vision.config import VisionConfig
@@ -83,6 +89,8 @@ class VisionApp:
         self._change_seq = 0
         self._last_body: bytes | None = None
         self._unsent: FrameResult | None = None
+        self._sending = asyncio.Lock()
+        """One transfer at a time: a re-sent world must not interleave with a new one."""
 
     def counters(self) -> dict[str, int]:
         """Everything counted so far: frames, rejects by reason, events sent."""
@@ -164,10 +172,47 @@ class VisionApp:
             )
 
     async def _transfer(self, body: bytes) -> None:
+        async with self._sending:
+            await self._send_body(body)
+
+    async def _send_body(self, body: bytes) -> None:
         transfer_id = await self.bus.send_transfer(PLANNER, CONTENT_BLOCKED, body)
         self._last_body = body
         self.stats["transfers"] += 1
         log.info("transfer %d to the planner: %d bytes", transfer_id, len(body))
+
+    async def resend_world(self, why: str) -> None:
+        """Send the planner the current world again: the latest transfer's body (b"" when
+        the bench is clear).  Before the first picture is known there is none; the first
+        report sends it anyway."""
+        async with self._sending:  # the latest body, read while no other transfer is going
+            body = self._last_body
+            if body is None:
+                log.info("%s: no world to re-send yet (the first picture is not known)", why)
+                return
+            log.info("%s: re-sending the current world", why)
+            try:
+                await self._send_body(body)
+            except TransportError as err:
+                self.stats["resend-failed"] += 1
+                log.warning("could not re-send the world: %s", err)
+                return
+            self.stats["world-resent"] += 1
+
+    async def world_loop(self) -> None:
+        """WORLD-REQUEST from the planner (it has no world model from vision)."""
+        async with self.bus.subscribe(Code.WORLD_REQUEST, sender=PLANNER, maxsize=16) as inbox:
+            async for env in inbox:
+                if isinstance(env.message, WorldRequest):
+                    await self.resend_world(f"the planner asks ({env.message.reason})")
+
+    async def planner_alive_loop(self) -> None:
+        """The planner's liveliness appearing: a new planner, or one back after an outage,
+        may have missed transfers (put while it could not hear), so it gets the world."""
+        async with self.bus.watch_alive(PLANNER) as changes:
+            async for up in changes:
+                if up:
+                    await self.resend_world("the planner is up")
 
     async def robot_loop(self) -> None:
         """ROBOT-ENTERING / ROBOT-LEAVING from the controller (§3.4c)."""
@@ -205,9 +250,12 @@ class VisionApp:
             tg.create_task(self.robot_loop(), name="vision.robot")
             tg.create_task(self.state_loop(), name="vision.state")
             tg.create_task(self.frame_loop(), name="vision.frames")
-            # UP once it hears the controller (two loops) and, from the sim, its frames
+            tg.create_task(self.world_loop(), name="vision.world")
+            tg.create_task(self.planner_alive_loop(), name="vision.planner-alive")
+            # UP once it hears the controller (two loops), the planner and, from the sim,
+            # its frames
             frames = 1 if isinstance(self.source, BusSource) else 0
-            tg.create_task(self.bus.announce_when_subscribed(2 + frames), name="vision.announce")
+            tg.create_task(self.bus.announce_when_subscribed(3 + frames), name="vision.announce")
 
 
 async def run(cfg: VisionConfig, core: VisionCore | None = None) -> None:

@@ -17,7 +17,7 @@ from cell.obstacles import HalfSpace
 from cell.scene import load_scene
 from protocol.bus import Bus
 from protocol.codes import Code
-from protocol.messages import State
+from protocol.messages import CONTENT_BLOCKED, State
 from protocol.transport.zenoh import ZenohTransport
 from services.cli import main
 from services.planner import app
@@ -122,8 +122,10 @@ async def test_task_command_against_the_daemon(
         daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
         try:
             async with ZenohTransport("client", connect=[endpoint]) as t:
-                controller = Bus(t, party="controller")
+                controller, vision = Bus(t, party="controller"), Bus(t, party="vision")
                 await controller.wait_matched("planner", Code.STATE, 10.0)
+                await vision.wait_matched("planner", Code.START_OF_FILE, 10.0)
+                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")  # all clear
                 await controller.send(
                     "planner",
                     State(0.0, (0.0, 0.0, 180.0), (0.0, 0.0, 180.0), (0, 0, 0), "idle-task", 0, 0),

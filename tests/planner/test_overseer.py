@@ -1,4 +1,5 @@
-"""Overseer: a repeated task over a memory bus — markers, §7.3 LUT changes, the next repetition."""
+"""Overseer over a memory bus: a repeated task (markers, §7.3 LUT changes, the next
+repetition), world continuity (no task without a world from vision), the controller's return."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from cell.robot import PARK_DEG
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.messages import (
+    CONTENT_BLOCKED,
     CONTENT_TRAJECTORY,
     LutChange,
     MotorCurrents,
@@ -23,12 +25,13 @@ from protocol.messages import (
     Task,
     TaskResult,
     ViaPoint,
+    WorldRequest,
 )
 from protocol.transfer import Locus, TransferReceiver, decode_locus
 from protocol.transport.memory import MemoryTransport
 from services.planner import app
 from services.planner.config import PlannerConfig
-from services.planner.overseer import HOME_TASK_ID
+from services.planner.overseer import HOME_TASK_ID, NO_WORLD_YET, VISION_LOST
 from services.planner.world import WorldModel
 
 TIMEOUT_S = 10.0
@@ -51,8 +54,8 @@ async def test_repeated_task_learns_lut_changes() -> None:
     hub = MemoryTransport("overseer-test")
     try:
         async with hub:
-            controller, operator, sim = (
-                Bus(hub, party=p) for p in ("controller", "operator", "sim")
+            controller, operator, sim, vision = (
+                Bus(hub, party=p) for p in ("controller", "operator", "sim", "vision")
             )
             async with (
                 controller.subscribe(
@@ -72,6 +75,8 @@ async def test_repeated_task_learns_lut_changes() -> None:
                     raise AssertionError("no locus")
 
                 await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
+                await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
+                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")  # all clear
                 park = (0.0, 0.0, 180.0)
                 await controller.send(
                     "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
@@ -141,6 +146,66 @@ async def test_repeated_task_learns_lut_changes() -> None:
                     async with asyncio.timeout(0.3):
                         extra = await next_locus()
                         raise AssertionError(f"unexpected locus {extra.path_id}")
+    finally:
+        daemon.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await daemon
+
+
+async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() -> None:
+    """A planner that has heard no world from vision refuses a task with the reason; it asks
+    vision (WORLD-REQUEST) once vision is there, plans once the world comes, and refuses
+    again once vision goes (its puts may be lost from then on) until it re-sends."""
+    grid = JointGrid(5.0)
+    world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
+    cfg = PlannerConfig(bus={"transport": "memory://world-test"}, world_request_s=0.2)
+    daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
+    hub = MemoryTransport("world-test")
+    try:
+        async with hub:
+            controller, operator, vision = (
+                Bus(hub, party=p) for p in ("controller", "operator", "vision")
+            )
+            async with (
+                operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
+                vision.subscribe(Code.WORLD_REQUEST, sender="planner") as requests,
+            ):
+
+                async def answer(task_id: int) -> TaskResult:
+                    await operator.send("planner", Task(task_id, (90.0, 20.0, 150.0)))
+                    async with asyncio.timeout(TIMEOUT_S):
+                        while True:
+                            result = (await anext(results)).message
+                            if isinstance(result, TaskResult) and result.task_id == task_id:
+                                return result
+
+                await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
+                await operator.wait_matched("planner", Code.TASK, TIMEOUT_S)
+                park = (0.0, 0.0, 180.0)
+                await controller.send(
+                    "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
+                )
+                refused = await answer(1)
+                assert not refused.ok and refused.reason == NO_WORLD_YET
+
+                async with vision.announce():  # vision appears: the planner asks for the world
+                    async with asyncio.timeout(TIMEOUT_S):
+                        request = (await anext(requests)).message
+                    assert isinstance(request, WorldRequest) and request.reason == NO_WORLD_YET
+                    async with asyncio.timeout(TIMEOUT_S):  # ... and asks again while unanswered
+                        assert isinstance((await anext(requests)).message, WorldRequest)
+                    await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
+                    accepted = await answer(2)
+                    assert accepted.ok, accepted.reason
+                # vision has gone: its world may be out of date
+                refused = await answer(3)
+                assert not refused.ok and refused.reason == VISION_LOST
+                async with vision.announce():
+                    async with asyncio.timeout(TIMEOUT_S):
+                        while (await anext(requests)).message != WorldRequest(VISION_LOST):
+                            pass
+                    await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
+                    assert (await answer(4)).ok
     finally:
         daemon.cancel()
         with contextlib.suppress(asyncio.CancelledError):

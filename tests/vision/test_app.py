@@ -1,5 +1,6 @@
 """The daemon's loops in-process over the memory transport: the controller's ROBOT-ENTERING
-and State messages, the folder source, run() with a reference file and SIGTERM."""
+and State messages, the world re-sent to the planner, the folder source, run() with a
+reference file and SIGTERM."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from protocol.messages import (
     RobotEntering,
     RobotLeaving,
     State,
+    WorldRequest,
 )
 from protocol.transfer import TransferReceiver, decode_blocked
 from protocol.transport.memory import MemoryTransport
@@ -185,3 +187,48 @@ def test_state_while_calibrating_gives_no_arm_mask() -> None:
     assert app.core.arm_mask(now_s=time.monotonic()) is None
     app.on_state(dataclasses.replace(calibrating, mode=ArmMode.FOLLOWING))
     assert app.core.arm_mask(now_s=time.monotonic()) is not None
+
+
+async def test_the_world_is_re_sent_when_the_planner_appears_or_asks() -> None:
+    """Vision sends a transfer only on a change; a planner that starts (or comes back)
+    later gets the current world when its token appears, and whenever it asks."""
+    hub = MemoryTransport("vision-resend-test")
+    async with hub:
+        vision, planner = Bus(hub, party="vision"), Bus(hub, party="planner")
+        app = VisionApp(
+            FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
+        )
+        camera = Camera(seed=3)
+        receiver = TransferReceiver(CONTENT_BLOCKED)
+
+        async def next_world(inbox: AsyncIterator[Envelope]) -> bytes:
+            async with asyncio.timeout(TIMEOUT_S):
+                while True:
+                    body = receiver.offer((await anext(inbox)).message)
+                    if body is not None:
+                        return body
+
+        async with (
+            planner.subscribe(
+                Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE, sender="vision", maxsize=4096
+            ) as inbox,
+            asyncio.TaskGroup() as tg,
+        ):
+            loops = [
+                tg.create_task(app.world_loop(), name="t.world"),
+                tg.create_task(app.planner_alive_loop(), name="t.planner-alive"),
+            ]
+            await planner.wait_matched("vision", Code.WORLD_REQUEST, TIMEOUT_S)
+            await planner.send("vision", WorldRequest("start"))  # no picture yet: nothing
+            for i in range(FAST.camera.calibration_frames + 3):
+                await app.handle(CameraImage(camera.render([CAN]), float(i), i))
+            first = await next_world(inbox)
+            assert first and decode_blocked(first)[1].any()
+            assert app.stats["world-resent"] == 0
+            async with planner.announce():  # a planner appears
+                assert await next_world(inbox) == first
+                await planner.send("vision", WorldRequest("vision is back"))
+                assert await next_world(inbox) == first
+            assert app.stats["world-resent"] == 2 and app.stats["transfers"] == 3
+            for loop in loops:
+                loop.cancel()
