@@ -89,7 +89,8 @@ def render_main(argv: list[str]) -> int:
 
 
 def sim_main(argv: list[str]) -> int:
-    """`workcell sim --scenario FILE [--rate-hz HZ] [--speed X | --lockstep] [--serial-g64]`."""
+    """`workcell sim --scenario FILE [--rate-hz HZ] [--speed X | --lockstep] [--serial-g64]
+    [--contacts FILE]`."""
     from sim.daemon import SimConfig, run  # the daemon pulls in the bus; render does not need it
     from sim.scenario import load_scenario
 
@@ -133,6 +134,13 @@ def sim_main(argv: list[str]) -> int:
         action="store_true",
         help="also emulate the serial G64 bridge on a pseudo-terminal (prints its path)",
     )
+    parser.add_argument(
+        "--contacts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="append every contact to FILE (JSON Lines) as it begins, flushed at once",
+    )
     parser.add_argument("-v", "--verbose", action="count", default=0)
     add_bus_arguments(parser)
     args = parser.parse_args(argv[1:])
@@ -145,6 +153,7 @@ def sim_main(argv: list[str]) -> int:
             lockstep_dt_s=args.lockstep_dt_s if args.lockstep else None,
             duration_s=args.duration_s,
             serial_g64=args.serial_g64,
+            contacts_file=args.contacts,
             bus=args,
         )
     except (OSError, ValueError) as err:

@@ -15,7 +15,9 @@ Two layers:
   SIM-EVENT → operator), the G64 register-map server, and the optional serial G64
   bridge on a pseudo-terminal (`sim.serial_bridge`; its device path is printed alone on a
   stdout line for the controller's `--g64 serial://PATH`).  SIGINT/SIGTERM stop it
-  cleanly (`protocol.runtime`).
+  cleanly (`protocol.runtime`).  With `--contacts FILE` every contact is also appended to
+  FILE as it begins, before the physics steps on (`sim.contacts`): the ground truth
+  survives a lost SIM-EVENT and a `kill -9`.
 
 Timestamps: in real-time mode a message's `t` is `time.time()` when the physics reached
 that instant (a frame's capture time); in the other modes it is the start's wall time
@@ -31,6 +33,7 @@ import time
 from collections.abc import Sequence
 from contextlib import AsyncExitStack
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -43,6 +46,7 @@ from protocol.g64.registers import ENCODER_ADDRESSES, READABLE
 from protocol.messages import Frame, Message, MotorCurrents, SimEvent
 from protocol.runtime import Shutdown, open_bus, wait_for_signals
 from sim.camera import Camera
+from sim.contacts import ContactFile
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
 from sim.scenario import ObstacleEvent, Scenario, obstacle_detail, obstacle_name
@@ -306,6 +310,7 @@ class WorldRegisterMap(PlantRegisterMap):
             and any(a in _ENCODERS for a in addresses)
         ):
             for item in self.world.advance(self.step_s):
+                await self.offer.record(item)
                 self.offer(item)
             if self.stop_at_s is not None and self.world.t_s >= self.stop_at_s - 1e-9:
                 self.finished.set()
@@ -317,15 +322,24 @@ class OutputSink:
 
     `put` waits for room (back-pressure: a faster-than-real-time run slows down rather
     than drop frames, so it stays deterministic); `__call__` never blocks and drops and
-    counts when full (lock-step cycles run inside the register server).
+    counts when full (lock-step cycles run inside the register server).  Whoever steps the
+    world awaits `record` for every output first: a contact goes to the contact file
+    (if any) before the physics steps on.
     """
 
     def __init__(self, maxsize: int = 256) -> None:
         self.queue: asyncio.Queue[Output] = asyncio.Queue(maxsize)
         self.dropped = 0
+        self.contacts: ContactFile | None = None
+
+    async def record(self, item: Output) -> None:
+        """Append a contact to the contact file (other outputs are not recorded)."""
+        if self.contacts is not None and isinstance(item, WorldEvent) and item.kind == "collision":
+            await self.contacts.append(item.detail)
 
     async def put(self, item: Output) -> None:
-        """Queue an output, waiting for room."""
+        """Record (a contact) and queue an output, waiting for room."""
+        await self.record(item)
         await self.queue.put(item)
 
     def __call__(self, item: Output) -> None:
@@ -351,6 +365,7 @@ class SimConfig:
         lockstep_dt_s: if set, lock-step: each controller cycle advances the world this much.
         duration_s: stop after this much simulated time (None: run until a signal).
         serial_g64: also emulate the serial G64 bridge on a pseudo-terminal.
+        contacts_file: append every contact to this JSON Lines file as it begins.
         bus: the `protocol.runtime.add_bus_arguments` settings (argparse namespace or mapping).
         chunk_s: simulated time stepped between two yields to the event loop.
     """
@@ -360,6 +375,7 @@ class SimConfig:
     lockstep_dt_s: float | None = None
     duration_s: float | None = None
     serial_g64: bool = False
+    contacts_file: Path | None = None
     bus: object = None
     chunk_s: float = 0.002
 
@@ -490,6 +506,9 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
     async with AsyncExitStack() as stack:
         bus = await stack.enter_async_context(open_bus(cfg.bus or {}, "sim"))
         publisher = Publisher(bus, world, cfg.real_time, time.time())
+        if cfg.contacts_file is not None:
+            sink.contacts = await ContactFile.open(cfg.contacts_file, publisher.stamp)
+            stack.push_async_callback(sink.contacts.close)
         for item in world.start():
             await sink.put(item)
         try:

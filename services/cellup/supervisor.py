@@ -9,6 +9,14 @@ the group, waits `stop_timeout_s`, then SIGKILLs it.
 And if the supervisor itself is killed outright (SIGKILL, a crash), each child gets
 SIGTERM from the kernel (Linux `PR_SET_PDEATHSIG`, set by a two-line launcher before
 the daemon's own interpreter starts), so nothing is left running either way.
+
+A child that exits without being asked to is restarted, as compose's `restart:
+unless-stopped` does: after `RestartPolicy.first_delay_s` (0.5 s), doubling with each
+quick death up to `max_delay_s` (10 s), back to the first delay once a run has lasted
+`reset_after_s` (10 s, Docker's figure).  Whatever the exit status: a daemon of the cell
+exits only when told to.  Each restart is announced on the sink and kept in
+`Child.restarts`.  `stop()` (and a `signal(..., restart=False)`, the tests' deliberate kill)
+leaves the child down until the next `start()`.
 """
 
 from __future__ import annotations
@@ -51,16 +59,68 @@ def guarded(argv: Sequence[str]) -> list[str]:
     return [sys.executable, "-c", _GUARD, str(os.getpid()), *argv]
 
 
+@dataclass(frozen=True, slots=True)
+class RestartPolicy:
+    """Back-off for restarting a child that died (compose's `restart: unless-stopped`).
+
+    Args:
+        first_delay_s: the wait before the first restart (and after a long run).
+        max_delay_s: the longest wait; each quick death doubles the previous one up to it.
+        reset_after_s: a run this long counts as healthy: the next wait is the first again.
+    """
+
+    first_delay_s: float = 0.5
+    max_delay_s: float = 10.0
+    reset_after_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.first_delay_s <= self.max_delay_s:
+            raise ValueError(
+                f"need 0 < first_delay_s <= max_delay_s, got {self.first_delay_s}, "
+                f"{self.max_delay_s}"
+            )
+
+    def delay_s(self, previous_s: float | None, uptime_s: float) -> float:
+        """The wait before restarting a child that ran `uptime_s` after the last wait."""
+        if previous_s is None or uptime_s >= self.reset_after_s:
+            return self.first_delay_s
+        return min(2.0 * previous_s, self.max_delay_s)
+
+
+@dataclass(frozen=True, slots=True)
+class Restart:
+    """One unexpected death and the restart it got.
+
+    Args:
+        t: wall-clock time of the death.
+        status: the exit status (negative: killed by that signal).
+        uptime_s: how long that run lasted.
+        delay_s: the back-off waited before starting it again.
+    """
+
+    t: float
+    status: int
+    uptime_s: float
+    delay_s: float
+
+
 @dataclass(slots=True)
 class Child:
-    """One supervised process and what became of it."""
+    """One supervised process and what became of it.
+
+    `wanted` is False from a `stop()` or a kill with restart=False until the next
+    `start()`: only a wanted child is restarted when it dies.
+    """
 
     name: str
     argv: list[str]
     process: asyncio.subprocess.Process | None = None
     started_t: float = 0.0
     exits: list[int] = field(default_factory=list)
+    restarts: list[Restart] = field(default_factory=list)
+    wanted: bool = True
     reader: asyncio.Task[None] | None = None
+    restarter: asyncio.Task[None] | None = None
 
     @property
     def running(self) -> bool:
@@ -75,6 +135,7 @@ class Supervisor:
         sink: gets every output line of every child (the console prints them).
         stop_timeout_s: grace period between SIGTERM and SIGKILL.
         env: extra environment for the children.
+        policy: how a child that dies is restarted (None: never).
     """
 
     def __init__(
@@ -83,8 +144,10 @@ class Supervisor:
         *,
         stop_timeout_s: float = 10.0,
         env: dict[str, str] | None = None,
+        policy: RestartPolicy | None = RestartPolicy(),  # noqa: B008 - frozen, immutable
     ) -> None:
         self._sink = sink
+        self.policy = policy
         self.stop_timeout_s = stop_timeout_s
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.children: dict[str, Child] = {}
@@ -96,13 +159,21 @@ class Supervisor:
         await self.stop_all()
 
     async def start(self, name: str, argv: Sequence[str]) -> Child:
-        """Start (or restart) child `name` running the full command line `argv`."""
+        """Start (or restart) child `name` running the full command line `argv`; a restart
+        the policy had scheduled is superseded."""
         child = self.children.get(name)
         if child is not None and child.running:
             raise RuntimeError(f"{name} is already running (pid {child.process.pid})")  # type: ignore[union-attr]
         if child is None:
             child = self.children[name] = Child(name, list(argv))
-        child.argv = list(argv)
+        if child.restarter is not None:
+            child.restarter.cancel()
+            child.restarter = None
+        child.argv, child.wanted = list(argv), True
+        await self._spawn(child)
+        return child
+
+    async def _spawn(self, child: Child) -> None:
         child.process = await asyncio.create_subprocess_exec(
             *guarded(child.argv),
             stdin=asyncio.subprocess.DEVNULL,
@@ -112,24 +183,56 @@ class Supervisor:
             env=self._env,
         )
         child.started_t = time.time()
-        log.info("started %s (pid %s): %s", name, child.process.pid, " ".join(child.argv))
+        log.info("started %s (pid %s): %s", child.name, child.process.pid, " ".join(child.argv))
         child.reader = asyncio.create_task(
-            self._read(child, child.process), name=f"cellup.read.{name}"
+            self._read(child, child.process), name=f"cellup.read.{child.name}"
         )
-        return child
 
     async def _read(self, child: Child, process: asyncio.subprocess.Process) -> None:
-        """Forward the child's output line by line, then record its exit status."""
+        """Forward the child's output line by line, then record its exit status (and
+        schedule its restart if it died unasked)."""
         assert process.stdout is not None
         async for raw in process.stdout:
             self._sink(child.name, raw.decode(errors="replace").rstrip())
         code = await process.wait()
         child.exits.append(code)
         self._sink(child.name, f"exited with status {code}")
+        if child.wanted and self.policy is not None:
+            uptime_s = time.time() - child.started_t
+            previous = child.restarts[-1].delay_s if child.restarts else None
+            delay_s = self.policy.delay_s(previous, uptime_s)
+            child.restarts.append(Restart(time.time(), code, uptime_s, delay_s))
+            self._sink(
+                child.name,
+                f"died unexpectedly after {uptime_s:.1f} s: restart {len(child.restarts)} "
+                f"in {delay_s:g} s",
+            )
+            child.restarter = asyncio.create_task(
+                self._restart_later(child, delay_s), name=f"cellup.restart.{child.name}"
+            )
 
-    def signal(self, name: str, sig: int) -> None:
-        """Send `sig` to the process group of child `name` (tests kill the planner this way)."""
+    async def _restart_later(self, child: Child, delay_s: float) -> None:
+        try:
+            await asyncio.sleep(delay_s)
+            if not child.wanted or child.running:
+                return
+            await self._spawn(child)
+            self._sink(child.name, f"restarted (pid {child.process.pid})")  # type: ignore[union-attr]
+        except OSError as err:  # the program is gone: nothing to restart
+            self._sink(child.name, f"could not be restarted: {err}")
+        finally:
+            if child.restarter is asyncio.current_task():
+                child.restarter = None
+
+    def signal(self, name: str, sig: int, *, restart: bool = True) -> None:
+        """Send `sig` to the process group of child `name` (tests kill daemons this way).
+
+        Args:
+            restart: False: if it dies of it, it stays down until the next `start()` (a test
+                that restarts it itself); True: the restart policy applies, as to a crash.
+        """
         child = self.children[name]
+        child.wanted = child.wanted and restart
         if child.running:
             assert child.process is not None
             with contextlib.suppress(ProcessLookupError):
@@ -149,6 +252,12 @@ class Supervisor:
         child = self.children.get(name)
         if child is None or child.process is None:
             return None
+        child.wanted = False
+        if child.restarter is not None:  # a restart waiting out its back-off: not any more
+            child.restarter.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await child.restarter
+            child.restarter = None
         if child.running:
             self.signal(name, signal.SIGTERM)
             try:

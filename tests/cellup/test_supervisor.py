@@ -1,4 +1,5 @@
-"""The supervisor on real child processes: output, SIGTERM, SIGKILL after the grace, no orphans."""
+"""The supervisor on real child processes: output, SIGTERM, SIGKILL after the grace, no
+orphans, restarts with back-off after an unexpected death."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import os
 import signal
 import sys
 
-from services.cellup.supervisor import Supervisor
+import pytest
+
+from services.cellup.supervisor import RestartPolicy, Supervisor
 
 GRANDPARENT = """
 import subprocess, sys, time
@@ -94,8 +97,9 @@ async def test_restart_after_a_kill() -> None:
     async with Supervisor(lines, stop_timeout_s=2) as sup:
         await sup.start("p", [sys.executable, "-c", POLITE])
         await lines.wait_for("ready")
-        sup.signal("p", signal.SIGKILL)
+        sup.signal("p", signal.SIGKILL, restart=False)  # the test restarts it itself
         assert await sup.wait("p", 5) == -signal.SIGKILL
+        assert sup.children["p"].restarter is None and not sup.children["p"].restarts
         await sup.start("p", [sys.executable, "-c", POLITE.replace("ready", "ready again")])
         await lines.wait_for("ready again")
         assert sup.children["p"].running
@@ -104,7 +108,9 @@ async def test_restart_after_a_kill() -> None:
 
 SUPERVISOR_THEN_HANG = """
 import asyncio, sys
-from services.cellup.supervisor import Supervisor
+import pytest
+
+from services.cellup.supervisor import RestartPolicy, Supervisor
 
 CHILD = "import os, time; print('pid', os.getpid(), flush=True); time.sleep(60)"
 
@@ -137,3 +143,56 @@ async def test_children_go_when_the_supervisor_is_killed_outright() -> None:
     finally:
         asyncio.get_running_loop().remove_reader(pidfd)
         os.close(pidfd)
+
+
+CRASHING = """
+import os, sys
+print("run", os.getpid(), flush=True)
+sys.exit(3)
+"""
+
+
+async def test_a_child_that_keeps_dying_is_restarted_with_back_off() -> None:
+    lines = Lines()
+    policy = RestartPolicy(first_delay_s=0.05, max_delay_s=0.2, reset_after_s=30.0)
+    async with Supervisor(lines, stop_timeout_s=2, policy=policy) as sup:
+        await sup.start("crasher", [sys.executable, "-c", CRASHING])
+        await lines.wait_for("restart 5 in")
+        child = sup.children["crasher"]
+        delays = [r.delay_s for r in child.restarts[:5]]
+        assert delays == [0.05, 0.1, 0.2, 0.2, 0.2]
+        assert all(r.status == 3 for r in child.restarts)
+        assert len({line for name, line in lines.lines if line.startswith("run")}) >= 5
+        await sup.stop("crasher")  # stopped: no restart after this
+        assert child.restarter is None and not child.wanted
+        restarts = len(child.restarts)
+    assert len(child.restarts) == restarts
+
+
+async def test_a_killed_daemon_is_restarted_unless_the_kill_says_otherwise() -> None:
+    lines = Lines()
+    async with Supervisor(lines, stop_timeout_s=2, policy=RestartPolicy(0.1)) as sup:
+        await sup.start("p", [sys.executable, "-c", POLITE.replace("ready", "ready 1")])
+        await lines.wait_for("ready 1")
+        first = sup.children["p"].process
+        sup.signal("p", signal.SIGKILL)  # a crash, as far as the supervisor knows
+        await lines.wait_for("restarted (pid")
+        child = sup.children["p"]
+        assert child.running and child.process is not first
+        assert [(r.status, r.delay_s) for r in child.restarts] == [(-signal.SIGKILL, 0.1)]
+        assert any("died unexpectedly" in line for _, line in lines.lines)
+        sup.signal("p", signal.SIGKILL, restart=False)
+        assert await sup.wait("p", 5) == -signal.SIGKILL
+        assert child.restarter is None and not child.running and len(child.restarts) == 1
+    assert child.exits == [-signal.SIGKILL, -signal.SIGKILL]
+
+
+def test_the_back_off_doubles_up_to_the_limit_and_resets_after_a_long_run() -> None:
+    policy = RestartPolicy()  # 0.5 s doubling to 10 s, reset after 10 s up
+    delays = [policy.delay_s(None, 0.1)]
+    for _ in range(6):
+        delays.append(policy.delay_s(delays[-1], 1.0))
+    assert delays == [0.5, 1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
+    assert policy.delay_s(10.0, 10.0) == 0.5
+    with pytest.raises(ValueError, match="first_delay_s"):
+        RestartPolicy(first_delay_s=0.0)

@@ -24,6 +24,7 @@ from protocol.g64 import G64Arm, RemoteRegisterMap
 from protocol.g64.registers import DAC_ADDRESSES, ENCODER_ADDRESSES
 from protocol.messages import Frame, MotorCurrents, SimEvent
 from protocol.transport.zenoh import ZenohTransport
+from sim.contacts import read_contacts
 from sim.daemon import CurrentsBatch, FrameJob, OutputSink, SimWorld, WorldEvent, WorldRegisterMap
 from sim.scenario import Scenario, parse_scenario
 from tests.processes import workcell_process
@@ -405,3 +406,45 @@ def test_sim_without_a_router_gives_up_clearly(
     args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}", "--open-timeout", "0.5"]
     assert main(["sim", "--scenario", str(path), *args]) == 1
     assert "workcell sim:" in capsys.readouterr().err
+
+
+POST_GLIDING_INTO_THE_ARM = (
+    '[[obstacle]]\nshape = "cylinder"\nname = "post"\n'
+    "centre = [300.0, 250.0]\ndiameter = 60\nheight = 300\n"
+    '[[event]]\nt_s = 0.3\nmove = "post"\nby_mm = [0.0, -250.0]\nduration_s = 0.5\n'
+)
+"""A tall post pushed onto the parked arm's forearm (it lies along +X): a contact at ~0.7 s."""
+
+
+async def test_contacts_are_in_the_file_before_their_sim_event_even_after_kill_9(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    """`--contacts FILE`: each contact is appended (flushed) before its SIM-EVENT goes out,
+    so once the event is heard the file holds it, and a kill -9 right then loses nothing."""
+    path, contacts = tmp_path / "sc.toml", tmp_path / "contacts.jsonl"
+    path.write_text(QUIET + POST_GLIDING_INTO_THE_ARM)
+    bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
+    async with (
+        router(tcp_port),
+        ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t,
+    ):
+        operator = Bus(t, party="operator")
+        async with (
+            operator.subscribe(Code.SIM_EVENT, sender="sim") as events,
+            sim_process(
+                ["--scenario", str(path), "--contacts", str(contacts), *bus_args],
+                tmp_path / "sim.log",
+            ) as proc,
+        ):
+            async with asyncio.timeout(TIMEOUT_S):
+                while True:
+                    event = (await anext(events)).message
+                    assert isinstance(event, SimEvent)
+                    if event.kind == "collision":
+                        break
+            proc.kill()
+            assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == -signal.SIGKILL
+    records = read_contacts(contacts)
+    assert records and {k: v for k, v in records[0].items() if k != "t"} == event.detail
+    assert abs(records[0]["t"] - event.t) < 1.0  # real time: each is stamped when taken
+    assert records[0]["obstacle"] == "post" and records[0]["depth_mm"] >= 0.0
