@@ -1,12 +1,16 @@
 """`workcell up`: the whole cell on this machine, with one live console.
 
     workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
-                [--cell NAME] [--port P] [--serial-links] [--g64-serial] [-v]
+                [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--g64-serial] [-v]
 
 An embedded router on a free loopback port, then the sim, vision, planner and
 controller as separate processes in client mode; the scenario's [[task]] entries go to
-the planner at their times.  Ctrl-C or SIGTERM (or the end of --duration) stops the
-controller first (it parks and zeroes its DACs), then the rest, then the router.
+the planner at their times.  A daemon that dies is restarted with back-off.  Ctrl-C or
+SIGTERM (or the end of --duration) stops the controller first (it parks and zeroes its
+DACs), then the rest, then the router.
+
+Exit status: 0 a clean run; 1 the cell did not come up; 2 bad input (no such scenario);
+3 the sim recorded a collision (its ground truth, SIM-EVENTs and its own contact file).
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ from protocol.runtime import Shutdown, configure_logging, wait_for_signals
 from services.cellup.runner import Cell, CellOptions, default_scenario
 
 log = logging.getLogger(__name__)
+
+EXIT_COLLISION = 3
+"""`workcell up`'s exit status when the sim recorded a collision."""
 
 
 def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
@@ -49,6 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--plot", type=Path, default=None, help="joint angles and motor currents over time (PNG)"
+    )
+    parser.add_argument(
+        "--contacts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="keep the sim's own contact list here (JSON Lines; default: a temporary file)",
     )
     parser.add_argument(
         "--cell", default="rm501", help="the <cell> part of every key (default rm501)"
@@ -89,6 +103,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         ready_timeout_s=args.ready_timeout,
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
+        contacts_file=args.contacts,
     )
     cell = Cell(options)
     try:
@@ -130,7 +145,16 @@ def main(argv: list[str]) -> int:
     configure_logging(args.verbose)
     status = 0
     try:
-        asyncio.run(run(args))
+        report = asyncio.run(run(args))
+        collisions = report["collisions"]
+        if collisions:
+            assert isinstance(collisions, list)
+            log.error(
+                "the sim recorded %d collision(s): %s",
+                len(collisions),
+                ", ".join(f"{c.get('obstacle')} at t={c.get('t_sim_s')}" for c in collisions),
+            )
+            status = EXIT_COLLISION
     except* FileNotFoundError as group:
         log.error("%s", group.exceptions[0])
         status = 2

@@ -34,6 +34,7 @@ class CellCommand:
         links: per daemon, `PARTY=URL` links (the serial lines of fig 3.12) replacing zenoh.
         g64: the controller's register map URL; None = the sim, over Zenoh through the router.
         serial_g64: the sim also emulates the serial G64 bridge on a pseudo-terminal.
+        contacts: the sim's contact file (`workcell sim --contacts`); None: none.
         extra: per daemon, further arguments appended verbatim (e.g. `-v`).
     """
 
@@ -43,6 +44,7 @@ class CellCommand:
     links: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
     g64: str | None = None
     serial_g64: bool = False
+    contacts: str | None = None
     extra: Mapping[str, Sequence[str]] = field(default_factory=dict)
 
 
@@ -63,6 +65,7 @@ def daemon_argv(cmd: CellCommand, daemon: str) -> list[str]:
     """The argv (after `workcell`) that starts `daemon` for this cell."""
     if daemon == "sim":
         own = ["sim", "--scenario", cmd.scenario, *(["--serial-g64"] if cmd.serial_g64 else [])]
+        own += ["--contacts", cmd.contacts] if cmd.contacts else []
     elif daemon == "controller":
         own = ["controller", "--g64", cmd.g64 or f"zenoh:?mode=client&connect={cmd.connect}"]
     elif daemon in ("vision", "planner"):

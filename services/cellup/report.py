@@ -16,14 +16,17 @@ anything.  Definitions (where the issue was silent, these are our decisions):
   NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
   `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
   superseded (`superseded_by`) or the run ended first.
-- **collisions** are the sim's ground truth (SIM-EVENT kind "collision"), plus any COLLISION
-  the controller or planner reported, kept apart as `detected_collisions`.
+- **collisions** are the sim's ground truth: each SIM-EVENT kind "collision" heard
+  (`source` "sim-event"), and, reconciled at the end against the sim's own contact file
+  (`reconcile`), every contact of that file no SIM-EVENT announced (`source`
+  "contact-file": its message was lost, e.g. put while the router was down).  Any
+  COLLISION the controller or planner reported is kept apart as `detected_collisions`.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -168,7 +171,7 @@ class Recorder:
         elif isinstance(msg, ViaPoint):
             self._on_via(msg)
         elif isinstance(msg, SimEvent) and msg.kind == "collision":
-            self.collisions.append({"t": msg.t, **msg.detail})
+            self.collisions.append({"t": msg.t, **msg.detail, "source": "sim-event"})
         elif isinstance(msg, Collision):
             self.detected_collisions.append(asdict(msg))
         elif isinstance(msg, TaskResult):
@@ -184,6 +187,32 @@ class Recorder:
             )
         elif isinstance(msg, MotorCurrents):
             self.trace.add_currents(msg)
+
+    def reconcile(self, contacts: Sequence[Mapping[str, Any]]) -> int:
+        """Add the sim's own contacts (its contact file's records, `sim.contacts`) that no
+        SIM-EVENT announced; how many were added.  Calling it again adds nothing twice.
+
+        A contact is the same one when its obstacle, simulated start time and configuration
+        agree (a restarted sim's clock starts at 0 again, so the time alone is not enough).
+        """
+        known = {_contact_key(c) for c in self.collisions}
+        added = 0
+        for contact in contacts:
+            try:
+                key = _contact_key(contact)
+            except (KeyError, TypeError, ValueError) as err:
+                log.warning("not a contact record: %r (%s)", contact, err)
+                continue
+            if key not in known:
+                known.add(key)
+                self.collisions.append({**contact, "source": "contact-file"})
+                added += 1
+        if added:
+            self.collisions.sort(key=lambda c: float(c.get("t", 0.0)))
+            log.warning(
+                "%d contact(s) of the sim's contact file never arrived as SIM-EVENTs", added
+            )
+        return added
 
     def _on_state(self, msg: State) -> None:
         self.trace.add_state(msg)
@@ -248,6 +277,12 @@ class Recorder:
             "task_results": self.task_results,
             "message_counts": dict(sorted(self.counts.items())),
         }
+
+
+def _contact_key(contact: Mapping[str, Any]) -> tuple[str, float, tuple[float, ...]]:
+    """What identifies one contact episode in a SIM-EVENT's detail or a contact record."""
+    q = tuple(round(float(v), 6) for v in contact["q_deg"])
+    return str(contact["obstacle"]), round(float(contact["t_sim_s"]), 9), q
 
 
 def _max_error(goal: Sequence[float] | None, q: Sequence[float] | None) -> float | None:

@@ -14,10 +14,11 @@ import contextlib
 import logging
 import signal
 import socket
+import tempfile
 import time
 from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from contextlib import AsyncExitStack
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ from services.cellup.console import Console
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
 from services.cellup.supervisor import Supervisor, workcell_argv
+from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +82,8 @@ class CellOptions:
         embedded_router: start `workcell router`; False = join the router already on `port`
             (a second cell on the same network).
         daemons: which daemons to run (default all four).
+        contacts_file: where the sim keeps its own contact list (emptied at the start);
+            None: a temporary file, gone with the cell.
     """
 
     scenario: Path
@@ -92,6 +96,7 @@ class CellOptions:
     extra: dict[str, list[str]] = field(default_factory=dict)
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
+    contacts_file: Path | None = None
 
 
 def _free_port() -> int:
@@ -137,6 +142,7 @@ class Cell:
             connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
         )
         self.bus: Bus | None = None
+        self.contacts_file: Path | None = None
         self.sim_up_t = 0.0
         self._stack = AsyncExitStack()
         self._tg: asyncio.TaskGroup | None = None
@@ -169,17 +175,25 @@ class Cell:
             load_s = await asyncio.to_thread(warm_up)
             self.console.line("cell", f"C-space kernel ready in {load_s:.1f} s")
         # Unwound in reverse: daemons stop first (the console still watches the controller
-        # park), then the watchers, the operator's session, the cables, and the router last.
+        # park), then the sim's contact file is read, then the watchers, the operator's
+        # session, the cables, the router, and the temporary contact file last.
+        self.contacts_file = (
+            self.options.contacts_file
+            or Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="workcell-")))
+            / "contacts.jsonl"
+        )
+        await asyncio.to_thread(self.contacts_file.write_text, "")
         if self.options.embedded_router:
             self._stack.push_async_callback(self.supervisor.stop, "router")
-            await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+            await self.start_router()
         await wait_for_port(self.port, self.options.ready_timeout_s)
-        self.command = await self._wire()
+        self.command = replace(await self._wire(), contacts=str(self.contacts_file))
         self.bus = await self._stack.enter_async_context(
             open_bus(operator_config(self.command), "operator")
         )
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         self._stack.push_async_callback(self._cancel_tasks)
+        self._stack.push_async_callback(self.reconcile_contacts)
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
         for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
@@ -241,6 +255,23 @@ class Cell:
     async def start_daemon(self, name: str) -> None:
         """Start (or restart) one daemon with its argv from the shared builder."""
         await self.supervisor.start(name, workcell_argv(daemon_argv(self.command, name)))
+
+    async def start_router(self) -> None:
+        """Start (or restart, after a test killed it) the embedded router on the cell's port."""
+        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+
+    async def reconcile_contacts(self) -> int:
+        """Add the contacts of the sim's own file that never arrived as SIM-EVENTs to the
+        report's collisions (the cell does this once its daemons have stopped); how many."""
+        if self.contacts_file is None:
+            return 0
+        records = await asyncio.to_thread(read_contacts, self.contacts_file)
+        added = self.recorder.reconcile(records)
+        if added:
+            self.console.line(
+                "cell", f"{added} contact(s) in the sim's contact file never came as SIM-EVENTs"
+            )
+        return added
 
     async def _stop_daemons(self) -> None:
         """The controller first, so it parks and zeroes its DACs while the sim still answers;
@@ -438,14 +469,24 @@ class Cell:
             verdict = "accepted" if result.ok else f"refused: {result.reason}"
             self.console.line("cell", f"task {task.task_id} {verdict} ({result.plan_ms:.1f} ms)")
 
-    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
-        """Signal one daemon's process group (the planner-kill test)."""
-        self.supervisor.signal(name, sig)
+    def kill(self, name: str, sig: int = signal.SIGKILL, *, restart: bool = True) -> None:
+        """Signal one daemon's process group (the kill tests).
+
+        Args:
+            restart: True: if it dies, the supervisor restarts it with back-off, as after a
+                crash; False: it stays down until `start_daemon` / `start_router`.
+        """
+        self.supervisor.signal(name, sig, restart=restart)
 
     def report(self) -> dict[str, Any]:
         """The recorder's report plus the processes' exit statuses."""
         data = self.recorder.report()
-        data["exits"] = {name: child.exits for name, child in self.supervisor.children.items()}
+        children = self.supervisor.children
+        data["exits"] = {name: child.exits for name, child in children.items()}
+        data["restarts"] = {
+            name: [asdict(r) for r in child.restarts] for name, child in children.items()
+        }
+        data["contact_file"] = str(self.contacts_file) if self.contacts_file else None
         data["endpoint"] = self.endpoint
         data["cell"] = self.options.cell
         data["scenario"] = str(self.options.scenario)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 from protocol.codes import Code
 from protocol.keys import Key
@@ -19,6 +20,7 @@ from protocol.messages import (
 )
 from services.cellup.console import Console, describe
 from services.cellup.report import Recorder
+from sim.contacts import ContactFile, read_contacts
 
 CELL = "rm501"
 
@@ -131,7 +133,34 @@ def test_collisions_come_from_the_sims_ground_truth() -> None:
         SimEvent(6.0, "collision", {"obstacle": "can", "joint": 0}),
         6.0,
     )
-    assert rec.report()["collisions"] == [{"t": 6.0, "obstacle": "can", "joint": 0}]
+    assert rec.report()["collisions"] == [
+        {"t": 6.0, "obstacle": "can", "joint": 0, "source": "sim-event"}
+    ]
+
+
+async def test_a_contact_whose_sim_event_was_lost_is_kept_from_the_sims_contact_file(
+    tmp_path: Path,
+) -> None:
+    """Two contacts, the second during a router outage: only the first came as a SIM-EVENT.
+    The report takes the second from the sim's own file (written by the sim's writer),
+    marked as such, once; the one heard is not counted twice."""
+    heard = {"obstacle": "can", "q_deg": [90.0, 20.0, 150.0], "depth_mm": 0.3, "t_sim_s": 4.5}
+    lost = {"obstacle": "post", "q_deg": [10.0, 0.0, 180.0], "depth_mm": 1.2, "t_sim_s": 9.25}
+    path = tmp_path / "contacts.jsonl"
+    contacts = await ContactFile.open(path, lambda t_sim_s: 1000.0 + t_sim_s)
+    for detail in (heard, lost):
+        await contacts.append(detail)
+    await contacts.close()
+    with path.open("a") as f:
+        f.write('{"torn": ')  # a write cut short: skipped, not fatal
+    rec = Recorder()
+    rec.offer(k("sim", "operator", Code.SIM_EVENT), SimEvent(1004.5, "collision", heard), 1004.5)
+    assert rec.reconcile(read_contacts(path)) == 1
+    assert rec.reconcile(read_contacts(path)) == 0
+    assert rec.report()["collisions"] == [
+        {"t": 1004.5, **heard, "source": "sim-event"},
+        {"t": 1009.25, **lost, "source": "contact-file"},
+    ]
 
 
 def test_the_controllers_own_idle_task_is_not_a_move() -> None:
