@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.e2e.conftest import SHORT_DEMO
+from tests.e2e.conftest import HERE, SHORT_DEMO
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
 
@@ -113,3 +113,28 @@ async def test_sigterm_while_the_daemons_are_starting() -> None:
         await up.read_until("started controller", 60)  # the daemons are not up yet
         status, rest = await up.terminate()
         assert status == 0, rest[-3000:]
+
+
+async def test_up_exits_non_zero_when_the_sim_recorded_a_collision(tmp_path: Path) -> None:
+    """The ram hits the arm every 2.5 s of the scenario: a run of 8 s has a collision."""
+    report_path = tmp_path / "report.json"
+    ram = HERE / "ram.toml"
+    args = (
+        "--scenario",
+        str(ram),
+        "--no-calibrate",
+        "--duration",
+        "8",
+        "--report",
+        str(report_path),
+    )
+    async with workcell_up(*args, "--cell", "e2e-up-ram") as up:
+        assert up.process.stdout is not None
+        async with asyncio.timeout(90):
+            output = (await up.process.stdout.read()).decode(errors="replace")
+            status = await up.process.wait()
+        up.pids = {m[0]: int(m[1]) for m in re.findall(r"started (\w+) \(pid (\d+)\)", output)}
+    assert status == 3, output[-3000:]
+    assert "the sim recorded" in output
+    collisions = json.loads(report_path.read_text())["collisions"]
+    assert collisions and {c["obstacle"] for c in collisions} == {"ram"}

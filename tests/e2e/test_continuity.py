@@ -1,0 +1,93 @@
+"""Continuity across faults, on real processes and a real router (DESIGN.md §6a): a planner
+killed and restarted by the supervisor hears the world before it plans, and a contact whose
+SIM-EVENT was lost in a router outage still reaches the report (the sim's own contact file).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cell.collision import clearance_mm
+from cell.obstacles import Cylinder
+from protocol.messages import Task
+from services.cellup.commands import DAEMONS
+from services.cellup.runner import STATE_KEY, Cell, CellOptions
+from sim.contacts import read_contacts
+from sim.truth import PHYSICAL_MODEL
+from tests.e2e.conftest import FAST_START, HERE, until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
+
+CAN_ON_THE_BENCH = HERE / "can_on_the_bench.toml"
+RAM = HERE / "ram.toml"
+CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
+TASK = Task(1, goal_deg=(150.0, 5.0, 100.0), via_deg=((30.0, 5.0, 100.0),), vital=(True, True))
+"""The §6.6 task: its direct path runs through the can."""
+WORLDS = "vision>planner:end-of-file"
+
+
+def min_clearance_mm(path_deg: tuple[tuple[float, float, float], ...]) -> float:
+    """Smallest gap between the arm itself and the can along a path's straight joint segments."""
+    path = np.asarray(path_deg, dtype=np.float64)
+    t = np.linspace(0.0, 1.0, 50)[:, None, None]
+    samples = (path[:-1][None] + t * (path[1:] - path[:-1])[None]).reshape(-1, 3)
+    return float(clearance_mm(samples, [CAN], PHYSICAL_MODEL).min())
+
+
+async def test_a_restarted_planner_hears_the_world_before_it_plans() -> None:
+    """Vision sent the can once, at its start.  The planner is killed (-9) and restarted by
+    the supervisor; the new one must not plan through the can it has not been told about."""
+    options = CellOptions(scenario=CAN_ON_THE_BENCH, extra=FAST_START, cell="e2e-world")
+    async with Cell(options) as cell:
+        await until(cell, lambda: cell.recorder.counts.get(WORLDS, 0) >= 1, 20, "vision's world")
+        worlds = cell.recorder.counts[WORLDS]
+        cell.kill("planner", signal.SIGKILL)  # a crash: the supervisor restarts it
+        await cell.wait_alive(["planner"], 10, up=False)
+        await cell.wait_alive(["planner"], 30)
+        await until(
+            cell,
+            lambda: cell.recorder.counts.get(WORLDS, 0) > worlds,
+            15,
+            "vision's world re-sent to the new planner",
+        )
+        states = cell.recorder.counts[STATE_KEY]  # the new planner learns the arm from these
+        await until(cell, lambda: cell.recorder.counts[STATE_KEY] >= states + 2, 10, "two STATEs")
+        result = await cell.request_task(TASK)
+        assert result.ok, result.reason
+        assert min_clearance_mm(result.path_deg) > 0.0, result.path_deg
+        await until(
+            cell,
+            lambda: any(m.goal_reached for m in cell.recorder.moves.values()),
+            30,
+            "the goal reached",
+        )
+    report = cell.report()
+    assert report["collisions"] == [], report["collisions"]
+    (restart,) = report["restarts"]["planner"]
+    assert restart["status"] == -signal.SIGKILL and restart["delay_s"] == 0.5
+
+
+async def test_a_contact_during_a_router_outage_is_kept_in_the_report(tmp_path: Path) -> None:
+    """The ram hits the arm every 2.5 s.  With the router down, the contact's SIM-EVENT is
+    lost; the sim's contact file has it, and the report takes it from there."""
+    contacts = tmp_path / "contacts.jsonl"
+    options = CellOptions(scenario=RAM, extra=FAST_START, cell="e2e-outage", contacts_file=contacts)
+    async with Cell(options) as cell:
+        assert cell.contacts_file == contacts
+        written = len(await asyncio.to_thread(read_contacts, cell.contacts_file))
+        cell.kill("router", signal.SIGKILL, restart=False)  # the test restarts it itself
+        await cell.wait_alive(DAEMONS, 10, up=False)
+        async with asyncio.timeout(30):  # the sim's own record of a contact in the outage
+            while len(await asyncio.to_thread(read_contacts, cell.contacts_file)) <= written:  # noqa: ASYNC110 - a file, no event to wait on
+                await asyncio.sleep(0.1)
+        await cell.start_router()
+        await cell.wait_alive(DAEMONS, 30)
+    collisions = cell.report()["collisions"]
+    assert any(c["source"] == "contact-file" for c in collisions), collisions
+    assert {c["obstacle"] for c in collisions} == {"ram"}
+    assert len(collisions) == len(read_contacts(contacts))  # each contact once, heard or not
