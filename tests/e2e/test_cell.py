@@ -142,7 +142,7 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 30,
                 "the controller following a path",
             )
-            cell.kill("planner", signal.SIGKILL)
+            cell.kill("planner", signal.SIGKILL, restart=False)  # restarted below, by the test
             await cell.wait_alive(["planner"], 10, up=False)
             held = await next_message(
                 states,
@@ -159,8 +159,16 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 assert later.mode == "holding" and later.target_deg == held.target_deg, later
             assert np.abs(np.subtract(later.q_deg, later.target_deg)).max() < 1.0, later
             # Restart only the planner; the cell carries on without restarting anything else.
+            worlds = cell.recorder.counts.get("vision>planner:end-of-file", 0)
             await cell.start_daemon("planner")
             await cell.wait_alive(["planner"], 30)
+            # It plans only once vision has re-sent the world (it does when the planner is up).
+            await until(
+                cell,
+                lambda: cell.recorder.counts.get("vision>planner:end-of-file", 0) > worlds,
+                15,
+                "vision's world re-sent to the new planner",
+            )
             # The new planner knows the arm only from the controller's next STATEs.
             while not states.empty():
                 states.get_nowait()
@@ -183,6 +191,7 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
             await until(cell, lambda: goal_reached(cell), 25, "the goal reached after the restart")
         for name in ("sim", "vision", "controller"):
             assert len(cell.supervisor.children[name].exits) == 0, f"{name} was restarted or died"
+        assert cell.supervisor.children["planner"].restarts == []  # the test restarted it
     assert cell.report()["collisions"] == []
 
 

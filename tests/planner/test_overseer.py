@@ -210,3 +210,69 @@ async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() 
         daemon.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await daemon
+
+
+async def test_the_active_task_is_re_planned_when_the_controller_comes_back() -> None:
+    """The controller's token goes (a crash, a router outage): it holds or stops and waits
+    for a new locus, and nobody knows where the arm is.  Tasks are refused meanwhile; at
+    its first STATE back (not calibrating) the active task is re-planned from there."""
+    grid = JointGrid(5.0)
+    world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
+    cfg = PlannerConfig(bus={"transport": "memory://resync-test"}, go_home=False)
+    daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
+    hub = MemoryTransport("resync-test")
+    try:
+        async with hub:
+            controller, operator, vision = (
+                Bus(hub, party=p) for p in ("controller", "operator", "vision")
+            )
+            async with (
+                controller.subscribe(
+                    Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
+                ) as loci,
+                operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
+            ):
+                receiver = TransferReceiver(CONTENT_TRAJECTORY)
+
+                async def next_locus() -> Locus:
+                    async with asyncio.timeout(TIMEOUT_S):
+                        async for env in loci:
+                            body = receiver.offer(env.message)
+                            if body is not None:
+                                return decode_locus(body)
+                    raise AssertionError("no locus")
+
+                async def answer(task: Task) -> TaskResult:
+                    await operator.send("planner", task)
+                    async with asyncio.timeout(TIMEOUT_S):
+                        result = (await anext(results)).message
+                    assert isinstance(result, TaskResult) and result.task_id == task.task_id
+                    return result
+
+                await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
+                await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
+                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
+                park, goal = (0.0, 0.0, 180.0), (90.0, 20.0, 150.0)
+                async with controller.announce():
+                    await controller.send(
+                        "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
+                    )
+                    assert (await answer(Task(7, goal))).ok
+                    first = await next_locus()
+                # the controller is gone: where the arm is, nobody knows
+                refused = await answer(Task(8, goal))
+                assert not refused.ok and "configuration is unknown" in refused.reason
+                here = (40.0, 10.0, 165.0)
+                async with controller.announce():
+                    calibrating = State(1.0, here, here, (0, 0, 0), "calibrating", 0, 0)
+                    await controller.send("planner", calibrating)
+                    held = State(2.0, here, here, (128, 128, 128), "holding", first.path_id, 3)
+                    await controller.send("planner", held)
+                    again = await next_locus()
+                assert again.task_id == 7 and again.path_id > first.path_id
+                assert np.allclose(again.moves[-1].q_deg, goal)
+                assert np.abs(np.subtract(again.moves[0].q_deg, here)).max() <= 5.0 + 1e-9
+    finally:
+        daemon.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await daemon
