@@ -51,6 +51,8 @@ log = logging.getLogger(__name__)
 
 STATE_KEY = "controller>planner:state"
 """The recorder's count of the controller's STATEs (see `Recorder.counts`)."""
+WORLD_KEY = "vision>planner:end-of-file"
+"""The recorder's count of vision's BLOCKED transfers to the planner (their ends)."""
 
 LINKS: tuple[tuple[str, str], ...] = (
     ("vision", "planner"),
@@ -211,6 +213,11 @@ class Cell:
             await self.wait_until(
                 lambda: self.recorder.counts.get(STATE_KEY, 0) >= seen + 3,
                 self.options.ready_timeout_s,
+            )
+        if {"vision", "planner"} <= set(self.options.daemons):
+            # ... and a world model from vision, without which it refuses every task.
+            await self.wait_until(
+                lambda: self.recorder.counts.get(WORLD_KEY, 0) >= 1, self.options.ready_timeout_s
             )
         self.console.line("cell", f"all daemons up on {self.endpoint} (cell {self.options.cell!r})")
 

@@ -70,11 +70,8 @@ HOME_TASK_ID = 0
 
 VISION = "vision"
 CONTROLLER = "controller"
-NO_WORLD_YET = "no world model from vision yet: refusing to plan blind (asked vision for it)"
-VISION_LOST = (
-    "vision was lost and has not re-sent its world model since: refusing to plan in what "
-    "may be out of date (asked vision for it)"
-)
+NO_WORLD_YET = "no world model from vision yet"
+VISION_LOST = "vision was lost and has not re-sent its world model since"
 
 
 @dataclass
@@ -234,7 +231,7 @@ class Overseer:
         (None for the planner's own way home: nobody to answer)."""
         try:
             if self.world_missing is not None:
-                raise Infeasible(self.world_missing)
+                raise Infeasible(f"{self.world_missing}: not planning blind (asked vision for it)")
             planner = TaskPlanner(self.cfg, self.world)
             plan = await asyncio.to_thread(planner.plan, task, self.current_deg)
         except (Infeasible, NoPath) as err:

@@ -22,7 +22,7 @@ from cell.robot import RobotModel
 from protocol.codes import Code
 from protocol.messages import Message, State, TaskResult
 from services.cellup.commands import DAEMONS, daemon_argv
-from services.cellup.runner import Cell, CellOptions
+from services.cellup.runner import WORLD_KEY, Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
 from sim.scenario import load_scenario
 from tests.e2e.conftest import FAST_START, HERE, SHORT_DEMO, next_message, until
@@ -159,13 +159,13 @@ async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> Non
                 assert later.mode == "holding" and later.target_deg == held.target_deg, later
             assert np.abs(np.subtract(later.q_deg, later.target_deg)).max() < 1.0, later
             # Restart only the planner; the cell carries on without restarting anything else.
-            worlds = cell.recorder.counts.get("vision>planner:end-of-file", 0)
+            worlds = cell.recorder.counts.get(WORLD_KEY, 0)
             await cell.start_daemon("planner")
             await cell.wait_alive(["planner"], 30)
             # It plans only once vision has re-sent the world (it does when the planner is up).
             await until(
                 cell,
-                lambda: cell.recorder.counts.get("vision>planner:end-of-file", 0) > worlds,
+                lambda: cell.recorder.counts.get(WORLD_KEY, 0) > worlds,
                 15,
                 "vision's world re-sent to the new planner",
             )

@@ -16,7 +16,7 @@ from cell.collision import clearance_mm
 from cell.obstacles import Cylinder
 from protocol.messages import Task
 from services.cellup.commands import DAEMONS
-from services.cellup.runner import STATE_KEY, Cell, CellOptions
+from services.cellup.runner import STATE_KEY, WORLD_KEY, Cell, CellOptions
 from sim.contacts import read_contacts
 from sim.truth import PHYSICAL_MODEL
 from tests.e2e.conftest import FAST_START, HERE, until
@@ -28,7 +28,6 @@ RAM = HERE / "ram.toml"
 CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
 TASK = Task(1, goal_deg=(150.0, 5.0, 100.0), via_deg=((30.0, 5.0, 100.0),), vital=(True, True))
 """The §6.6 task: its direct path runs through the can."""
-WORLDS = "vision>planner:end-of-file"
 
 
 def min_clearance_mm(path_deg: tuple[tuple[float, float, float], ...]) -> float:
@@ -44,14 +43,13 @@ async def test_a_restarted_planner_hears_the_world_before_it_plans() -> None:
     the supervisor; the new one must not plan through the can it has not been told about."""
     options = CellOptions(scenario=CAN_ON_THE_BENCH, extra=FAST_START, cell="e2e-world")
     async with Cell(options) as cell:
-        await until(cell, lambda: cell.recorder.counts.get(WORLDS, 0) >= 1, 20, "vision's world")
-        worlds = cell.recorder.counts[WORLDS]
+        worlds = cell.recorder.counts[WORLD_KEY]
         cell.kill("planner", signal.SIGKILL)  # a crash: the supervisor restarts it
         await cell.wait_alive(["planner"], 10, up=False)
         await cell.wait_alive(["planner"], 30)
         await until(
             cell,
-            lambda: cell.recorder.counts.get(WORLDS, 0) > worlds,
+            lambda: cell.recorder.counts.get(WORLD_KEY, 0) > worlds,
             15,
             "vision's world re-sent to the new planner",
         )

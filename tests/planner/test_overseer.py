@@ -186,7 +186,7 @@ async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() 
                     "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
                 )
                 refused = await answer(1)
-                assert not refused.ok and refused.reason == NO_WORLD_YET
+                assert not refused.ok and refused.reason.startswith(NO_WORLD_YET)
 
                 async with vision.announce():  # vision appears: the planner asks for the world
                     async with asyncio.timeout(TIMEOUT_S):
@@ -199,7 +199,7 @@ async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() 
                     assert accepted.ok, accepted.reason
                 # vision has gone: its world may be out of date
                 refused = await answer(3)
-                assert not refused.ok and refused.reason == VISION_LOST
+                assert not refused.ok and refused.reason.startswith(VISION_LOST)
                 async with vision.announce():
                     async with asyncio.timeout(TIMEOUT_S):
                         while (await anext(requests)).message != WorldRequest(VISION_LOST):
