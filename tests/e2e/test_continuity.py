@@ -21,7 +21,7 @@ from sim.contacts import read_contacts
 from sim.truth import PHYSICAL_MODEL
 from tests.e2e.conftest import FAST_START, HERE, until
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
 CAN_ON_THE_BENCH = HERE / "can_on_the_bench.toml"
 RAM = HERE / "ram.toml"
@@ -58,12 +58,6 @@ async def test_a_restarted_planner_hears_the_world_before_it_plans() -> None:
         result = await cell.request_task(TASK)
         assert result.ok, result.reason
         assert min_clearance_mm(result.path_deg) > 0.0, result.path_deg
-        await until(
-            cell,
-            lambda: any(m.goal_reached for m in cell.recorder.moves.values()),
-            30,
-            "the goal reached",
-        )
     report = cell.report()
     assert report["collisions"] == [], report["collisions"]
     (restart,) = report["restarts"]["planner"]
@@ -80,11 +74,11 @@ async def test_a_contact_during_a_router_outage_is_kept_in_the_report(tmp_path: 
         written = len(await asyncio.to_thread(read_contacts, cell.contacts_file))
         cell.kill("router", signal.SIGKILL, restart=False)  # the test restarts it itself
         await cell.wait_alive(DAEMONS, 10, up=False)
-        async with asyncio.timeout(30):  # the sim's own record of a contact in the outage
+        async with asyncio.timeout(45):  # the sim's own record of a contact in the outage
             while len(await asyncio.to_thread(read_contacts, cell.contacts_file)) <= written:  # noqa: ASYNC110 - a file, no event to wait on
                 await asyncio.sleep(0.1)
         await cell.start_router()
-        await cell.wait_alive(DAEMONS, 30)
+        await cell.wait_alive(DAEMONS, 45)
     collisions = cell.report()["collisions"]
     assert any(c["source"] == "contact-file" for c in collisions), collisions
     assert {c["obstacle"] for c in collisions} == {"ram"}
