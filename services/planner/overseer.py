@@ -414,11 +414,11 @@ class Overseer:
             plan = await asyncio.to_thread(planner.plan, again, self.current_deg)
         except (Infeasible, NoPath) as err:
             if self.active is active:
+                self.active = None
                 await self._send(
                     active.sender,
                     TaskResult(active.task.task_id, False, f"repetition failed: {err}"),
                 )
-                self.active = None
             return
         if not await self._send_plan(active, plan):
             return
@@ -439,12 +439,11 @@ class Overseer:
 
     async def _on_collision(self, msg: Collision) -> None:
         log.warning("collision reported by %s on joint %d: %s", msg.detector, msg.joint, msg.reason)
-        if self.active is not None:
+        active, self.active = self.active, None  # ended before the await, not after it
+        if active is not None:
             await self._send(
-                self.active.sender,
-                TaskResult(self.active.task.task_id, False, f"collision: {msg.reason}"),
+                active.sender, TaskResult(active.task.task_id, False, f"collision: {msg.reason}")
             )
-            self.active = None
 
     # ----------------------------------------------------------------- currents
 
