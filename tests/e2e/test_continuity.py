@@ -1,6 +1,7 @@
 """Continuity across faults, on real processes and a real router (DESIGN.md §6a): a planner
-killed and restarted by the supervisor hears the world before it plans, and a contact whose
-SIM-EVENT was lost in a router outage still reaches the report (the sim's own contact file).
+killed and restarted by the supervisor hears the world before it plans, the cell re-syncs
+after a router outage and takes tasks again, and a contact whose SIM-EVENT was lost in a
+router outage still reaches the report (the sim's own contact file).
 """
 
 from __future__ import annotations
@@ -62,6 +63,35 @@ async def test_a_restarted_planner_hears_the_world_before_it_plans() -> None:
     assert report["collisions"] == [], report["collisions"]
     (restart,) = report["restarts"]["planner"]
     assert restart["status"] == -signal.SIGKILL and restart["delay_s"] == 0.5
+
+
+async def test_after_a_router_outage_the_world_is_re_sent_and_tasks_go_on() -> None:
+    """The arm rests (no idle task: a drive left on while the router is down would carry it
+    anywhere); the router dies and comes back.  Every party reconnects, vision re-sends the
+    world (the planner lost vision, so it would refuse tasks otherwise), and a task is
+    planned around the can again."""
+    extra = {"controller": [*FAST_START["controller"], "--no-idle"]}
+    options = CellOptions(scenario=CAN_ON_THE_BENCH, extra=extra, cell="e2e-router")
+    async with Cell(options) as cell:
+        worlds = cell.recorder.counts[WORLD_KEY]
+        cell.kill("router", signal.SIGKILL, restart=False)  # the test restarts it itself
+        await cell.wait_alive(DAEMONS, 10, up=False)
+        await cell.start_router()
+        await cell.wait_alive(DAEMONS, 45)
+        await until(
+            cell,
+            lambda: cell.recorder.counts.get(WORLD_KEY, 0) > worlds,
+            15,
+            "vision's world re-sent after the outage",
+        )
+        states = cell.recorder.counts[STATE_KEY]
+        await until(cell, lambda: cell.recorder.counts[STATE_KEY] >= states + 2, 10, "two STATEs")
+        result = await cell.request_task(TASK)
+        assert result.ok, result.reason
+        assert min_clearance_mm(result.path_deg) > 0.0, result.path_deg
+        for name in DAEMONS:
+            assert cell.supervisor.children[name].exits == [], f"{name} died in the outage"
+    assert cell.report()["collisions"] == []
 
 
 async def test_a_contact_during_a_router_outage_is_kept_in_the_report(tmp_path: Path) -> None:
