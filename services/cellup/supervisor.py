@@ -198,6 +198,9 @@ class Supervisor:
         child.exits.append(code)
         self._sink(child.name, f"exited with status {code}")
         if child.wanted and self.policy is not None:
+            # What the dead daemon started (a pty helper) must not outlive it into the next run.
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(process.pid, signal.SIGKILL)
             uptime_s = time.time() - child.started_t
             previous = child.restarts[-1].delay_s if child.restarts else None
             delay_s = self.policy.delay_s(previous, uptime_s)
