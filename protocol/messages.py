@@ -221,6 +221,11 @@ class State(Message):
         mode: an `ArmMode` value.
         path_id: the locus being followed (0 = none).
         move: current move number.
+        missed_cycles: G64 bus cycles that failed since the controller started.
+        overruns: servo deadlines the controller's clock skipped (cycles too late).
+        watchdog_trips: drive watchdog trips the controller has seen (the board zeroed
+            the DACs: no DAC write for ~3 periods).  The three counters are cumulative;
+            a payload without them (an older sender) decodes as 0.
     """
 
     code: ClassVar[Code] = Code.STATE
@@ -231,6 +236,9 @@ class State(Message):
     mode: str
     path_id: int
     move: int
+    missed_cycles: int = 0
+    overruns: int = 0
+    watchdog_trips: int = 0
 
 
 @dataclass(frozen=True, slots=True)

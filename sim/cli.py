@@ -90,6 +90,7 @@ def render_main(argv: list[str]) -> int:
 
 def sim_main(argv: list[str]) -> int:
     """`workcell sim --scenario FILE [--rate-hz HZ] [--speed X | --lockstep] [--serial-g64]`."""
+    from protocol.g64.watchdog import DEFAULT_WATCHDOG_S
     from sim.daemon import SimConfig, run  # the daemon pulls in the bus; render does not need it
     from sim.scenario import load_scenario
 
@@ -129,6 +130,14 @@ def sim_main(argv: list[str]) -> int:
         help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)",
     )
     parser.add_argument(
+        "--watchdog-ms",
+        type=_positive,
+        default=DEFAULT_WATCHDOG_S * 1e3,
+        metavar="MS",
+        help="drive watchdog: zero drive after MS of simulated time without a DAC write"
+        " (default: %(default)g, three 100 Hz servo periods)",
+    )
+    parser.add_argument(
         "--serial-g64",
         action="store_true",
         help="also emulate the serial G64 bridge on a pseudo-terminal (prints its path)",
@@ -145,6 +154,7 @@ def sim_main(argv: list[str]) -> int:
             lockstep_dt_s=args.lockstep_dt_s if args.lockstep else None,
             duration_s=args.duration_s,
             serial_g64=args.serial_g64,
+            watchdog_s=args.watchdog_ms / 1e3,
             bus=args,
         )
     except (OSError, ValueError) as err:

@@ -3,11 +3,14 @@
 Two layers:
 
 * `SimWorld` (synchronous, no I/O): steps the plant at `rate_hz` with collision truth
-  attached (`sim.truth.CollisionTruth`, checked by the plant after every physics step),
-  applies the scenario timeline at the step it falls in, and returns what the outside
-  world should hear: camera frames due (at the scenario's fps, in simulated time),
-  motor-current batches and ground-truth events.  Everything is a function of the
-  scenario, the seed and the DAC inputs, so a run is deterministic for a seed.
+  attached (`sim.truth.CollisionTruth`, checked by the plant after every physics step)
+  and the drive watchdog checked after every physics step too (`sim.registers`: zero
+  drive when no DAC write came for `watchdog_s` of simulated time), applies the scenario
+  timeline at the step it falls in, and returns what the outside world should hear:
+  camera frames due (at the scenario's fps, in simulated time), motor-current batches
+  and ground-truth events (a watchdog trip is SIM-EVENT "watchdog-tripped").  Everything
+  is a function of the scenario, the seed and the DAC inputs, so a run is deterministic
+  for a seed.
 * `run(cfg)` (asyncio): one TaskGroup with the physics pacer (real time, ``--speed X``
   times real time, or lock-step, where each controller bus cycle that reads an encoder
   advances the world by one servo period), the publisher (renders frames off the loop
@@ -40,11 +43,12 @@ from protocol.bus import Bus
 from protocol.errors import TransportError
 from protocol.g64 import serve_register_map
 from protocol.g64.registers import ENCODER_ADDRESSES, READABLE
+from protocol.g64.watchdog import DEFAULT_WATCHDOG_S, DriveWatchdog
 from protocol.messages import Frame, Message, MotorCurrents, SimEvent
 from protocol.runtime import Shutdown, open_bus, wait_for_signals
 from sim.camera import Camera
 from sim.plant import Plant
-from sim.registers import PlantRegisterMap
+from sim.registers import PlantRegisterMap, WatchdogTrip, enforce_watchdog
 from sim.scenario import ObstacleEvent, Scenario, obstacle_detail, obstacle_name
 from sim.serial_bridge import SerialBridge
 from sim.truth import CollisionTruth, Contact
@@ -121,13 +125,23 @@ def contact_event(contact: Contact) -> WorldEvent:
     )
 
 
+def watchdog_event(trip: WatchdogTrip) -> WorldEvent:
+    """The SIM-EVENT for a drive watchdog trip: when, and the drive it zeroed."""
+    return WorldEvent(
+        trip.t_s,
+        "watchdog-tripped",
+        {"t_sim_s": trip.t_s, "dacs": list(trip.dacs), "zeroed": list(trip.zeroed)},
+    )
+
+
 class SimWorld:
-    """Plant + timeline + collision truth + the camera's and current sensor's schedules.
+    """Plant + timeline + collision truth + drive watchdog + camera and current schedules.
 
     Args:
         scenario: what happens on the bench.
         rate_hz: physics steps per simulated second (the plant sub-steps further if needed).
         currents_per_batch: samples per MOTOR-CURRENTS message (50 at 1 kHz = 20 messages/s).
+        watchdog_s: the drive watchdog's timeout in simulated seconds (`protocol.g64.watchdog`).
 
     An obstacle the timeline adds is put down only where the physical arm is at least the
     scenario's `place_clearance_mm` from it; until then it is *held* off the bench, as a
@@ -142,6 +156,7 @@ class SimWorld:
         scenario: Scenario,
         rate_hz: float = 1000.0,
         currents_per_batch: int = 50,
+        watchdog_s: float = DEFAULT_WATCHDOG_S,
     ) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
@@ -155,6 +170,7 @@ class SimWorld:
         self.currents_per_batch = currents_per_batch
         self.truth = CollisionTruth(scenario.obstacles_at(0.0))
         self.plant = Plant(scenario.plant, seed=scenario.seed, truth=self.truth)
+        self.watchdog = DriveWatchdog(watchdog_s)
         self.obstacles: tuple[Obstacle, ...] = self.truth.obstacles
         self.steps = 0
         self.frames = 0
@@ -260,6 +276,9 @@ class SimWorld:
             t0 = self.t_s
             self.plant.step(self.dt_s)
             self.steps += 1
+            trip = enforce_watchdog(self.watchdog, self.plant)
+            if trip is not None:
+                out.append(watchdog_event(trip))
             out += self._apply_timeline(t0, self.t_s)
             contacts = self.truth.contacts
             if len(contacts) > self._contacts_seen:
@@ -290,7 +309,7 @@ class WorldRegisterMap(PlantRegisterMap):
         offer: OutputSink,
         stop_at_s: float | None = None,
     ) -> None:
-        super().__init__(world.plant)
+        super().__init__(world.plant, watchdog=world.watchdog)
         self.world = world
         self.step_s = lockstep_dt_s
         self.offer = offer
@@ -351,6 +370,7 @@ class SimConfig:
         lockstep_dt_s: if set, lock-step: each controller cycle advances the world this much.
         duration_s: stop after this much simulated time (None: run until a signal).
         serial_g64: also emulate the serial G64 bridge on a pseudo-terminal.
+        watchdog_s: the drive watchdog's timeout, simulated seconds.
         bus: the `protocol.runtime.add_bus_arguments` settings (argparse namespace or mapping).
         chunk_s: simulated time stepped between two yields to the event loop.
     """
@@ -360,6 +380,7 @@ class SimConfig:
     lockstep_dt_s: float | None = None
     duration_s: float | None = None
     serial_g64: bool = False
+    watchdog_s: float = DEFAULT_WATCHDOG_S
     bus: object = None
     chunk_s: float = 0.002
 
@@ -370,6 +391,8 @@ class SimConfig:
             raise ValueError(f"lockstep step must be > 0, got {self.lockstep_dt_s!r}")
         if self.duration_s is not None and not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s!r}")
+        if not (math.isfinite(self.watchdog_s) and self.watchdog_s > 0):
+            raise ValueError(f"watchdog_s must be > 0, got {self.watchdog_s!r}")
 
     @property
     def real_time(self) -> bool:
@@ -484,7 +507,7 @@ async def _publish(publisher: Publisher, sink: OutputSink) -> None:
 
 async def run(cfg: SimConfig, scenario: Scenario) -> None:
     """The sim daemon: returns after a clean shutdown (signal or the end of the duration)."""
-    world = SimWorld(scenario, cfg.rate_hz)
+    world = SimWorld(scenario, cfg.rate_hz, watchdog_s=cfg.watchdog_s)
     sink = OutputSink()
     regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink, cfg.duration_s)
     async with AsyncExitStack() as stack:
@@ -510,12 +533,13 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
             pass
         log.info(
             "sim stopped at t=%.3f s: %d steps, %d frames sent, %d current batches, %d events, "
-            "%d contacts, %d outputs dropped",
+            "%d contacts, %d watchdog trips, %d outputs dropped",
             world.t_s,
             world.steps,
             publisher.sent["frame"],
             publisher.sent["motor-currents"],
             publisher.sent["sim-event"],
             len(world.truth.contacts),
+            world.watchdog.trips,
             sink.dropped,
         )

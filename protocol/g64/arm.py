@@ -1,9 +1,12 @@
-"""The arm as the controller sees it through the G64 bus: 3 DACs, 3 encoders, the limit byte.
+"""The arm as the controller sees it through the G64 bus: 3 DACs, 3 encoders, limits, status.
 
-`G64Arm.cycle` is one servo-period bus cycle (write the DACs, read encoders and
-switches in one trip).  Encoders are 16-bit counters that wrap; `EncoderUnwrapper`
-turns successive raw readings into continuous counts (valid while a joint moves
-less than half the counter range, 32,768 counts ≈ 400°, between two readings).
+`G64Arm.cycle` is one servo-period bus cycle (write the DACs, read encoders, switches
+and the drive watchdog's status in one trip; `protocol.g64.watchdog`).  After a trip the
+controller re-arms the watchdog with `rearm=True` on a cycle that writes zero drive or
+a hold (that cycle's DAC writes are still ignored by the board).  Encoders are 16-bit
+counters that wrap; `EncoderUnwrapper` turns successive raw readings into continuous
+counts (valid while a joint moves less than half the counter range, 32,768 counts ≈
+400°, between two readings).
 """
 
 from __future__ import annotations
@@ -20,33 +23,50 @@ from protocol.g64.registers import (
     DAC_ADDRESSES,
     ENCODER_ADDRESSES,
     LIMIT_SWITCH_ADDRESS,
+    STATUS_ADDRESS,
+    STATUS_WATCHDOG_TRIPPED,
     RegisterMap,
 )
 
 READ_CYCLE: tuple[int, ...] = (
     *(a for pair in ENCODER_ADDRESSES for a in pair),
     LIMIT_SWITCH_ADDRESS,
+    STATUS_ADDRESS,
 )
-"""Addresses one cycle reads: base hi, lo, shoulder hi, lo, elbow hi, lo, limits."""
+"""Addresses one cycle reads: base hi, lo, shoulder hi, lo, elbow hi, lo, limits, status."""
 
 _CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
 class ArmReading:
-    """What one bus cycle read: raw 16-bit counts and the limit switches (True = made)."""
+    """What one bus cycle read: raw 16-bit counts, the limit switches (True = made), and
+    whether the drive watchdog has tripped (latched: the DACs are at zero drive)."""
 
     counts: tuple[int, int, int]
     limits: tuple[bool, bool, bool]
+    watchdog_tripped: bool = False
 
 
 def parse_reading(data: bytes) -> ArmReading:
-    """The 7 bytes of `READ_CYCLE` → ArmReading."""
+    """The 8 bytes of `READ_CYCLE` → ArmReading."""
     if len(data) != len(READ_CYCLE):
         raise RegisterError(f"arm cycle read {len(data)} bytes, expected {len(READ_CYCLE)}")
     counts = (data[0] << 8 | data[1], data[2] << 8 | data[3], data[4] << 8 | data[5])
     switches = data[6]
-    return ArmReading(counts, (bool(switches & 1), bool(switches & 2), bool(switches & 4)))
+    return ArmReading(
+        counts,
+        (bool(switches & 1), bool(switches & 2), bool(switches & 4)),
+        bool(data[7] & STATUS_WATCHDOG_TRIPPED),
+    )
+
+
+def _writes(dacs: tuple[int, int, int] | None, rearm: bool) -> dict[int, int]:
+    """One cycle's writes: the three DACs (unless None) and the watchdog re-arm."""
+    writes = {} if dacs is None else dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True))
+    if rearm:
+        writes[STATUS_ADDRESS] = STATUS_WATCHDOG_TRIPPED
+    return writes
 
 
 class G64Arm:
@@ -59,16 +79,16 @@ class G64Arm:
     def __init__(self, regmap: RegisterMap) -> None:
         self.regmap = regmap
 
-    async def cycle(self, dacs: tuple[int, int, int] | None) -> ArmReading:
-        """Write the three DACs (None: leave them), read encoders and switches: one bus cycle."""
-        writes = (
-            {} if dacs is None else dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True))
-        )
-        return parse_reading(await self.regmap.exchange(writes, READ_CYCLE))
+    async def cycle(self, dacs: tuple[int, int, int] | None, *, rearm: bool = False) -> ArmReading:
+        """Write the three DACs (None: leave them), read encoders, switches and status: one cycle.
 
-    async def write_dacs(self, dacs: tuple[int, int, int]) -> None:
-        """Write the three DACs in one bus cycle (no read)."""
-        await self.regmap.write(dict(zip(DAC_ADDRESSES, (int(d) for d in dacs), strict=True)))
+        `rearm` also re-arms a tripped drive watchdog (the board ignores this cycle's DACs).
+        """
+        return parse_reading(await self.regmap.exchange(_writes(dacs, rearm), READ_CYCLE))
+
+    async def write_dacs(self, dacs: tuple[int, int, int], *, rearm: bool = False) -> None:
+        """Write the three DACs in one bus cycle (no read); `rearm` as for `cycle`."""
+        await self.regmap.write(_writes(dacs, rearm))
 
 
 class EncoderUnwrapper:

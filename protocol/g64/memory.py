@@ -2,23 +2,28 @@
 
 Writes land in DAC registers; encoders and limit switches are set with `poke`
 (what a plant would do).  Multi-address cycles are atomic: everything is checked
-before anything is applied.
+before anything is applied.  The status register is a `DriveWatchdog`'s; by default it
+never trips on its own (nothing here moves), `watchdog_s` and `clock` give it a timer,
+checked at every bus cycle (nothing else can see the DACs in between).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 
 from protocol.errors import RegisterError
 from protocol.g64.registers import (
     DAC_ADDRESSES,
     DAC_ZERO,
     READABLE,
+    STATUS_ADDRESS,
     WRITABLE,
     RegisterMap,
     check_byte,
 )
+from protocol.g64.watchdog import DriveWatchdog
 
 log = logging.getLogger(__name__)
 
@@ -37,11 +42,20 @@ def check_cycle(values: Mapping[int, int], addresses: Sequence[int]) -> None:
 
 
 class MemoryRegisterMap(RegisterMap):
-    """Byte registers in a dict; DACs start at zero drive (0x80), everything else at 0."""
+    """Byte registers in a dict; DACs start at zero drive (0x80), everything else at 0.
 
-    def __init__(self) -> None:
-        self.registers: dict[int, int] = dict.fromkeys(READABLE, 0)
+    Args:
+        watchdog_s: the drive watchdog's timeout (None: it never trips on its own).
+        clock: the watchdog's clock, seconds (default `time.monotonic`).
+    """
+
+    def __init__(
+        self, watchdog_s: float | None = None, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.registers: dict[int, int] = dict.fromkeys(READABLE - {STATUS_ADDRESS}, 0)
         self.registers.update(dict.fromkeys(DAC_ADDRESSES, DAC_ZERO))
+        self.clock = clock
+        self.watchdog = DriveWatchdog(watchdog_s)
         self.cycles = 0
 
     async def read(self, addresses: Sequence[int]) -> bytes:
@@ -55,14 +69,23 @@ class MemoryRegisterMap(RegisterMap):
     async def exchange(self, values: Mapping[int, int], addresses: Sequence[int]) -> bytes:
         """One bus cycle; nothing is written if any part of it is invalid."""
         check_cycle(values, addresses)
-        self.registers.update(values)
+        now_s = self.clock()
+        if self.watchdog.poll(now_s):
+            log.warning("drive watchdog tripped: DACs at zero drive")
+            self.registers.update(dict.fromkeys(DAC_ADDRESSES, DAC_ZERO))
+        self.registers.update(self.watchdog.dac_writes(values, now_s))
         self.cycles += 1
-        return bytes(self.registers[a] for a in addresses)
+        return bytes(
+            self.watchdog.status if a == STATUS_ADDRESS else self.registers[a] for a in addresses
+        )
 
     def poke(self, values: Mapping[int, int]) -> None:
-        """Set any readable register, as the hardware behind the bus would (encoders, switches)."""
+        """Set any readable register, as the hardware behind the bus would (encoders, switches).
+
+        The status register is the watchdog's own, not pokeable.
+        """
         for address, value in values.items():
-            if address not in READABLE:
+            if address not in self.registers:
                 raise RegisterError(f"&{address:X} is not a register")
             check_byte(address, value)
         self.registers.update(values)

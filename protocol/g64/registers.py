@@ -6,11 +6,24 @@
     elbow      &AF504   &AF500      &AF501
     limits     &AF408   (extension: bit0 base, bit1 shoulder, bit2 elbow; 1 = switch made.
                          The 1990 cell read the switches through a PC LabCard.)
+    status     &AF409   (extension: the drive watchdog, `protocol.g64.watchdog`.  Read:
+                         bit0 = watchdog tripped (latched), bits 1-7 read 0.  Write: bit0
+                         set re-arms the watchdog; other bits are ignored (write 0).)
 
 DACs are 8-bit offset binary: 0x80 is zero drive, 0x00 full negative, 0xFF full
 positive.  Encoders are 16-bit up/down counters (LS2000) that wrap around;
-80 / 83 / 80 counts per degree.  Backends: in-memory (`MemoryRegisterMap`), the sim's
-plant, the sim daemon over Zenoh, and the serial bridge.
+80 / 83 / 80 counts per degree.
+
+The drive watchdog (as real amplifier boards have it): when no DAC write has arrived
+for `watchdog_s` (default 30 ms = 3 servo periods at 100 Hz) every DAC goes to zero
+drive and the status register's bit 0 latches.  While it is latched, DAC writes are
+ignored (the DACs stay at 0x80; the cycle itself succeeds, so its reads still report
+the trip); a write of bit 0 to the status register re-arms it at the end of that cycle
+(so the re-arming cycle's own DAC writes are still ignored).  Details in
+`protocol.g64.watchdog` and protocol/PROTOCOL.md §6.1.
+
+Backends: in-memory (`MemoryRegisterMap`), the sim's plant, the sim daemon over Zenoh,
+and the serial bridge.
 """
 
 from __future__ import annotations
@@ -28,6 +41,9 @@ ENCODER_ADDRESSES: tuple[tuple[int, int], tuple[int, int], tuple[int, int]] = (
     (0xAF500, 0xAF501),
 )
 LIMIT_SWITCH_ADDRESS = 0xAF408
+STATUS_ADDRESS = 0xAF409
+"""The drive watchdog's status register (bit 0 tripped, latched; write bit 0 to re-arm)."""
+STATUS_WATCHDOG_TRIPPED = 0x01
 ADDRESS_MAX = (1 << 17) * 8 - 1  # 17 address lines on a 16-bit bus; &AFxxx fits comfortably
 DAC_ZERO = 0x80
 COUNTS_PER_DEG: tuple[int, int, int] = (80, 83, 80)
@@ -35,9 +51,10 @@ COUNTER_MODULUS = 1 << 16
 
 READABLE: frozenset[int] = frozenset(a for pair in ENCODER_ADDRESSES for a in pair) | {
     LIMIT_SWITCH_ADDRESS,
+    STATUS_ADDRESS,
     *DAC_ADDRESSES,
 }
-WRITABLE: frozenset[int] = frozenset(DAC_ADDRESSES)
+WRITABLE: frozenset[int] = frozenset(DAC_ADDRESSES) | {STATUS_ADDRESS}
 
 
 def check_byte(address: int, value: int) -> None:

@@ -7,6 +7,12 @@
     watchdog  the planner's liveliness → Supervisor.planner_alive
 
 The arm is reached only through a `RegisterMap` (`--g64 URL`, or handed in by a test).
+Every servo cycle also reads the drive watchdog's status (`protocol.g64.watchdog`): when
+the board says it has tripped (it zeroed the DACs because no write came for ~3 periods)
+the controller does not drive on from where it was: it stops the arm (zero drive until a
+new locus, `Supervisor.stop`), counts the trip, and re-arms the watchdog with that
+zero-drive write.  A trip during calibration ends the calibration as a fault.  Failed
+bus cycles, clock overruns and watchdog trips go out in every STATE.
 Whatever ends the daemon — SIGINT/SIGTERM, cancellation, an unhandled fault — the
 `finally` writes zero drive (0x80) to every DAC before the register map closes.  On
 SIGINT/SIGTERM the arm is parked first when that is safe (bounded by
@@ -16,6 +22,7 @@ SIGINT/SIGTERM the arm is parked first when that is safe (bounded by
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 from collections.abc import Callable
 from contextlib import AsyncExitStack
@@ -28,7 +35,7 @@ from cell.camera import CameraCalibration
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.errors import DecodeError, RegisterError, TransportError
-from protocol.g64 import EncoderUnwrapper, G64Arm, RegisterMap, open_register_map
+from protocol.g64 import ArmReading, EncoderUnwrapper, G64Arm, RegisterMap, open_register_map
 from protocol.messages import (
     CONTENT_TRAJECTORY,
     AllClear,
@@ -80,10 +87,15 @@ def recipient_of(msg: Message) -> str:
 
 @dataclass(slots=True)
 class AppStats:
-    """Counters of the daemon's own I/O."""
+    """Counters of the daemon's own I/O.
+
+    `link_failures` are failed bus cycles (STATE's `missed_cycles`); `watchdog_trips` the
+    drive watchdog trips the controller saw (each latch counted once).
+    """
 
     cycles: int = 0
     link_failures: int = 0
+    watchdog_trips: int = 0
     outbox_dropped: int = 0
     send_failures: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
@@ -129,6 +141,8 @@ class ControllerApp:
         self.parked = asyncio.Event()
         self._on_cycle = on_cycle
         self._dacs: tuple[int, int, int] = ZERO_DACS
+        self._tripped = False
+        """The last reading's watchdog latch (a trip is acted on once, when it appears)."""
 
     # ------------------------------------------------------------------ run
 
@@ -190,23 +204,38 @@ class ControllerApp:
 
     # ------------------------------------------------------------------ servo
 
-    async def _read(self, dacs: tuple[int, int, int] | None) -> tuple[IntArray, Switches]:
+    async def _read(self, dacs: tuple[int, int, int] | None) -> tuple[IntArray, ArmReading]:
         reading = await self.arm.cycle(dacs)
         counts = np.asarray(self.unwrapper.update(reading.counts), dtype=np.int64)
-        return counts, reading.limits
+        return counts, reading
+
+    def _watchdog_seen(self, tripped: bool) -> bool:
+        """Note one reading's watchdog latch; True when a new trip appears (count it once)."""
+        new = tripped and not self._tripped
+        self._tripped = tripped
+        if new:
+            self.stats.watchdog_trips += 1
+            log.error(
+                "drive watchdog tripped (trip %d): the DACs were at zero drive",
+                self.stats.watchdog_trips,
+            )
+        return new
 
     async def _cycle(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches, float]:
         """Wait for the next cycle, then one bus cycle (used by the calibration)."""
         dt = await self.clock.tick()
         for attempt in range(1, LINK_FAILURES_TO_STOP + 1):
             try:
-                counts, limits = await self._read(dacs)
+                counts, reading = await self._read(dacs)
                 break
             except (TransportError, RegisterError) as err:
                 self.stats.link_failures += 1
                 log.warning("G64 cycle failed during calibration (%d in a row): %s", attempt, err)
                 if attempt == LINK_FAILURES_TO_STOP:
                     raise
+        if self._watchdog_seen(reading.watchdog_tripped):
+            # The switch edges were timed with the drive cut: the calibration cannot be trusted.
+            raise RegisterError("drive watchdog tripped during calibration")
         self.stats.cycles += 1
         self._dacs = dacs
         self.supervisor.counts, self.supervisor.dacs = counts, dacs
@@ -214,9 +243,9 @@ class ControllerApp:
             self.supervisor.send_state()
         if self._on_cycle is not None:
             self._on_cycle(self.supervisor)
-        return counts, limits, dt
+        return counts, reading.limits, dt
 
-    async def _first_reading(self) -> tuple[IntArray, Switches]:
+    async def _first_reading(self) -> tuple[IntArray, ArmReading]:
         """The first bus cycle, retried while the arm's server is not up yet."""
         attempts = 0
         while True:
@@ -230,7 +259,12 @@ class ControllerApp:
                 await asyncio.sleep(FIRST_READING_RETRY_S)
 
     async def _servo_loop(self) -> None:
-        counts, limits = await self._first_reading()
+        counts, first = await self._first_reading()
+        # A latch left by the previous controller: the drive is already zero, re-arm now.
+        self._tripped = first.watchdog_tripped
+        if first.watchdog_tripped:
+            log.warning("drive watchdog found tripped at start: re-arming with zero drive")
+            await self.arm.write_dacs(ZERO_DACS, rearm=True)
         if self.cfg.calibration.enabled:
             self.supervisor.mode = ArmMode.CALIBRATING
             calibrator = Calibrator(
@@ -238,7 +272,7 @@ class ControllerApp:
                 self.supervisor.servo,
                 self.supervisor.strategic.optimum,
                 self._cycle,
-                (counts, limits),
+                (counts, first.limits),
                 self.cfg.servo.period_s,
                 self.supervisor.detector,
             )
@@ -256,9 +290,13 @@ class ControllerApp:
                 # Read, decide, write at once: the drive acts on this reading.  Writing it with
                 # the next cycle's read instead would add a whole period of dead time, which
                 # makes the phase-plane law chatter round the target on a remote (real-time) arm.
-                counts, _ = await self._read(None)
+                counts, reading = await self._read(None)
+                if self._watchdog_seen(reading.watchdog_tripped):
+                    self.supervisor.stop("drive watchdog tripped: the board cut the drive")
                 dacs = self.supervisor.cycle(counts, dt)
-                await self.arm.write_dacs(dacs)
+                # Re-arm only with zero drive (the board ignores this cycle's DACs anyway).
+                rearm = reading.watchdog_tripped and dacs == ZERO_DACS
+                await self.arm.write_dacs(dacs, rearm=rearm)
             except (TransportError, RegisterError) as err:
                 failures += 1
                 self.stats.link_failures += 1
@@ -278,7 +316,17 @@ class ControllerApp:
     # ------------------------------------------------------------------ messages
 
     def _emit(self, msg: Message) -> None:
-        """Queue one outgoing message without blocking; on overflow telemetry goes first."""
+        """Queue one outgoing message without blocking; on overflow telemetry goes first.
+
+        A STATE gets the daemon's cycle counters here (the supervisor does not own them).
+        """
+        if isinstance(msg, State):
+            msg = dataclasses.replace(
+                msg,
+                missed_cycles=self.stats.link_failures,
+                overruns=self.clock.overruns,
+                watchdog_trips=self.stats.watchdog_trips,
+            )
         if self.outbox.full():
             self.stats.outbox_dropped += 1
             if isinstance(msg, State):

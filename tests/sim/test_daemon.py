@@ -172,6 +172,32 @@ async def test_lockstep_register_map_advances_the_world_per_encoder_read() -> No
     assert kinds == {"FrameJob", "CurrentsBatch"}
 
 
+async def test_world_watchdog_cuts_the_drive_when_the_cycles_stop_and_reports_it() -> None:
+    """Real time: the physics checks the watchdog every step, so it fires with no cycle at all."""
+    world = SimWorld(scenario())
+    regmap = WorldRegisterMap(world, None, OutputSink())
+    arm = G64Arm(regmap)
+    out: list[object] = []
+    for _ in range(100):  # a controller's 100 Hz: never trips
+        assert not (await arm.cycle((0xC0, 0x80, 0x70))).watchdog_tripped
+        out += world.advance(0.01)
+    t_last_write = world.t_s
+    await arm.cycle((0xC0, 0x80, 0x70))
+    while world.t_s < t_last_write + 0.1 - 1e-9:  # then the controller dies
+        out += world.advance(0.01)
+    trips = [o for o in out if isinstance(o, WorldEvent) and o.kind == "watchdog-tripped"]
+    assert len(trips) == 1, trips
+    assert trips[0].t_sim_s == pytest.approx(t_last_write + 0.03)
+    assert trips[0].detail == {
+        "t_sim_s": trips[0].t_sim_s,
+        "dacs": [0xC0, 0x80, 0x70],
+        "zeroed": ["base", "elbow"],
+    }
+    assert world.plant.dacs == (0x80, 0x80, 0x80)
+    assert (await arm.cycle((0xC0, 0x80, 0x70))).watchdog_tripped  # latched, drive refused
+    assert world.plant.dacs == (0x80, 0x80, 0x80)
+
+
 def test_render_cli_writes_a_png_that_opencv_reads(tmp_path: Path) -> None:
     out = tmp_path / "frame.png"
     from sim.cli import main

@@ -1,4 +1,4 @@
-"""PlantRegisterMap: golden bytes, wrap-around, atomic refusal, lock-step time."""
+"""PlantRegisterMap: golden bytes, wrap-around, atomic refusal, lock-step time, the drive watchdog."""
 
 from __future__ import annotations
 
@@ -11,11 +11,13 @@ from protocol.g64.registers import (
     DAC_ADDRESSES,
     ENCODER_ADDRESSES,
     LIMIT_SWITCH_ADDRESS,
+    STATUS_ADDRESS,
     RegisterMap,
 )
+from protocol.g64.watchdog import DriveWatchdog
 from sim.params import PlantParams
 from sim.plant import Plant
-from sim.registers import PlantRegisterMap
+from sim.registers import PlantRegisterMap, enforce_watchdog
 from tests.sim.helpers import ENCODERS, quiet_plant
 
 
@@ -36,10 +38,9 @@ async def test_encoder_wraps_through_zero_as_the_joint_moves() -> None:
     plant.jam(2)
     regmap = PlantRegisterMap(plant, lockstep_dt_s=0.01)
     seen = []
-    data = await regmap.exchange({0xAF404: 0x50}, ENCODER_ADDRESSES[0])  # drive the base negative
-    seen.append(int.from_bytes(data, "big"))
-    for _ in range(20):
-        seen.append(int.from_bytes(await regmap.read(ENCODER_ADDRESSES[0]), "big"))
+    for _ in range(21):  # drive the base negative, writing every cycle as a controller does
+        data = await regmap.exchange({0xAF404: 0x50}, ENCODER_ADDRESSES[0])
+        seen.append(int.from_bytes(data, "big"))
     assert seen[0] < 100 and seen[-1] > 65000  # 0 → 0xFFFF and downwards
     assert plant.q_deg[0] < 0.0
     assert seen[-1] == plant.encoder_counts[0]
@@ -126,3 +127,69 @@ async def test_any_write_is_all_or_nothing(writes: dict[int, int]) -> None:
         expected = (0x80, 0x80, 0x80)
     assert regmap.plant.dacs == expected
     assert await regmap.read(DAC_ADDRESSES) == bytes(expected)
+
+
+DRIVE = {0xAF404: 0xC0, 0xAF406: 0xA0}
+"""Base and shoulder driven up hard."""
+
+
+async def test_watchdog_zeroes_the_drive_after_30_ms_of_plant_time_and_latches() -> None:
+    regmap = PlantRegisterMap(quiet_plant((0.0, 20.0, 150.0)), lockstep_dt_s=0.01)
+    plant = regmap.plant
+    await regmap.exchange(DRIVE, ENCODERS)  # written at t = 0, then 10 ms pass
+    assert (await regmap.read([*ENCODERS, STATUS_ADDRESS]))[-1] == 0  # 20 ms: still driving
+    assert plant.dacs == (0xC0, 0xA0, 0x80)
+    assert (await regmap.read([*ENCODERS, STATUS_ADDRESS]))[-1] == 1  # 30 ms: tripped
+    assert plant.dacs == (0x80, 0x80, 0x80)
+    assert regmap.watchdog.trips == 1
+    # Latched: non-zero drive is ignored, the cycle still answers, time goes on.
+    for _ in range(10):
+        data = await regmap.exchange(DRIVE, [*ENCODERS, STATUS_ADDRESS, *DAC_ADDRESSES])
+        assert data[-4:] == bytes([1, 0x80, 0x80, 0x80])
+    assert regmap.watchdog.refused_writes == 10 and regmap.watchdog.trips == 1
+    assert regmap.rejected == 0
+    # The re-arm: that cycle's DACs are still ignored, the next cycle's drive again.
+    data = await regmap.exchange({**DRIVE, STATUS_ADDRESS: 1}, [STATUS_ADDRESS, *DAC_ADDRESSES])
+    assert data == bytes([0, 0x80, 0x80, 0x80])
+    await regmap.exchange(DRIVE, ENCODERS)
+    assert plant.dacs == (0xC0, 0xA0, 0x80)
+
+
+async def test_watchdog_stays_armed_while_writes_come_every_period() -> None:
+    regmap = PlantRegisterMap(quiet_plant((0.0, 20.0, 150.0)), lockstep_dt_s=0.01)
+    for k in range(200):  # 2 s, a write every 10 ms (the controller's 100 Hz)
+        data = await regmap.exchange({0xAF404: 0x80 + k % 40}, [*ENCODERS, STATUS_ADDRESS])
+        assert data[-1] == 0
+    assert regmap.watchdog.trips == 0 and regmap.plant.dacs[0] != 0x80
+
+
+async def test_watchdog_on_a_plant_stepped_by_its_owner() -> None:
+    """Real time: whoever steps the plant enforces the watchdog after every step."""
+    watchdog = DriveWatchdog(0.05)
+    plant = quiet_plant()
+    regmap = PlantRegisterMap(plant, watchdog=watchdog)
+    await regmap.write({0xAF404: 0xFF})
+    trips = []
+    for _ in range(100):
+        plant.step(0.001)
+        trip = enforce_watchdog(watchdog, plant)
+        if trip is not None:
+            trips.append(trip)
+    assert len(trips) == 1
+    assert trips[0].t_s == pytest.approx(0.05) and trips[0].dacs == (0xFF, 0x80, 0x80)
+    assert trips[0].zeroed == ("base",)
+    assert plant.dacs == (0x80, 0x80, 0x80)
+    assert await regmap.read([STATUS_ADDRESS]) == b"\x01"
+
+
+async def test_watchdog_fires_at_the_physics_step_not_at_the_next_cycle() -> None:
+    regmap = PlantRegisterMap(quiet_plant((0.0, 20.0, 150.0)), lockstep_dt_s=0.025)
+    await regmap.exchange(DRIVE, ENCODERS)  # written at t = 0; 25 ms pass
+    assert regmap.watchdog.trips == 0
+    await regmap.read(ENCODERS)  # to 50 ms: the drive was cut at 30 ms, inside this cycle
+    reference = quiet_plant((0.0, 20.0, 150.0))
+    reference.set_dacs((0xC0, 0xA0, 0x80))
+    reference.step(0.03)
+    reference.set_dacs((0x80, 0x80, 0x80))
+    reference.step(0.02)
+    assert regmap.plant.q_deg == pytest.approx(reference.q_deg, abs=1e-12)

@@ -1,0 +1,88 @@
+"""The drive watchdog (protocol.g64.watchdog) on the in-memory map with a hand-moved clock."""
+
+from __future__ import annotations
+
+import pytest
+
+from protocol.g64 import G64Arm, MemoryRegisterMap
+from protocol.g64.registers import DAC_ADDRESSES, STATUS_ADDRESS
+from protocol.g64.watchdog import DriveWatchdog
+
+ZERO = bytes([0x80] * 3)
+
+
+class Clock:
+    """Seconds that move only when the test says so."""
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+async def test_memory_map_zeroes_and_latches_then_refuses_drive_until_re_armed() -> None:
+    clock = Clock()
+    regmap = MemoryRegisterMap(watchdog_s=0.03, clock=clock)
+    arm = G64Arm(regmap)
+    assert not (await arm.cycle((0x90, 0xA0, 0x70))).watchdog_tripped
+    clock.now_s = 0.029
+    assert await regmap.read(DAC_ADDRESSES) == bytes([0x90, 0xA0, 0x70])
+    clock.now_s = 0.030
+    reading = await arm.cycle(None)
+    assert reading.watchdog_tripped and await regmap.read(DAC_ADDRESSES) == ZERO
+    # Latched: drive is ignored (the cycle is not refused), however long it goes on.
+    for k in range(5):
+        clock.now_s += 0.01
+        assert (await arm.cycle((0xFF, 0x80, 0x80))).watchdog_tripped
+    assert await regmap.read(DAC_ADDRESSES) == ZERO
+    assert regmap.watchdog.refused_writes == 5 and regmap.watchdog.trips == 1
+    # The re-arming cycle's own DACs are still ignored; the next cycle drives again.
+    assert not (await arm.cycle((0xFF, 0x80, 0x80), rearm=True)).watchdog_tripped
+    assert await regmap.read(DAC_ADDRESSES) == ZERO
+    await arm.write_dacs((0xFF, 0x80, 0x80))
+    assert await regmap.read(DAC_ADDRESSES) == bytes([0xFF, 0x80, 0x80])
+
+
+async def test_writes_every_period_keep_it_armed_and_reads_do_not() -> None:
+    clock = Clock()
+    regmap = MemoryRegisterMap(watchdog_s=0.03, clock=clock)
+    arm = G64Arm(regmap)
+    for _ in range(100):
+        clock.now_s += 0.01
+        assert not (await arm.cycle((0xC0, 0x80, 0x80))).watchdog_tripped
+    for _ in range(2):
+        clock.now_s += 0.01
+        assert not (await arm.cycle(None)).watchdog_tripped
+    clock.now_s += 0.01
+    assert (await arm.cycle(None)).watchdog_tripped
+    assert regmap.watchdog.trips == 1
+
+
+async def test_a_status_write_neither_feeds_nor_re_arms_an_armed_watchdog() -> None:
+    clock = Clock()
+    regmap = MemoryRegisterMap(watchdog_s=0.03, clock=clock)
+    await regmap.write({DAC_ADDRESSES[0]: 0xC0})
+    clock.now_s = 0.02
+    await regmap.write({STATUS_ADDRESS: 0x01})
+    clock.now_s = 0.03
+    assert await regmap.read([STATUS_ADDRESS]) == b"\x01"
+
+
+async def test_no_write_since_power_up_no_trip_and_the_default_memory_map_never_trips() -> None:
+    clock = Clock()
+    regmap = MemoryRegisterMap(watchdog_s=0.03, clock=clock)
+    clock.now_s = 10.0
+    assert await regmap.read([STATUS_ADDRESS]) == b"\x00"
+    bare = MemoryRegisterMap()
+    await bare.write({DAC_ADDRESSES[0]: 0xC0})
+    assert bare.watchdog.timeout_s is None
+    assert not bare.watchdog.poll(1e9)
+    with pytest.raises(Exception, match="not a register"):
+        bare.poke({STATUS_ADDRESS: 1})
+
+
+def test_timeout_must_be_positive() -> None:
+    for bad in (0.0, -0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="watchdog timeout"):
+            DriveWatchdog(bad)
