@@ -142,8 +142,52 @@ async def test_register_errors_stop_the_arm_and_the_daemon_keeps_running() -> No
             lambda: rig.app.stats.link_failures == 5 and rig.plant.dacs == ZERO, wall_s=10
         )
         assert rig.app.supervisor.mode.value == "stopped"
+        await rig.until(lambda: any(s.missed_cycles == 5 for s in rig.received(State)))
         await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
         await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
+
+
+class LosingWrites(FailingMap):
+    """A register map whose next `after` DAC writes are lost on the way (the reads arrive)."""
+
+    async def write(self, values: dict[int, int]) -> None:
+        if self.after > 0:
+            self.after -= 1
+            return
+        await self.inner.write(values)  # type: ignore[attr-defined]
+
+    async def exchange(self, values: dict[int, int], addresses: list[int]) -> bytes:
+        return await self.inner.exchange(values, addresses)  # type: ignore[attr-defined]
+
+
+async def test_a_watchdog_trip_stops_the_arm_re_arms_and_is_reported_in_state() -> None:
+    """Two DAC writes lost: the plant's watchdog cuts the drive 30 ms after the last one; the
+    controller sees the latch in its next reading, stops (zero drive until a new locus),
+    re-arms with that zero-drive write and counts the trip in STATE."""
+    async with open_rig() as rig:
+        await rig.send_locus(locus(1, ((120.0, 60.0, 120.0),)))
+        await rig.sim_sleep(0.3)
+        assert rig.plant.dacs != ZERO  # moving at full drive
+        plant_map = rig.app.arm.regmap
+        rig.app.arm.regmap = LosingWrites(plant_map, after=2)  # type: ignore[assignment]
+        await rig.until(lambda: rig.app.stats.watchdog_trips == 1, wall_s=10)
+        assert rig.app.supervisor.mode.value == "stopped"
+        assert plant_map.watchdog.trips == 1  # type: ignore[attr-defined]
+        await rig.until(lambda: not plant_map.watchdog.tripped)  # type: ignore[attr-defined]
+        await rig.until(
+            lambda: any(
+                s.watchdog_trips == 1 and s.mode == "stopped" and s.dacs == ZERO
+                for s in rig.received(State)
+            )
+        )
+        await rig.sim_sleep(0.2)
+        assert rig.plant.dacs == ZERO and rig.app.supervisor.mode.value == "stopped"
+        assert plant_map.watchdog.trips == 1  # type: ignore[attr-defined]
+        assert plant_map.watchdog.refused_writes == 0  # type: ignore[attr-defined]
+        # A new locus moves the arm again.
+        await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
+        await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
+        assert rig.app.stats.watchdog_trips == 1
 
 
 async def test_stop_from_the_planner_zeroes_the_drive() -> None:

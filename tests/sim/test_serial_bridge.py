@@ -63,6 +63,22 @@ async def test_closed_loop_through_the_bridge_moves_the_plant_to_a_target() -> N
     assert plant.q_deg[0] == pytest.approx(20.0, abs=0.1)
 
 
+async def test_the_bridge_serves_the_watchdogged_map() -> None:
+    """Reads without DAC writes over the line: the drive is cut after 30 ms, latched, re-armed."""
+    plant = quiet_plant((0.0, 20.0, 150.0))
+    async with SerialBridge(PlantRegisterMap(plant, lockstep_dt_s=0.01)) as bridge:
+        async with open_register_map(f"serial://{bridge.device_path}", timeout_s=1.0) as regmap:
+            arm = G64Arm(regmap)
+            assert not (await arm.cycle((0xC0, 0x80, 0x80))).watchdog_tripped
+            tripped = [(await arm.cycle(None)).watchdog_tripped for _ in range(3)]
+            assert tripped == [False, True, True] and plant.dacs == (0x80, 0x80, 0x80)
+            assert (await arm.cycle((0xC0, 0x80, 0x80))).watchdog_tripped  # drive refused
+            assert plant.dacs == (0x80, 0x80, 0x80)
+            await arm.write_dacs((0x80, 0x80, 0x80), rearm=True)
+            assert not (await arm.cycle((0xC0, 0x80, 0x80))).watchdog_tripped
+            assert plant.dacs == (0xC0, 0x80, 0x80)
+
+
 async def test_line_rate_is_modelled() -> None:
     plant = quiet_plant()
     async with SerialBridge(PlantRegisterMap(plant), line_baud=9600) as bridge:
