@@ -80,8 +80,11 @@ class WatchdogTrip:
 
 
 def enforce_watchdog(watchdog: DriveWatchdog, plant: Plant) -> WatchdogTrip | None:
-    """Check the watchdog at the plant's time; if it trips now, zero the plant's drive."""
-    if not watchdog.poll(plant.t_s):
+    """Check the watchdog at the plant's time; if it trips now, zero the plant's drive.
+
+    Cheap (a comparison or two): call it after every physics step.
+    """
+    if not watchdog.poll(plant.t_s, driving=plant.dacs != (DAC_ZERO, DAC_ZERO, DAC_ZERO)):
         return None
     trip = WatchdogTrip(plant.t_s, plant.dacs)
     plant.set_dacs((DAC_ZERO, DAC_ZERO, DAC_ZERO))
@@ -89,7 +92,7 @@ def enforce_watchdog(watchdog: DriveWatchdog, plant: Plant) -> WatchdogTrip | No
         "t=%.3f s: drive watchdog tripped, no DAC write for %.0f ms: drive %s zeroed",
         trip.t_s,
         (watchdog.timeout_s or 0.0) * 1e3,
-        ", ".join(trip.zeroed) or "(none)",
+        ", ".join(trip.zeroed),
     )
     return trip
 

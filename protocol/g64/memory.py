@@ -70,7 +70,9 @@ class MemoryRegisterMap(RegisterMap):
         """One bus cycle; nothing is written if any part of it is invalid."""
         check_cycle(values, addresses)
         now_s = self.clock()
-        if self.watchdog.poll(now_s):
+        if self.watchdog.poll(
+            now_s, driving=any(self.registers[a] != DAC_ZERO for a in DAC_ADDRESSES)
+        ):
             log.warning("drive watchdog tripped: DACs at zero drive")
             self.registers.update(dict.fromkeys(DAC_ADDRESSES, DAC_ZERO))
         self.registers.update(self.watchdog.dac_writes(values, now_s))

@@ -7,14 +7,16 @@ hardware (the sim's plant, the serial bridge in front of it, a real bridge) keep
 `DriveWatchdog` on its own clock and follows these rules (protocol/PROTOCOL.md §6.1):
 
 * Every bus cycle that writes at least one DAC feeds the watchdog (restarts its timer).
-  The timer starts with the first DAC write after power-up (until then the DACs are at
-  their power-up zero drive and there is nothing to cut, so a sim or a board that waits
-  for its controller does not trip).
-* When `timeout_s` passes without such a write, the watchdog trips: the backend sets
+* When `timeout_s` passes without such a write while some DAC drives (is not at zero
+  drive), the watchdog trips: the backend sets
   every DAC to zero drive (0x80) at once, and the trip is latched in bit 0 of the status
   register `STATUS_ADDRESS` (&AF409).  Backends check it at least on every physics step
   (the sim) or timer tick (hardware), so it fires even when no cycle ever comes again,
   and again at the start of every bus cycle (a cycle that comes too late finds it tripped).
+  With every DAC at zero drive there is nothing to cut, and it does not trip: not at
+  power-up before the controller's first write, not after a controller zeroed its drive
+  and exited cleanly, not while the arm is stopped; so every trip the operator hears
+  of cut real drive.
 * While tripped, DAC writes are ignored and counted (`refused_writes` for non-zero
   drive): the DACs stay at zero, so a controller that has not seen the trip cannot move
   the arm on stale commands.  The cycle is not refused — its reads still answer, and
@@ -78,10 +80,19 @@ class DriveWatchdog:
         """The status register's byte."""
         return STATUS_WATCHDOG_TRIPPED if self.tripped else 0
 
-    def poll(self, now_s: float) -> bool:
-        """Trip if the timer ran out; True only at the instant it trips (zero the DACs then)."""
+    def poll(self, now_s: float, *, driving: bool) -> bool:
+        """Trip if the timer ran out while `driving`; True only at the instant it trips.
+
+        Args:
+            now_s: the backend's clock.
+            driving: whether any DAC is off zero drive now (the backend's DACs).
+
+        Returns:
+            True when it trips now: the backend must zero every DAC at once.
+        """
         if (
             self.tripped
+            or not driving
             or self.timeout_s is None
             or self._fed_s is None
             or now_s < self._fed_s + self.timeout_s - _EPS_S
@@ -94,7 +105,7 @@ class DriveWatchdog:
     def dac_writes(self, values: Mapping[int, int], now_s: float) -> dict[int, int]:
         """The watchdog's part of one bus cycle's (checked) writes: the DAC writes to apply.
 
-        Call `poll(now_s)` first.  Armed: the DAC writes are returned and feed the timer.
+        Call `poll` first.  Armed: the DAC writes are returned and feed the timer.
         Tripped: none are returned (non-zero drive is counted in `refused_writes`).  A
         status write with bit 0 set re-arms a tripped watchdog afterwards.
         """

@@ -18,6 +18,10 @@ anything.  Definitions (where the issue was silent, these are our decisions):
   superseded (`superseded_by`) or the run ended first.
 - **collisions** are the sim's ground truth (SIM-EVENT kind "collision"), plus any COLLISION
   the controller or planner reported, kept apart as `detected_collisions`.
+- **watchdog_trips** are the sim's drive watchdog trips (SIM-EVENT "watchdog-tripped": the
+  controller stopped writing its DACs for ~3 periods and the drive was cut), and
+  **controller_counters** the last STATE's cumulative `missed_cycles`, `overruns` and
+  `watchdog_trips` (what the controller itself counted).
 """
 
 from __future__ import annotations
@@ -120,6 +124,8 @@ class Recorder:
         self.moves: dict[int, Move] = {}
         """The latest locus for each path_id: where NEW-DEMAND / VIA-POINT markers go."""
         self.collisions: list[dict[str, Any]] = []
+        self.watchdog_trips: list[dict[str, Any]] = []
+        self.controller_counters: dict[str, int] = {}
         self.detected_collisions: list[dict[str, Any]] = []
         self.task_results: list[dict[str, Any]] = []
         self.counts: dict[str, int] = {}
@@ -169,6 +175,8 @@ class Recorder:
             self._on_via(msg)
         elif isinstance(msg, SimEvent) and msg.kind == "collision":
             self.collisions.append({"t": msg.t, **msg.detail})
+        elif isinstance(msg, SimEvent) and msg.kind == "watchdog-tripped":
+            self.watchdog_trips.append({"t": msg.t, **msg.detail})
         elif isinstance(msg, Collision):
             self.detected_collisions.append(asdict(msg))
         elif isinstance(msg, TaskResult):
@@ -188,6 +196,11 @@ class Recorder:
     def _on_state(self, msg: State) -> None:
         self.trace.add_state(msg)
         self.controller_mode = msg.mode
+        self.controller_counters = {
+            "missed_cycles": msg.missed_cycles,
+            "overruns": msg.overruns,
+            "watchdog_trips": msg.watchdog_trips,
+        }
         current = self.moves.get(msg.path_id)
         if current is not None:
             current.last_q_deg = msg.q_deg
@@ -243,6 +256,8 @@ class Recorder:
             "replan_latency_ms_max": max(latencies) if latencies else None,
             "moves": moves,
             "collisions": self.collisions,
+            "watchdog_trips": self.watchdog_trips,
+            "controller_counters": self.controller_counters,
             "all_clear_t": self.all_clear_t,
             "detected_collisions": self.detected_collisions,
             "task_results": self.task_results,

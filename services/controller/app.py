@@ -290,7 +290,10 @@ class ControllerApp:
                 # Read, decide, write at once: the drive acts on this reading.  Writing it with
                 # the next cycle's read instead would add a whole period of dead time, which
                 # makes the phase-plane law chatter round the target on a remote (real-time) arm.
-                counts, reading = await self._read(None)
+                # The read re-asserts the drive in force (zero after a failed cycle), so the
+                # drive watchdog hears from a live controller twice a period and a slow reply
+                # alone does not starve it.
+                counts, reading = await self._read(self._dacs)
                 if self._watchdog_seen(reading.watchdog_tripped):
                     self.supervisor.stop("drive watchdog tripped: the board cut the drive")
                 dacs = self.supervisor.cycle(counts, dt)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 
 from protocol.codes import Code
@@ -132,6 +133,23 @@ def test_collisions_come_from_the_sims_ground_truth() -> None:
         6.0,
     )
     assert rec.report()["collisions"] == [{"t": 6.0, "obstacle": "can", "joint": 0}]
+
+
+def test_watchdog_trips_and_the_controllers_counters_are_reported() -> None:
+    rec = Recorder()
+    trip = {"t_sim_s": 7.03, "dacs": [200, 128, 128], "zeroed": ["base"]}
+    rec.offer(k("sim", "operator", Code.SIM_EVENT), SimEvent(7.03, "watchdog-tripped", trip), 7.1)
+    rec.offer(k("controller", "planner", Code.STATE), state(1.0, 0), 1.0)  # an older sender
+    assert rec.report()["controller_counters"] == {
+        "missed_cycles": 0,
+        "overruns": 0,
+        "watchdog_trips": 0,
+    }
+    later = dataclasses.replace(state(2.0, 0), missed_cycles=4, overruns=2, watchdog_trips=1)
+    rec.offer(k("controller", "planner", Code.STATE), later, 2.0)
+    report = rec.report()
+    assert report["watchdog_trips"] == [{"t": 7.03, **trip}]
+    assert report["controller_counters"] == {"missed_cycles": 4, "overruns": 2, "watchdog_trips": 1}
 
 
 def test_the_controllers_own_idle_task_is_not_a_move() -> None:

@@ -24,6 +24,7 @@ from protocol.messages import (
 )
 from protocol.transfer import TransferSender, encode_locus
 from services.controller.calibration import CalibrationError
+from sim.registers import PlantRegisterMap
 from tests.controller.helpers import CPD, FIG_7_6, locus, make_config, open_rig
 
 ZERO = (0x80, 0x80, 0x80)
@@ -142,48 +143,60 @@ async def test_register_errors_stop_the_arm_and_the_daemon_keeps_running() -> No
             lambda: rig.app.stats.link_failures == 5 and rig.plant.dacs == ZERO, wall_s=10
         )
         assert rig.app.supervisor.mode.value == "stopped"
-        await rig.until(lambda: any(s.missed_cycles == 5 for s in rig.received(State)))
+        await rig.until(
+            lambda: any(isinstance(s, State) and s.missed_cycles == 5 for s in rig.received(State))
+        )
         await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
         await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
 
 
-class LosingWrites(FailingMap):
-    """A register map whose next `after` DAC writes are lost on the way (the reads arrive)."""
+class LosingWrites:
+    """A register map that loses the DAC writes of its next `lose` bus cycles (reads arrive)."""
+
+    def __init__(self, inner: PlantRegisterMap, lose: int) -> None:
+        self.inner, self.lose = inner, lose
+
+    def _lost(self, values: dict[int, int]) -> bool:
+        if self.lose > 0 and values:
+            self.lose -= 1
+            return True
+        return False
 
     async def write(self, values: dict[int, int]) -> None:
-        if self.after > 0:
-            self.after -= 1
-            return
-        await self.inner.write(values)  # type: ignore[attr-defined]
+        if not self._lost(values):
+            await self.inner.write(values)
 
     async def exchange(self, values: dict[int, int], addresses: list[int]) -> bytes:
-        return await self.inner.exchange(values, addresses)  # type: ignore[attr-defined]
+        return await self.inner.exchange({} if self._lost(values) else values, addresses)
 
 
 async def test_a_watchdog_trip_stops_the_arm_re_arms_and_is_reported_in_state() -> None:
-    """Two DAC writes lost: the plant's watchdog cuts the drive 30 ms after the last one; the
-    controller sees the latch in its next reading, stops (zero drive until a new locus),
-    re-arms with that zero-drive write and counts the trip in STATE."""
+    """The DAC writes of five bus cycles lost (each servo period is two: the read re-asserts
+    the drive, then the new drive is written): the plant's watchdog cuts the drive 30 ms
+    after the last write that arrived; the controller sees the latch in that reading, stops
+    (zero drive until a new locus), re-arms with its zero-drive write and counts the trip
+    in STATE."""
     async with open_rig() as rig:
         await rig.send_locus(locus(1, ((120.0, 60.0, 120.0),)))
         await rig.sim_sleep(0.3)
         assert rig.plant.dacs != ZERO  # moving at full drive
         plant_map = rig.app.arm.regmap
-        rig.app.arm.regmap = LosingWrites(plant_map, after=2)  # type: ignore[assignment]
+        assert isinstance(plant_map, PlantRegisterMap)
+        watchdog = plant_map.watchdog
+        rig.app.arm.regmap = LosingWrites(plant_map, lose=5)  # type: ignore[assignment]
         await rig.until(lambda: rig.app.stats.watchdog_trips == 1, wall_s=10)
         assert rig.app.supervisor.mode.value == "stopped"
-        assert plant_map.watchdog.trips == 1  # type: ignore[attr-defined]
-        await rig.until(lambda: not plant_map.watchdog.tripped)  # type: ignore[attr-defined]
+        assert watchdog.trips == 1
+        await rig.until(lambda: not watchdog.tripped)
         await rig.until(
             lambda: any(
-                s.watchdog_trips == 1 and s.mode == "stopped" and s.dacs == ZERO
+                isinstance(s, State) and (s.watchdog_trips, s.mode, s.dacs) == (1, "stopped", ZERO)
                 for s in rig.received(State)
             )
         )
         await rig.sim_sleep(0.2)
         assert rig.plant.dacs == ZERO and rig.app.supervisor.mode.value == "stopped"
-        assert plant_map.watchdog.trips == 1  # type: ignore[attr-defined]
-        assert plant_map.watchdog.refused_writes == 0  # type: ignore[attr-defined]
+        assert watchdog.trips == 1 and watchdog.refused_writes == 0
         # A new locus moves the arm again.
         await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
         await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))

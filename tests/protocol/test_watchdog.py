@@ -32,7 +32,7 @@ async def test_memory_map_zeroes_and_latches_then_refuses_drive_until_re_armed()
     reading = await arm.cycle(None)
     assert reading.watchdog_tripped and await regmap.read(DAC_ADDRESSES) == ZERO
     # Latched: drive is ignored (the cycle is not refused), however long it goes on.
-    for k in range(5):
+    for _ in range(5):
         clock.now_s += 0.01
         assert (await arm.cycle((0xFF, 0x80, 0x80))).watchdog_tripped
     assert await regmap.read(DAC_ADDRESSES) == ZERO
@@ -69,6 +69,19 @@ async def test_a_status_write_neither_feeds_nor_re_arms_an_armed_watchdog() -> N
     assert await regmap.read([STATUS_ADDRESS]) == b"\x01"
 
 
+async def test_at_zero_drive_there_is_nothing_to_cut_and_no_trip() -> None:
+    clock = Clock()
+    regmap = MemoryRegisterMap(watchdog_s=0.03, clock=clock)
+    arm = G64Arm(regmap)
+    await arm.cycle((0x90, 0x80, 0x80))
+    await arm.write_dacs((0x80, 0x80, 0x80))  # a controller zeroing its drive, then gone
+    clock.now_s = 10.0
+    assert not (await arm.cycle(None)).watchdog_tripped
+    await arm.write_dacs((0x80, 0x80, 0x81))  # the least drive is drive
+    clock.now_s = 10.03
+    assert (await arm.cycle(None)).watchdog_tripped
+
+
 async def test_no_write_since_power_up_no_trip_and_the_default_memory_map_never_trips() -> None:
     clock = Clock()
     regmap = MemoryRegisterMap(watchdog_s=0.03, clock=clock)
@@ -77,7 +90,7 @@ async def test_no_write_since_power_up_no_trip_and_the_default_memory_map_never_
     bare = MemoryRegisterMap()
     await bare.write({DAC_ADDRESSES[0]: 0xC0})
     assert bare.watchdog.timeout_s is None
-    assert not bare.watchdog.poll(1e9)
+    assert not bare.watchdog.poll(1e9, driving=True)
     with pytest.raises(Exception, match="not a register"):
         bare.poke({STATUS_ADDRESS: 1})
 

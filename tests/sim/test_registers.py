@@ -1,4 +1,4 @@
-"""PlantRegisterMap: golden bytes, wrap-around, atomic refusal, lock-step time, the drive watchdog."""
+"""PlantRegisterMap: golden bytes, wrap-around, atomic refusal, lock-step time, watchdog."""
 
 from __future__ import annotations
 
