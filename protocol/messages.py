@@ -306,8 +306,9 @@ class Frame(Message):
 class SimEvent(Message):
     """Ground truth from the simulator for tests and reports (collision, scenario step).
 
-    `kind`: "collision", "obstacle-added", "obstacle-moved", "obstacle-removed";
-    `detail` is free-form.
+    `kind`: "collision", "obstacle-added", "obstacle-moved", "obstacle-removed",
+    "watchdog-tripped" (the drive watchdog zeroed the DACs: detail `t_sim_s`, `dacs`,
+    `zeroed`); `detail` is free-form.
     """
 
     code: ClassVar[Code] = Code.SIM_EVENT

@@ -1,7 +1,9 @@
 """Emulate the serial G64 bridge on a pseudo-terminal: the controller's serial hookup, exercised.
 
 The real cell would reach its G64 rack through a bridge on an RS-232 line; here the
-register map (normally the sim's `PlantRegisterMap`) is served with
+register map (normally the sim's `PlantRegisterMap`, or the daemon's `WorldRegisterMap`,
+both with the drive watchdog of protocol/PROTOCOL.md §6.1 that a real bridge must have) is
+served with
 `protocol.g64.serve_register_map` over a `protocol` serial transport, and the
 controller opens the other end of a virtual null-modem cable:
 
