@@ -40,8 +40,11 @@ _CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 
 @dataclass(frozen=True, slots=True)
 class ArmReading:
-    """What one bus cycle read: raw 16-bit counts, the limit switches (True = made), and
-    whether the drive watchdog has tripped (latched: the DACs are at zero drive)."""
+    """What one bus cycle read: raw counts, limit switches (True = made), the watchdog latch.
+
+    `watchdog_tripped`: the drive watchdog has tripped and the DACs are held at zero drive
+    until the controller re-arms it (`protocol.g64.watchdog`).
+    """
 
     counts: tuple[int, int, int]
     limits: tuple[bool, bool, bool]

@@ -3,7 +3,8 @@
 Before the watchdog, `kill -9` of the controller left the DACs at their last values and the
 sim's arm drove on until it hit something.  Now the sim's register map zeroes the drive
 30 ms of simulated time after the last DAC write, tells the operator (SIM-EVENT
-"watchdog-tripped"), and the arm comes to rest without a contact.
+"watchdog-tripped"), and the arm comes to rest without a contact; a restarted controller
+re-arms the latch and works on.
 """
 
 from __future__ import annotations
@@ -67,6 +68,18 @@ async def test_controller_killed_mid_motion_the_drive_watchdog_stops_the_arm() -
                     reading = await arm.cycle(None)
                     assert reading.watchdog_tripped  # latched: nobody has re-armed it
                     counts.append(reading.counts)
+                # A new controller finds the latch, re-arms it with zero drive and carries on
+                # with its idle task: the base, held still by friction at zero drive, moves.
+                base = reading.counts[0]
+                await cell.start_daemon("controller")
+                for _ in range(SAMPLES * 10):
+                    await next_message(
+                        queue, lambda m: m.code is Code.MOTOR_CURRENTS, 10, "motor currents"
+                    )
+                    if (await arm.cycle(None)).counts[0] != base:
+                        break
+                else:
+                    raise AssertionError("the restarted controller never moved the base")
         report = cell.report()
     assert report["collisions"] == [], f"the arm hit something: {report['collisions']}"
     assert {"t": trip.t, **trip.detail} in report["watchdog_trips"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import msgpack
 import numpy as np
 import pytest
@@ -47,6 +49,26 @@ def test_wire_form_is_a_versioned_map_with_flags_as_int() -> None:
         "gain": 0.5,
         "creep": 0.0,
     }
+
+
+def test_a_state_without_the_cycle_counters_decodes_with_zeros() -> None:
+    """An older controller's STATE (no missed_cycles / overruns / watchdog_trips) still decodes."""
+    old = {
+        "v": 1,
+        "c": "state",
+        "t": 1.0,
+        "q_deg": [0.0, 0.0, 180.0],
+        "target_deg": [0.0, 0.0, 180.0],
+        "dacs": [128, 128, 128],
+        "mode": "idle-task",
+        "path_id": 0,
+        "move": 0,
+    }
+    msg = decode(msgpack.packb(old))
+    assert isinstance(msg, State)
+    assert (msg.missed_cycles, msg.overruns, msg.watchdog_trips) == (0, 0, 0)
+    new = msgpack.unpackb(encode(dataclasses.replace(msg, watchdog_trips=2)))
+    assert new == {**old, "missed_cycles": 0, "overruns": 0, "watchdog_trips": 2}
 
 
 def test_encode_coerces_numpy_at_the_boundary() -> None:

@@ -407,6 +407,8 @@ def test_sim_cli_refuses_bad_input_clearly(
     assert main(["sim", "--scenario", str(tmp_path / "missing.toml")]) == 2
     with pytest.raises(SystemExit):
         main(["sim", "--scenario", str(bad), "--speed", "0"])
+    with pytest.raises(SystemExit):
+        main(["sim", "--scenario", str(bad), "--watchdog-ms", "0"])
 
 
 def test_frames_show_a_gliding_obstacle_where_it_is() -> None:
