@@ -20,6 +20,7 @@ from pathlib import Path
 
 from protocol.messages import Task
 from protocol.runtime import Shutdown, configure_logging, wait_for_signals
+from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions, default_scenario
 
 log = logging.getLogger(__name__)
@@ -30,6 +31,14 @@ def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
     from sim.scenario import load_scenario  # the operator reads the scenario file, as the sim does
 
     return load_scenario(path).task_messages
+
+
+def tcp_port(text: str) -> int:
+    """An argparse type: a TCP port number, 0 (pick a free one) to 65535."""
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
+    return port
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cell", default="rm501", help="the <cell> part of every key (default rm501)"
     )
     parser.add_argument(
-        "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
+        "--port", type=tcp_port, default=0, help="router port on 127.0.0.1 (default: a free one)"
     )
     parser.add_argument(
         "--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)"
@@ -90,7 +99,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
     )
-    cell = Cell(options)
+    cell = Cell(options, Console(markers=args.verbose > 0))
     try:
         # Signals are watched from the very start, so a SIGTERM while the daemons are still
         # starting stops them too (the Cell's exit stops whatever it had started).
