@@ -18,10 +18,12 @@ for `watchdog.timeout_s` of it.  It must run after every physics step: the lock-
 mode here does that itself; in real time the owner that steps the plant calls it
 (`sim.daemon.SimWorld` does), and every bus cycle checks it first as well.
 
-What simulated time means for it: in real time (or at ``--speed X``) the plant's time
-follows the wall clock, so the watchdog behaves as an amplifier board's would (and if the
-sim itself falls behind and then catches up, the plant really ran that stretch of its
-time on the old drive: a trip then is the plant's truth, not a false alarm).  In lock-step,
+What simulated time means for it: in real time the plant's time follows the wall clock,
+so the watchdog behaves as an amplifier board's would (and if the sim itself falls behind
+and then catches up, the plant really ran that stretch of its time on the old drive: a
+trip then is the plant's truth, not a false alarm).  At ``--speed X`` a real-time
+controller's period is X periods of simulated time, so the watchdog trips unless its
+timeout is scaled by X too (``--speed`` is meant for runs without a controller).  In lock-step,
 time moves only with the controller's encoder-reading cycles: a dead controller freezes
 the world, stale drive and all, and nothing moves until time moves again; what the
 watchdog catches there is a controller that keeps cycling without writing its DACs (lost
