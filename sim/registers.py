@@ -23,12 +23,12 @@ so the watchdog behaves as an amplifier board's would (and if the sim itself fal
 and then catches up, the plant really ran that stretch of its time on the old drive: a
 trip then is the plant's truth, not a false alarm).  At ``--speed X`` a real-time
 controller's period is X periods of simulated time, so the watchdog trips unless its
-timeout is scaled by X too (``--speed`` is meant for runs without a controller).  In lock-step,
-time moves only with the controller's encoder-reading cycles: a dead controller freezes
-the world, stale drive and all, and nothing moves until time moves again; what the
-watchdog catches there is a controller that keeps cycling without writing its DACs (lost
-or refused writes) for `timeout_s` of simulated time, i.e. `timeout_s / lockstep_dt_s`
-cycles (3 at the defaults).
+timeout is scaled by X too (``--speed`` is meant for runs without a controller).  In
+lock-step, time moves only with the controller's encoder-reading cycles: a dead
+controller freezes the world, stale drive and all, and nothing moves until time moves
+again; what the watchdog catches there is a controller that keeps cycling without its
+DAC writes arriving (lost or refused writes) for `timeout_s` of simulated time, i.e.
+`timeout_s / lockstep_dt_s` cycles (3 at the defaults).
 """
 
 from __future__ import annotations

@@ -8,11 +8,11 @@ hardware (the sim's plant, the serial bridge in front of it, a real bridge) keep
 
 * Every bus cycle that writes at least one DAC feeds the watchdog (restarts its timer).
 * When `timeout_s` passes without such a write while some DAC drives (is not at zero
-  drive), the watchdog trips: the backend sets
-  every DAC to zero drive (0x80) at once, and the trip is latched in bit 0 of the status
-  register `STATUS_ADDRESS` (&AF409).  Backends check it at least on every physics step
-  (the sim) or timer tick (hardware), so it fires even when no cycle ever comes again,
-  and again at the start of every bus cycle (a cycle that comes too late finds it tripped).
+  drive), the watchdog trips: the backend sets every DAC to zero drive (0x80) at once,
+  and the trip is latched in bit 0 of the status register `STATUS_ADDRESS` (&AF409).
+  Backends check it at least on every physics step (the sim) or timer tick (hardware),
+  so it fires even when no cycle ever comes again, and again at the start of every bus
+  cycle (a cycle that comes too late finds it tripped).
   With every DAC at zero drive there is nothing to cut, and it does not trip: not at
   power-up before the controller's first write, not after a controller zeroed its drive
   and exited cleanly, not while the arm is stopped; so every trip the operator hears
