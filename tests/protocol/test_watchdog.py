@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import pytest
 
+from protocol.codec import decode, encode
 from protocol.g64 import G64Arm, MemoryRegisterMap
 from protocol.g64.registers import DAC_ADDRESSES, STATUS_ADDRESS
 from protocol.g64.watchdog import DriveWatchdog
+from protocol.messages import G64Reply, G64Request
 
 ZERO = bytes([0x80] * 3)
 
@@ -99,3 +101,33 @@ def test_timeout_must_be_positive() -> None:
     for bad in (0.0, -0.01, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="watchdog timeout"):
             DriveWatchdog(bad)
+
+
+GOLDEN_STATUS_READ = bytes.fromhex(
+    "85a17601a163ab6736342d72657175657374a67265715f696407a677726974657390"
+    "a5726561647392ce000af408ce000af409"
+)
+GOLDEN_STATUS_REPLY = bytes.fromhex(
+    "85a17601a163a96736342d7265706c79a67265715f696407a464617461c4020401a56572726f72a0"
+)
+GOLDEN_REARM = bytes.fromhex(
+    "85a17601a163ab6736342d72657175657374a67265715f696408a67772697465739492ce000af404cc80"
+    "92ce000af406cc8092ce000af504cc8092ce000af40901a5726561647390"
+)
+
+
+def test_golden_status_read_and_rearm_bytes() -> None:
+    """PROTOCOL.md §6.1's examples: what a hardware bridge must accept and answer."""
+    read = G64Request(req_id=7, writes=(), reads=(0xAF408, STATUS_ADDRESS))
+    reply = G64Reply(req_id=7, data=bytes([0x04, 0x01]))
+    rearm = G64Request(
+        req_id=8,
+        writes=(*((a, 0x80) for a in DAC_ADDRESSES), (STATUS_ADDRESS, 0x01)),
+        reads=(),
+    )
+    for msg, golden in (
+        (read, GOLDEN_STATUS_READ),
+        (reply, GOLDEN_STATUS_REPLY),
+        (rearm, GOLDEN_REARM),
+    ):
+        assert encode(msg) == golden and decode(golden) == msg
