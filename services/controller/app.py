@@ -260,11 +260,15 @@ class ControllerApp:
 
     async def _servo_loop(self) -> None:
         counts, first = await self._first_reading()
-        # A latch left by the previous controller: the drive is already zero, re-arm now.
-        self._tripped = first.watchdog_tripped
         if first.watchdog_tripped:
+            # A latch left by the previous controller: the drive is zero already; re-arm.
+            # Should this write be lost, the next reading shows the latch as a new trip.
             log.warning("drive watchdog found tripped at start: re-arming with zero drive")
-            await self.arm.write_dacs(ZERO_DACS, rearm=True)
+            try:
+                await self.arm.write_dacs(ZERO_DACS, rearm=True)
+            except (TransportError, RegisterError) as err:
+                self.stats.link_failures += 1
+                log.warning("could not re-arm the drive watchdog: %s", err)
         if self.cfg.calibration.enabled:
             self.supervisor.mode = ArmMode.CALIBRATING
             calibrator = Calibrator(
