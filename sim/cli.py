@@ -90,7 +90,8 @@ def render_main(argv: list[str]) -> int:
 
 def sim_main(argv: list[str]) -> int:
     """`workcell sim --scenario FILE [--rate-hz HZ] [--speed X | --lockstep] [--serial-g64]
-    [--contacts FILE]`."""
+    [--contacts FILE] [--watchdog-ms MS]`."""
+    from protocol.g64.watchdog import DEFAULT_WATCHDOG_S
     from sim.daemon import SimConfig, run  # the daemon pulls in the bus; render does not need it
     from sim.scenario import load_scenario
 
@@ -130,6 +131,14 @@ def sim_main(argv: list[str]) -> int:
         help="stop after S simulated seconds (default: run until SIGINT/SIGTERM)",
     )
     parser.add_argument(
+        "--watchdog-ms",
+        type=_positive,
+        default=DEFAULT_WATCHDOG_S * 1e3,
+        metavar="MS",
+        help="drive watchdog: zero drive after MS of simulated time without a DAC write"
+        " (default: %(default)g, three 100 Hz servo periods)",
+    )
+    parser.add_argument(
         "--serial-g64",
         action="store_true",
         help="also emulate the serial G64 bridge on a pseudo-terminal (prints its path)",
@@ -154,6 +163,7 @@ def sim_main(argv: list[str]) -> int:
             duration_s=args.duration_s,
             serial_g64=args.serial_g64,
             contacts_file=args.contacts,
+            watchdog_s=args.watchdog_ms / 1e3,
             bus=args,
         )
     except (OSError, ValueError) as err:
