@@ -16,14 +16,21 @@ anything.  Definitions (where the issue was silent, these are our decisions):
   NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
   `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
   superseded (`superseded_by`) or the run ended first.
-- **collisions** are the sim's ground truth (SIM-EVENT kind "collision"), plus any COLLISION
-  the controller or planner reported, kept apart as `detected_collisions`.
+- **collisions** are the sim's ground truth: each SIM-EVENT kind "collision" heard
+  (`source` "sim-event"), and, reconciled at the end against the sim's own contact file
+  (`reconcile`), every contact of that file no SIM-EVENT announced (`source`
+  "contact-file": its message was lost, e.g. put while the router was down).  Any
+  COLLISION the controller or planner reported is kept apart as `detected_collisions`.
+- **watchdog_trips** are the sim's drive watchdog trips (SIM-EVENT "watchdog-tripped": the
+  controller stopped writing its DACs for ~3 periods and the drive was cut), and
+  **controller_counters** the last STATE's cumulative `missed_cycles`, `overruns` and
+  `watchdog_trips` (what the controller itself counted).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -120,6 +127,8 @@ class Recorder:
         self.moves: dict[int, Move] = {}
         """The latest locus for each path_id: where NEW-DEMAND / VIA-POINT markers go."""
         self.collisions: list[dict[str, Any]] = []
+        self.watchdog_trips: list[dict[str, Any]] = []
+        self.controller_counters: dict[str, int] = {}
         self.detected_collisions: list[dict[str, Any]] = []
         self.task_results: list[dict[str, Any]] = []
         self.counts: dict[str, int] = {}
@@ -168,7 +177,9 @@ class Recorder:
         elif isinstance(msg, ViaPoint):
             self._on_via(msg)
         elif isinstance(msg, SimEvent) and msg.kind == "collision":
-            self.collisions.append({"t": msg.t, **msg.detail})
+            self.collisions.append({"t": msg.t, **msg.detail, "source": "sim-event"})
+        elif isinstance(msg, SimEvent) and msg.kind == "watchdog-tripped":
+            self.watchdog_trips.append({"t": msg.t, **msg.detail})
         elif isinstance(msg, Collision):
             self.detected_collisions.append(asdict(msg))
         elif isinstance(msg, TaskResult):
@@ -185,9 +196,40 @@ class Recorder:
         elif isinstance(msg, MotorCurrents):
             self.trace.add_currents(msg)
 
+    def reconcile(self, contacts: Sequence[Mapping[str, Any]]) -> int:
+        """Add the sim's own contacts (its contact file's records, `sim.contacts`) that no
+        SIM-EVENT announced; how many were added.  Calling it again adds nothing twice.
+
+        A contact is the same one when its obstacle, simulated start time and configuration
+        agree (a restarted sim's clock starts at 0 again, so the time alone is not enough).
+        """
+        known = {_contact_key(c) for c in self.collisions}
+        added = 0
+        for contact in contacts:
+            try:
+                key = _contact_key(contact)
+            except (KeyError, TypeError, ValueError) as err:
+                log.warning("not a contact record: %r (%s)", contact, err)
+                continue
+            if key not in known:
+                known.add(key)
+                self.collisions.append({**contact, "source": "contact-file"})
+                added += 1
+        if added:
+            self.collisions.sort(key=lambda c: float(c.get("t", 0.0)))
+            log.warning(
+                "%d contact(s) of the sim's contact file never arrived as SIM-EVENTs", added
+            )
+        return added
+
     def _on_state(self, msg: State) -> None:
         self.trace.add_state(msg)
         self.controller_mode = msg.mode
+        self.controller_counters = {
+            "missed_cycles": msg.missed_cycles,
+            "overruns": msg.overruns,
+            "watchdog_trips": msg.watchdog_trips,
+        }
         current = self.moves.get(msg.path_id)
         if current is not None:
             current.last_q_deg = msg.q_deg
@@ -243,11 +285,19 @@ class Recorder:
             "replan_latency_ms_max": max(latencies) if latencies else None,
             "moves": moves,
             "collisions": self.collisions,
+            "watchdog_trips": self.watchdog_trips,
+            "controller_counters": self.controller_counters,
             "all_clear_t": self.all_clear_t,
             "detected_collisions": self.detected_collisions,
             "task_results": self.task_results,
             "message_counts": dict(sorted(self.counts.items())),
         }
+
+
+def _contact_key(contact: Mapping[str, Any]) -> tuple[str, float, tuple[float, ...]]:
+    """What identifies one contact episode in a SIM-EVENT's detail or a contact record."""
+    q = tuple(round(float(v), 6) for v in contact["q_deg"])
+    return str(contact["obstacle"]), round(float(contact["t_sim_s"]), 9), q
 
 
 def _max_error(goal: Sequence[float] | None, q: Sequence[float] | None) -> float | None:
