@@ -59,7 +59,6 @@ from protocol.g64 import RemoteRegisterMap
 from protocol.g64.registers import DAC_ADDRESSES
 from protocol.messages import Task
 from protocol.runtime import configure_logging
-from services.cellup.commands import router_argv
 from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions
 from services.cellup.soakgen import FAULT_KINDS, KILL_TARGETS, Fault, RunPlan, generate_run
@@ -70,7 +69,7 @@ from services.cellup.soakreport import (
     format_table,
     totals,
 )
-from services.cellup.supervisor import Supervisor, workcell_argv
+from services.cellup.supervisor import Supervisor
 from sim.scenario import load_scenario
 
 log = logging.getLogger(__name__)
@@ -165,12 +164,13 @@ async def _recover(cell: Cell, task: Task, until_t: float, sent: list[tuple[floa
 
 
 async def _restart(cell: Cell, name: str, down_s: float) -> None:
-    """SIGKILL `name`'s process group, wait for it to die, then start it again after down_s."""
-    cell.supervisor.signal(name, signal.SIGKILL)
+    """SIGKILL `name`'s process group, wait for it to die, then start it again after down_s
+    (the cell's own supervisor is told not to restart it: the campaign does, on its time)."""
+    cell.kill(name, signal.SIGKILL, restart=False)
     await cell.supervisor.wait(name, RESTART_TIMEOUT_S)
     await asyncio.sleep(down_s)
     if name == "router":
-        await cell.supervisor.start(name, workcell_argv(router_argv(cell.endpoint)))
+        await cell.start_router()
     else:
         await cell.start_daemon(name)
 
@@ -283,6 +283,11 @@ async def run_plan(plan: RunPlan, workdir: Path, *, verbose: bool = False) -> di
             while not queue.empty():
                 observer.offer(queue.get_nowait(), time.time())
             pump.cancel()
+    # The Cell reconciled the sim's contact file on its way out: contacts whose SIM-EVENT
+    # was lost (the router down, a sim killed before it sent) are in its recorder now.
+    observer.contacts_from_file(
+        [c for c in cell.recorder.collisions if c.get("source") == "contact-file"]
+    )
     report = observer.report(plan.seed, t0, end_t or time.time(), sent)
     report["exits"] = {n: c.exits for n, c in cell.supervisor.children.items()}
     report["serial_links"] = plan.serial_links

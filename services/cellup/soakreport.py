@@ -5,20 +5,21 @@ the wall-clock time it was seen; `SoakObserver.report` turns it into the run's r
 Definitions (the issue was silent on these; they are ours):
 
 - **safe_ms** of a fault = the first evidence after the fault that the arm is safe, minus
-  the fault's time.  Safe = zero drive or holding.  Evidence, whichever comes first:
-  a controller STATE (its own `t`) with mode `stopped`/`holding`/`fault` or all three DACs
-  at 0x80; a controller log line saying so ("holding at", "arm stopped", "fault:", "DACs at
+  the fault's time. Safe = zero drive or holding. Evidence, whichever comes first: a
+  controller STATE (its own `t`) with mode `stopped`/`holding`/`fault` or all three DACs at
+  0x80; a controller log line saying so ("holding at", "arm stopped", "fault:", "DACs at
   zero drive"), timed when the campaign read it from the daemon's output pipe (it needs no
-  router); or the campaign's probe of the sim's register map reading all DACs at 0x80 twice
-  in a row, asked after the fault (the drive side, which is what counts when the
-  controller is dead; one reading could be a blip of a servo at its target, and a reply
-  asked for before the fault says nothing of after), timed at the first one's answer.
-  Resolution: STATE comes at 15 Hz (≤ 67 ms), the probe every `PROBE_PERIOD_S` (≤ 20 ms
-  plus one bus trip; the two readings add one period), log lines within a few ms.  The
-  fault's time is the instant the campaign sent the signal (or switched the noise on).
-  None = no such evidence by `AFTERMATH_S` after the fault was over (nor before the next
-  fault or the end of the run): the fault was never made safe (a later stop is another
-  story: see `stops_without_fault`).
+  router); the sim's drive watchdog tripping (its SIM-EVENT `watchdog-tripped`, or its log
+  line "drive watchdog tripped"); or the campaign's probe of the sim's register map reading
+  all DACs at 0x80 twice in a row, asked after the fault (the drive side, which is what
+  counts when the controller is dead; one reading could be a blip of a servo at its target,
+  and a reply asked for before the fault says nothing of after), timed at the first one's
+  answer. Resolution: STATE comes at 15 Hz (≤ 67 ms), the probe every `PROBE_PERIOD_S` (≤ 20
+  ms plus one bus trip; the two readings add one period), log lines within a few ms. The
+  fault's time is the instant the campaign sent the signal (or switched the noise on). None
+  = no such evidence by `AFTERMATH_S` after the fault was over (nor before the next fault or
+  the end of the run): the fault was never made safe (a later stop is another story: see
+  `stops_without_fault`).
 - **recovered_s** = from the fault to the first sign of work after it was over (the
   daemon restarted, the sim resumed, the load or noise gone) and after the safe instant:
   a TASK-RESULT accepting a task, or a STATE in mode `following`/`idle-task` whose joint
@@ -39,9 +40,9 @@ Definitions (the issue was silent on these; they are ours):
   clear", "… move …", "… remove …", which reach the campaign through the daemon's pipe),
   with the geometry from the run's scenario: a logged event counts where no SIM-EVENT of
   the same kind and obstacle arrived within `RECONCILE_S` of it.
-- **collisions** are reconciled the same way against the count in the sim's last log line
-  ("sim stopped …: N contacts", one per life of the sim that ended cleanly):
-  `collisions_unseen` is how many contacts the sim counted that no SIM-EVENT reported.
+- **collisions** lost the same way are in the sim's own contact file, which the `Cell`
+  reconciles into its recorder when it stops (`contacts_from_file`): `collisions_unseen`
+  is how many of the run's contacts came only from there.
 - **false_stops**: COLLISION messages (controller or planner detector) and STOPs with no
   sim contact within ±`CONTACT_WINDOW_S`; each message is one stop.
 - **stops_without_fault**: the controller's "arm stopped" / "fault:" log lines outside every
@@ -82,7 +83,7 @@ _STOP_PHRASES = ("arm stopped", "fault:")
 _SIM_BENCH_LINE = re.compile(
     r"t=(\d+\.\d+) s: (?:(add|move|remove) (\S+)$|(\S+) put down, the arm is clear)"
 )
-_SIM_CONTACTS_LINE = re.compile(r"sim stopped at .* (\d+) contacts")
+_SIM_WATCHDOG_PHRASE = "drive watchdog tripped"
 _SIM_KINDS = {"add": "obstacle-added", "move": "obstacle-moved", "remove": "obstacle-removed"}
 _VISION_LINE = re.compile(r"environment changed \((\w+)\): (.*)$")
 _VISION_OBJECT = re.compile(r"\s*(.+?)@\((-?\d+(?:\.\d+)?),(-?\d+(?:\.\d+)?)\)\s*(?:,|$)")
@@ -217,7 +218,7 @@ class SoakObserver:
     def __init__(self, scenario: Scenario | None = None) -> None:
         self.scenario = scenario
         self.logged_bench: list[tuple[float, str, dict[str, Any]]] = []
-        self.contacts_logged = 0
+        self.contacts_unseen = 0
         self.states: list[State] = []
         self.stops: list[dict[str, Any]] = []
         self.sim_collisions: list[dict[str, Any]] = []
@@ -237,6 +238,8 @@ class SoakObserver:
         elif isinstance(msg, SimEvent):
             if msg.kind == "collision":
                 self.sim_collisions.append({"t": msg.t, **msg.detail})
+            elif msg.kind == "watchdog-tripped":
+                self.safe_lines.append(Evidence(msg.t, "sim:watchdog-tripped"))
             else:
                 self.truth.add(msg.t, msg.kind, dict(msg.detail))
         elif isinstance(msg, Collision):
@@ -255,9 +258,8 @@ class SoakObserver:
             if parsed is not None:
                 self.pictures.append((rx_t, *parsed))
         elif source == "sim":
-            contacts = _SIM_CONTACTS_LINE.search(text)
-            if contacts is not None:
-                self.contacts_logged += int(contacts[1])
+            if _SIM_WATCHDOG_PHRASE in text:
+                self.safe_lines.append(Evidence(rx_t, "log:watchdog-tripped"))
             elif self.scenario is not None:
                 event = parse_sim_line(text, self.scenario)
                 if event is not None:
@@ -275,6 +277,12 @@ class SoakObserver:
         `got_t` (the reading was taken somewhere in between)."""
         self.probes.append((sent_t, got_t, tuple(dacs)))
 
+    def contacts_from_file(self, contacts: Sequence[dict[str, Any]]) -> None:
+        """The sim's contacts that only its contact file had (the Cell's reconciliation)."""
+        self.sim_collisions += [{**c, "t": float(c["t"])} for c in contacts]
+        self.sim_collisions.sort(key=lambda c: float(c["t"]))
+        self.contacts_unseen += len(contacts)
+
     def fault(self, record: FaultRecord) -> None:
         """A fault the campaign injected; a killed sim takes its bench with it."""
         self.faults.append(record)
@@ -288,7 +296,7 @@ class SoakObserver:
             if after_t <= s.t <= until_t and (s.mode in SAFE_MODES or tuple(s.dacs) == ZERO_DRIVE):
                 found.append(Evidence(s.t, f"state:{s.mode if s.mode in SAFE_MODES else 'dacs'}"))
                 break
-        found += [e for e in self.safe_lines if after_t <= e.t <= until_t][:1]
+        found += [e for e in self.safe_lines if after_t <= e.t <= until_t]
         readings = [(sent, got, dacs) for sent, got, dacs in self.probes if sent >= after_t]
         for (_, got, dacs), (_, _, following) in zip(readings, readings[1:], strict=False):
             if got <= until_t and dacs == ZERO_DRIVE == following:
@@ -446,7 +454,7 @@ class SoakObserver:
             "duration_s": round(end_t - t0, 3),
             "faults": self.judge_faults(t0, end_t),
             "collisions": self.judge_collisions(t0),
-            "collisions_unseen": max(0, self.contacts_logged - len(self.sim_collisions)),
+            "collisions_unseen": self.contacts_unseen,
             "phantoms": self.judge_phantoms(t0),
             "false_stops": self.judge_false_stops(t0),
             "stops_without_fault": self.judge_stops_without_fault(t0),
@@ -527,7 +535,7 @@ def format_table(report: dict[str, Any]) -> str:
         "",
         f"totals: {t['runs']} runs, {t['faults']} faults, {t['collisions']} collisions "
         f"({t['collisions_obstacle_moving']} with the obstacle moving, "
-        f"{t['collisions_unseen']} more counted by the sim but not reported), "
+        f"{t['collisions_unseen']} only in the sim's contact file), "
         f"{t['phantoms']} phantoms, "
         f"{t['false_stops']} false stops, {t['stops_without_fault']} stops without a fault, "
         f"tasks {t['tasks_done']} done / {t['tasks_refused']} "

@@ -346,8 +346,8 @@ def test_a_tall_obstacle_is_kept_off_the_idle_swing_and_the_start() -> None:
 
 def test_bench_events_lost_with_the_router_are_read_from_the_sims_log() -> None:
     """The sim logs every bench event on its pipe; where no SIM-EVENT came (the router was
-    down), the logged one counts, with the scenario's geometry; a contact the sim counted
-    but never reported shows as unseen."""
+    down), the logged one counts, with the scenario's geometry; a contact only the sim's
+    contact file had is counted as unseen, in time order with the others."""
     scenario = parse_scenario(
         {
             "obstacle": [
@@ -393,8 +393,8 @@ def test_bench_events_lost_with_the_router_are_read_from_the_sims_log() -> None:
             )
         ],
     )
-    obs.line("sim", sim + "sim stopped at t=9.000 s: 9000 steps, 1 events, 2 contacts, 0", T0 + 9)
     feed(obs, [SimEvent(T0 + 5.0, "collision", {"obstacle": "can"})])
+    obs.contacts_from_file([{"t": T0 + 3.2, "obstacle": "cube", "source": "contact-file"}])
     line = "x services.vision.app: environment changed (appeared): cube@(100,300), can@({},250)"
     obs.line("vision", line.format(0), T0 + 3.5)  # only the log knows the can is down
     obs.line("vision", line.format(-40), T0 + 5.0)  # half-way along the glide
@@ -405,7 +405,8 @@ def test_bench_events_lost_with_the_router_are_read_from_the_sims_log() -> None:
         "obstacle-added",
     ]
     report = obs.report(1, T0, T0 + 10.0, [])
-    assert report["collisions_unseen"] == 1 and len(report["collisions"]) == 1
+    assert report["collisions_unseen"] == 1
+    assert [c["obstacle"] for c in report["collisions"]] == ["cube", "can"]
     assert parse_sim_line(sim + "t=1.000 s: remove can", scenario) == (
         "obstacle-removed",
         {"name": "can"},
@@ -431,3 +432,15 @@ def test_a_stop_long_after_a_short_fault_is_not_its_safe_state() -> None:
     obs.fault(FaultRecord("g64-drop", T0 + 1.0, T0 + 1.2))
     (fault,) = obs.judge_faults(T0, T0 + 10.0)
     assert fault["safe_ms"] is None  # 4.8 s after the drop was over: not its doing
+
+
+def test_the_drive_watchdog_tripping_is_safe_evidence() -> None:
+    """A dead controller's drive is cut by the sim's watchdog: its SIM-EVENT or its log line."""
+    obs = SoakObserver()
+    feed(obs, moving_states(T0, T0 + 1.0))
+    obs.fault(FaultRecord("kill-controller", T0 + 1.0, T0 + 2.5))
+    obs.line("sim", "x sim.registers: t=9.1 s: drive watchdog tripped, no DAC write", T0 + 1.05)
+    feed(obs, [SimEvent(T0 + 1.04, "watchdog-tripped", {"t_sim_s": 9.1})])
+    (fault,) = obs.judge_faults(T0, T0 + 5.0)
+    assert (fault["safe_via"], fault["safe_ms"]) == ("sim:watchdog-tripped", pytest.approx(40.0))
+    assert obs.truth.events == []  # not a bench event
