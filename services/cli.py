@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("services.planner.cli", "plan a path offline for a scene"),
     "task": ("services.planner.cli", "send a task to a running planner"),
     "controller": ("services.controller.cli", "run the controller daemon"),
+    "monitor": ("services.monitor.cli", "serve a live web page of the cell on 127.0.0.1"),
     "plot": ("services.cellup.plot", "draw joint-space slices, fore-tip clouds and planned paths"),
     "bench": ("services.cellup.bench", "print the dissertation's headline figures beside ours"),
 }

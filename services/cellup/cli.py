@@ -1,12 +1,13 @@
 """`workcell up`: the whole cell on this machine, with one live console.
 
     workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
-                [--cell NAME] [--port P] [--serial-links] [--g64-serial] [-v]
+                [--cell NAME] [--port P] [--serial-links] [--g64-serial] [--monitor [PORT]] [-v]
 
 An embedded router on a free loopback port, then the sim, vision, planner and
 controller as separate processes in client mode; the scenario's [[task]] entries go to
 the planner at their times.  Ctrl-C or SIGTERM (or the end of --duration) stops the
 controller first (it parks and zeroes its DACs), then the rest, then the router.
+--monitor also serves the live web page (`workcell monitor`) on http://127.0.0.1:PORT/.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from protocol.messages import Task
 from protocol.runtime import Shutdown, configure_logging, wait_for_signals
 from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions, default_scenario
+from services.monitor import DEFAULT_PORT as MONITOR_PORT
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-calibrate", action="store_true", help="controller skips the limit-switch calibration"
     )
     parser.add_argument(
+        "--monitor",
+        type=tcp_port,
+        nargs="?",
+        const=MONITOR_PORT,
+        default=None,
+        metavar="PORT",
+        help=f"serve the live web page on 127.0.0.1:PORT (default PORT {MONITOR_PORT})",
+    )
+    parser.add_argument(
         "--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline"
     )
     parser.add_argument(
@@ -98,6 +109,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         ready_timeout_s=args.ready_timeout,
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
+        monitor_port=args.monitor,
     )
     cell = Cell(options, Console(markers=args.verbose > 0))
     try:

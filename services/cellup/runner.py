@@ -80,6 +80,7 @@ class CellOptions:
         embedded_router: start `workcell router`; False = join the router already on `port`
             (a second cell on the same network).
         daemons: which daemons to run (default all four).
+        monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
     """
 
     scenario: Path
@@ -92,6 +93,7 @@ class CellOptions:
     extra: dict[str, list[str]] = field(default_factory=dict)
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
+    monitor_port: int | None = None
 
 
 def _free_port() -> int:
@@ -175,6 +177,12 @@ class Cell:
             await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = await self._wire()
+        if self.options.monitor_port is not None:  # a listener like the operator: stops last
+            self._stack.push_async_callback(self.supervisor.stop, "monitor")
+            argv = ["monitor", "--port", str(self.options.monitor_port)]
+            await self.supervisor.start(
+                "monitor", workcell_argv(argv + bus_argv(self.command, "operator"))
+            )
         self.bus = await self._stack.enter_async_context(
             open_bus(operator_config(self.command), "operator")
         )

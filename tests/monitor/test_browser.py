@@ -1,0 +1,184 @@
+"""The must-show test: a real cell, `workcell up --monitor`'s monitor, and the page in Chromium.
+
+The cell runs the short §6.6 demonstration (real router and daemons as processes, the
+monitor as one more supervised child, exactly as `workcell up --monitor PORT` starts it).
+Headless Chromium (Debian's `chromium`) opens the page; the test drives it over the
+DevTools protocol (a WebSocket, with aiohttp's client) and reads the state the page
+mirrors into `<body data-…>`: it must see the arm's drawn angles change and the beer can
+appear, with the camera frames, the planned path and vision's BLOCKED units on the page.
+A screenshot of that moment is saved in the test's temporary folder (docs/monitor.png
+was taken this way).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import itertools
+import json
+import shutil
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import pytest
+
+from services.cellup.runner import Cell, CellOptions, wait_for_port
+from sim.scenario import load_scenario
+from tests.conftest import free_tcp_port
+from tests.e2e.conftest import FAST_START, SHORT_DEMO
+
+CHROMIUM = shutil.which("chromium")
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.timeout(110),
+    pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed"),
+]
+
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--remote-debugging-address=127.0.0.1",
+    "--remote-debugging-port=0",
+    "--window-size=1400,1000",
+)
+
+
+class DevTools:
+    """A minimal Chrome DevTools protocol client: one page, commands answered by id."""
+
+    def __init__(self, ws: aiohttp.ClientWebSocketResponse) -> None:
+        self._ws = ws
+        self._ids = itertools.count(1)
+        self.session = ""
+
+    async def call(self, method: str, timeout_s: float = 15.0, **params: Any) -> dict[str, Any]:
+        msg_id = next(self._ids)
+        request: dict[str, Any] = {"id": msg_id, "method": method, "params": params}
+        if self.session:
+            request["sessionId"] = self.session
+        await self._ws.send_json(request)
+        async with asyncio.timeout(timeout_s):
+            while True:  # events arrive in between: skip them
+                reply = json.loads((await self._ws.receive()).data)
+                if reply.get("id") == msg_id:
+                    if "error" in reply:
+                        raise AssertionError(f"{method}: {reply['error']}")
+                    result: dict[str, Any] = reply["result"]
+                    return result
+
+    async def dataset(self) -> dict[str, str]:
+        """The page's `<body data-…>` state."""
+        result = await self.call(
+            "Runtime.evaluate",
+            expression="JSON.stringify(document.body.dataset)",
+            returnByValue=True,
+        )
+        data: dict[str, str] = json.loads(result["result"]["value"])
+        return data
+
+
+@asynccontextmanager
+async def chromium_page(url: str, profile: Path) -> AsyncIterator[DevTools]:
+    """Headless Chromium with `url` open, driven over DevTools."""
+    assert CHROMIUM is not None
+    browser = await asyncio.create_subprocess_exec(
+        CHROMIUM,
+        *CHROMIUM_FLAGS,
+        f"--user-data-dir={profile}",
+        "about:blank",
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    drain: asyncio.Task[bytes] | None = None
+    try:
+        assert browser.stderr is not None
+        async with asyncio.timeout(30):
+            while True:  # Chromium prints its DevTools endpoint once it listens
+                line = (await browser.stderr.readline()).decode(errors="replace")
+                if not line:
+                    raise AssertionError("chromium exited before its DevTools endpoint was up")
+                if line.startswith("DevTools listening on "):
+                    endpoint = line.split()[-1]
+                    break
+        drain = asyncio.create_task(browser.stderr.read(), name="test.chromium.stderr")
+        async with aiohttp.ClientSession() as http, http.ws_connect(endpoint, max_msg_size=0) as ws:
+            tools = DevTools(ws)
+            target = await tools.call("Target.createTarget", url=url)
+            attached = await tools.call(
+                "Target.attachToTarget", targetId=target["targetId"], flatten=True
+            )
+            tools.session = attached["sessionId"]
+            yield tools
+            tools.session = ""
+            await tools.call("Browser.close")
+    finally:
+        if browser.returncode is None:
+            with contextlib.suppress(ProcessLookupError):  # it may be exiting already
+                browser.terminate()
+        async with asyncio.timeout(15):
+            await browser.wait()
+        if drain is not None:
+            await drain
+
+
+async def page_until(
+    tools: DevTools, check: Callable[[dict[str, str]], bool], timeout_s: float, what: str
+) -> dict[str, str]:
+    """Read the page's state every 0.2 s until `check` holds; fail after `timeout_s`."""
+    data: dict[str, str] = {}
+    try:
+        async with asyncio.timeout(timeout_s):
+            while not check(data := await tools.dataset()):  # noqa: ASYNC110 - the page is polled
+                await asyncio.sleep(0.2)
+    except TimeoutError:
+        raise AssertionError(f"{what}: not within {timeout_s:g} s; page says {data}") from None
+    return data
+
+
+async def test_the_page_shows_the_arm_moving_and_the_can_appearing(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    options = CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="mon", monitor_port=port)
+    async with Cell(options) as cell, asyncio.TaskGroup() as tg:
+        await wait_for_port(port, 30)
+        tasks = tg.create_task(
+            cell.run_tasks(load_scenario(SHORT_DEMO).task_messages), name="test.tasks"
+        )
+        async with chromium_page(f"http://127.0.0.1:{port}/", tmp_path / "profile") as page:
+            first = await page_until(
+                page,
+                lambda d: d.get("connected") == "true" and d.get("theta1", "") != "",
+                30,
+                "the page connected and showing the arm",
+            )
+            await page_until(
+                page,
+                lambda d: abs(float(d["theta1"]) - float(first["theta1"])) > 5.0,
+                30,
+                "the arm's drawn base angle changing",
+            )
+            shown = await page_until(
+                page,
+                lambda d: (
+                    int(d["obstacles"]) >= 1
+                    and int(d["blocked"]) > 0
+                    and int(d["pathMoves"]) > 0
+                    and int(d["frames"]) > 0
+                ),
+                30,
+                "the beer can on the page, with vision's BLOCKED units and a planned path",
+            )
+            assert shown["theta1"] != first["theta1"]
+            shot = await page.call("Page.captureScreenshot", format="png")
+            png = base64.b64decode(shot["data"])
+            assert png.startswith(b"\x89PNG")
+            (tmp_path / "monitor.png").write_bytes(png)
+        tasks.cancel()  # the task was sent long ago; its repetitions need not finish
