@@ -126,17 +126,24 @@ class Monitor:
 
     # -- renders ------------------------------------------------------------------------
     async def render_once(self) -> None:
-        """Render the state as the next message for the pages (a new PNG if a new frame)."""
+        """Render the state as the next message for the pages (a new PNG if a new frame).
+
+        The frame and the snapshot change together, after the encoding: a page never gets
+        a frame with the snapshot of before it."""
         frame = self.state.frame
+        png = None
         if frame is not None and frame.seq != self._last_frame_seq:
             self._last_frame_seq = frame.seq
             try:
-                self.render_png = await asyncio.to_thread(encode_png, frame)
-                self.png_version += 1
+                png = await asyncio.to_thread(encode_png, frame)
             except ValueError as err:
                 log.warning("%s", err)
-        self.render_text = json.dumps(self.state.snapshot(), separators=(",", ":"))
+        text = json.dumps(self.state.snapshot(), separators=(",", ":"))
         async with self._rendered:
+            if png is not None:
+                self.render_png = png
+                self.png_version += 1
+            self.render_text = text
             self.render_version += 1
             self._rendered.notify_all()
 

@@ -18,7 +18,7 @@ import contextlib
 import itertools
 import json
 import shutil
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -48,7 +48,7 @@ CHROMIUM_FLAGS = (
     "--disable-sync",
     "--remote-debugging-address=127.0.0.1",
     "--remote-debugging-port=0",
-    "--window-size=1400,1000",
+    "--window-size=1300,1080",
 )
 
 
@@ -75,11 +75,19 @@ class DevTools:
                     result: dict[str, Any] = reply["result"]
                     return result
 
+    async def open(self, url: str) -> None:
+        """Open `url` in a new tab; later commands go to it."""
+        target = await self.call("Target.createTarget", url=url)
+        attached = await self.call(
+            "Target.attachToTarget", targetId=target["targetId"], flatten=True
+        )
+        self.session = attached["sessionId"]
+
     async def dataset(self) -> dict[str, str]:
         """The page's `<body data-…>` state."""
         result = await self.call(
             "Runtime.evaluate",
-            expression="JSON.stringify(document.body.dataset)",
+            expression="JSON.stringify(document.body ? document.body.dataset : {})",  # loading
             returnByValue=True,
         )
         data: dict[str, str] = json.loads(result["result"]["value"])
@@ -87,14 +95,13 @@ class DevTools:
 
 
 @asynccontextmanager
-async def chromium_page(url: str, profile: Path) -> AsyncIterator[DevTools]:
-    """Headless Chromium with `url` open, driven over DevTools."""
+async def chromium(profile: Path) -> AsyncIterator[DevTools]:
+    """Headless Chromium with no page yet, driven over DevTools (`DevTools.open` opens one)."""
     assert CHROMIUM is not None
     browser = await asyncio.create_subprocess_exec(
         CHROMIUM,
         *CHROMIUM_FLAGS,
         f"--user-data-dir={profile}",
-        "about:blank",
         stdout=asyncio.subprocess.DEVNULL,
         stderr=asyncio.subprocess.PIPE,
     )
@@ -112,11 +119,6 @@ async def chromium_page(url: str, profile: Path) -> AsyncIterator[DevTools]:
         drain = asyncio.create_task(browser.stderr.read(), name="test.chromium.stderr")
         async with aiohttp.ClientSession() as http, http.ws_connect(endpoint, max_msg_size=0) as ws:
             tools = DevTools(ws)
-            target = await tools.call("Target.createTarget", url=url)
-            attached = await tools.call(
-                "Target.attachToTarget", targetId=target["targetId"], flatten=True
-            )
-            tools.session = attached["sessionId"]
             yield tools
             tools.session = ""
             await tools.call("Browser.close")
@@ -130,55 +132,47 @@ async def chromium_page(url: str, profile: Path) -> AsyncIterator[DevTools]:
             await drain
 
 
-async def page_until(
-    tools: DevTools, check: Callable[[dict[str, str]], bool], timeout_s: float, what: str
-) -> dict[str, str]:
-    """Read the page's state every 0.2 s until `check` holds; fail after `timeout_s`."""
-    data: dict[str, str] = {}
-    try:
-        async with asyncio.timeout(timeout_s):
-            while not check(data := await tools.dataset()):  # noqa: ASYNC110 - the page is polled
-                await asyncio.sleep(0.2)
-    except TimeoutError:
-        raise AssertionError(f"{what}: not within {timeout_s:g} s; page says {data}") from None
-    return data
-
-
 async def test_the_page_shows_the_arm_moving_and_the_can_appearing(tmp_path: Path) -> None:
     port = free_tcp_port()
     options = CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="mon", monitor_port=port)
-    async with Cell(options) as cell, asyncio.TaskGroup() as tg:
-        await wait_for_port(port, 30)
+    # Chromium first: its start-up is slow under load, and the can is on the bench for
+    # only ~9 s of the scenario.
+    async with (
+        chromium(tmp_path / "profile") as page,
+        Cell(options) as cell,
+        asyncio.TaskGroup() as tg,
+    ):
         tasks = tg.create_task(
             cell.run_tasks(load_scenario(SHORT_DEMO).task_messages), name="test.tasks"
         )
-        async with chromium_page(f"http://127.0.0.1:{port}/", tmp_path / "profile") as page:
-            first = await page_until(
-                page,
-                lambda d: d.get("connected") == "true" and d.get("theta1", "") != "",
-                30,
-                "the page connected and showing the arm",
-            )
-            await page_until(
-                page,
-                lambda d: abs(float(d["theta1"]) - float(first["theta1"])) > 5.0,
-                30,
-                "the arm's drawn base angle changing",
-            )
-            shown = await page_until(
-                page,
-                lambda d: (
-                    int(d["obstacles"]) >= 1
-                    and int(d["blocked"]) > 0
-                    and int(d["pathMoves"]) > 0
-                    and int(d["frames"]) > 0
-                ),
-                30,
-                "the beer can on the page, with vision's BLOCKED units and a planned path",
-            )
-            assert shown["theta1"] != first["theta1"]
-            shot = await page.call("Page.captureScreenshot", format="png")
-            png = base64.b64decode(shot["data"])
-            assert png.startswith(b"\x89PNG")
-            (tmp_path / "monitor.png").write_bytes(png)
+        await wait_for_port(port, 30)
+        await page.open(f"http://127.0.0.1:{port}/")
+        first: dict[str, str] | None = None
+        moved = can_shown = False
+        data: dict[str, str] = {}
+        try:
+            async with asyncio.timeout(40):
+                while not (moved and can_shown):  # noqa: ASYNC110 - the page is polled
+                    await asyncio.sleep(0.2)
+                    data = await page.dataset()
+                    if data.get("connected") != "true" or not data.get("theta1"):
+                        continue
+                    first = first or data
+                    moved = moved or abs(float(data["theta1"]) - float(first["theta1"])) > 5.0
+                    if not can_shown and (
+                        int(data["obstacles"]) >= 1
+                        and int(data["blocked"]) > 0
+                        and int(data["pathMoves"]) > 0
+                        and int(data["frames"]) > 0
+                    ):
+                        can_shown = True
+                        shot = await page.call("Page.captureScreenshot", format="png")
+                        (tmp_path / "monitor.png").write_bytes(base64.b64decode(shot["data"]))
+        except TimeoutError:
+            raise AssertionError(
+                f"within 40 s: arm's drawn angles changed {moved}, can shown with BLOCKED units"
+                f" and a path {can_shown}; the page says {data}"
+            ) from None
+        assert (tmp_path / "monitor.png").read_bytes().startswith(b"\x89PNG")
         tasks.cancel()  # the task was sent long ago; its repetitions need not finish
+    assert cell.supervisor.children["monitor"].exits == [0]  # stopped cleanly on SIGTERM

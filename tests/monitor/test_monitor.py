@@ -40,6 +40,7 @@ from protocol.messages import (
 )
 from protocol.transfer import Locus, LocusMove, encode_blocked, encode_locus
 from protocol.transport.memory import MemoryTransport
+from services.monitor import DEFAULT_PORT
 from services.monitor.app import MonitorOptions, run_monitor
 from services.monitor.state import MonitorState
 from sim.scenario import obstacle_detail
@@ -261,7 +262,7 @@ async def test_feed_pushes_the_frame_as_png_and_the_state(rig: Rig) -> None:
         while png is None or not snap:
             msg = await ws.receive()
             if msg.type == WSMsgType.BINARY:
-                png = msg.data
+                png, snap = msg.data, {}  # the snapshot of the same render follows it
             elif msg.type == WSMsgType.TEXT:
                 snap = json.loads(msg.data)
             else:
@@ -302,3 +303,11 @@ def test_options_are_checked() -> None:
         MonitorOptions(port=70000)
     with pytest.raises(ValueError, match="period_s"):
         MonitorOptions(period_s=0.0)
+
+
+def test_up_takes_the_monitor_port() -> None:
+    from services.cellup.cli import build_parser
+
+    assert build_parser().parse_args([]).monitor is None
+    assert build_parser().parse_args(["--monitor"]).monitor == DEFAULT_PORT
+    assert build_parser().parse_args(["--monitor", "9000"]).monitor == 9000
