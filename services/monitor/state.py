@@ -16,6 +16,9 @@ where it comes from:
   obstacle's parameters).  This is the sim's ground truth, not what vision detected:
   vision publishes no outlines on the bus, only the BLOCKED units they become; the page
   labels the outlines as ground truth and draws vision's view as the BLOCKED slice.
+  A gliding move is drawn at its end from its start (the SIM-EVENT carries the obstacle
+  as it will be).  Pixels are the cell's camera field (`cell.camera` defaults) at the
+  frame's resolution, as the sim renders it.
 - **slice**: the θ2–θ3 slice of vision's last BLOCKED transfer to the planner (vision's
   dynamic obstacles only, combined with nothing else) at the grid node nearest the arm's
   current θ1.

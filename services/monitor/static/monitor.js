@@ -23,6 +23,7 @@ function connect() {
       draw();
     } else {
       frame = await createImageBitmap(event.data);
+      if (snapshot) drawCamera(snapshot);  // its snapshot may have been drawn already
     }
   };
 }
