@@ -34,7 +34,7 @@ from tests.e2e.conftest import FAST_START, SHORT_DEMO
 CHROMIUM = shutil.which("chromium")
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.timeout(110),
+    pytest.mark.timeout(150),
     pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed"),
 ]
 
@@ -132,47 +132,54 @@ async def chromium(profile: Path) -> AsyncIterator[DevTools]:
             await drain
 
 
+async def watch_page(page: DevTools, port: int, screenshot: Path, timeout_s: float) -> None:
+    """Open the page as soon as the monitor serves it; read its state until it has shown the
+    arm's angles changing and the can with vision's BLOCKED units and a planned path; take
+    the screenshot at that moment."""
+    await wait_for_port(port, timeout_s)
+    await page.open(f"http://127.0.0.1:{port}/")
+    first: dict[str, str] | None = None
+    moved = can_shown = False
+    data: dict[str, str] = {}
+    try:
+        async with asyncio.timeout(timeout_s):
+            while not (moved and can_shown):  # noqa: ASYNC110 - the page is polled
+                await asyncio.sleep(0.2)
+                data = await page.dataset()
+                if data.get("connected") != "true" or not data.get("theta1"):
+                    continue
+                first = first or data
+                moved = moved or abs(float(data["theta1"]) - float(first["theta1"])) > 5.0
+                if not can_shown and (
+                    int(data["obstacles"]) >= 1
+                    and int(data["blocked"]) > 0
+                    and int(data["pathMoves"]) > 0
+                    and int(data["frames"]) > 0
+                ):
+                    can_shown = True
+                    shot = await page.call("Page.captureScreenshot", format="png")
+                    png = base64.b64decode(shot["data"])
+                    await asyncio.to_thread(screenshot.write_bytes, png)
+    except TimeoutError:
+        raise AssertionError(
+            f"within {timeout_s:g} s: the arm's drawn angles changed {moved}, the can shown with"
+            f" BLOCKED units and a path {can_shown}; the page says {data}"
+        ) from None
+
+
 async def test_the_page_shows_the_arm_moving_and_the_can_appearing(tmp_path: Path) -> None:
     port = free_tcp_port()
     options = CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="mon", monitor_port=port)
-    # Chromium first: its start-up is slow under load, and the can is on the bench for
-    # only ~9 s of the scenario.
-    async with (
-        chromium(tmp_path / "profile") as page,
-        Cell(options) as cell,
-        asyncio.TaskGroup() as tg,
-    ):
-        tasks = tg.create_task(
-            cell.run_tasks(load_scenario(SHORT_DEMO).task_messages), name="test.tasks"
-        )
-        await wait_for_port(port, 30)
-        await page.open(f"http://127.0.0.1:{port}/")
-        first: dict[str, str] | None = None
-        moved = can_shown = False
-        data: dict[str, str] = {}
-        try:
-            async with asyncio.timeout(40):
-                while not (moved and can_shown):  # noqa: ASYNC110 - the page is polled
-                    await asyncio.sleep(0.2)
-                    data = await page.dataset()
-                    if data.get("connected") != "true" or not data.get("theta1"):
-                        continue
-                    first = first or data
-                    moved = moved or abs(float(data["theta1"]) - float(first["theta1"])) > 5.0
-                    if not can_shown and (
-                        int(data["obstacles"]) >= 1
-                        and int(data["blocked"]) > 0
-                        and int(data["pathMoves"]) > 0
-                        and int(data["frames"]) > 0
-                    ):
-                        can_shown = True
-                        shot = await page.call("Page.captureScreenshot", format="png")
-                        (tmp_path / "monitor.png").write_bytes(base64.b64decode(shot["data"]))
-        except TimeoutError:
-            raise AssertionError(
-                f"within 40 s: arm's drawn angles changed {moved}, can shown with BLOCKED units"
-                f" and a path {can_shown}; the page says {data}"
-            ) from None
-        assert (tmp_path / "monitor.png").read_bytes().startswith(b"\x89PNG")
-        tasks.cancel()  # the task was sent long ago; its repetitions need not finish
+    screenshot = tmp_path / "monitor.png"
+    # Chromium first, and the page opened as soon as the monitor serves it (the cell starts
+    # it before the daemons): the can is on the bench for only ~9 s of the scenario.
+    async with chromium(tmp_path / "profile") as page, asyncio.TaskGroup() as tg:
+        watch = tg.create_task(watch_page(page, port, screenshot, 60), name="test.page")
+        async with Cell(options) as cell:
+            tasks = tg.create_task(
+                cell.run_tasks(load_scenario(SHORT_DEMO).task_messages), name="test.tasks"
+            )
+            await watch
+            tasks.cancel()  # the task was sent long ago; its repetitions need not finish
+    assert (await asyncio.to_thread(screenshot.read_bytes)).startswith(b"\x89PNG")
     assert cell.supervisor.children["monitor"].exits == [0]  # stopped cleanly on SIGTERM
