@@ -177,7 +177,7 @@ class Cell:
             await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = await self._wire()
-        if self.options.monitor_port is not None:  # a listener like the operator: stops last
+        if self.options.monitor_port is not None:  # a listener: stops after the daemons
             self._stack.push_async_callback(self.supervisor.stop, "monitor")
             argv = ["monitor", "--port", str(self.options.monitor_port)]
             await self.supervisor.start(
