@@ -240,8 +240,12 @@ class Monitor:
             await site.start()
             yield int(runner.addresses[0][1])
         finally:
-            for page in list(self._pages):
-                await page.close(code=WSCloseCode.GOING_AWAY, message=b"monitor stopping")
+            await asyncio.gather(
+                *(
+                    page.close(code=WSCloseCode.GOING_AWAY, message=b"monitor stopping")
+                    for page in self._pages
+                )
+            )
             await runner.cleanup()
 
 
