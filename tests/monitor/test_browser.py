@@ -46,6 +46,9 @@ CHROMIUM_FLAGS = (
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
+    "--disable-domain-reliability",  # and these two: nothing leaves the machine
+    "--disable-client-side-phishing-detection",
+    "--no-default-browser-check",
     "--remote-debugging-address=127.0.0.1",
     "--remote-debugging-port=0",
     "--window-size=1300,1080",
