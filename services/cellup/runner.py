@@ -86,6 +86,7 @@ class CellOptions:
         daemons: which daemons to run (default all four).
         contacts_file: where the sim keeps its own contact list (emptied at the start);
             None: a temporary file, gone with the cell.
+        monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
     """
 
     scenario: Path
@@ -99,6 +100,7 @@ class CellOptions:
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
     contacts_file: Path | None = None
+    monitor_port: int | None = None
 
 
 def _free_port() -> int:
@@ -190,6 +192,12 @@ class Cell:
             await self.start_router()
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = replace(await self._wire(), contacts=str(self.contacts_file))
+        if self.options.monitor_port is not None:  # a listener: stops after the daemons
+            self._stack.push_async_callback(self.supervisor.stop, "monitor")
+            argv = ["monitor", "--port", str(self.options.monitor_port)]
+            await self.supervisor.start(
+                "monitor", workcell_argv(argv + bus_argv(self.command, "operator"))
+            )
         self.bus = await self._stack.enter_async_context(
             open_bus(operator_config(self.command), "operator")
         )
