@@ -39,7 +39,7 @@ from protocol.bus import Bus
 from protocol.g64 import serve_register_map
 from protocol.g64.registers import RegisterMap
 from protocol.keys import DEFAULT_CELL
-from protocol.transport.serial import SerialTransport
+from protocol.transport.serial import DEFAULT_BAUD, SerialTransport
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +109,8 @@ class SerialBridge:
         """Open the cable, call `ready(device_path)`, serve until cancelled, then close it all."""
         bridge_end, controller_end = _PtyPair(), _PtyPair()
         try:
-            async with SerialTransport(bridge_end.path) as line, asyncio.TaskGroup() as tg:
+            line = SerialTransport(bridge_end.path, self.line_baud or DEFAULT_BAUD)
+            async with line, asyncio.TaskGroup() as tg:
                 self.bus = Bus(line, cell=self.cell, party=self.party)
                 tg.create_task(
                     self._pump(controller_end.master_fd, bridge_end.master_fd),

@@ -2,7 +2,7 @@
 
 zenoh                                        peer mode, default zenoh config
 zenoh:?mode=client&connect=tcp/127.0.0.1:7447  (connect/listen repeatable or comma-separated)
-serial:///dev/ttyUSB0?baud=115200
+serial:///dev/ttyUSB0?baud=115200             (&arq=0: plain frames; &g64_deadline_ms=10)
 memory://NAME                                an in-process hub
 """
 
@@ -53,17 +53,26 @@ def open_transport(
             listen=[*_split_list(query.get("listen", [])), *listen],
         )
     if scheme == "serial":
-        unknown = set(query) - {"baud"}
+        unknown = set(query) - {"baud", "arq", "g64_deadline_ms"}
         if unknown:
             raise ValueError(f"{url}: unknown serial parameter(s) {sorted(unknown)}")
         if not parts.path:
             raise ValueError(f"{url}: a serial URL needs a device path, e.g. serial:///dev/ttyUSB0")
-        baud_text = query.get("baud", ["115200"])[-1]
-        if not baud_text.isdigit():
-            raise ValueError(f"{url}: baud must be an integer, got {baud_text!r}")
+        numbers = {"baud": "115200", "arq": "1", "g64_deadline_ms": "10"}
+        for name, default in numbers.items():
+            numbers[name] = text = query.get(name, [default])[-1]
+            if not text.isdigit():
+                raise ValueError(f"{url}: {name} must be an integer, got {text!r}")
+        if numbers["arq"] not in ("0", "1"):
+            raise ValueError(f"{url}: arq must be 0 or 1")
         from protocol.transport.serial import SerialTransport
 
-        return SerialTransport(parts.path, baud=int(baud_text))
+        return SerialTransport(
+            parts.path,
+            baud=int(numbers["baud"]),
+            arq=numbers["arq"] == "1",
+            g64_deadline_s=int(numbers["g64_deadline_ms"]) / 1000,
+        )
     if scheme == "memory":
         from protocol.transport.memory import MemoryTransport
 

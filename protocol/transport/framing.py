@@ -4,12 +4,26 @@ On the wire every frame is ``00 | COBS(content | CRC) | 00``: COBS removes every
 zero byte from the frame, so a zero always means "frame boundary" and a receiver
 that joins mid-stream or meets line noise resynchronises at the next zero.  The
 CRC is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, `binascii.crc_hqx`), big-endian,
-over the content.  Content layouts (all numbers are single bytes)::
+over the content.  Content layouts (single bytes unless a width is given; numbers big-endian)::
 
     MESSAGE     01 | sender | recipient | code | cell length n | cell (n ASCII) | payload (msgpack)
     LIVELINESS  02 | party  | state (1 alive, 0 gone) | cell length n | cell
+    G64-REQUEST 03 | sender | recipient | cell length n | cell | req_id u32 | write count w |
+                   w × (address u24, byte) | read count r | r × address u24
+    G64-REPLY   04 | sender | recipient | cell length n | cell | req_id u32 |
+                   status (0 data, 1 error) | the bytes read, or the error text (UTF-8)
+    DATA        05 | channel | seq u16 | flags (bit 0: last piece) | a piece of a MESSAGE content
+    ACK         06 | channel | next seq due u16 | received-after-next bitmap u32
+    SYNC        07 | epoch u32
+    SYNC-ACK    08 | epoch u32
 
-Party numbers are 1 + the index in `protocol.codes.PARTIES`; code numbers are `Code.number`.
+Types 01-04 are messages; 05-08 are the link layer of `protocol.transport.arq` (sequence
+numbers, acknowledgements, resynchronisation), which carries a MESSAGE content reliably in
+DATA pieces.  G64-REQUEST and G64-REPLY are the compact form of the g64-request and
+g64-reply messages (a servo cycle in 53 + 26 bytes on the wire instead of 177): the
+receiver turns them back into the msgpack payload, so above the framing they are ordinary
+messages.  Party numbers are 1 + the index in `protocol.codes.PARTIES`; code numbers are
+`Code.number`.
 """
 
 from __future__ import annotations
@@ -18,15 +32,31 @@ import binascii
 import logging
 from dataclasses import dataclass, field
 
-from protocol.codes import CODES_BY_NUMBER, PARTIES
+from protocol.codec import decode, encode
+from protocol.codes import CODES_BY_NUMBER, PARTIES, Code
 from protocol.errors import DecodeError, FramingError
 from protocol.keys import Key, alive, key, parse, parse_alive
+from protocol.messages import G64Reply, G64Request
 from protocol.transport.base import TransportStats
 
 log = logging.getLogger(__name__)
 
 MESSAGE = 0x01
 LIVELINESS = 0x02
+G64_REQUEST = 0x03
+G64_REPLY = 0x04
+DATA = 0x05
+ACK = 0x06
+SYNC = 0x07
+SYNC_ACK = 0x08
+MESSAGE_TYPES = frozenset({MESSAGE, G64_REQUEST, G64_REPLY})
+"""Contents that carry one message (what a DATA piece stream reassembles to)."""
+LAST_PIECE = 0x01
+"""DATA flag: this piece ends its content."""
+G64_ADDRESS_LIMIT = 1 << 24
+"""Addresses the compact G64 frames can carry (3 bytes; the rack's are 0xAF4xx/0xAF5xx)."""
+G64_MAX_ITEMS = 255
+REPLY_DATA, REPLY_ERROR = 0, 1
 CRC_BYTES = 2
 MAX_CELL_BYTES = 63
 PARTY_NUMBERS: dict[str, int] = {p: i + 1 for i, p in enumerate(PARTIES)}
@@ -105,6 +135,65 @@ def liveliness_content(keyexpr: str, is_alive: bool) -> bytes:
     return bytes([LIVELINESS, PARTY_NUMBERS[party], int(is_alive)]) + _cell_bytes(cell)
 
 
+def g64_content(keyexpr: str, payload: bytes) -> bytes | None:
+    """The compact G64-REQUEST / G64-REPLY content of a g64 message, or None.
+
+    None when the key is not a g64 code, the payload does not decode (it then goes as
+    a MESSAGE, and the far end rejects it as it would have), or a number does not fit
+    the compact layout (an address of 2**24 or more, more than 255 writes or reads, a
+    req_id of 2**32 or more): such a message goes as a MESSAGE frame, as before.
+    """
+    try:
+        k = parse(keyexpr)
+    except DecodeError:
+        return None
+    if k.code not in (Code.G64_REQUEST, Code.G64_REPLY):
+        return None
+    try:
+        msg = decode(payload, expected=k.code)
+    except DecodeError:
+        return None
+    head = bytes([PARTY_NUMBERS[k.sender], PARTY_NUMBERS[k.recipient]]) + _cell_bytes(k.cell)
+    if not 0 <= msg.req_id < 1 << 32:  # type: ignore[attr-defined]
+        return None
+    req_id = msg.req_id.to_bytes(4, "big")  # type: ignore[attr-defined]
+    if isinstance(msg, G64Request):
+        writes, reads = msg.writes, msg.reads
+        if (
+            len(writes) > G64_MAX_ITEMS
+            or len(reads) > G64_MAX_ITEMS
+            or not all(0 <= a < G64_ADDRESS_LIMIT and 0 <= v <= 0xFF for a, v in writes)
+            or not all(0 <= a < G64_ADDRESS_LIMIT for a in reads)
+        ):
+            return None
+        body = bytearray([len(writes)])
+        for address, value in writes:
+            body += address.to_bytes(3, "big") + bytes([value])
+        body.append(len(reads))
+        for address in reads:
+            body += address.to_bytes(3, "big")
+        return bytes([G64_REQUEST]) + head + req_id + bytes(body)
+    assert isinstance(msg, G64Reply)
+    if msg.error:
+        return bytes([G64_REPLY]) + head + req_id + bytes([REPLY_ERROR]) + msg.error.encode()
+    return bytes([G64_REPLY]) + head + req_id + bytes([REPLY_DATA]) + msg.data
+
+
+def data_content(channel: int, seq: int, last: bool, piece: bytes) -> bytes:
+    """DATA content: one piece of a MESSAGE content on a reliable channel."""
+    return bytes([DATA, channel]) + seq.to_bytes(2, "big") + bytes([int(last)]) + piece
+
+
+def ack_content(channel: int, next_seq: int, received: int) -> bytes:
+    """ACK content: every seq before `next_seq` received, and bit i of `received` = next+1+i."""
+    return bytes([ACK, channel]) + next_seq.to_bytes(2, "big") + received.to_bytes(4, "big")
+
+
+def sync_content(epoch: int, *, ack: bool = False) -> bytes:
+    """SYNC (an end announcing its epoch) or SYNC-ACK (echoing the far end's)."""
+    return bytes([SYNC_ACK if ack else SYNC]) + epoch.to_bytes(4, "big")
+
+
 @dataclass(frozen=True, slots=True)
 class MessageFrame:
     """A decoded MESSAGE frame."""
@@ -119,6 +208,36 @@ class LivelinessFrame:
 
     key: str
     alive: bool
+
+
+@dataclass(frozen=True, slots=True)
+class DataFrame:
+    """A decoded DATA frame: piece `seq` of a content on reliable `channel`."""
+
+    channel: int
+    seq: int
+    last: bool
+    piece: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class AckFrame:
+    """A decoded ACK frame."""
+
+    channel: int
+    next_seq: int
+    received: int
+
+
+@dataclass(frozen=True, slots=True)
+class SyncFrame:
+    """A decoded SYNC (`ack` False) or SYNC-ACK frame."""
+
+    epoch: int
+    ack: bool
+
+
+Frame = MessageFrame | LivelinessFrame | DataFrame | AckFrame | SyncFrame
 
 
 def _party(number: int) -> str:
@@ -143,7 +262,51 @@ def _cell(content: bytes, at: int) -> tuple[str, int]:
     return cell, at + 1 + n
 
 
-def parse_content(content: bytes) -> MessageFrame | LivelinessFrame:
+def _g64_message(kind: int, content: bytes) -> MessageFrame:
+    """A compact G64 content → the g64 message it stands for, as a msgpack MESSAGE."""
+    sender, recipient = _party(content[1]), _party(content[2])
+    cell, at = _cell(content, 3)
+    if len(content) < at + 5:
+        raise DecodeError("G64 frame ends before its req_id")
+    req_id = int.from_bytes(content[at : at + 4], "big")
+    at += 4
+    if kind == G64_REPLY:
+        status, rest = content[at], content[at + 1 :]
+        if status == REPLY_DATA:
+            reply = G64Reply(req_id, data=rest)
+        elif status == REPLY_ERROR:
+            try:
+                reply = G64Reply(req_id, error=rest.decode())
+            except UnicodeDecodeError:
+                raise DecodeError("G64 reply error text is not UTF-8") from None
+        else:
+            raise DecodeError(f"bad G64 reply status {status}")
+        return MessageFrame(Key(cell, sender, recipient, Code.G64_REPLY), encode(reply))
+    n_writes = content[at]
+    writes_end = at + 1 + 4 * n_writes
+    if len(content) < writes_end + 1:
+        raise DecodeError("G64 request ends inside its writes")
+    writes = tuple(
+        (int.from_bytes(content[i : i + 3], "big"), content[i + 3])
+        for i in range(at + 1, writes_end, 4)
+    )
+    n_reads = content[writes_end]
+    if len(content) != writes_end + 1 + 3 * n_reads:
+        raise DecodeError("G64 request length does not match its read count")
+    reads = tuple(
+        int.from_bytes(content[i : i + 3], "big")
+        for i in range(writes_end + 1, len(content), 3)
+    )
+    request = G64Request(req_id, writes, reads)
+    return MessageFrame(Key(cell, sender, recipient, Code.G64_REQUEST), encode(request))
+
+
+def _fixed(content: bytes, n: int, what: str) -> None:
+    if len(content) != n:
+        raise DecodeError(f"{what} frame of {len(content)} bytes, expected {n}")
+
+
+def parse_content(content: bytes) -> Frame:
     """A CRC-checked frame's content → its meaning; DecodeError for a bad layout."""
     if len(content) < 4:
         raise DecodeError(f"frame of {len(content)} bytes is too short")
@@ -164,6 +327,20 @@ def parse_content(content: bytes) -> MessageFrame | LivelinessFrame:
         if at != len(content):
             raise DecodeError("trailing bytes after a liveliness frame")
         return LivelinessFrame(alive(cell, party), bool(content[2]))
+    if kind in (G64_REQUEST, G64_REPLY):
+        return _g64_message(kind, content)
+    if kind == DATA:
+        if len(content) < 6 or content[4] & ~LAST_PIECE:
+            raise DecodeError("bad DATA frame")
+        seq = int.from_bytes(content[2:4], "big")
+        return DataFrame(content[1], seq, bool(content[4] & LAST_PIECE), content[5:])
+    if kind == ACK:
+        _fixed(content, 8, "ACK")
+        next_seq = int.from_bytes(content[2:4], "big")
+        return AckFrame(content[1], next_seq, int.from_bytes(content[4:8], "big"))
+    if kind in (SYNC, SYNC_ACK):
+        _fixed(content, 5, "SYNC")
+        return SyncFrame(int.from_bytes(content[1:5], "big"), kind == SYNC_ACK)
     raise DecodeError(f"unknown frame type {kind:#04x}")
 
 

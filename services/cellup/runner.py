@@ -30,8 +30,7 @@ from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
-from protocol.transport.framing import FrameDecoder, MessageFrame, parse_content
-from protocol.transport.serial import MAX_FRAME_BYTES
+from protocol.transport.serial import LineMonitor
 from services.cellup.commands import (
     DAEMONS,
     DEFAULT_SCENARIO,
@@ -309,18 +308,14 @@ class Cell:
 
     def _tap(self, cable: str) -> Callable[[str, bytes], None]:
         """A line monitor for one cable: decode the frames going each way, as `_observe` does."""
-        decoders = {way: FrameDecoder(MAX_FRAME_BYTES) for way in ("a>b", "b>a")}
+        monitor = LineMonitor()
 
         def tap(way: str, data: bytes) -> None:
-            for content in decoders[way].feed(data):
+            for message in monitor.feed(way, data):
                 try:
-                    parsed = parse_content(content)
-                    if isinstance(parsed, MessageFrame):
-                        self._on_message(
-                            parsed.key, decode(parsed.payload, expected=parsed.key.code)
-                        )
+                    self._on_message(message.key, decode(message.payload, expected=message.key.code))
                 except DecodeError as err:  # the daemons' own receivers count and drop it too
-                    log.debug("%s: undecodable frame on the line: %s", cable, err)
+                    log.debug("%s: undecodable message on the line: %s", cable, err)
 
         return tap
 

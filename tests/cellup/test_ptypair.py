@@ -8,8 +8,7 @@ from protocol.codec import encode
 from protocol.codes import Code
 from protocol.keys import key
 from protocol.messages import Stop
-from protocol.transport.framing import FrameDecoder, MessageFrame, parse_content
-from protocol.transport.serial import MAX_FRAME_BYTES, SerialTransport
+from protocol.transport.serial import LineMonitor, SerialTransport
 from services.cellup.ptypair import PtyPair
 
 
@@ -26,12 +25,9 @@ async def test_cable_relays_both_ways_and_the_tap_decodes_the_frames() -> None:
                 got_b, got_a = await anext(at_b), await anext(at_a)
     assert (got_b.key, got_b.payload) == (k1, encode(Stop("one")))
     assert (got_a.key, got_a.payload) == (k2, encode(Stop("two")))
-    seen = {}
-    for way in ("a>b", "b>a"):
-        decoder = FrameDecoder(MAX_FRAME_BYTES)
-        frames = [
-            parse_content(c) for c in decoder.feed(b"".join(d for w, d in tapped if w == way))
-        ]
-        seen[way] = [str(f.key) for f in frames if isinstance(f, MessageFrame)]
+    monitor = LineMonitor()
+    seen: dict[str, list[str]] = {"a>b": [], "b>a": []}
+    for way, data in tapped:  # the reliable channel's pieces, reassembled as the ends do
+        seen[way] += [str(m.key) for m in monitor.feed(way, data)]
     assert seen == {"a>b": [k1], "b>a": [k2]}
     assert cable.bytes_relayed > 0
