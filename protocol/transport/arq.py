@@ -153,9 +153,7 @@ class ArqSender:
         """What to transmit now: the oldest lost or timed-out piece, else a new one if the
         window allows, else None.  Call `sent` once it is on its way."""
         for piece in self._in_flight:
-            if not piece.acked and (
-                piece.resend or piece.sent_at_s + self.retransmit_s <= now_s
-            ):
+            if not piece.acked and (piece.resend or piece.sent_at_s + self.retransmit_s <= now_s):
                 return piece
         return self._cut()
 

@@ -11,8 +11,9 @@ over the content.  Content layouts (single bytes unless a width is given; number
     G64-REQUEST 03 | sender | recipient | cell length n | cell | req_id u32 | write count w |
                    w × (address u24, byte) | read count r | r × address u24
     G64-REPLY   04 | sender | recipient | cell length n | cell | req_id u32 |
-                   status (0 data, 1 error) | the bytes read, or the error text (UTF-8)
-    DATA        05 | channel | seq u16 | flags (bit 0: last piece) | a piece of a MESSAGE content
+                   status (0 data, 1 error) | length m | the m bytes read, or the error text (UTF-8)
+    DATA        05 | channel | seq u16 | flags (bit 0: last piece) | length m |
+                   m bytes of a MESSAGE content
     ACK         06 | channel | next seq due u16 | received-after-next bitmap u32
     SYNC        07 | epoch u32
     SYNC-ACK    08 | epoch u32
@@ -22,8 +23,15 @@ numbers, acknowledgements, resynchronisation), which carries a MESSAGE content r
 DATA pieces.  G64-REQUEST and G64-REPLY are the compact form of the g64-request and
 g64-reply messages (a servo cycle in 53 + 26 bytes on the wire instead of 177): the
 receiver turns them back into the msgpack payload, so above the framing they are ordinary
-messages.  Party numbers are 1 + the index in `protocol.codes.PARTIES`; code numbers are
-`Code.number`.
+messages.
+
+Every layout is checked for its exact length: a bit error that turns a frame's closing
+delimiter 00 into 01 makes the receiver decode one more byte (COBS: an empty block after an
+implied zero), and because this CRC leaves no remainder after its own check bytes, the
+longer frame passes it (content ‖ CRC high byte, then CRC low byte ‖ 00).  A MESSAGE's
+msgpack payload refuses the extra byte; every other type carries its length.
+
+Party numbers are 1 + the index in `protocol.codes.PARTIES`; code numbers are `Code.number`.
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ LAST_PIECE = 0x01
 G64_ADDRESS_LIMIT = 1 << 24
 """Addresses the compact G64 frames can carry (3 bytes; the rack's are 0xAF4xx/0xAF5xx)."""
 G64_MAX_ITEMS = 255
+MAX_PIECE_BYTES = 255
 REPLY_DATA, REPLY_ERROR = 0, 1
 CRC_BYTES = 2
 MAX_CELL_BYTES = 63
@@ -154,34 +163,46 @@ def g64_content(keyexpr: str, payload: bytes) -> bytes | None:
     except DecodeError:
         return None
     head = bytes([PARTY_NUMBERS[k.sender], PARTY_NUMBERS[k.recipient]]) + _cell_bytes(k.cell)
-    if not 0 <= msg.req_id < 1 << 32:  # type: ignore[attr-defined]
-        return None
-    req_id = msg.req_id.to_bytes(4, "big")  # type: ignore[attr-defined]
     if isinstance(msg, G64Request):
-        writes, reads = msg.writes, msg.reads
-        if (
-            len(writes) > G64_MAX_ITEMS
-            or len(reads) > G64_MAX_ITEMS
-            or not all(0 <= a < G64_ADDRESS_LIMIT and 0 <= v <= 0xFF for a, v in writes)
-            or not all(0 <= a < G64_ADDRESS_LIMIT for a in reads)
-        ):
-            return None
-        body = bytearray([len(writes)])
-        for address, value in writes:
-            body += address.to_bytes(3, "big") + bytes([value])
-        body.append(len(reads))
-        for address in reads:
-            body += address.to_bytes(3, "big")
-        return bytes([G64_REQUEST]) + head + req_id + bytes(body)
+        return _compact_request(head, msg)
     assert isinstance(msg, G64Reply)
-    if msg.error:
-        return bytes([G64_REPLY]) + head + req_id + bytes([REPLY_ERROR]) + msg.error.encode()
-    return bytes([G64_REPLY]) + head + req_id + bytes([REPLY_DATA]) + msg.data
+    status, text = (REPLY_ERROR, msg.error.encode()) if msg.error else (REPLY_DATA, msg.data)
+    if not 0 <= msg.req_id < 1 << 32 or len(text) > G64_MAX_ITEMS:
+        return None
+    return (
+        bytes([G64_REPLY])
+        + head
+        + msg.req_id.to_bytes(4, "big")
+        + bytes([status, len(text)])
+        + text
+    )
+
+
+def _compact_request(head: bytes, msg: G64Request) -> bytes | None:
+    writes, reads = msg.writes, msg.reads
+    if (
+        not 0 <= msg.req_id < 1 << 32
+        or len(writes) > G64_MAX_ITEMS
+        or len(reads) > G64_MAX_ITEMS
+        or not all(0 <= a < G64_ADDRESS_LIMIT and 0 <= v <= 0xFF for a, v in writes)
+        or not all(0 <= a < G64_ADDRESS_LIMIT for a in reads)
+    ):
+        return None
+    body = bytearray([G64_REQUEST]) + head + msg.req_id.to_bytes(4, "big")
+    body.append(len(writes))
+    for address, value in writes:
+        body += address.to_bytes(3, "big") + bytes([value])
+    body.append(len(reads))
+    for address in reads:
+        body += address.to_bytes(3, "big")
+    return bytes(body)
 
 
 def data_content(channel: int, seq: int, last: bool, piece: bytes) -> bytes:
     """DATA content: one piece of a MESSAGE content on a reliable channel."""
-    return bytes([DATA, channel]) + seq.to_bytes(2, "big") + bytes([int(last)]) + piece
+    if len(piece) > MAX_PIECE_BYTES:
+        raise ValueError(f"a DATA piece carries at most {MAX_PIECE_BYTES} bytes")
+    return bytes([DATA, channel]) + seq.to_bytes(2, "big") + bytes([int(last), len(piece)]) + piece
 
 
 def ack_content(channel: int, next_seq: int, received: int) -> bytes:
@@ -271,7 +292,9 @@ def _g64_message(kind: int, content: bytes) -> MessageFrame:
     req_id = int.from_bytes(content[at : at + 4], "big")
     at += 4
     if kind == G64_REPLY:
-        status, rest = content[at], content[at + 1 :]
+        if len(content) < at + 2 or len(content) != at + 2 + content[at + 1]:
+            raise DecodeError("G64 reply length does not match its count")
+        status, rest = content[at], content[at + 2 :]
         if status == REPLY_DATA:
             reply = G64Reply(req_id, data=rest)
         elif status == REPLY_ERROR:
@@ -294,8 +317,7 @@ def _g64_message(kind: int, content: bytes) -> MessageFrame:
     if len(content) != writes_end + 1 + 3 * n_reads:
         raise DecodeError("G64 request length does not match its read count")
     reads = tuple(
-        int.from_bytes(content[i : i + 3], "big")
-        for i in range(writes_end + 1, len(content), 3)
+        int.from_bytes(content[i : i + 3], "big") for i in range(writes_end + 1, len(content), 3)
     )
     request = G64Request(req_id, writes, reads)
     return MessageFrame(Key(cell, sender, recipient, Code.G64_REQUEST), encode(request))
@@ -330,10 +352,10 @@ def parse_content(content: bytes) -> Frame:
     if kind in (G64_REQUEST, G64_REPLY):
         return _g64_message(kind, content)
     if kind == DATA:
-        if len(content) < 6 or content[4] & ~LAST_PIECE:
-            raise DecodeError("bad DATA frame")
+        if len(content) < 7 or content[4] & ~LAST_PIECE or len(content) != 6 + content[5]:
+            raise DecodeError("bad DATA frame (flags or length)")
         seq = int.from_bytes(content[2:4], "big")
-        return DataFrame(content[1], seq, bool(content[4] & LAST_PIECE), content[5:])
+        return DataFrame(content[1], seq, bool(content[4] & LAST_PIECE), content[6:])
     if kind == ACK:
         _fixed(content, 8, "ACK")
         next_seq = int.from_bytes(content[2:4], "big")

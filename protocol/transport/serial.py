@@ -10,10 +10,10 @@ task decides what goes on the line next.
 What goes on the line, in this order of priority (PROTOCOL.md §5.4):
 
 1. link frames: SYNC, SYNC-ACK, ACK, liveliness heartbeats, and G64 cycles in their
-   compact frames.  A G64 frame that cannot reach the far end within `g64_deadline_s` of
-   its `publish` is dropped, never sent late (a stale DAC write is dangerous; the
-   controller counts a missed cycle).  These are written at once, ahead of anything not
-   yet written.
+   compact frames.  A G64 request that cannot reach the far end within `g64_deadline_s`
+   of its `publish` is dropped, never sent late (a stale DAC write is dangerous; the
+   controller counts a missed cycle; a reply is only ever late, and the client ignores a
+   late one).  These are written at once, ahead of anything not yet written.
 2. the reliable *control* channel: every message not named below (STOP, TASK, VIA-POINT …).
 3. telemetry (STATE, MOTOR-CURRENTS): sent once, unacknowledged; a newer one of the same
    key replaces one not yet sent.
@@ -156,7 +156,8 @@ class SerialTransport(Transport):
         write_timeout_s: a write, or a `publish` waiting for room, that cannot complete in
             this time raises LinkTimeout.
         arq: reliable channels (default); False: every message a plain MESSAGE frame.
-        g64_deadline_s: a G64 frame not on the far end this long after `publish` is dropped.
+        g64_deadline_s: a G64 request not on the far end this long after `publish` is dropped
+            (it must cover the request's own line time: 4.6 ms at 115,200 baud).
         piece_bytes: content bytes per DATA frame.
         retransmit_s: ARQ retransmission timeout.
     """
@@ -308,9 +309,12 @@ class SerialTransport(Transport):
         self._port()
         code = parse(key).code
         if code in G64_CODES:
-            compact = g64_content(key, payload) or content
-            deadline_s = asyncio.get_running_loop().time() + self.g64_deadline_s
-            self._urgent.append(_Urgent(frame(compact), deadline_s))
+            compact = frame(g64_content(key, payload) or content)
+            if code is Code.G64_REQUEST:  # a reply is only late: the client drops it if so
+                deadline_s = asyncio.get_running_loop().time() + self.g64_deadline_s
+                self._urgent.append(_Urgent(compact, deadline_s))
+            else:
+                self._urgent.append(_Urgent(compact))
         elif code in TELEMETRY_CODES:
             if self._telemetry.pop(key, None) is not None:
                 self.link.stats.superseded += 1
@@ -421,8 +425,7 @@ class SerialTransport(Transport):
             if self._finish_s(now, len(item.wire)) <= item.deadline_s:
                 return item
             link.stats.late_dropped += 1
-            self.stats.reject("g64-late")
-            log.warning("serial %s: G64 frame dropped, it would arrive past its deadline", self.port)
+            self._rejected("g64-late", "a G64 request would arrive past its deadline: dropped")
         return None
 
     def _take_paced(self, now: float) -> bytes | None:
@@ -481,8 +484,7 @@ class SerialTransport(Transport):
         try:
             parsed = parse_content(content)
         except DecodeError as err:
-            self.stats.reject("layout")
-            log.warning("serial %s: bad frame: %s", self.port, err)
+            self._rejected("layout", err)
             return
         if isinstance(parsed, MessageFrame):
             self._deliver(parsed)
@@ -496,6 +498,13 @@ class SerialTransport(Transport):
             self._on_ack(parsed)
         else:
             self._on_sync(parsed)
+
+    def _rejected(self, reason: str, detail: object) -> None:
+        """Count a dropped frame; log it when its count is a power of two (no flood on noise)."""
+        self.stats.reject(reason)
+        n = self.stats.reasons[reason]
+        if n & (n - 1) == 0:
+            log.warning("serial %s: %s (%s, %d so far)", self.port, detail, reason, n)
 
     def _deliver(self, message: MessageFrame) -> None:
         keyexpr = str(message.key)
@@ -521,8 +530,7 @@ class SerialTransport(Transport):
                     raise DecodeError(f"DATA carries a frame of type {content[0]:#04x}")
                 parsed = parse_content(content)
             except (DecodeError, IndexError) as err:
-                self.stats.reject("layout")
-                log.warning("serial %s: bad reassembled message: %s", self.port, err)
+                self._rejected("layout", err)
                 continue
             assert isinstance(parsed, MessageFrame)
             self._deliver(parsed)
@@ -678,10 +686,9 @@ class LineMonitor:
                     receiver.reset()
         elif isinstance(parsed, DataFrame):
             key = (way, parsed.channel)
-            receiver = self._receivers.get(key)
-            if receiver is None:
-                receiver = self._receivers[key] = ArqReceiver(MAX_FRAME_BYTES, self.stats)
-            for content in receiver.accept(parsed.seq, parsed.last, parsed.piece) or ():
+            if key not in self._receivers:
+                self._receivers[key] = ArqReceiver(MAX_FRAME_BYTES, self.stats)
+            for content in self._receivers[key].accept(parsed.seq, parsed.last, parsed.piece) or ():
                 if content and content[0] in MESSAGE_TYPES:
                     inner = parse_content(content)
                     assert isinstance(inner, MessageFrame)

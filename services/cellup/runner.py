@@ -313,7 +313,9 @@ class Cell:
         def tap(way: str, data: bytes) -> None:
             for message in monitor.feed(way, data):
                 try:
-                    self._on_message(message.key, decode(message.payload, expected=message.key.code))
+                    self._on_message(
+                        message.key, decode(message.payload, expected=message.key.code)
+                    )
                 except DecodeError as err:  # the daemons' own receivers count and drop it too
                     log.debug("%s: undecodable message on the line: %s", cable, err)
 

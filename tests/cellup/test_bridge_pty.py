@@ -82,7 +82,7 @@ async def test_bridge_joins_a_pty_line_to_zenoh_as_the_planner(
                     got = await anext(at_controller)
                     assert got.message == Stop("peak detector") and got.key.sender == "planner"
                 # garbage on the line: the bridge survives and the next good message still crosses
-                await line._write(b"\x00\x13\x37garbage\x00")  # noqa: SLF001 - raw bytes on the wire
+                await line._send_urgent(b"\x00\x13\x37garbage\x00", wait=True)  # noqa: SLF001 - raw bytes
                 await planner.send("controller", Stop("again"))
                 async with asyncio.timeout(10):
                     assert (await anext(at_controller)).message == Stop("again")

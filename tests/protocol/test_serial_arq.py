@@ -14,23 +14,27 @@ from cell.scene import load_scene
 from protocol.bus import Bus
 from protocol.codec import decode, encode
 from protocol.codes import Code
+from protocol.errors import DecodeError
 from protocol.keys import key
 from protocol.messages import CONTENT_BLOCKED, G64Reply, G64Request, State, Stop
 from protocol.transfer import TransferReceiver, encode_blocked
 from protocol.transport import open_transport
 from protocol.transport.arq import SEQ_MODULUS, ArqReceiver, ArqSender
+from protocol.transport.channel import Channel
 from protocol.transport.framing import (
     FrameDecoder,
     MessageFrame,
     SyncFrame,
+    ack_content,
+    crc16,
     data_content,
     frame,
     g64_content,
+    liveliness_content,
     message_content,
     parse_content,
     sync_content,
 )
-from protocol.transport.channel import Channel
 from protocol.transport.serial import SerialTransport
 from services.cellup.ptypair import PtyPair
 
@@ -126,8 +130,7 @@ def test_stale_acks_and_oversize_contents_are_refused() -> None:
 
 # A servo cycle's request: type, parties (controller 3 → sim 4), cell, req_id, 3 writes, 3 reads.
 GOLDEN_G64_REQUEST = bytes.fromhex(
-    "03" "03" "04" "05" "726d353031" "00000007"
-    "03" "0af40490" "0af40680" "0af5047f" "03" "0af400" "0af401" "0af402"
+    "03030405726d35303100000007030af404900af406800af5047f030af4000af4010af402"
 )
 
 
@@ -153,6 +156,32 @@ def test_g64_messages_the_compact_frame_cannot_carry_go_as_messages() -> None:
     assert g64_content(G64_KEY, encode(G64Request(1 << 32))) is None
     assert g64_content(G64_KEY, b"not msgpack") is None
     assert g64_content(STOP_KEY, encode(Stop("x"))) is None
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        data_content(1, 7, False, b"\x01\x02piece"),
+        ack_content(0, 513, 0xF0F0F0F0),
+        sync_content(0xC0FFEE, ack=True),
+        g64_content(key("rm501", "sim", "controller", Code.G64_REPLY), encode(G64Reply(3, b"ab"))),
+        g64_content(G64_KEY, encode(SERVO_CYCLE)),
+        liveliness_content("workcell/rm501/alive/vision", True),
+        message_content(STOP_KEY, encode(Stop("collision"))),
+    ],
+)
+def test_a_flipped_closing_delimiter_is_never_taken_for_a_frame(content: bytes | None) -> None:
+    """00 → 01 at a frame's end adds a byte the CRC cannot see; the layouts must refuse it."""
+    assert content is not None
+    damaged = bytearray(frame(content))
+    damaged[-1] = 0x01
+    longer = FrameDecoder(4096).feed(bytes(damaged) + frame(content))
+    assert longer[0] == content + crc16(content).to_bytes(2, "big")[:1]  # passed the CRC
+    with pytest.raises(DecodeError):
+        parsed = parse_content(longer[0])
+        assert isinstance(parsed, MessageFrame)
+        decode(parsed.payload, expected=parsed.key.code)
+    assert longer[1:] == [content]
 
 
 def test_serial_url_parameters() -> None:
@@ -207,7 +236,9 @@ async def test_no_corrupted_message_is_ever_delivered_and_reliable_ones_all_arri
             planner = Bus(a, party="planner")
             got: list[Stop] = []
             heard: list[bytes] = []
-            async with b.subscribe(key("rm501", "planner", "controller", "*"), maxsize=1024) as inbox:
+            async with b.subscribe(
+                key("rm501", "planner", "controller", "*"), maxsize=1024
+            ) as inbox:
                 for stop, state in zip(stops, states, strict=True):
                     await planner.send("controller", stop)
                     await a.publish(state_key, encode(state))  # sent once, unacknowledged
@@ -283,8 +314,10 @@ async def test_real_time_traffic_overtakes_a_bulk_transfer() -> None:
             async with b.subscribe("workcell/**", maxsize=4096) as inbox:
                 await vision.send_transfer("planner", CONTENT_BLOCKED, body)
                 await vision.send("planner", Stop("now"))
-                await a.publish(key("rm501", "vision", "sim", Code.G64_REQUEST), encode(SERVO_CYCLE))
-                order = []
+                await a.publish(
+                    key("rm501", "vision", "sim", Code.G64_REQUEST), encode(SERVO_CYCLE)
+                )
+                order: list[str] = []
                 async with asyncio.timeout(TIMEOUT_S):
                     while not order or order[-1] != Code.END_OF_FILE.value:
                         order.append((await anext(inbox)).key.rpartition("/")[2])

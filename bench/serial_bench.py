@@ -1,0 +1,218 @@
+"""Serial benchmark: 5° BLOCKED transfers over a noisy line, with and without ARQ; G64 cycle time.
+
+    .venv/bin/python bench/serial_bench.py [--transfers 30] [--cycles 300]
+
+Transfers: the 5° BLOCKED bodies of the repository's scenes (cell.cspace.blocked_units +
+protocol.transfer.encode_blocked, one scene after another), vision → planner over two
+`SerialTransport`s joined by `services.cellup.ptypair.PtyPair`, which models 115,200 baud
+and flips each data bit with the given probability from a seeded generator.  A transfer
+is *intact* if the planner's TransferReceiver hands over the very body sent, *corrupt* if
+it hands over anything else (must never happen), *lost* if it hands over nothing within
+the deadline.  `arq=0` is the link as it was before ARQ (plain MESSAGE frames).
+
+G64: `G64Arm.cycle` (3 DAC writes, 7 reads) through `sim.serial_bridge.SerialBridge`, whose
+pump models the line rate, at 115,200 / 230,400 / 460,800 baud.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+import time
+from contextlib import suppress
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cell.cspace import blocked_units, warm_up  # noqa: E402
+from cell.grid import JointGrid  # noqa: E402
+from cell.scene import load_scene  # noqa: E402
+from protocol.bus import Bus  # noqa: E402
+from protocol.codec import encode  # noqa: E402
+from protocol.codes import Code  # noqa: E402
+from protocol.g64 import G64Arm, open_register_map  # noqa: E402
+from protocol.g64.arm import READ_CYCLE  # noqa: E402
+from protocol.g64.registers import DAC_ADDRESSES  # noqa: E402
+from protocol.keys import key  # noqa: E402
+from protocol.messages import CONTENT_BLOCKED, EndOfFile, G64Reply, G64Request  # noqa: E402
+from protocol.transfer import TransferReceiver, encode_blocked  # noqa: E402
+from protocol.transport.framing import frame, g64_content, message_content  # noqa: E402
+from protocol.transport.serial import BITS_PER_BYTE, SerialTransport  # noqa: E402
+from services.cellup.ptypair import PtyPair  # noqa: E402
+from sim.plant import Plant  # noqa: E402
+from sim.registers import PlantRegisterMap  # noqa: E402
+from sim.serial_bridge import SerialBridge  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BAUD = 115_200
+BERS = (0.0, 1e-5, 1e-4, 1e-3)
+DEADLINE_ARQ_S = 30.0
+DEADLINE_PLAIN_S = 1.0
+"""Without ARQ a lost EOF is only noticed by waiting: 1 s is 30 × a transfer's line time."""
+SERVO_PERIOD_S = 0.01
+
+
+def scene_bodies() -> list[tuple[str, bytes]]:
+    """(scene, 5° BLOCKED body) for every scene file of the repository."""
+    grid = JointGrid(5.0)
+    out = []
+    for path in sorted((ROOT / "scenes").rglob("*.toml")):
+        units = blocked_units(list(load_scene(path).obstacles), grid)
+        out.append((str(path.relative_to(ROOT / "scenes")), encode_blocked(5.0, units)))
+    return out
+
+
+@dataclass
+class Outcome:
+    intact: int = 0
+    corrupt: int = 0
+    lost: int = 0
+    seconds: float = 0.0
+    body_bytes: int = 0
+    retransmitted: int = 0
+    pieces: int = 0
+    flips: int = 0
+
+
+async def transfers(bodies: list[bytes], ber: float, arq: bool, seed: int) -> Outcome:
+    """Send each body once over a fresh noisy cable; what the planner made of them."""
+    out = Outcome()
+    deadline_s = DEADLINE_ARQ_S if arq else DEADLINE_PLAIN_S
+    async with PtyPair("bench", line_baud=BAUD, bit_error_rate=ber, seed=seed) as cable:
+        a = SerialTransport(cable.a_path, BAUD, arq=arq)
+        b = SerialTransport(cable.b_path, BAUD, arq=arq)
+        async with a, b:
+            vision, planner = Bus(a, party="vision"), Bus(b, party="planner")
+            rx = TransferReceiver(CONTENT_BLOCKED)
+            codes = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE)
+            async with planner.subscribe(*codes, maxsize=4096) as inbox:
+                loop = asyncio.get_running_loop()
+                for body in bodies:
+                    t0 = loop.time()
+                    tid = await vision.send_transfer("planner", CONTENT_BLOCKED, body)
+                    verdict: bytes | None = None
+                    with suppress(TimeoutError):  # its end-of-file lost: the transfer is lost
+                        async with asyncio.timeout(deadline_s):
+                            while True:  # what is left of a lost transfer is drained here
+                                msg = (await anext(inbox)).message
+                                got = rx.offer(msg)
+                                if isinstance(msg, EndOfFile) and msg.transfer_id == tid:
+                                    verdict = got
+                                    break
+                    if verdict is None:
+                        out.lost += 1
+                    elif verdict == body:
+                        out.intact += 1
+                        out.seconds += loop.time() - t0
+                        out.body_bytes += len(body)
+                    else:
+                        out.corrupt += 1
+            out.retransmitted = a.link.stats.retransmitted
+            out.pieces = a.link.stats.pieces_sent
+        out.flips = cable.bits_flipped
+    return out
+
+
+async def transfer_table(n: int, bodies: list[tuple[str, bytes]]) -> None:
+    sizes = [len(b) for _, b in bodies]
+    picked = [bodies[i % len(bodies)][1] for i in range(n)]
+    print(
+        f"5° BLOCKED transfers vision → planner at {BAUD:,} baud, {n} per row, bodies of the "
+        f"{len(bodies)} scenes in scenes/ "
+        f"({min(sizes)}–{max(sizes)} B, mean {np.mean(sizes):.0f} B)"
+    )
+    await _rows(picked)
+    rng = np.random.default_rng(42)
+    grid = JointGrid(5.0)
+    worst = []
+    for _ in range(n):
+        units = grid.empty().ravel()
+        units[rng.choice(units.size, 2500, replace=False)] = True
+        worst.append(encode_blocked(5.0, units.reshape(grid.shape)))
+    print(
+        f"\nstress: {n} bodies of 2,500 nodes scattered at random "
+        f"({min(map(len, worst))}–{max(map(len, worst))} B; no real scene is this large)"
+    )
+    await _rows(worst)
+
+
+async def _rows(bodies: list[bytes]) -> None:
+    print(
+        f"  {'BER':>6} {'link':>6} {'intact':>7} {'corrupt':>8} {'lost':>5} "
+        f"{'ms/transfer':>12} {'goodput B/s':>12} {'vs clean':>9} {'repeats':>8} {'flips':>6}"
+    )
+    clean: dict[bool, float] = {}
+    for ber in BERS:
+        for arq in (False, True):
+            o = await transfers(bodies, ber, arq, seed=int(ber * 1e7) + 1)
+            rate = o.body_bytes / o.seconds if o.seconds else 0.0
+            if ber == 0.0:
+                clean[arq] = rate
+            ms = 1e3 * o.seconds / o.intact if o.intact else float("nan")
+            print(
+                f"  {ber:>6.0e} {'arq' if arq else 'plain':>6} {o.intact:>4}/{len(bodies):<2} "
+                f"{o.corrupt:>8} {o.lost:>5} {ms:>12.1f} {rate:>12.0f} "
+                f"{rate / clean[arq] if clean.get(arq) else 0:>9.2f} "
+                f"{o.retransmitted:>8} {o.flips:>6}"
+            )
+
+
+async def g64_cycles(cycles: int) -> None:
+    request = G64Request(1, tuple((a, 0x80) for a in DAC_ADDRESSES), READ_CYCLE)  # the servo cycle
+    reply = G64Reply(1, data=bytes(len(READ_CYCLE)))
+    req_key = key("rm501", "controller", "sim", Code.G64_REQUEST)
+    rep_key = key("rm501", "sim", "controller", Code.G64_REPLY)
+    msgpack_b = len(frame(message_content(req_key, encode(request)))) + len(
+        frame(message_content(rep_key, encode(reply)))
+    )
+    compact_b = len(frame(g64_content(req_key, encode(request)) or b"")) + len(
+        frame(g64_content(rep_key, encode(reply)) or b"")
+    )
+    print(
+        f"\nG64 servo cycle (3 DAC writes, 7 reads) over the sim's serial bridge, line rate "
+        f"modelled; request + reply on the wire: msgpack MESSAGE frames {msgpack_b} B, "
+        f"compact G64 frames {compact_b} B; servo period {SERVO_PERIOD_S * 1e3:.0f} ms"
+    )
+    print(
+        f"  {'baud':>8} {'line (msgpack)':>15} {'line (compact)':>15} "
+        f"{'measured p50':>13} {'p99':>8} {'max':>8} {'late':>5}"
+    )
+    for baud in (115_200, 230_400, 460_800):
+        samples: list[float] = []
+        async with SerialBridge(PlantRegisterMap(Plant()), line_baud=baud) as bridge:
+            url = f"serial://{bridge.device_path}?baud={baud}"
+            async with open_register_map(url, timeout_s=0.25, retries=0) as regmap:
+                arm = G64Arm(regmap)
+                for _ in range(20):  # warm-up: both ends synchronised, caches hot
+                    await arm.cycle((0x80, 0x80, 0x80))
+                for _ in range(cycles):
+                    t0 = time.perf_counter()
+                    await arm.cycle((0x80, 0x80, 0x80))
+                    samples.append(time.perf_counter() - t0)
+        ms = np.asarray(samples) * 1e3
+        line = BITS_PER_BYTE / baud * 1e3
+        print(
+            f"  {baud:>8,} {msgpack_b * line:>12.1f} ms {compact_b * line:>12.1f} ms "
+            f"{np.percentile(ms, 50):>10.1f} ms {np.percentile(ms, 99):>5.1f} ms "
+            f"{ms.max():>5.1f} ms {int((ms > SERVO_PERIOD_S * 1e3).sum()):>5}"
+        )
+
+
+async def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--transfers", type=int, default=30, help="transfers per row (≥ 30)")
+    parser.add_argument("--cycles", type=int, default=300, help="G64 cycles per line rate")
+    args = parser.parse_args()
+    warm_up()
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
+    await transfer_table(args.transfers, scene_bodies())
+    await g64_cycles(args.cycles)
+
+
+if __name__ == "__main__":
+    asyncio.run(main())
