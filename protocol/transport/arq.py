@@ -15,8 +15,12 @@ Why selective repeat with small pieces, not per-frame stop-and-wait or per-trans
 
 The line is FIFO, so a lost piece is known for certain as soon as the receiver reports a
 piece transmitted after it (`ArqSender.on_ack`); the retransmission timer covers a lost
-last piece and a lost ACK.  Sequence numbers are 16 bits modulo 65,536, far more than
-twice the window, so an old piece is never taken for a new one.  How the two ends agree
+last piece and a lost ACK.  The timer adapts as TCP's does (smoothed round trip + 4 × its
+variation, measured on pieces sent once, kept between `MIN_RETRANSMIT_S` and
+`MAX_RETRANSMIT_S`, doubled after each timeout): a short transfer that loses its last piece
+waits a few round trips, not a fixed tenth of a second, and a silent far end is not
+flooded.  Sequence numbers are 16 bits modulo 65,536, far more than twice the window, so an
+old piece is never taken for a new one.  How the two ends agree
 on where the numbering starts (SYNC / SYNC-ACK, after either end restarts) is the
 transport's business (`protocol.transport.serial`): `reset` is the hook.
 
@@ -36,7 +40,9 @@ WINDOW = 32
 """Pieces in flight per channel; the ACK bitmap covers the 32 after the first missing one."""
 DEFAULT_PIECE_BYTES = 64
 DEFAULT_RETRANSMIT_S = 0.1
-"""Resend a piece not acknowledged this long after it left the line (a lost tail or ACK)."""
+"""The first retransmission timeout, before any round trip was measured."""
+MIN_RETRANSMIT_S = 0.02
+MAX_RETRANSMIT_S = 1.0
 
 
 @dataclass(slots=True)
@@ -89,6 +95,7 @@ class Piece:
     """When its last transmission left the line (loop time); -inf: never sent."""
     stamp: int = -1
     """Order of its last transmission among all of this sender's (-1: never sent)."""
+    sends: int = 0
     resend: bool = False
 
 
@@ -99,7 +106,7 @@ class ArqSender:
         piece_bytes: content bytes per DATA frame.
         stats: counters to charge.
         window: pieces in flight (≤ 32, the ACK bitmap's width).
-        retransmit_s: the retransmission timeout.
+        retransmit_s: the first retransmission timeout (it adapts to the measured round trip).
     """
 
     def __init__(
@@ -115,6 +122,8 @@ class ArqSender:
         self.piece_bytes = piece_bytes
         self.window = window
         self.retransmit_s = retransmit_s
+        self._srtt_s: float | None = None
+        self._rttvar_s = 0.0
         self.stats = stats if stats is not None else LinkStats()
         self._queue: deque[_Outgoing] = deque()
         self._in_flight: deque[Piece] = deque()
@@ -153,7 +162,13 @@ class ArqSender:
         """What to transmit now: the oldest lost or timed-out piece, else a new one if the
         window allows, else None.  Call `sent` once it is on its way."""
         for piece in self._in_flight:
-            if not piece.acked and (piece.resend or piece.sent_at_s + self.retransmit_s <= now_s):
+            if piece.acked:
+                continue
+            if piece.resend:
+                return piece
+            if piece.sent_at_s + self.retransmit_s <= now_s:
+                if piece.sends:  # a timeout: back off, the far end may be gone or slow
+                    self.retransmit_s = min(2 * self.retransmit_s, MAX_RETRANSMIT_S)
                 return piece
         return self._cut()
 
@@ -164,6 +179,7 @@ class ArqSender:
         self.stats.pieces_sent += 1
         piece.sent_at_s = finished_s
         piece.stamp = next(self._stamps)
+        piece.sends += 1
         piece.resend = False
 
     def next_timeout_s(self) -> float | None:
@@ -171,8 +187,8 @@ class ArqSender:
         times = [p.sent_at_s for p in self._in_flight if not p.acked and p.stamp >= 0]
         return min(times) + self.retransmit_s if times else None
 
-    def on_ack(self, next_seq: int, received: int) -> bool:
-        """Apply an ACK; False if it acknowledges nothing this sender has in flight (stale).
+    def on_ack(self, next_seq: int, received: int, now_s: float) -> bool:
+        """Apply an ACK received at `now_s`; False if it acknowledges nothing in flight (stale).
 
         Every piece before `next_seq` is released; bit i of `received` marks piece
         next_seq + 1 + i as received.  A piece still missing whose last transmission went
@@ -183,19 +199,34 @@ class ArqSender:
         advance = (next_seq - self._in_flight[0].seq) % SEQ_MODULUS
         if advance > len(self._in_flight):
             return False
-        newest = -1
+        newest: Piece | None = None
         for _ in range(advance):
             piece = self._in_flight.popleft()
-            newest = max(newest, piece.stamp)
             self.pending_bytes -= len(piece.data)
+            if not piece.acked and (newest is None or piece.stamp > newest.stamp):
+                newest = piece
         for i, piece in enumerate(itertools.islice(self._in_flight, 1, WINDOW + 1)):
-            if received >> i & 1:
+            if received >> i & 1 and not piece.acked:
                 piece.acked = True
-                newest = max(newest, piece.stamp)
+                if newest is None or piece.stamp > newest.stamp:
+                    newest = piece
+        if newest is None:
+            return True
+        if newest.sends == 1:  # Karn: a repeated piece's ACK says nothing of the round trip
+            self._measured(max(0.0, now_s - newest.sent_at_s))
         for piece in self._in_flight:
-            if not piece.acked and 0 <= piece.stamp < newest:
+            if not piece.acked and 0 <= piece.stamp < newest.stamp:
                 piece.resend = True
         return True
+
+    def _measured(self, rtt_s: float) -> None:
+        if self._srtt_s is None:
+            self._srtt_s, self._rttvar_s = rtt_s, rtt_s / 2
+        else:
+            self._rttvar_s = 0.75 * self._rttvar_s + 0.25 * abs(self._srtt_s - rtt_s)
+            self._srtt_s = 0.875 * self._srtt_s + 0.125 * rtt_s
+        rto_s = self._srtt_s + 4 * self._rttvar_s
+        self.retransmit_s = min(max(rto_s, MIN_RETRANSMIT_S), MAX_RETRANSMIT_S)
 
     def reset(self) -> None:
         """The far end restarted: number from 0 again, and send every content it may not have

@@ -31,8 +31,9 @@ every `SYNC_INTERVAL_S` until the far end answers SYNC-ACK(epoch); only then doe
 or accept DATA.  An end that sees a SYNC with an epoch it has not seen before knows the far
 end is new: it restarts both numberings from 0 (re-sending whole every message not fully
 acknowledged) and answers.  The line keeps order, so everything after the SYNC-ACK is
-numbered afresh.  `arq=False` sends every message as a plain MESSAGE frame, unacknowledged
-(for a device that speaks only the frames of PROTOCOL.md §5.2).
+numbered afresh.  `arq=False` sends every message as a plain MESSAGE frame, unacknowledged,
+G64 cycles too (the wire before the link layer, for a device that speaks only MESSAGE and
+LIVELINESS frames); priorities, pacing and the G64 deadline stay.
 
 A serial line has no router, so liveliness is done with heartbeats: a held token
 sends a LIVELINESS frame every `heartbeat_s` and a "gone" frame when released;
@@ -155,11 +156,12 @@ class SerialTransport(Transport):
         chunk_bytes: default transfer chunk size (the link cuts it into pieces again).
         write_timeout_s: a write, or a `publish` waiting for room, that cannot complete in
             this time raises LinkTimeout.
-        arq: reliable channels (default); False: every message a plain MESSAGE frame.
+        arq: reliable channels and compact G64 frames (default); False: every message a
+            plain MESSAGE frame.
         g64_deadline_s: a G64 request not on the far end this long after `publish` is dropped
             (it must cover the request's own line time: 4.6 ms at 115,200 baud).
         piece_bytes: content bytes per DATA frame.
-        retransmit_s: ARQ retransmission timeout.
+        retransmit_s: the first ARQ retransmission timeout (then adapted to the round trip).
     """
 
     def __init__(
@@ -309,7 +311,7 @@ class SerialTransport(Transport):
         self._port()
         code = parse(key).code
         if code in G64_CODES:
-            compact = frame(g64_content(key, payload) or content)
+            compact = frame((self.arq and g64_content(key, payload)) or content)
             if code is Code.G64_REQUEST:  # a reply is only late: the client drops it if so
                 deadline_s = asyncio.get_running_loop().time() + self.g64_deadline_s
                 self._urgent.append(_Urgent(compact, deadline_s))
@@ -540,7 +542,8 @@ class SerialTransport(Transport):
         if ack.channel not in (CONTROL, BULK):
             self.stats.reject("channel")
             return
-        if link.synced and link.senders[ack.channel].on_ack(ack.next_seq, ack.received):
+        now = asyncio.get_running_loop().time()
+        if link.synced and link.senders[ack.channel].on_ack(ack.next_seq, ack.received, now):
             self._progress.set()
             self._wake.set()
 

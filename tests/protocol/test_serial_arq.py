@@ -15,6 +15,8 @@ from protocol.bus import Bus
 from protocol.codec import decode, encode
 from protocol.codes import Code
 from protocol.errors import DecodeError
+from protocol.g64.arm import READ_CYCLE
+from protocol.g64.registers import DAC_ADDRESSES
 from protocol.keys import key
 from protocol.messages import CONTENT_BLOCKED, G64Reply, G64Request, State, Stop
 from protocol.transfer import TransferReceiver, encode_blocked
@@ -64,7 +66,7 @@ def _deliver_all(sender: ArqSender, receiver: ArqReceiver, lose: set[int]) -> li
         if sent in lose:
             continue
         out += receiver.accept(piece.seq, piece.last, piece.data) or []
-        sender.on_ack(*receiver.ack())
+        sender.on_ack(*receiver.ack(), now)
     return out
 
 
@@ -109,7 +111,7 @@ def test_reset_sends_every_unfinished_content_whole_from_zero() -> None:
         piece = sender.next_piece(0.0)
         assert piece is not None
         sender.sent(piece, 0.0)
-    assert sender.on_ack(2, 0)  # "done" and the first piece of "half-acked" arrived
+    assert sender.on_ack(2, 0, 0.0)  # "done" and the first piece of "half-acked" arrived
     sender.reset()  # the far end restarted: it has nothing whole of "half-acked"
     receiver = ArqReceiver(1 << 20)
     assert _deliver_all(sender, receiver, lose=set()) == [b"half-acked", b"queued"]
@@ -117,10 +119,10 @@ def test_reset_sends_every_unfinished_content_whole_from_zero() -> None:
 
 def test_stale_acks_and_oversize_contents_are_refused() -> None:
     sender = ArqSender(piece_bytes=4)
-    assert not sender.on_ack(5, 0)  # nothing in flight
+    assert not sender.on_ack(5, 0, 0.0)  # nothing in flight
     sender.push(b"12345678")
     piece = sender.next_piece(0.0)
-    assert piece is not None and not sender.on_ack(40, 0)  # beyond what was sent
+    assert piece is not None and not sender.on_ack(40, 0, 0.0)  # beyond what was sent
     receiver = ArqReceiver(max_content_bytes=6)
     assert receiver.accept(0, False, b"1234") == [] and receiver.accept(1, True, b"5678") == []
     assert receiver.accept(2, True, b"ok") == [b"ok"] and receiver.stats.oversize == 1
@@ -149,6 +151,24 @@ def test_compact_g64_frames_golden_and_round_trip() -> None:
     full_cycle = G64Request(1, SERVO_CYCLE.writes, tuple(range(0xAF400, 0xAF407)))
     wire = len(frame(g64_content(G64_KEY, encode(full_cycle)) or b""))
     assert wire < len(frame(message_content(G64_KEY, encode(full_cycle)))) / 2
+
+
+def test_link_frames_golden_as_in_protocol_md() -> None:
+    servo = G64Request(1, tuple((a, 0x80) for a in DAC_ADDRESSES), READ_CYCLE)
+    reply = G64Reply(1, data=bytes.fromhex("1f40000a3e8005"))
+    reply_key = key("rm501", "sim", "controller", Code.G64_REPLY)
+    assert frame(g64_content(G64_KEY, encode(servo)) or b"").hex(" ") == (
+        "00 0a 03 03 04 05 72 6d 35 30 31 01 01 12 01 03 0a f4 04 80 0a f4 06 80 0a f5 04 80 "
+        "07 0a f4 0c 0a f4 01 0a f4 02 0a f4 03 0a f5 09 0a f5 01 0a f4 08 07 eb 00"
+    )
+    assert frame(g64_content(reply_key, encode(reply)) or b"").hex(" ") == (
+        "00 0a 04 04 03 05 72 6d 35 30 31 01 01 02 01 04 07 1f 40 07 0a 3e 80 05 37 d9 00"
+    )
+    stop = message_content(STOP_KEY, encode(Stop("collision")))
+    assert frame(data_content(0, 5, True, stop)).hex(" ").startswith("00 02 05 01 2c 05 01 26 01")
+    assert frame(ack_content(0, 6, 0b101)).hex(" ") == "00 02 06 01 02 06 01 01 04 05 2c d5 00"
+    assert frame(sync_content(0x1234ABCD)).hex(" ") == "00 08 07 12 34 ab cd 50 17 00"
+    assert frame(sync_content(0x1234ABCD, ack=True)).hex(" ") == "00 08 08 12 34 ab cd 35 ee 00"
 
 
 def test_g64_messages_the_compact_frame_cannot_carry_go_as_messages() -> None:
