@@ -35,6 +35,7 @@ from cell.scene import load_scene  # noqa: E402
 from protocol.bus import Bus  # noqa: E402
 from protocol.codec import encode  # noqa: E402
 from protocol.codes import Code  # noqa: E402
+from protocol.errors import LinkTimeout  # noqa: E402
 from protocol.g64 import G64Arm, open_register_map  # noqa: E402
 from protocol.g64.arm import READ_CYCLE  # noqa: E402
 from protocol.g64.registers import DAC_ADDRESSES  # noqa: E402
@@ -180,10 +181,11 @@ async def g64_cycles(cycles: int) -> None:
     )
     print(
         f"  {'baud':>8} {'line (msgpack)':>15} {'line (compact)':>15} "
-        f"{'measured p50':>13} {'p99':>8} {'max':>8} {'late':>5}"
+        f"{'measured p50':>13} {'p90':>8} {'p99':>8} {'> 10 ms':>8} {'missed':>7}"
     )
     for baud in (115_200, 230_400, 460_800):
         samples: list[float] = []
+        missed = 0
         async with SerialBridge(PlantRegisterMap(Plant()), line_baud=baud) as bridge:
             url = f"serial://{bridge.device_path}?baud={baud}"
             async with open_register_map(url, timeout_s=0.25, retries=0) as regmap:
@@ -192,14 +194,19 @@ async def g64_cycles(cycles: int) -> None:
                     await arm.cycle((0x80, 0x80, 0x80))
                 for _ in range(cycles):
                     t0 = time.perf_counter()
-                    await arm.cycle((0x80, 0x80, 0x80))
+                    try:
+                        await arm.cycle((0x80, 0x80, 0x80))
+                    except LinkTimeout:  # dropped past its deadline, or lost: a missed cycle
+                        missed += 1
+                        continue
                     samples.append(time.perf_counter() - t0)
         ms = np.asarray(samples) * 1e3
         line = BITS_PER_BYTE / baud * 1e3
         print(
             f"  {baud:>8,} {msgpack_b * line:>12.1f} ms {compact_b * line:>12.1f} ms "
-            f"{np.percentile(ms, 50):>10.1f} ms {np.percentile(ms, 99):>5.1f} ms "
-            f"{ms.max():>5.1f} ms {int((ms > SERVO_PERIOD_S * 1e3).sum()):>5}"
+            f"{np.percentile(ms, 50):>10.1f} ms {np.percentile(ms, 90):>5.1f} ms "
+            f"{np.percentile(ms, 99):>5.1f} ms {int((ms > SERVO_PERIOD_S * 1e3).sum()):>8} "
+            f"{missed:>7}"
         )
 
 

@@ -9,11 +9,13 @@ task decides what goes on the line next.
 
 What goes on the line, in this order of priority (PROTOCOL.md §5.4):
 
-1. link frames: SYNC, SYNC-ACK, ACK, liveliness heartbeats, and G64 cycles in their
-   compact frames.  A G64 request that cannot reach the far end within `g64_deadline_s`
-   of its `publish` is dropped, never sent late (a stale DAC write is dangerous; the
-   controller counts a missed cycle; a reply is only ever late, and the client ignores a
-   late one).  These are written at once, ahead of anything not yet written.
+1. link frames: G64 cycles in their compact frames, liveliness heartbeats, then SYNC,
+   SYNC-ACK, ACK.  A G64 request that cannot start on the line within `g64_deadline_s` of
+   its `publish` is dropped, never sent late (a stale DAC write is dangerous; the
+   controller counts a missed cycle), so it reaches the far end at most the deadline plus
+   its own line time (4.6 ms at 115,200 baud) after it was asked for; a reply is only ever
+   late, and the client ignores a late one.  These are written at once, ahead of anything
+   not yet written.
 2. the reliable *control* channel: every message not named below (STOP, TASK, VIA-POINT …).
 3. telemetry (STATE, MOTOR-CURRENTS): sent once, unacknowledged; a newer one of the same
    key replaces one not yet sent.
@@ -158,8 +160,7 @@ class SerialTransport(Transport):
             this time raises LinkTimeout.
         arq: reliable channels and compact G64 frames (default); False: every message a
             plain MESSAGE frame.
-        g64_deadline_s: a G64 request not on the far end this long after `publish` is dropped
-            (it must cover the request's own line time: 4.6 ms at 115,200 baud).
+        g64_deadline_s: a G64 request not on its way this long after `publish` is dropped.
         piece_bytes: content bytes per DATA frame.
         retransmit_s: the first ARQ retransmission timeout (then adapted to the round trip).
     """
@@ -409,25 +410,28 @@ class SerialTransport(Transport):
         return max(now, self._line_free_s) + self._line_s(n_bytes)
 
     def _take_urgent(self, now: float) -> _Urgent | None:
+        """G64 cycles and heartbeats first (a request that cannot start on the line by its
+        deadline is dropped), then the link's own SYNC, SYNC-ACK and ACK frames."""
         link = self.link
-        if self.arq:
-            if link.sync_ack_due is not None:
-                epoch, link.sync_ack_due = link.sync_ack_due, None
-                return _Urgent(frame(sync_content(epoch, ack=True)))
-            if not link.synced and now >= link.next_sync_s:
-                link.next_sync_s = now + SYNC_INTERVAL_S
-                link.stats.syncs_sent += 1
-                return _Urgent(frame(sync_content(link.epoch)))
-            if link.acks_due:
-                channel = link.acks_due.pop()
-                link.stats.acks_sent += 1
-                return _Urgent(frame(ack_content(channel, *link.receivers[channel].ack())))
         while self._urgent:
             item = self._urgent.popleft()
-            if self._finish_s(now, len(item.wire)) <= item.deadline_s:
+            if max(now, self._line_free_s) <= item.deadline_s:
                 return item
             link.stats.late_dropped += 1
-            self._rejected("g64-late", "a G64 request would arrive past its deadline: dropped")
+            self._rejected("g64-late", "a G64 request would go out past its deadline: dropped")
+        if not self.arq:
+            return None
+        if link.sync_ack_due is not None:
+            epoch, link.sync_ack_due = link.sync_ack_due, None
+            return _Urgent(frame(sync_content(epoch, ack=True)))
+        if not link.synced and now >= link.next_sync_s:
+            link.next_sync_s = now + SYNC_INTERVAL_S
+            link.stats.syncs_sent += 1
+            return _Urgent(frame(sync_content(link.epoch)))
+        if link.acks_due:
+            channel = link.acks_due.pop()
+            link.stats.acks_sent += 1
+            return _Urgent(frame(ack_content(channel, *link.receivers[channel].ack())))
         return None
 
     def _take_paced(self, now: float) -> bytes | None:
