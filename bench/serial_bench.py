@@ -10,8 +10,11 @@ is *intact* if the planner's TransferReceiver hands over the very body sent, *co
 it hands over anything else (must never happen), *lost* if it hands over nothing within
 the deadline.  `arq=0` is the link as it was before ARQ (plain MESSAGE frames).
 
-G64: `G64Arm.cycle` (3 DAC writes, 7 reads) through `sim.serial_bridge.SerialBridge`, whose
-pump models the line rate, at 115,200 / 230,400 / 460,800 baud.
+G64: `G64Arm.cycle` (3 DAC writes, 7 reads) against the sim's plant
+(`serve_register_map(PlantRegisterMap)`, as `sim.serial_bridge` serves it) over the same
+`PtyPair` cable at 115,200 / 230,400 / 460,800 baud, with the compact G64 frames and, with
+`arq=0` at both ends, the msgpack MESSAGE frames of before.  Everything runs on one event
+loop, so the figures above the line time are this host's (a loaded 2-core machine).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from protocol.bus import Bus  # noqa: E402
 from protocol.codec import encode  # noqa: E402
 from protocol.codes import Code  # noqa: E402
 from protocol.errors import LinkTimeout  # noqa: E402
-from protocol.g64 import G64Arm, open_register_map  # noqa: E402
+from protocol.g64 import G64Arm, open_register_map, serve_register_map  # noqa: E402
 from protocol.g64.arm import READ_CYCLE  # noqa: E402
 from protocol.g64.registers import DAC_ADDRESSES  # noqa: E402
 from protocol.keys import key  # noqa: E402
@@ -47,7 +50,6 @@ from protocol.transport.serial import BITS_PER_BYTE, SerialTransport  # noqa: E4
 from services.cellup.ptypair import PtyPair  # noqa: E402
 from sim.plant import Plant  # noqa: E402
 from sim.registers import PlantRegisterMap  # noqa: E402
-from sim.serial_bridge import SerialBridge  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BAUD = 115_200
@@ -56,6 +58,9 @@ DEADLINE_ARQ_S = 30.0
 DEADLINE_PLAIN_S = 1.0
 """Without ARQ a lost EOF is only noticed by waiting: 1 s is 30 × a transfer's line time."""
 SERVO_PERIOD_S = 0.01
+WARM_UP_CYCLES = 20
+HOST_ONLY_BAUD = 100_000_000
+"""A row with no line to speak of: what the two ends' software costs per cycle on this host."""
 
 
 def scene_bodies() -> list[tuple[str, bytes]]:
@@ -163,51 +168,66 @@ async def _rows(bodies: list[bytes]) -> None:
             )
 
 
-async def g64_cycles(cycles: int) -> None:
-    request = G64Request(1, tuple((a, 0x80) for a in DAC_ADDRESSES), READ_CYCLE)  # the servo cycle
-    reply = G64Reply(1, data=bytes(len(READ_CYCLE)))
-    req_key = key("rm501", "controller", "sim", Code.G64_REQUEST)
-    rep_key = key("rm501", "sim", "controller", Code.G64_REPLY)
-    msgpack_b = len(frame(message_content(req_key, encode(request)))) + len(
-        frame(message_content(rep_key, encode(reply)))
-    )
-    compact_b = len(frame(g64_content(req_key, encode(request)) or b"")) + len(
-        frame(g64_content(rep_key, encode(reply)) or b"")
-    )
-    print(
-        f"\nG64 servo cycle (3 DAC writes, 7 reads) over the sim's serial bridge, line rate "
-        f"modelled; request + reply on the wire: msgpack MESSAGE frames {msgpack_b} B, "
-        f"compact G64 frames {compact_b} B; servo period {SERVO_PERIOD_S * 1e3:.0f} ms"
-    )
-    print(
-        f"  {'baud':>8} {'line (msgpack)':>15} {'line (compact)':>15} "
-        f"{'measured p50':>13} {'p90':>8} {'p99':>8} {'> 10 ms':>8} {'missed':>7}"
-    )
-    for baud in (115_200, 230_400, 460_800):
-        samples: list[float] = []
-        missed = 0
-        async with SerialBridge(PlantRegisterMap(Plant()), line_baud=baud) as bridge:
-            url = f"serial://{bridge.device_path}?baud={baud}"
+async def g64_cycle_times(baud: int, arq: bool, cycles: int) -> tuple[list[float], int]:
+    """Per-cycle seconds of `G64Arm.cycle` against the sim's plant served over a cable
+    that models `baud`; and how many cycles were missed (dropped past the deadline, lost)."""
+    samples: list[float] = []
+    missed = 0
+    async with PtyPair("g64", line_baud=None if baud == HOST_ONLY_BAUD else baud) as cable:
+        server = SerialTransport(cable.b_path, baud, arq=arq)
+        async with server, asyncio.TaskGroup() as tg:
+            serving = tg.create_task(
+                serve_register_map(Bus(server, party="sim"), PlantRegisterMap(Plant())),
+                name="bench.g64-server",
+            )
+            url = f"serial://{cable.a_path}?baud={baud}&arq={int(arq)}"
             async with open_register_map(url, timeout_s=0.25, retries=0) as regmap:
                 arm = G64Arm(regmap)
-                for _ in range(20):  # warm-up: both ends synchronised, caches hot
-                    await arm.cycle((0x80, 0x80, 0x80))
-                for _ in range(cycles):
+                for i in range(cycles + WARM_UP_CYCLES):
                     t0 = time.perf_counter()
                     try:
                         await arm.cycle((0x80, 0x80, 0x80))
                     except LinkTimeout:  # dropped past its deadline, or lost: a missed cycle
-                        missed += 1
+                        missed += i >= WARM_UP_CYCLES
                         continue
-                    samples.append(time.perf_counter() - t0)
-        ms = np.asarray(samples) * 1e3
-        line = BITS_PER_BYTE / baud * 1e3
-        print(
-            f"  {baud:>8,} {msgpack_b * line:>12.1f} ms {compact_b * line:>12.1f} ms "
-            f"{np.percentile(ms, 50):>10.1f} ms {np.percentile(ms, 90):>5.1f} ms "
-            f"{np.percentile(ms, 99):>5.1f} ms {int((ms > SERVO_PERIOD_S * 1e3).sum()):>8} "
-            f"{missed:>7}"
-        )
+                    if i >= WARM_UP_CYCLES:
+                        samples.append(time.perf_counter() - t0)
+            serving.cancel()
+    return samples, missed
+
+
+async def g64_cycles(cycles: int) -> None:
+    request = G64Request(1, tuple((a, 0x80) for a in DAC_ADDRESSES), READ_CYCLE)
+    reply = G64Reply(1, data=bytes(len(READ_CYCLE)))
+    req_key = key("rm501", "controller", "sim", Code.G64_REQUEST)
+    rep_key = key("rm501", "sim", "controller", Code.G64_REPLY)
+    wire = {
+        False: len(frame(message_content(req_key, encode(request))))
+        + len(frame(message_content(rep_key, encode(reply)))),
+        True: len(frame(g64_content(req_key, encode(request)) or b""))
+        + len(frame(g64_content(rep_key, encode(reply)) or b"")),
+    }
+    print(
+        f"\nG64 servo cycle (3 DAC writes, 7 reads: G64Arm.cycle) against the sim's plant, "
+        f"served over a cable that models the line rate; {cycles} cycles per row; "
+        f"servo period {SERVO_PERIOD_S * 1e3:.0f} ms"
+    )
+    print(
+        f"  {'baud':>9} {'frames':>18} {'wire':>6} {'line':>8} "
+        f"{'p50':>8} {'p90':>8} {'p99':>8} {'> 10 ms':>8} {'missed':>7}"
+    )
+    for baud in (115_200, 230_400, 460_800, HOST_ONLY_BAUD):
+        for arq in (False, True):
+            samples, missed = await g64_cycle_times(baud, arq, cycles)
+            ms = np.asarray(samples) * 1e3
+            line_ms = wire[arq] * BITS_PER_BYTE / baud * 1e3
+            what = "compact G64" if arq else "msgpack (arq=0)"
+            print(
+                f"  {'host only' if baud == HOST_ONLY_BAUD else f'{baud:,}':>9} {what:>18} {wire[arq]:>4} B {line_ms:>5.1f} ms "
+                f"{np.percentile(ms, 50):>5.1f} ms {np.percentile(ms, 90):>5.1f} ms "
+                f"{np.percentile(ms, 99):>5.1f} ms "
+                f"{int((ms > SERVO_PERIOD_S * 1e3).sum()):>8} {missed:>7}"
+            )
 
 
 async def main() -> None:

@@ -106,9 +106,11 @@ PACING_LEAD_S = 0.002
 """Hand the port the next paced frame this long before the line is free (no idle gap)."""
 MAX_PENDING_BYTES = 256 * 1024
 """Per reliable channel; a `publish` beyond it waits (up to `write_timeout_s`) for ACKs."""
+MAX_URGENT_FRAMES = 64
 IDLE_WAKE_S = 1.0
-CLOSE_FLUSH_S = 0.5
-"""`close` waits this long at most for reliable messages still unacknowledged."""
+CLOSE_FLUSH_S = 1.0
+"""`close` waits this long at most for reliable messages still unacknowledged (`workcell
+send` publishes one message and closes: it must still get there)."""
 
 CONTROL, BULK = 0, 1
 """The reliable channels (the DATA/ACK frames' channel byte)."""
@@ -277,7 +279,7 @@ class SerialTransport(Transport):
     def _flushed(self) -> bool:
         if self._urgent or self._telemetry or self._plain:
             return False
-        return not self.link.synced or all(s.idle for s in self.link.senders)
+        return all(s.idle for s in self.link.senders)  # unsynchronised: wait for the far end
 
     def _end_all(self) -> None:
         for _, _, samples in self._subscribers:
@@ -315,9 +317,9 @@ class SerialTransport(Transport):
             compact = frame((self.arq and g64_content(key, payload)) or content)
             if code is Code.G64_REQUEST:  # a reply is only late: the client drops it if so
                 deadline_s = asyncio.get_running_loop().time() + self.g64_deadline_s
-                self._urgent.append(_Urgent(compact, deadline_s))
+                self._queue_urgent(_Urgent(compact, deadline_s))
             else:
-                self._urgent.append(_Urgent(compact))
+                self._queue_urgent(_Urgent(compact))
         elif code in TELEMETRY_CODES:
             if self._telemetry.pop(key, None) is not None:
                 self.link.stats.superseded += 1
@@ -331,6 +333,17 @@ class SerialTransport(Transport):
             self._plain.append(frame(content))
         self.stats.sent += 1
         self._wake.set()
+
+    def _queue_urgent(self, item: _Urgent) -> None:
+        """Bounded: a line that cannot write (a stalled port) loses its oldest urgent frame."""
+        if len(self._urgent) >= MAX_URGENT_FRAMES:
+            oldest = self._urgent.popleft()
+            if oldest.written is not None and not oldest.written.done():
+                oldest.written.set_exception(LinkTimeout(f"write to {self.port}", 0.0))
+            self._rejected(
+                "urgent-overflow", "urgent frames pile up (port stalled): oldest dropped"
+            )
+        self._urgent.append(item)
 
     async def _room(self, has_room: Callable[[], bool]) -> None:
         try:
@@ -346,7 +359,7 @@ class SerialTransport(Transport):
         """A link frame ahead of everything paced; `wait`: until written (or failed)."""
         self._port()
         written = asyncio.get_running_loop().create_future() if wait else None
-        self._urgent.append(_Urgent(wire, written=written))
+        self._queue_urgent(_Urgent(wire, written=written))
         self._wake.set()
         if written is not None:
             try:

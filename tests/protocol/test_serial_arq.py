@@ -366,3 +366,19 @@ async def test_an_end_that_restarts_resynchronises() -> None:
                     assert (await anext(at_a)).payload == encode(Stop("2"))
                     assert (await anext(at_b)).payload == encode(Stop("y"))
     assert b.link.stats.resets == 1
+
+
+async def test_arq_off_speaks_the_plain_frames_of_before() -> None:
+    tapped: list[tuple[str, bytes]] = []
+    async with PtyPair("plain", lambda way, data: tapped.append((way, data))) as cable:
+        a = SerialTransport(cable.a_path, arq=False)
+        b = SerialTransport(cable.b_path, arq=False)
+        async with a, b, b.subscribe("workcell/**") as inbox:
+            await a.publish(STOP_KEY, encode(Stop("plain")))
+            await a.publish(G64_KEY, encode(SERVO_CYCLE))
+            async with asyncio.timeout(TIMEOUT_S):
+                got = [(await anext(inbox)).payload for _ in range(2)]
+    assert got == [encode(SERVO_CYCLE), encode(Stop("plain"))]  # G64 first: its priority
+    decoder = FrameDecoder(4096)
+    kinds = {c[0] for c in decoder.feed(b"".join(d for way, d in tapped if way == "a>b"))}
+    assert kinds == {0x01}  # MESSAGE frames only: no SYNC, DATA or compact G64
