@@ -222,8 +222,9 @@ async def g64_cycles(cycles: int) -> None:
             ms = np.asarray(samples) * 1e3
             line_ms = wire[arq] * BITS_PER_BYTE / baud * 1e3
             what = "compact G64" if arq else "msgpack (arq=0)"
+            rate = "host only" if baud == HOST_ONLY_BAUD else f"{baud:,}"
             print(
-                f"  {'host only' if baud == HOST_ONLY_BAUD else f'{baud:,}':>9} {what:>18} {wire[arq]:>4} B {line_ms:>5.1f} ms "
+                f"  {rate:>9} {what:>18} {wire[arq]:>4} B {line_ms:>5.1f} ms "
                 f"{np.percentile(ms, 50):>5.1f} ms {np.percentile(ms, 90):>5.1f} ms "
                 f"{np.percentile(ms, 99):>5.1f} ms "
                 f"{int((ms > SERVO_PERIOD_S * 1e3).sum()):>8} {missed:>7}"
