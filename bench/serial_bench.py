@@ -3,7 +3,8 @@
     .venv/bin/python bench/serial_bench.py [--transfers 30] [--cycles 300]
 
 Transfers: the 5° BLOCKED bodies of the repository's scenes (cell.cspace.blocked_units +
-protocol.transfer.encode_blocked, one scene after another), vision → planner over two
+protocol.transfer.encode_blocked, one scene after another; then 1° bodies of three scenes,
+a few kB each), vision → planner over two
 `SerialTransport`s joined by `services.cellup.ptypair.PtyPair`, which models 115,200 baud
 and flips each data bit with the given probability from a seeded generator.  A transfer
 is *intact* if the planner's TransferReceiver hands over the very body sent, *corrupt* if
@@ -58,6 +59,7 @@ DEADLINE_ARQ_S = 30.0
 DEADLINE_PLAIN_S = 1.0
 """Without ARQ a lost EOF is only noticed by waiting: 1 s is 30 × a transfer's line time."""
 SERVO_PERIOD_S = 0.01
+FINE_SCENES = ("two_obstacles.toml", "fig4_5_upright_cylinder.toml", "static/camera_stand.toml")
 WARM_UP_CYCLES = 20
 HOST_ONLY_BAUD = 100_000_000
 """A row with no line to speak of: what the two ends' software costs per cycle on this host."""
@@ -133,18 +135,16 @@ async def transfer_table(n: int, bodies: list[tuple[str, bytes]]) -> None:
         f"({min(sizes)}–{max(sizes)} B, mean {np.mean(sizes):.0f} B)"
     )
     await _rows(picked)
-    rng = np.random.default_rng(42)
-    grid = JointGrid(5.0)
-    worst = []
-    for _ in range(n):
-        units = grid.empty().ravel()
-        units[rng.choice(units.size, 2500, replace=False)] = True
-        worst.append(encode_blocked(5.0, units.reshape(grid.shape)))
+    grid = JointGrid(1.0)
+    fine = [
+        encode_blocked(1.0, blocked_units(list(load_scene(ROOT / "scenes" / name).obstacles), grid))
+        for name in FINE_SCENES
+    ]
     print(
-        f"\nstress: {n} bodies of 2,500 nodes scattered at random "
-        f"({min(map(len, worst))}–{max(map(len, worst))} B; no real scene is this large)"
+        f"\nthe same at 1° (a finer grid: 3.86 M nodes), {n} transfers of the bodies of "
+        f"{', '.join(FINE_SCENES)} ({min(map(len, fine))}–{max(map(len, fine))} B)"
     )
-    await _rows(worst)
+    await _rows([fine[i % len(fine)] for i in range(n)])
 
 
 async def _rows(bodies: list[bytes]) -> None:

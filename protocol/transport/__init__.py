@@ -2,7 +2,7 @@
 
 zenoh                                        peer mode, default zenoh config
 zenoh:?mode=client&connect=tcp/127.0.0.1:7447  (connect/listen repeatable or comma-separated)
-serial:///dev/ttyUSB0?baud=115200             (&arq=0: plain frames; &g64_deadline_ms=10)
+serial:///dev/ttyUSB0?baud=115200             (&arq=0: plain frames; &g64_deadline_ms=40)
 memory://NAME                                an in-process hub
 """
 
@@ -58,7 +58,7 @@ def open_transport(
             raise ValueError(f"{url}: unknown serial parameter(s) {sorted(unknown)}")
         if not parts.path:
             raise ValueError(f"{url}: a serial URL needs a device path, e.g. serial:///dev/ttyUSB0")
-        numbers = {"baud": "115200", "arq": "1", "g64_deadline_ms": "10"}
+        numbers = {"baud": "115200", "arq": "1", "g64_deadline_ms": "40"}
         for name, default in numbers.items():
             numbers[name] = text = query.get(name, [default])[-1]
             if not text.isdigit():

@@ -13,7 +13,8 @@ What goes on the line, in this order of priority (PROTOCOL.md §5.4):
    SYNC-ACK, ACK.  A G64 request that cannot start on the line within `g64_deadline_s` of
    its `publish` is dropped, never sent late (a stale DAC write is dangerous; the
    controller counts a missed cycle), so it reaches the far end at most the deadline plus
-   its own line time (4.6 ms at 115,200 baud) after it was asked for; a reply is only ever
+   its own line time (4.6 ms at 115,200 baud) after it was asked for, before the
+   controller's reply timeout (`DEFAULT_G64_DEADLINE_S`); a reply is only ever
    late, and the client ignores a late one.  These are written at once, ahead of anything
    not yet written.
 2. the reliable *control* channel: every message not named below (STOP, TASK, VIA-POINT …).
@@ -99,8 +100,11 @@ READ_TIMEOUT_S = 0.05
 MAX_FRAME_BYTES = MAX_PAYLOAD_BYTES + MAX_PAYLOAD_BYTES // 254 + 80
 BITS_PER_BYTE = 10
 """8N1: a start bit, 8 data bits, a stop bit."""
-DEFAULT_G64_DEADLINE_S = 0.01
-"""One servo period of the controller: a G64 cycle later than this is a missed one."""
+DEFAULT_G64_DEADLINE_S = 0.04
+"""Under the controller's reply timeout (`g64_timeout_s`, 50 ms) by the request's and reply's
+line time: a request still unsent when the controller may already have given up on its cycle
+(and computed the next) never reaches the drive; one that can still be answered in time is
+not thrown away because a loaded host was a few milliseconds late."""
 SYNC_INTERVAL_S = 0.2
 PACING_LEAD_S = 0.002
 """Hand the port the next paced frame this long before the line is free (no idle gap)."""

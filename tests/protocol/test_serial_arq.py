@@ -310,7 +310,7 @@ async def test_a_repeated_data_frame_after_a_lost_ack_is_delivered_once() -> Non
 
 async def test_a_g64_request_past_its_deadline_is_dropped_not_sent_late() -> None:
     """At 300 baud a 40-byte STOP holds the (modelled) line for 1.3 s: a G64 cycle asked
-    for meanwhile cannot arrive within 10 ms, so it never goes; the link carries on."""
+    for meanwhile cannot start within its 40 ms deadline, so it never goes; the link carries on."""
     async with PtyPair("slow") as cable:
         async with SerialTransport(cable.a_path, 300) as a, SerialTransport(cable.b_path, 300) as b:
             controller = Bus(a, party="controller")
