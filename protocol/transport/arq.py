@@ -4,8 +4,9 @@ Why selective repeat with small pieces, not per-frame stop-and-wait or per-trans
 
 - A line at 115,200 baud with bit error rate 10⁻³ loses half of all 64-byte frames and
   every 1 KiB frame (P(intact) = (1 − p)^bits: e^−0.6 and e^−8.6).  So a message is cut
-  into pieces of `DEFAULT_PIECE_BYTES` (64: the best goodput at 10⁻³, 47 %, still 86 % on
-  a clean line, and a bulk piece ahead of a G64 cycle holds the line for ≤ 6.4 ms).
+  into pieces of `DEFAULT_PIECE_BYTES`.  64 bytes (11 of framing each) give a goodput of
+  47 % at 10⁻³ (32: 53 %, 128: 30 %) and 85 % on a clean line (32: 74 %, 128: 92 %), and a
+  bulk piece ahead of a G64 cycle holds the line for ≤ 6.5 ms.
 - Stop-and-wait would idle the line for a round trip (a few ms of host latency) after each
   64-byte piece; a window of `WINDOW` pieces (2 KiB) keeps it busy, and the ACK's bitmap
   says which pieces after a gap arrived, so only the lost ones are sent again.

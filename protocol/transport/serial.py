@@ -24,7 +24,7 @@ What goes on the line, in this order of priority (PROTOCOL.md §5.4):
 
 Classes 2-4 are paced to the line rate (`baud`, 10 bits a byte): the writer hands the port
 a frame only when the previous one has nearly left the line, so a G64 cycle never waits
-behind more than one frame (a bulk piece is ≤ 74 bytes: 6.4 ms at 115,200 baud).  The
+behind more than one frame (a bulk piece is ≤ 75 bytes: 6.5 ms at 115,200 baud).  The
 reliable channels are selective-repeat ARQ (`protocol.transport.arq`): pieces of ≤ 64 bytes,
 sequence numbers, ACKs with a bitmap, duplicates suppressed, in order within a channel
 (control may overtake bulk; a transfer's messages keep their order).
