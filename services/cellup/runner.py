@@ -48,6 +48,9 @@ from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
 
+G64_BAUD = 230_400
+"""The G64 cable's line rate (the inter-daemon cables keep 115,200)."""
+
 STATE_KEY = "controller>planner:state"
 """The recorder's count of the controller's STATEs (see `Recorder.counts`)."""
 WORLD_KEY = "vision>planner:end-of-file"
@@ -246,7 +249,10 @@ class Cell:
         g64 = None
         if self.options.g64_serial:
             cable = await self._stack.enter_async_context(PtyPair("g64"))
-            g64, self._bridge_url = cable.url("a"), cable.url("b")
+            # 230,400 baud: the servo cycle's 84 bytes take 3.6 ms of a 10 ms period
+            # (protocol/PROTOCOL.md, "G64 line rate")
+            g64 = cable.url("a", baud=G64_BAUD)
+            self._bridge_url = cable.url("b", baud=G64_BAUD)
             self.console.line(
                 "cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}"
             )
