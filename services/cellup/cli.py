@@ -1,7 +1,8 @@
 """`workcell up`: the whole cell on this machine, with one live console.
 
     workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
-                [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--g64-serial] [-v]
+                [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--g64-serial]
+                [--monitor [PORT]] [-v]
 
 An embedded router on a free loopback port, then the sim, vision, planner and
 controller as separate processes in client mode; the scenario's [[task]] entries go to
@@ -11,6 +12,7 @@ DACs), then the rest, then the router.
 
 Exit status: 0 a clean run; 1 the cell did not come up; 2 bad input (no such scenario);
 3 the sim recorded a collision (its ground truth, SIM-EVENTs and its own contact file).
+--monitor also serves the live web page (`workcell monitor`) on http://127.0.0.1:PORT/.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from protocol.messages import Task
 from protocol.runtime import Shutdown, configure_logging, wait_for_signals
 from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions, default_scenario
+from services.monitor import DEFAULT_PORT as MONITOR_PORT
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +92,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-calibrate", action="store_true", help="controller skips the limit-switch calibration"
     )
     parser.add_argument(
+        "--monitor",
+        type=tcp_port,
+        nargs="?",
+        const=MONITOR_PORT,
+        default=None,
+        metavar="PORT",
+        help=f"serve the live web page on 127.0.0.1:PORT (default PORT {MONITOR_PORT})",
+    )
+    parser.add_argument(
         "--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline"
     )
     parser.add_argument(
@@ -113,6 +125,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
         contacts_file=args.contacts,
+        monitor_port=args.monitor,
     )
     cell = Cell(options, Console(markers=args.verbose > 0))
     try:

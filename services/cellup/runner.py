@@ -31,8 +31,7 @@ from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
-from protocol.transport.framing import FrameDecoder, MessageFrame, parse_content
-from protocol.transport.serial import MAX_FRAME_BYTES
+from protocol.transport.serial import LineMonitor
 from services.cellup.commands import (
     DAEMONS,
     DEFAULT_SCENARIO,
@@ -48,6 +47,9 @@ from services.cellup.supervisor import Supervisor, workcell_argv
 from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
+
+G64_BAUD = 230_400
+"""The G64 cable's line rate (the inter-daemon cables keep 115,200)."""
 
 STATE_KEY = "controller>planner:state"
 """The recorder's count of the controller's STATEs (see `Recorder.counts`)."""
@@ -86,6 +88,7 @@ class CellOptions:
         daemons: which daemons to run (default all four).
         contacts_file: where the sim keeps its own contact list (emptied at the start);
             None: a temporary file, gone with the cell.
+        monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
     """
 
     scenario: Path
@@ -99,6 +102,7 @@ class CellOptions:
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
     contacts_file: Path | None = None
+    monitor_port: int | None = None
 
 
 def _free_port() -> int:
@@ -192,6 +196,12 @@ class Cell:
             await self.start_router()
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = replace(await self._wire(), contacts=str(self.contacts_file))
+        if self.options.monitor_port is not None:  # a listener: stops after the daemons
+            self._stack.push_async_callback(self.supervisor.stop, "monitor")
+            argv = ["monitor", "--port", str(self.options.monitor_port)]
+            await self.supervisor.start(
+                "monitor", workcell_argv(argv + bus_argv(self.command, "operator"))
+            )
         self.bus = await self._stack.enter_async_context(
             open_bus(operator_config(self.command), "operator")
         )
@@ -242,7 +252,10 @@ class Cell:
         g64 = None
         if self.options.g64_serial:
             cable = self.cables["g64"] = await self._stack.enter_async_context(PtyPair("g64"))
-            g64, self._bridge_url = cable.url("a"), cable.url("b")
+            # 230,400 baud: the servo cycle's 84 bytes take 3.6 ms of a 10 ms period
+            # (protocol/PROTOCOL.md, "G64 line rate")
+            g64 = cable.url("a", baud=G64_BAUD)
+            self._bridge_url = cable.url("b", baud=G64_BAUD)
             self.console.line(
                 "cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}"
             )
@@ -350,18 +363,16 @@ class Cell:
 
     def _tap(self, cable: str) -> Callable[[str, bytes], None]:
         """A line monitor for one cable: decode the frames going each way, as `_observe` does."""
-        decoders = {way: FrameDecoder(MAX_FRAME_BYTES) for way in ("a>b", "b>a")}
+        monitor = LineMonitor()
 
         def tap(way: str, data: bytes) -> None:
-            for content in decoders[way].feed(data):
+            for message in monitor.feed(way, data):
                 try:
-                    parsed = parse_content(content)
-                    if isinstance(parsed, MessageFrame):
-                        self._on_message(
-                            parsed.key, decode(parsed.payload, expected=parsed.key.code)
-                        )
+                    self._on_message(
+                        message.key, decode(message.payload, expected=message.key.code)
+                    )
                 except DecodeError as err:  # the daemons' own receivers count and drop it too
-                    log.debug("%s: undecodable frame on the line: %s", cable, err)
+                    log.debug("%s: undecodable message on the line: %s", cable, err)
 
         return tap
 
