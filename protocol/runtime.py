@@ -1,7 +1,10 @@
 """Daemon plumbing every service shares: logging, signals, bus arguments, opening the bus.
 
+The bus settings are parsed once, from the command line, into one frozen `BusConfig`
+(`bus_config_from_args`) that every daemon, the launcher and the CLI hand to `open_bus`.
+
 async def run(cfg):
-    async with open_bus(cfg, "planner") as bus, bus.announce():
+    async with open_bus(cfg.bus, "planner") as bus, bus.announce():
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(wait_for_signals(), name="planner.signals")
@@ -16,17 +19,20 @@ import argparse
 import asyncio
 import logging
 import signal
-from collections.abc import AsyncIterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Sequence
 from contextlib import AsyncExitStack, asynccontextmanager
-from typing import Any, NoReturn
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NoReturn
 
 import zenoh
 
 from protocol.bus import Bus
-from protocol.keys import DEFAULT_CELL
+from protocol.credentials import Credentials, credentials_from, user_name, users_file
+from protocol.errors import TransportError
+from protocol.keys import ANY, DEFAULT_CELL, key
 from protocol.transport import open_transport
 from protocol.transport.base import Transport, open_retrying
-from protocol.transport.zenoh import ZenohTransport
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +83,7 @@ async def wait_for_signals(signals: Sequence[int] = (signal.SIGINT, signal.SIGTE
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options every daemon takes to join the cell."""
+    """The options every daemon takes to join the cell (read back by `bus_config_from_args`)."""
     group = parser.add_argument_group("bus")
     group.add_argument(
         "--transport",
@@ -97,13 +103,18 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (repeatable)",
+        help="zenoh endpoint to listen on (repeatable; default: a peer on tcp/127.0.0.1:0)",
     )
     group.add_argument(
         "--mode",
         choices=("peer", "client"),
         default=None,
         help="zenoh mode (default: peer, or as the URL says)",
+    )
+    group.add_argument(
+        "--scout",
+        action="store_true",
+        help="zenoh multicast scouting on the LAN (default off: explicit endpoints only)",
     )
     group.add_argument("--cell", default=DEFAULT_CELL, help=f"cell name (default: {DEFAULT_CELL})")
     group.add_argument(
@@ -121,12 +132,114 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="keep retrying to open the bus this long (default: %(default)s)",
     )
+    group.add_argument(
+        "--credentials",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="users file holding this party's user:password line (default: the cell's, "
+        "$XDG_STATE_HOME/workcell/CELL/users, if it exists)",
+    )
+    group.add_argument(
+        "--user",
+        default=None,
+        metavar="NAME",
+        help="zenoh user to authenticate as (default: PARTY@CELL)",
+    )
+    group.add_argument(
+        "--no-auth",
+        dest="auth",
+        action="store_false",
+        help="no credentials (a router without access control refuses a session that has some)",
+    )
 
 
-def _setting(source: object, name: str, default: Any) -> Any:
-    if isinstance(source, Mapping):
-        return source.get(name, default)
-    return getattr(source, name, default)
+@dataclass(frozen=True, slots=True)
+class BusConfig:
+    """How a daemon joins the cell: the `add_bus_arguments` settings, parsed once.
+
+    Args:
+        transport: the default transport's URL (`protocol.transport.open_transport`).
+        connect: zenoh endpoints to connect to.
+        listen: zenoh endpoints to listen on (none: loopback, see `ZenohTransport`).
+        mode: zenoh mode; None: peer, or as the URL says.
+        cell: the `<cell>` part of every key.
+        links: (party, URL) pairs: reach that party over its own transport.
+        open_timeout_s: keep retrying to open each transport this long.
+        lease_s: zenoh link lease, short so a hung daemon's token goes within seconds.
+        credentials: users file with this party's line; None: the cell's default file
+            (`protocol.credentials.users_file`), if there is one.
+        user: the zenoh user; None: `<party>@<cell>`.
+        auth: False: open without credentials.
+        scout: zenoh multicast scouting on the LAN.
+    """
+
+    transport: str = "zenoh"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str | None = None
+    cell: str = DEFAULT_CELL
+    links: tuple[tuple[str, str], ...] = ()
+    open_timeout_s: float = DEFAULT_OPEN_TIMEOUT_S
+    lease_s: float = DEFAULT_LEASE_S
+    credentials: Path | None = None
+    user: str | None = None
+    auth: bool = True
+    scout: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in (None, "peer", "client"):
+            raise ValueError(f"bus mode must be peer or client, got {self.mode!r}")
+        for name in ("open_timeout_s", "lease_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"bus {name} must be > 0, got {getattr(self, name)!r}")
+        key(self.cell, ANY, ANY, ANY)  # a valid key chunk, or ValueError
+
+    def credentials_for(self, party: str) -> Credentials | None:
+        """The credentials `party` authenticates with; None: none (no file, or `auth` off).
+
+        Raises:
+            TransportError: a file that was asked for cannot be read or has no such user.
+        """
+        if not self.auth:
+            return None
+        path = self.credentials or users_file(self.cell)
+        if self.credentials is None and not path.exists():
+            log.info("no credentials file %s: opening the bus without credentials", path)
+            return None
+        user = self.user or user_name(self.cell, party)
+        try:
+            return credentials_from(path, user)
+        except (OSError, ValueError) as err:
+            raise TransportError(f"credentials of {user}: {err}") from err
+
+    def link(self, party: str, url: str) -> Transport:
+        """A transport for `url` as `party`, with this config's credentials, lease and scouting
+        (a `--link`, or the controller's `--g64` register map)."""
+        return open_transport(
+            url, credentials=self.credentials_for(party), scout=self.scout, lease_s=self.lease_s
+        )
+
+
+def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
+    """The `add_bus_arguments` options as a BusConfig.
+
+    Raises:
+        ValueError: a bad `--link` or setting.
+    """
+    return BusConfig(
+        transport=args.transport,
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        mode=args.mode,
+        cell=args.cell,
+        links=tuple(parse_links(args.link).items()),
+        open_timeout_s=args.open_timeout_s,
+        credentials=args.credentials,
+        user=args.user,
+        auth=args.auth,
+        scout=args.scout,
+    )
 
 
 def parse_links(specs: Sequence[str]) -> dict[str, str]:
@@ -144,39 +257,33 @@ def parse_links(specs: Sequence[str]) -> dict[str, str]:
     return links
 
 
-def _transport(url: str, source: object) -> Transport:
-    transport = open_transport(
-        url,
-        connect=_setting(source, "connect", ()) or (),
-        listen=_setting(source, "listen", ()) or (),
-        mode=_setting(source, "mode", None),
-    )
-    if isinstance(transport, ZenohTransport) and transport.lease_s is None:
-        transport.lease_s = float(_setting(source, "lease_s", DEFAULT_LEASE_S))
-    return transport
-
-
 @asynccontextmanager
-async def open_bus(source: object, party: str) -> AsyncIterator[Bus]:
-    """Open the default transport and every `--link`, retrying until the deadline, and yield a Bus.
+async def open_bus(config: BusConfig, party: str) -> AsyncIterator[Bus]:
+    """Open the default transport and every link, retrying until the deadline, and yield a Bus.
 
     Args:
-        source: argparse namespace, config object or mapping with the `add_bus_arguments` names
-            (transport, connect, listen, mode, cell, link, open_timeout_s); missing ones default.
-        party: who this daemon is.
+        config: how to join (`bus_config_from_args`).
+        party: who this daemon is; it authenticates as `party@cell` unless `config.user`.
+
+    Raises:
+        TransportError: a transport did not open within `config.open_timeout_s`, or the
+            credentials cannot be read.
     """
-    timeout_s = float(_setting(source, "open_timeout_s", DEFAULT_OPEN_TIMEOUT_S))
-    links_spec = _setting(source, "link", ()) or ()
-    link_urls = parse_links(links_spec) if not isinstance(links_spec, Mapping) else dict(links_spec)
     async with AsyncExitStack() as stack:
-        default = _transport(str(_setting(source, "transport", "zenoh")), source)
-        links = {p: open_transport(u) for p, u in link_urls.items()}
-        for transport in (default, *links.values()):
-            await open_retrying(transport, timeout_s)
-            stack.push_async_callback(transport.close)
-        bus = Bus(
-            default, cell=str(_setting(source, "cell", DEFAULT_CELL)), party=party, links=links
+        default = open_transport(
+            config.transport,
+            connect=config.connect,
+            listen=config.listen,
+            mode=config.mode,
+            credentials=config.credentials_for(party),
+            scout=config.scout,
+            lease_s=config.lease_s,
         )
+        links = {p: config.link(party, url) for p, url in config.links}
+        for transport in (default, *links.values()):
+            await open_retrying(transport, config.open_timeout_s)
+            stack.push_async_callback(transport.close)
+        bus = Bus(default, cell=config.cell, party=party, links=links)
         log.info(
             "%s on %s%s",
             party,

@@ -12,7 +12,8 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.cellup.cli", "run the whole cell: router, sim, vision, planner, controller"),
-    "router": ("protocol.cli", "run an embedded Zenoh router"),
+    "router": ("protocol.cli", "run an embedded Zenoh router (access control on)"),
+    "acl": ("protocol.cli", "write the router's access-control config and the cell's secrets"),
     "send": ("protocol.cli", "publish one protocol message"),
     "watch": ("protocol.cli", "print decoded protocol traffic"),
     "bridge": ("services.cellup.bridge", "join a serial line to the Zenoh network as one party"),

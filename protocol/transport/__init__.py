@@ -1,6 +1,6 @@
 """Transports chosen by URL; see `protocol.transport.base` for the interface.
 
-zenoh                                        peer mode, default zenoh config
+zenoh                                        peer mode on loopback, no multicast scouting
 zenoh:?mode=client&connect=tcp/127.0.0.1:7447  (connect/listen repeatable or comma-separated)
 serial:///dev/ttyUSB0?baud=115200
 memory://NAME                                an in-process hub
@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from urllib.parse import parse_qs, urlsplit
 
+from protocol.credentials import Credentials
 from protocol.transport.base import Sample, Transport, TransportStats
 
 __all__ = ["Sample", "Transport", "TransportStats", "open_transport"]
@@ -26,6 +27,9 @@ def open_transport(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     mode: str | None = None,
+    credentials: Credentials | None = None,
+    scout: bool = False,
+    lease_s: float | None = None,
 ) -> Transport:
     """Build the transport a URL names (not yet opened: use `async with open_transport(url) as t`).
 
@@ -34,6 +38,12 @@ def open_transport(
         connect: extra zenoh endpoints to connect to (e.g. from `--connect`).
         listen: extra zenoh endpoints to listen on.
         mode: zenoh mode override ("peer", "client", "router").
+        credentials: zenoh user/password (a router with access control wants them).
+        scout: zenoh multicast scouting on the LAN (default off).
+        lease_s: zenoh link lease (default zenoh's 10 s).
+
+    The zenoh settings are ignored by the other transports: a serial line or an in-memory
+    hub has no router to authenticate to.
 
     Raises:
         ValueError: an unknown scheme or a bad parameter.
@@ -51,6 +61,9 @@ def open_transport(
             mode=mode or query.get("mode", ["peer"])[-1],
             connect=[*_split_list(query.get("connect", [])), *connect],
             listen=[*_split_list(query.get("listen", [])), *listen],
+            credentials=credentials,
+            scout=scout,
+            lease_s=lease_s,
         )
     if scheme == "serial":
         unknown = set(query) - {"baud"}

@@ -6,6 +6,11 @@ into a bounded `Channel` (drop policy counted in `stats`); that keeps order
 (DESIGN.md §7).  Sessions are closed in `close()` — an unclosed session hangs the
 interpreter.
 
+A session listens narrowly unless told otherwise: peers on `tcp/127.0.0.1:0`, routers
+on `tcp/127.0.0.1:7447` (zenoh's own defaults are every interface), and multicast
+scouting is off unless `scout=True` (zenoh's default is on).  Credentials, when given,
+go in `transport/auth/usrpwd`; the router checks them (`protocol.acl`).
+
 Sends never block the event loop (the servo loop runs on it).  How a put behaves
 under back-pressure depends on what it carries (`send_policy`):
 
@@ -34,6 +39,7 @@ from typing import cast
 import zenoh
 
 from protocol.codes import Code
+from protocol.credentials import Credentials
 from protocol.errors import LinkClosed, LinkTimeout, TransportError
 from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
 from protocol.transport.channel import Channel
@@ -41,6 +47,13 @@ from protocol.transport.channel import Channel
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
+
+DEFAULT_LISTEN: dict[str, tuple[str, ...]] = {
+    "peer": ("tcp/127.0.0.1:0",),
+    "router": ("tcp/127.0.0.1:7447",),
+    "client": (),
+}
+"""Where a session listens when no endpoint is given: loopback only (clients never listen)."""
 
 COMMAND_TIMEOUT_S = 2.0
 """Deadline of a blocking (command) put under back-pressure."""
@@ -78,8 +91,10 @@ class ZenohTransport(Transport):
         connect: endpoints to connect to, e.g. "tcp/127.0.0.1:7447".
         listen: endpoints to listen on.
         lease_s: link lease: how soon a hung peer's liveliness token expires (zenoh default 10 s).
+        credentials: this session's user/password for a router with access control.
+        scout: multicast scouting on the LAN (off: sessions meet only by explicit endpoints).
         options: further zenoh config as {json5 path: value},
-            e.g. {"transport/auth/usrpwd/user": "vision"}.
+            e.g. {"access_control": {...}} for a router.
         command_timeout_s: deadline of a blocking (command) put under back-pressure.
     """
 
@@ -90,6 +105,8 @@ class ZenohTransport(Transport):
         listen: Sequence[str] = (),
         *,
         lease_s: float | None = None,
+        credentials: Credentials | None = None,
+        scout: bool = False,
         options: Mapping[str, object] | None = None,
         command_timeout_s: float = COMMAND_TIMEOUT_S,
     ) -> None:
@@ -99,12 +116,18 @@ class ZenohTransport(Transport):
             raise ValueError("a zenoh client needs at least one --connect endpoint")
         self.mode = mode
         self.connect = tuple(connect)
-        self.listen = tuple(listen)
+        self.listen = tuple(listen) or DEFAULT_LISTEN[mode]
         self.lease_s = lease_s
+        self.credentials = credentials
+        self.scout = scout
         self.options = dict(options or {})
         self.command_timeout_s = command_timeout_s
         query = "&".join(
-            [f"mode={mode}", *(f"connect={e}" for e in connect), *(f"listen={e}" for e in listen)]
+            [
+                f"mode={mode}",
+                *(f"connect={e}" for e in self.connect),
+                *(f"listen={e}" for e in self.listen),
+            ]
         )
         self.url = f"zenoh:?{query}"
         self.stats = TransportStats()
@@ -121,8 +144,10 @@ class ZenohTransport(Transport):
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if self.connect or self.listen:  # explicit wiring: no multicast scouting on the LAN
-            conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.scout))
+        if self.credentials is not None:
+            usrpwd = {"user": self.credentials.user, "password": self.credentials.password}
+            conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
         if self.lease_s is not None:
             conf.insert_json5("transport/link/tx/lease", json.dumps(int(self.lease_s * 1000)))
         for path, value in self.options.items():
@@ -143,7 +168,8 @@ class ZenohTransport(Transport):
         try:
             self._session = await asyncio.to_thread(zenoh.open, self.config())
         except zenoh.ZError as err:
-            raise TransportError(f"{self.url}: cannot open zenoh session: {err}") from err
+            who = f" as {self.credentials.user}" if self.credentials else " without credentials"
+            raise TransportError(f"{self.url}: cannot open zenoh session{who}: {err}") from err
         log.info("zenoh session %s open (%s)", self._session.zid(), self.url)
 
     async def close(self) -> None:
