@@ -14,7 +14,7 @@ from cell.camera import CameraCalibration
 from cell.robot import as_configurations, in_limits
 from cell.scene import load_scene
 from protocol.errors import TransportError
-from protocol.runtime import add_bus_arguments, configure_logging
+from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging
 from sim.camera import Camera, CameraNoise
 
 log = logging.getLogger(__name__)
@@ -145,7 +145,7 @@ def sim_main(argv: list[str]) -> int:
             lockstep_dt_s=args.lockstep_dt_s if args.lockstep else None,
             duration_s=args.duration_s,
             serial_g64=args.serial_g64,
-            bus=args,
+            bus=bus_config_from_args(args),
         )
     except (OSError, ValueError) as err:
         print(f"workcell sim: {err}", file=sys.stderr)

@@ -30,7 +30,7 @@ import math
 import time
 from collections.abc import Sequence
 from contextlib import AsyncExitStack
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,7 +41,7 @@ from protocol.errors import TransportError
 from protocol.g64 import serve_register_map
 from protocol.g64.registers import ENCODER_ADDRESSES, READABLE
 from protocol.messages import Frame, Message, MotorCurrents, SimEvent
-from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from protocol.runtime import BusConfig, Shutdown, open_bus, wait_for_signals
 from sim.camera import Camera
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
@@ -351,7 +351,7 @@ class SimConfig:
         lockstep_dt_s: if set, lock-step: each controller cycle advances the world this much.
         duration_s: stop after this much simulated time (None: run until a signal).
         serial_g64: also emulate the serial G64 bridge on a pseudo-terminal.
-        bus: the `protocol.runtime.add_bus_arguments` settings (argparse namespace or mapping).
+        bus: how to join the cell (`protocol.runtime.bus_config_from_args`).
         chunk_s: simulated time stepped between two yields to the event loop.
     """
 
@@ -360,7 +360,7 @@ class SimConfig:
     lockstep_dt_s: float | None = None
     duration_s: float | None = None
     serial_g64: bool = False
-    bus: object = None
+    bus: BusConfig = field(default_factory=BusConfig)
     chunk_s: float = 0.002
 
     def __post_init__(self) -> None:
@@ -488,7 +488,7 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
     sink = OutputSink()
     regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink, cfg.duration_s)
     async with AsyncExitStack() as stack:
-        bus = await stack.enter_async_context(open_bus(cfg.bus or {}, "sim"))
+        bus = await stack.enter_async_context(open_bus(cfg.bus, "sim"))
         publisher = Publisher(bus, world, cfg.real_time, time.time())
         for item in world.start():
             await sink.put(item)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -15,6 +16,16 @@ def compiled_kernel() -> None:
     before any test starts a daemon: the subprocesses then load it from numba's cache
     instead of each compiling it against its own start-up timeout."""
     warm_up()
+
+
+@pytest.fixture(autouse=True)
+def private_state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Each test (and every process it starts) keeps its cell credentials in its own
+    `$XDG_STATE_HOME`: none of the user's, and none left over from another test's router
+    (a session with credentials cannot join a router without access control)."""
+    state = tmp_path / "state"
+    monkeypatch.setenv("XDG_STATE_HOME", str(state))
+    return state
 
 
 def free_tcp_port() -> int:

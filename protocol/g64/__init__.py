@@ -7,6 +7,7 @@ async with open_register_map(args.g64) as regmap:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
 from protocol.g64.arm import (
@@ -21,7 +22,7 @@ from protocol.g64.memory import MemoryRegisterMap
 from protocol.g64.registers import RegisterMap
 from protocol.g64.remote import DEFAULT_TIMEOUT_S, RemoteRegisterMap, serve_register_map
 from protocol.keys import DEFAULT_CELL
-from protocol.transport import open_transport
+from protocol.transport import Transport, open_transport
 
 __all__ = [
     "ArmReading",
@@ -45,6 +46,7 @@ def open_register_map(
     party: str = "controller",
     timeout_s: float = DEFAULT_TIMEOUT_S,
     retries: int = 2,
+    open_link: Callable[[str], Transport] = open_transport,
 ) -> RegisterMap:
     """The register map a `--g64 URL` names (use as `async with open_register_map(url) as regmap`).
 
@@ -52,6 +54,8 @@ def open_register_map(
     (`zenoh[:?…]`, `serial:///dev/ttyX?baud=…`, `memory://NAME`) for a remote map
     served over that transport, with `server=PARTY` in the query naming who serves
     it (default "sim").  `timeout_s` and `retries` apply to each remote cycle.
+    `open_link` builds the transport from its URL; a daemon passes its bus config's
+    (`protocol.runtime.BusConfig.link`), so the map's session has the party's credentials.
     """
     if url in ("memory://", "memory:"):
         return MemoryRegisterMap()
@@ -60,7 +64,7 @@ def open_register_map(
     server = query.pop("server", ["sim"])[-1]
     transport_url = urlunsplit(parts._replace(query=urlencode(query, doseq=True, safe="/:,")))
     return RemoteRegisterMap(
-        open_transport(transport_url),
+        open_link(transport_url),
         cell,
         server,
         timeout_s,

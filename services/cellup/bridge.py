@@ -14,7 +14,11 @@ controller's G64 hookup needs only g64-reply).
 Liveliness is mirrored both ways: NAME's heartbeat on the line becomes NAME's token on
 Zenoh, and every other party's Zenoh token becomes a heartbeat on the line, so watchdogs
 on either side see the truth (`--no-liveliness` for a party that is on Zenoh already,
-like the controller behind its G64 line).  The bridge also holds its own "bridge" token.
+like the controller behind its G64 line).
+
+On the network the bridge *is* NAME: it authenticates as NAME (`NAME@CELL`, or `--user`),
+so the router lets it say only what NAME may (`protocol.acl`), and it holds no token of
+its own (a "bridge" token would be NAME declaring another party's liveliness).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from protocol.keys import addressed_to, alive, everything, parse
 from protocol.runtime import (
     Shutdown,
     add_bus_arguments,
+    bus_config_from_args,
     configure_logging,
     open_bus,
     wait_for_signals,
@@ -161,32 +166,34 @@ async def _report(bridge: Bridge) -> None:
 
 
 async def run(args: argparse.Namespace) -> None:
-    """Open both sides, announce, and move messages until SIGINT/SIGTERM."""
+    """Open both sides and move messages until SIGINT/SIGTERM."""
     codes = [Code(name) for name in args.message]
-    async with open_bus(args, "bridge") as bus, open_transport(args.serial) as line:
+    async with (
+        open_bus(bus_config_from_args(args), args.party) as bus,
+        open_transport(args.serial) as line,
+    ):
         bridge = Bridge(bus.transport, line, cell=bus.cell, party=args.party, down_codes=codes)
         log.info("bridge: %s is party %r of cell %r", args.serial, args.party, bus.cell)
-        async with bus.announce():
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    if args.liveliness:
-                        party_token = alive(bus.cell, args.party)
-                        tg.create_task(
-                            mirror_liveliness(line, bus.transport, party_token),
-                            name="bridge.alive.up",
-                        )
-                        tg.create_task(
-                            mirror_liveliness(
-                                bus.transport, line, alive(bus.cell, "*"), skip=party_token
-                            ),
-                            name="bridge.alive.down",
-                        )
-                    tg.create_task(bridge.run_down(), name="bridge.down")
-                    tg.create_task(bridge.run_up(), name="bridge.up")
-                    tg.create_task(_report(bridge), name="bridge.stats")
-                    tg.create_task(wait_for_signals(), name="bridge.signals")
-            except* Shutdown:
-                pass
+        try:
+            async with asyncio.TaskGroup() as tg:
+                if args.liveliness:
+                    party_token = alive(bus.cell, args.party)
+                    tg.create_task(
+                        mirror_liveliness(line, bus.transport, party_token),
+                        name="bridge.alive.up",
+                    )
+                    tg.create_task(
+                        mirror_liveliness(
+                            bus.transport, line, alive(bus.cell, "*"), skip=party_token
+                        ),
+                        name="bridge.alive.down",
+                    )
+                tg.create_task(bridge.run_down(), name="bridge.down")
+                tg.create_task(bridge.run_up(), name="bridge.up")
+                tg.create_task(_report(bridge), name="bridge.stats")
+                tg.create_task(wait_for_signals(), name="bridge.signals")
+        except* Shutdown:
+            pass
         log.info("bridge %s stopped: %s", args.party, bridge.summary())
 
 

@@ -23,6 +23,11 @@ COMPOSE_CELL = "${WORKCELL_CELL:-rm501}"
 """Interpolated by compose, so one file runs any cell: `WORKCELL_CELL=b docker compose up`."""
 
 
+def compose_secret(party: str) -> str:
+    """Where compose mounts `party`'s credentials (secret `workcell-<party>`: its line only)."""
+    return f"/run/secrets/workcell-{party}"
+
+
 @dataclass(frozen=True, slots=True)
 class CellCommand:
     """What the cell's daemons are told.
@@ -34,6 +39,8 @@ class CellCommand:
         links: per daemon, `PARTY=URL` links (the serial lines of fig 3.12) replacing zenoh.
         g64: the controller's register map URL; None = the sim, over Zenoh through the router.
         serial_g64: the sim also emulates the serial G64 bridge on a pseudo-terminal.
+        credentials: the users file each daemon authenticates with (`--credentials`);
+            None: the daemon's default, the cell's own file.
         extra: per daemon, further arguments appended verbatim (e.g. `-v`).
     """
 
@@ -43,17 +50,21 @@ class CellCommand:
     links: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
     g64: str | None = None
     serial_g64: bool = False
+    credentials: str | None = None
     extra: Mapping[str, Sequence[str]] = field(default_factory=dict)
 
 
-def router_argv(listen: str) -> list[str]:
-    """`workcell router` listening on `listen` (e.g. `tcp/127.0.0.1:7447`)."""
-    return ["router", "--listen", listen]
+def router_argv(listen: str, cells: Sequence[str]) -> list[str]:
+    """`workcell router` listening on `listen` (e.g. `tcp/127.0.0.1:7447`), admitting the
+    parties of `cells` (authenticated, under the access table of `protocol.acl`)."""
+    return ["router", "--listen", listen, *(arg for cell in cells for arg in ("--cell", cell))]
 
 
 def bus_argv(cmd: CellCommand, daemon: str) -> list[str]:
     """The protocol.runtime.add_bus_arguments part: client mode against the router."""
     argv = ["--mode", "client", "--connect", cmd.connect, "--cell", cmd.cell]
+    if cmd.credentials is not None:
+        argv += ["--credentials", cmd.credentials]
     for party, url in sorted(cmd.links.get(daemon, {}).items()):
         argv += ["--link", f"{party}={url}"]
     return argv
@@ -74,4 +85,5 @@ def daemon_argv(cmd: CellCommand, daemon: str) -> list[str]:
 
 def compose_argv(daemon: str) -> list[str]:
     """The command compose.yaml gives `daemon`'s container (entrypoint `workcell`)."""
-    return daemon_argv(CellCommand(connect=COMPOSE_ROUTER, cell=COMPOSE_CELL), daemon)
+    cmd = CellCommand(connect=COMPOSE_ROUTER, cell=COMPOSE_CELL, credentials=compose_secret(daemon))
+    return daemon_argv(cmd, daemon)

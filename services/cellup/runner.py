@@ -25,10 +25,11 @@ from cell.cspace import warm_up
 from protocol.bus import Bus
 from protocol.codec import decode
 from protocol.codes import Code
+from protocol.credentials import users_file
 from protocol.errors import DecodeError
 from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
-from protocol.runtime import add_bus_arguments, open_bus
+from protocol.runtime import BusConfig, add_bus_arguments, bus_config_from_args, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
 from protocol.transport.framing import FrameDecoder, MessageFrame, parse_content
 from protocol.transport.serial import MAX_FRAME_BYTES
@@ -78,8 +79,10 @@ class CellOptions:
         verbose: -v flags passed to every daemon.
         extra: per daemon, further arguments (e.g. the controller's `--no-calibrate`).
         embedded_router: start `workcell router`; False = join the router already on `port`
-            (a second cell on the same network).
+            (a second cell on the same network: that router must admit this cell).
         daemons: which daemons to run (default all four).
+        guest_cells: further cells the embedded router admits (each joins it with
+            `embedded_router=False`); their credentials are made with the router's.
     """
 
     scenario: Path
@@ -92,6 +95,7 @@ class CellOptions:
     extra: dict[str, list[str]] = field(default_factory=dict)
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
+    guest_cells: tuple[str, ...] = ()
 
 
 def _free_port() -> int:
@@ -100,11 +104,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def operator_config(cmd: CellCommand) -> argparse.Namespace:
+def operator_config(cmd: CellCommand) -> BusConfig:
     """The operator's bus settings, parsed by the daemons' own parser so they match."""
     parser = argparse.ArgumentParser()
     add_bus_arguments(parser)
-    return parser.parse_args(bus_argv(cmd, "operator"))
+    return bus_config_from_args(parser.parse_args(bus_argv(cmd, "operator")))
 
 
 async def wait_for_port(port: int, timeout_s: float) -> None:
@@ -133,8 +137,13 @@ class Cell:
         self.alive: set[str] = set()
         self.port = options.port or _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # Every party of the cell authenticates from the cell's users file, which the
+        # embedded router makes on first use (mode 0600, outside the repository).
         self.command = CellCommand(
-            connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
+            connect=self.endpoint,
+            cell=options.cell,
+            scenario=str(options.scenario),
+            credentials=str(users_file(options.cell)),
         )
         self.bus: Bus | None = None
         self.sim_up_t = 0.0
@@ -172,7 +181,8 @@ class Cell:
         # park), then the watchers, the operator's session, the cables, and the router last.
         if self.options.embedded_router:
             self._stack.push_async_callback(self.supervisor.stop, "router")
-            await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+            cells = (self.options.cell, *self.options.guest_cells)
+            await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint, cells)))
         await wait_for_port(self.port, self.options.ready_timeout_s)
         self.command = await self._wire()
         self.bus = await self._stack.enter_async_context(
@@ -182,7 +192,7 @@ class Cell:
         self._stack.push_async_callback(self._cancel_tasks)
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
-        for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
+        for party in self.options.daemons:  # the G64 bridge is the controller: no token of its own
             self._spawn(self._watch(party), f"cellup.alive.{party}")
         self._spawn(self._status(), "cellup.status")
         for name in self.options.daemons:

@@ -20,6 +20,7 @@ import logging
 from collections.abc import Callable
 from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import numpy.typing as npt
@@ -44,7 +45,7 @@ from protocol.messages import (
     Stop,
     Trajectory,
 )
-from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from protocol.runtime import BusConfig, Shutdown, open_bus, wait_for_signals
 from protocol.transfer import Locus, TransferReceiver, decode_locus
 from services.controller.calibration import Calibrator, Switches
 from services.controller.config import ControllerConfig
@@ -357,12 +358,13 @@ class RunOptions:
 
     Args:
         g64_url: the register map (`protocol.g64.open_register_map`).
-        bus: the `protocol.runtime.add_bus_arguments` settings (namespace or mapping).
+        bus: how to join the cell (`protocol.runtime.bus_config_from_args`); the register
+            map's own transport, if a zenoh one, authenticates with the same credentials.
         throttled: real time (False: unthrottled, only sensible against a lock-step plant).
     """
 
     g64_url: str
-    bus: object
+    bus: BusConfig
     throttled: bool = True
 
 
@@ -370,7 +372,11 @@ async def run(cfg: ControllerConfig, options: RunOptions) -> None:
     """The daemon: open the bus and the register map, run until SIGINT/SIGTERM."""
     async with open_bus(options.bus, "controller") as bus:
         async with open_register_map(
-            options.g64_url, cell=bus.cell, timeout_s=cfg.servo.g64_timeout_s, retries=0
+            options.g64_url,
+            cell=bus.cell,
+            timeout_s=cfg.servo.g64_timeout_s,
+            retries=0,
+            open_link=partial(options.bus.link, "controller"),
         ) as regmap:
             app = ControllerApp(cfg, bus, regmap, throttled=options.throttled)
             try:

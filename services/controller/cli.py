@@ -8,7 +8,7 @@ import dataclasses
 import logging
 from pathlib import Path
 
-from protocol.runtime import add_bus_arguments, configure_logging
+from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging
 from services.controller.app import RunOptions, run
 from services.controller.config import load_config
 
@@ -70,7 +70,14 @@ def main(argv: list[str]) -> int:
     failed = False
     try:
         asyncio.run(
-            run(cfg, RunOptions(g64_url=args.g64, bus=args, throttled=not args.unthrottled))
+            run(
+                cfg,
+                RunOptions(
+                    g64_url=args.g64,
+                    bus=bus_config_from_args(args),
+                    throttled=not args.unthrottled,
+                ),
+            )
         )
     except* Exception as group:  # a fault: the DACs are already at zero drive
         log.error("controller fault: %s", "; ".join(repr(e) for e in group.exceptions))

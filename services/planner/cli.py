@@ -28,7 +28,7 @@ from cell.static_env import static_blocked, static_obstacles
 from protocol.codes import Code
 from protocol.errors import WorkcellError
 from protocol.messages import Q, Task, TaskResult
-from protocol.runtime import add_bus_arguments, configure_logging, open_bus
+from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging, open_bus
 from services.planner.config import PLANNERS, PlannerConfig, load_config
 from services.planner.search import Metric, NoPath
 from services.planner.tasks import TaskPlanner
@@ -108,7 +108,7 @@ def planner_main(argv: list[str]) -> int:
     args = parser.parse_args(argv[1:])
     configure_logging(-1 if args.quiet else args.verbose)
     try:
-        cfg = _config(args, bus=vars(args))
+        cfg = _config(args, bus=bus_config_from_args(args))
     except ValueError as err:
         log.error("bad configuration: %s", err)
         return 2
@@ -226,7 +226,7 @@ async def send_task(args: argparse.Namespace, task: Task) -> TaskResult:
     Raises:
         TimeoutError: no answer within args.timeout.
     """
-    async with open_bus(args, "operator") as bus:
+    async with open_bus(bus_config_from_args(args), "operator") as bus:
         async with bus.subscribe(Code.TASK_RESULT, sender="planner") as inbox:
             await bus.wait_matched("planner", Code.TASK, args.timeout)
             await bus.send("planner", task)

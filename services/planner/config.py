@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.robot import PARK_DEG, RobotModel, in_limits
+from protocol.runtime import BusConfig
 from protocol.tomlconfig import override
 from services.planner.adapter import CurrentAdaptionConfig
 from services.planner.peaks import PeakConfig
@@ -54,7 +55,7 @@ class PlannerConfig:
         timing: the time model.
         peaks: Peak Detector thresholds.
         adaption: §7.3 LUT adaption steps.
-        bus: the bus settings (`protocol.runtime.add_bus_arguments` names).
+        bus: the bus settings (from the command line, `protocol.runtime.bus_config_from_args`).
     """
 
     step_deg: float = 5.0
@@ -74,7 +75,7 @@ class PlannerConfig:
     timing: TimingConfig = field(default_factory=TimingConfig)
     peaks: PeakConfig = field(default_factory=PeakConfig)
     adaption: CurrentAdaptionConfig = field(default_factory=CurrentAdaptionConfig)
-    bus: dict[str, Any] = field(default_factory=dict)
+    bus: BusConfig = field(default_factory=BusConfig)
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:

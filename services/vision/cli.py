@@ -25,9 +25,9 @@ from typing import Any
 
 import cv2
 
-from protocol.runtime import add_bus_arguments, configure_logging, open_bus
+from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging, open_bus
 from services.vision.app import build_core, run
-from services.vision.config import BUS_SOURCE, BusConfig, VisionConfig, load_config
+from services.vision.config import BUS_SOURCE, VisionConfig, load_config
 from services.vision.core import detect_image
 from services.vision.pipeline import FrameError, Image, as_gray
 from services.vision.sources import FOLDER_PREFIX, BusSource, FolderSource, read_image
@@ -121,19 +121,6 @@ def _detect_main(argv: list[str]) -> int:
     return 0
 
 
-def _bus_config(args: argparse.Namespace) -> BusConfig:
-    """The `add_bus_arguments` options as the daemon's BusConfig."""
-    return BusConfig(
-        transport=args.transport,
-        connect=tuple(args.connect),
-        listen=tuple(args.listen),
-        mode=args.mode,
-        cell=args.cell,
-        link=tuple(args.link),
-        open_timeout_s=args.open_timeout_s,
-    )
-
-
 async def _grab_from_bus(cfg: VisionConfig, wait_s: float) -> Image:
     """The next Frame the sim sends to vision."""
     async with open_bus(cfg.bus, "vision") as bus:
@@ -199,7 +186,7 @@ def _learn_main(argv: list[str]) -> int:
     configure_logging(args.verbose - 1)
     try:
         cfg = _config(args)
-        cfg = dataclasses.replace(cfg, bus=_bus_config(args))
+        cfg = dataclasses.replace(cfg, bus=bus_config_from_args(args))
         image = read_image(args.image) if args.image is not None else _grab(args.camera, cfg)
         reference = None if args.reference is None else read_image(args.reference)
         # A new template file starts with no templates.
@@ -245,7 +232,7 @@ def _daemon_main(argv: list[str]) -> int:
             if v is not None
         }
         camera_cfg = dataclasses.replace(cfg.camera, **camera)
-        cfg = dataclasses.replace(cfg, camera=camera_cfg, bus=_bus_config(args))
+        cfg = dataclasses.replace(cfg, camera=camera_cfg, bus=bus_config_from_args(args))
         core = build_core(cfg)
     except (ValueError, OSError) as err:
         print(f"workcell vision: {err}", file=sys.stderr)

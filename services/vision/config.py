@@ -9,7 +9,8 @@ lives here, checked once in `__post_init__` and passed down explicitly (no globa
     [events]       §5.5 movement limits, debounce, §3.4 all-clear noise level, arm mask
     [data]         §4.5 the joint grid the BLOCKED units are computed on
 
-The bus settings (`VisionConfig.bus`) come from the command line only.
+The bus settings (`VisionConfig.bus`, a `protocol.runtime.BusConfig`) come from the
+command line only.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.runtime import BusConfig
 from protocol.tomlconfig import override
 
 DEFAULT_TEMPLATES = Path(__file__).with_name("templates.toml")
@@ -177,22 +179,6 @@ class DataConfig:
             raise ValueError(f"step_deg must be > 0, got {self.step_deg}")
         if self.method not in ("exact", "slices", "spheres"):
             raise ValueError(f"method must be exact, slices or spheres, got {self.method!r}")
-
-
-@dataclass(frozen=True, slots=True)
-class BusConfig:
-    """How the daemon joins the cell: the `protocol.runtime.add_bus_arguments` settings.
-
-    `protocol.runtime.open_bus` reads these attributes by name.
-    """
-
-    transport: str = "zenoh"
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    mode: str | None = None
-    cell: str = "rm501"
-    link: tuple[str, ...] = ()
-    open_timeout_s: float = 30.0
 
 
 @dataclass(frozen=True, slots=True)

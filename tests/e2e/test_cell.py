@@ -210,7 +210,8 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
     while the short demo's can stands in the arm's way): the test judges task ids, not
     how many results cell a's own task produced.
     """
-    async with Cell(CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="a")) as a:
+    options_a = CellOptions(scenario=SHORT_DEMO, extra=FAST_START, cell="a", guest_cells=("b",))
+    async with Cell(options_a) as a:
         options_b = CellOptions(
             scenario=SHORT_DEMO, cell="b", port=a.port, embedded_router=False, daemons=("planner",)
         )

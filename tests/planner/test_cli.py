@@ -18,6 +18,7 @@ from cell.scene import load_scene
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.messages import State
+from protocol.runtime import BusConfig
 from protocol.transport.zenoh import ZenohTransport
 from services.cli import main
 from services.planner import app
@@ -116,7 +117,7 @@ async def test_task_command_against_the_daemon(
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
     endpoint = f"tcp/127.0.0.1:{tcp_port}"
-    cfg = PlannerConfig(bus={"transport": "zenoh", "mode": "client", "connect": [endpoint]})
+    cfg = PlannerConfig(bus=BusConfig(mode="client", connect=(endpoint,)))
     bus_args = ["--mode", "client", "--connect", endpoint]
     async with ZenohTransport("router", listen=[endpoint]):
         daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")

@@ -24,6 +24,7 @@ from protocol.messages import (
     Task,
     TaskResult,
 )
+from protocol.runtime import BusConfig
 from protocol.transfer import Locus, TransferReceiver, decode_locus, encode_blocked
 from protocol.transport.zenoh import ZenohTransport
 from services.planner import app
@@ -66,9 +67,7 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(
 ) -> None:
     first = blocked_units([Sphere((0.0, 210.0, 50.0), 0.0)], GRID)  # the §6.6 point object
     second = blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID)
-    cfg = PlannerConfig(
-        bus={"transport": "zenoh", "mode": "client", "connect": [f"tcp/127.0.0.1:{tcp_port}"]}
-    )
+    cfg = PlannerConfig(bus=BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{tcp_port}",)))
     start = (30.0, 5.0, 100.0)
     async with ZenohTransport("router", listen=[f"tcp/127.0.0.1:{tcp_port}"]):
         daemon = asyncio.create_task(

@@ -24,6 +24,7 @@ from protocol.messages import (
     TaskResult,
     ViaPoint,
 )
+from protocol.runtime import BusConfig
 from protocol.transfer import Locus, TransferReceiver, decode_locus
 from protocol.transport.memory import MemoryTransport
 from services.planner import app
@@ -46,7 +47,7 @@ def currents_with_transient(t0: float, joint: int, delta_a: float) -> MotorCurre
 async def test_repeated_task_learns_lut_changes() -> None:
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
-    cfg = PlannerConfig(bus={"transport": "memory://overseer-test"})
+    cfg = PlannerConfig(bus=BusConfig(transport="memory://overseer-test"))
     daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
     hub = MemoryTransport("overseer-test")
     try:

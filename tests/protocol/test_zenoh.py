@@ -18,7 +18,13 @@ from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.errors import LinkClosed, LinkTimeout
 from protocol.messages import CONTENT_BLOCKED, AllClear, Frame, State, Stop
-from protocol.runtime import Shutdown, add_bus_arguments, open_bus, wait_for_signals
+from protocol.runtime import (
+    Shutdown,
+    add_bus_arguments,
+    bus_config_from_args,
+    open_bus,
+    wait_for_signals,
+)
 from protocol.transfer import TransferReceiver, decode_blocked, encode_blocked
 from protocol.transport import open_transport
 from protocol.transport.base import open_retrying
@@ -44,7 +50,13 @@ async def test_open_transport_builds_the_zenoh_config(tcp_port: int) -> None:
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{tcp_port}"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-    assert json.loads(ZenohTransport().config().get_json("scouting/multicast/enabled")) is None
+    peer = ZenohTransport().config()  # narrow by default: loopback, no multicast scouting
+    assert json.loads(peer.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(peer.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    router_conf = ZenohTransport("router").config()
+    assert json.loads(router_conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    scouting = ZenohTransport(scout=True).config()
+    assert json.loads(scouting.get_json("scouting/multicast/enabled")) is True
     with pytest.raises(ValueError, match="needs at least one --connect"):
         ZenohTransport("client")
 
@@ -140,7 +152,7 @@ async def test_open_bus_from_arguments(tcp_port: int) -> None:
             "sim=memory://sim-cable",
         ]
     )
-    async with router(tcp_port), open_bus(args, "controller") as bus:
+    async with router(tcp_port), open_bus(bus_config_from_args(args), "controller") as bus:
         assert bus.cell == "cell2" and bus.party == "controller"
         assert isinstance(bus.transport, ZenohTransport) and bus.transport.lease_s == 3.0
         assert bus.link("sim").url == "memory://sim-cable"
