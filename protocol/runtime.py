@@ -109,7 +109,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode",
         choices=("peer", "client"),
         default=None,
-        help="zenoh mode (default: peer, or as the URL says)",
+        help="zenoh mode (default: client with --connect, else peer or as the URL says)",
     )
     group.add_argument(
         "--scout",
@@ -162,7 +162,7 @@ class BusConfig:
         transport: the default transport's URL (`protocol.transport.open_transport`).
         connect: zenoh endpoints to connect to.
         listen: zenoh endpoints to listen on (none: loopback, see `ZenohTransport`).
-        mode: zenoh mode; None: peer, or as the URL says.
+        mode: zenoh mode; None: client if `connect` is given, else peer or as the URL says.
         cell: the `<cell>` part of every key.
         links: (party, URL) pairs: reach that party over its own transport.
         open_timeout_s: keep retrying to open each transport this long.
@@ -194,6 +194,15 @@ class BusConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"bus {name} must be > 0, got {getattr(self, name)!r}")
         key(self.cell, ANY, ANY, ANY)  # a valid key chunk, or ValueError
+
+    @property
+    def zenoh_mode(self) -> str | None:
+        """The mode asked for; with `connect` and none asked, "client".
+
+        Why not peer: peers also mesh directly with one another, around the router and so
+        around its access control; a party that joins a router is the router's client.
+        """
+        return self.mode or ("client" if self.connect else None)
 
     def credentials_for(self, party: str) -> Credentials | None:
         """The credentials `party` authenticates with; None: none (no file, or `auth` off).
@@ -274,7 +283,7 @@ async def open_bus(config: BusConfig, party: str) -> AsyncIterator[Bus]:
             config.transport,
             connect=config.connect,
             listen=config.listen,
-            mode=config.mode,
+            mode=config.zenoh_mode,
             credentials=config.credentials_for(party),
             scout=config.scout,
             lease_s=config.lease_s,

@@ -15,6 +15,7 @@ from protocol.bus import Bus
 from protocol.cli import message_from_json
 from protocol.codec import encode
 from protocol.codes import Code
+from protocol.credentials import credentials_from, user_name, users_file
 from protocol.errors import DecodeError
 from protocol.messages import LutChange, MoveFlags, Stop
 from protocol.transport.zenoh import ZenohTransport
@@ -100,36 +101,37 @@ def test_message_from_json() -> None:
         message_from_json(Code.STOP, "{}")
 
 
-async def test_router_send_and_both_subscribers_show_the_decoded_message(tcp_port: int) -> None:
+async def test_router_send_and_both_subscribers_show_the_decoded_message(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    """`workcell router` (access control on), `workcell send` as the planner, `workcell watch`
+    and the zenoh CLI as the observer (with the config `workcell acl --observer` writes)."""
     endpoint = f"tcp/127.0.0.1:{tcp_port}"
+    observer_config = tmp_path / "observer.json5"
+    code, _, err = await run(
+        WORKCELL, "acl", "--observer", str(observer_config), "--connect", endpoint
+    )
+    assert code == 0, err
+    assert observer_config.stat().st_mode & 0o777 == 0o600
+    users = users_file("rm501")
+    vision_login = credentials_from(users, user_name("rm501", "vision"))
+    sim_login = credentials_from(users, user_name("rm501", "sim"))
+    zenoh_cli = (ZENOH, "--config", str(observer_config), "subscribe", "-k", "workcell/rm501/**")
     async with process(WORKCELL, "router", "--listen", endpoint) as router:
         await line_with(router, "router listening")
         async with (
-            process(
-                ZENOH,
-                "--mode",
-                "client",
-                "--connect",
-                endpoint,
-                "subscribe",
-                "-k",
-                "workcell/**",
-                "--decoder",
-                "workcell",
-                "--line",
-                "{key} {value}",
-            ) as zsub,
-            process(WORKCELL, "watch", "--connect", endpoint, "--count", "2", "--alive") as watch,
+            ZenohTransport("client", connect=[endpoint], credentials=vision_login) as probe,
+            ZenohTransport("client", connect=[endpoint], credentials=sim_login) as sim,
+            process(*zenoh_cli, "--decoder", "workcell", "--line", "{key} {value}") as zsub,
         ):
-            await line_with(watch, "watching workcell/**")
-            async with ZenohTransport(
-                "client", connect=[endpoint]
-            ) as probe:  # is zenoh-cli subscribed yet?
-                async with asyncio.timeout(TIMEOUT_S):
-                    while not await probe.matched(  # noqa: ASYNC110 - polled status
-                        "workcell/rm501/vision/planner/blocked"
-                    ):
-                        await asyncio.sleep(0.02)
+            async with asyncio.timeout(TIMEOUT_S):  # is zenoh-cli subscribed yet?
+                while not await probe.matched(  # noqa: ASYNC110 - polled status
+                    "workcell/rm501/vision/planner/blocked"
+                ):
+                    await asyncio.sleep(0.02)
+            watch_argv = ("watch", "--connect", endpoint, "--mode", "client", "--count", "2")
+            async with process(WORKCELL, *watch_argv, "--alive") as watch:
+                await line_with(watch, "watching workcell/rm501/**")
                 code, out, err = await run(
                     WORKCELL,
                     "send",
@@ -147,14 +149,25 @@ async def test_router_send_and_both_subscribers_show_the_decoded_message(tcp_por
                 async with Bus(probe, party="vision").announce():
                     assert await line_with(watch, "alive/") == "workcell/rm501/alive/vision alive"
                 assert await line_with(watch, "alive/") == "workcell/rm501/alive/vision gone"
-                await probe.publish(
-                    "workcell/rm501/sim/vision/frame", b"\x81\xa1v\x07"
-                )  # bad version
+                bad_version = b"\x81\xa1v\x07"
+                await sim.publish("workcell/rm501/sim/vision/frame", bad_version)
                 assert "<undecodable: schema version 7" in await line_with(
                     watch, "sim/vision/frame"
                 )
-            async with asyncio.timeout(TIMEOUT_S):
-                assert await watch.wait() == 0  # --count 2
+                async with asyncio.timeout(TIMEOUT_S):
+                    assert await watch.wait() == 0  # --count 2
+        code, _, err = await run(  # a stranger cannot even join
+            WORKCELL,
+            "watch",
+            "--connect",
+            endpoint,
+            "--mode",
+            "client",
+            "--no-auth",
+            "--open-timeout",
+            "0.5",
+        )
+        assert code == 1 and "without credentials" in err
         router.send_signal(signal.SIGTERM)
         async with asyncio.timeout(TIMEOUT_S):
             assert await router.wait() == 0
@@ -171,7 +184,7 @@ async def test_watch_and_send_over_a_pty_serial_pair(pty_cable: PtyCable) -> Non
     async with process(
         WORKCELL, "watch", "--transport", f"serial://{pty_cable.a_path}", "--count", "1"
     ) as watch:
-        await line_with(watch, "watching workcell/**")
+        await line_with(watch, "watching workcell/rm501/**")
         code, _, err = await run(
             WORKCELL,
             "send",
