@@ -11,6 +11,7 @@ import pytest
 
 from protocol.bus import Bus
 from protocol.codes import Code
+from protocol.credentials import credentials_from, user_name, users_file
 from protocol.messages import MoveFlags, Stop, ViaPoint
 from protocol.transport.serial import SerialTransport
 from protocol.transport.zenoh import ZenohTransport
@@ -26,7 +27,7 @@ CELL = "bridge-test"
 async def router(tcp_port: int) -> AsyncIterator[tuple[Supervisor, str]]:
     async with Supervisor(lambda name, line: print(f"[{name}] {line}", file=sys.stderr)) as sup:
         endpoint = f"tcp/127.0.0.1:{tcp_port}"
-        await sup.start("router", workcell_argv(router_argv(endpoint)))
+        await sup.start("router", workcell_argv(router_argv(endpoint, [CELL])))
         await wait_for_port(tcp_port, 20)
         yield sup, endpoint
 
@@ -55,7 +56,9 @@ async def test_bridge_joins_a_pty_line_to_zenoh_as_the_planner(
             ),
         )
         line = SerialTransport(cable.a_path)
-        net = ZenohTransport("client", [endpoint])
+        # the router made the cell's users file; the bridge is the planner on the network
+        controller_login = credentials_from(users_file(CELL), user_name(CELL, "controller"))
+        net = ZenohTransport("client", [endpoint], credentials=controller_login)
         async with line, net:
             planner = Bus(line, cell=CELL, party="planner")  # the machine on the cable
             controller = Bus(net, cell=CELL, party="controller")  # a daemon on zenoh
