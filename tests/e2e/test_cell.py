@@ -20,7 +20,9 @@ from cell.collision import clearance_mm
 from cell.obstacles import Cylinder
 from cell.robot import RobotModel
 from protocol.codes import Code
+from protocol.errors import TransportError
 from protocol.messages import Message, State, TaskResult
+from protocol.transport.zenoh import ZenohTransport
 from services.cellup.commands import DAEMONS, daemon_argv
 from services.cellup.runner import Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
@@ -216,6 +218,9 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
             scenario=SHORT_DEMO, cell="b", port=a.port, embedded_router=False, daemons=("planner",)
         )
         async with Cell(options_b) as b:
+            # the embedded router is guarded: a session without credentials cannot join
+            with pytest.raises(TransportError, match="without credentials"):
+                await ZenohTransport("client", connect=[a.endpoint]).open()
             async with (
                 a.messages(Code.TASK_RESULT) as a_results,
                 b.messages(Code.TASK_RESULT) as b_results,

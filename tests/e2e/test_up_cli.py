@@ -97,7 +97,8 @@ async def test_up_console_report_and_clean_sigterm(tmp_path: Path) -> None:
         assert {"router", "sim", "vision", "planner", "controller"} <= set(up.pids)
         console = "\n".join(up.lines)
         for expected in ("sim is UP", "vision is UP", "planner is UP", "controller is UP",
-                         "all daemons up", "operator → planner", "task 1"):  # fmt: skip
+                         "all daemons up", "operator → planner", "task 1",
+                         "access control for cell(s) e2e-up"):  # fmt: skip
             assert expected in console, f"console lacks {expected!r}"
         status, rest = await up.terminate()
         assert status == 0, rest[-3000:]

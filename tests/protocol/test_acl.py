@@ -22,7 +22,9 @@ from protocol.credentials import (
     Credentials,
     credentials_from,
     ensure_users,
+    format_users,
     parse_users,
+    read_users,
     user_name,
     users_file,
 )
@@ -79,10 +81,10 @@ class Seen:
             await self._changed.wait_for(lambda: wanted in self.keys)
 
 
-async def fence(transport: ZenohTransport) -> None:
+async def fence(transport: ZenohTransport, cell: str = CELL) -> None:
     """Return once the router has handled everything `transport` sent before: a liveliness
     query's replies end only after the router has read the query, which came after them."""
-    query = alive(CELL, "*")
+    query = alive(cell, "*")
     await asyncio.to_thread(lambda: list(transport.session.liveliness().get(query, timeout=5.0)))
 
 
@@ -235,6 +237,46 @@ async def test_the_observer_receives_everything_but_cannot_put_or_announce(
             for task in collectors:
                 task.cancel()
             await asyncio.gather(*collectors, return_exceptions=True)
+
+
+@pytest.fixture
+def both_cells(users: Path) -> Path:
+    """One dictionary for a router serving CELL and "other"."""
+    other = users_file("other")
+    both = users.parent / "both"
+    both.write_text(format_users(read_users(users) | ensure_users(other, "other", ROLES)))
+    return both
+
+
+async def test_a_party_of_one_cell_cannot_command_another_cell_on_the_same_router(
+    tcp_port: int, users: Path, both_cells: Path
+) -> None:
+    other = users_file("other")
+    controller_seen = Seen()
+    async with AsyncExitStack() as stack:
+        await stack.enter_async_context(guarded_router(tcp_port, both_cells, (CELL, "other")))
+        intruder = await stack.enter_async_context(
+            party(tcp_port, login(other, "planner", "other"))
+        )
+        planner, controller = [
+            await stack.enter_async_context(party(tcp_port, login(users, role)))
+            for role in ("planner", "controller")
+        ]
+        own = f"workcell/{CELL}/*/controller/*"
+        inbox = await stack.enter_async_context(controller.subscribe(own))
+        collector = asyncio.create_task(controller_seen.collect(inbox), name="test.controller")
+        try:
+            stop = key(CELL, "planner", "controller", Code.STOP)
+            planner_bus = Bus(planner, cell=CELL, party="planner")
+            await planner_bus.wait_matched("controller", Code.STOP, TIMEOUT_S)
+            await intruder.publish(stop, encode(Stop("from the other cell")))
+            await fence(intruder, "other")
+            await planner_bus.send("controller", Stop("real"))
+            await controller_seen.wait_for(stop)
+            assert controller_seen.keys == [stop]
+        finally:
+            collector.cancel()
+            await asyncio.gather(collector, return_exceptions=True)
 
 
 def test_acl_json_round_trips() -> None:
