@@ -28,7 +28,7 @@ from protocol.credentials import (
     user_name,
     users_file,
 )
-from protocol.errors import TransportError
+from protocol.errors import LinkTimeout, TransportError
 from protocol.keys import alive, everything, key
 from protocol.messages import AllClear, G64Request, Stop
 from protocol.transport.base import Sample
@@ -134,8 +134,23 @@ async def test_a_session_without_valid_credentials_cannot_open(tcp_port: int, us
         for credentials in (None, wrong):
             with pytest.raises(TransportError, match="cannot open zenoh session"):
                 await party(tcp_port, credentials).open()
-        async with party(tcp_port, login(users, "planner")) as planner:  # the right one does
-            assert planner.session is not None
+        async with (
+            party(tcp_port, login(users, "planner")) as planner,  # the right one does
+            party(tcp_port, login(users, "controller")) as controller,
+            ZenohTransport("peer", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as stranger,
+            stranger.subscribe("workcell/**"),
+        ):
+            # a peer opens alone (zenoh peers outlive a failed connect), joined to nothing:
+            # the planner's STOP finds no subscriber in it, and it hears nothing
+            planner_bus = Bus(planner, cell=CELL, party="planner")
+            with pytest.raises(LinkTimeout):
+                await planner_bus.wait_matched("controller", Code.STOP, 1.0)
+            async with controller.subscribe(key(CELL, "planner", "controller", Code.STOP)) as inbox:
+                await planner_bus.wait_matched("controller", Code.STOP, TIMEOUT_S)
+                await planner_bus.send("controller", Stop("real"))
+                async with asyncio.timeout(TIMEOUT_S):
+                    assert (await anext(inbox)).key.endswith("/stop")
+            assert stranger.stats.received == 0, "a stranger heard the cell"
 
 
 async def test_vision_cannot_forge_the_planner_the_controller_or_its_liveliness(
