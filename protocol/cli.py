@@ -234,7 +234,7 @@ def _acl_parser(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="FILE",
-        help="write an observer's zenoh config",
+        help="write a zenoh client config logging in as the (first) cell's observer",
     )
     parser.add_argument(
         "--connect",
@@ -325,7 +325,7 @@ def build_parser(command: str) -> argparse.ArgumentParser:
             nargs="?",
             default=None,
             metavar="KEYEXPR",
-            help="key-expression to watch (default: workcell/**)",
+            help="key-expression to watch (default: the cell's, workcell/CELL/**)",
         )
         parser.add_argument("--count", type=int, default=0, help="exit after this many messages")
         parser.add_argument(
