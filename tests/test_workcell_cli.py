@@ -53,7 +53,7 @@ def test_a_bad_invocation_is_one_line_not_a_traceback(args: list[str], says: str
 
 def test_the_traceback_is_there_when_asked_for() -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "services.cli", "planner", "--link", "x"],
+        [sys.executable, "-m", "services.cli", "planner", "--transport", "bogus://x"],
         cwd=ROOT,
         capture_output=True,
         text=True,
