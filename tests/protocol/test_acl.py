@@ -6,7 +6,9 @@ fails if the router let the forgery through: the forged message would arrive fir
 
 from __future__ import annotations
 
+import argparse
 import asyncio
+import dataclasses
 import json
 from collections.abc import AsyncIterator, Sequence
 from contextlib import AsyncExitStack, asynccontextmanager
@@ -31,6 +33,7 @@ from protocol.credentials import (
 from protocol.errors import LinkTimeout, TransportError
 from protocol.keys import alive, everything, key
 from protocol.messages import AllClear, G64Request, Stop
+from protocol.runtime import BusConfig, add_bus_arguments, bus_config_from_args
 from protocol.transport.base import Sample
 from protocol.transport.zenoh import ZenohTransport
 
@@ -297,3 +300,28 @@ async def test_a_party_of_one_cell_cannot_command_another_cell_on_the_same_route
 def test_acl_json_round_trips() -> None:
     """The config is plain JSON (zenoh reads it as JSON5)."""
     assert json.loads(json.dumps(access_control([CELL]))) == access_control([CELL])
+
+
+def test_bus_config_is_parsed_once_and_finds_each_partys_credentials(
+    users: Path, tmp_path: Path
+) -> None:
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    config = bus_config_from_args(
+        parser.parse_args(
+            ["--connect", "tcp/127.0.0.1:7447", "--cell", CELL, "--link", "sim=memory://x"]
+        )
+    )
+    assert config.links == (("sim", "memory://x"),) and config.zenoh_mode == "client"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.cell = "other"  # type: ignore[misc]
+    assert config.credentials_for("vision") == login(users, "vision")  # the cell's own file
+    observer = dataclasses.replace(config, user=user_name(CELL, OBSERVER))
+    assert observer.credentials_for("operator") == login(users, OBSERVER)
+    assert dataclasses.replace(config, auth=False).credentials_for("vision") is None
+    assert dataclasses.replace(config, cell="nobody").credentials_for("vision") is None  # no file
+    missing = dataclasses.replace(config, credentials=tmp_path / "absent")
+    with pytest.raises(TransportError, match="credentials of vision@acl"):
+        missing.credentials_for("vision")
+    with pytest.raises(ValueError, match="bus mode"):
+        BusConfig(mode="router")
