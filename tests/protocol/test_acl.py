@@ -67,21 +67,28 @@ def login(users: Path, role: str, cell: str = CELL) -> Credentials:
 
 
 class Seen:
-    """The keys one subscription received, in order, and a way to wait for one."""
+    """What one subscription received, in order, and a way to wait for a sample."""
 
     def __init__(self) -> None:
-        self.keys: list[str] = []
+        self.samples: list[Sample] = []
         self._changed = asyncio.Condition()
+
+    @property
+    def keys(self) -> list[str]:
+        return [sample.key for sample in self.samples]
 
     async def collect(self, samples: AsyncIterator[Sample]) -> None:
         async for sample in samples:
             async with self._changed:
-                self.keys.append(sample.key)
+                self.samples.append(sample)
                 self._changed.notify_all()
 
-    async def wait_for(self, wanted: str) -> None:
+    async def wait_for(self, wanted: str, payload: bytes | None = None) -> None:
+        def seen() -> bool:
+            return any(s.key == wanted and payload in (None, s.payload) for s in self.samples)
+
         async with asyncio.timeout(TIMEOUT_S), self._changed:
-            await self._changed.wait_for(lambda: wanted in self.keys)
+            await self._changed.wait_for(seen)
 
 
 async def fence(transport: ZenohTransport, cell: str = CELL) -> None:
@@ -219,7 +226,7 @@ async def next_change(changes: AsyncIterator[tuple[str, bool]], token: str) -> b
 async def test_the_observer_receives_everything_but_cannot_put_or_announce(
     tcp_port: int, users: Path
 ) -> None:
-    observed, controller_seen = Seen(), Seen()
+    observed, controller_seen, planner_seen = Seen(), Seen(), Seen()
     async with AsyncExitStack() as stack:
         await stack.enter_async_context(guarded_router(tcp_port, users))
         observer, planner, controller, operator = [
@@ -229,24 +236,30 @@ async def test_the_observer_receives_everything_but_cannot_put_or_announce(
         everything_seen = await stack.enter_async_context(observer.subscribe(everything(CELL)))
         own = f"workcell/{CELL}/*/controller/*"
         inbox = await stack.enter_async_context(controller.subscribe(own))
+        tasks = await stack.enter_async_context(planner.subscribe(f"workcell/{CELL}/*/planner/*"))
         tokens = await stack.enter_async_context(controller.watch_liveliness(alive(CELL, "*")))
         collectors = [
             asyncio.create_task(observed.collect(everything_seen), name="test.observer"),
             asyncio.create_task(controller_seen.collect(inbox), name="test.controller"),
+            asyncio.create_task(planner_seen.collect(tasks), name="test.planner"),
         ]
         try:
             stop = key(CELL, "planner", "controller", Code.STOP)
             planner_bus = Bus(planner, cell=CELL, party="planner")
             await planner_bus.wait_matched("controller", Code.STOP, TIMEOUT_S)
+            task_key = key(CELL, "operator", "planner", Code.TASK)
             # the observer tries to command, and to pass for the operator
             await observer.publish(stop, encode(Stop("observer")))
-            await observer.publish(key(CELL, "operator", "planner", Code.TASK), b"forged")
+            await observer.publish(task_key, b"forged")
             async with observer.liveliness_token(alive(CELL, "operator")):
                 await fence(observer)
                 await planner_bus.send("controller", Stop("real"))
+                await operator.publish(task_key, b"real")
                 await controller_seen.wait_for(stop)
+                await planner_seen.wait_for(task_key, b"real")
                 await observed.wait_for(stop)  # the observer hears the cell
                 assert controller_seen.keys == [stop], controller_seen.keys
+                assert [s.payload for s in planner_seen.samples] == [b"real"]
                 async with operator.liveliness_token(alive(CELL, "operator")):
                     assert await next_change(tokens, alive(CELL, "operator")) is True
                 # the observer's token was never declared: the operator's going is seen
