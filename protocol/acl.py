@@ -46,6 +46,7 @@ SENDS: Final[Mapping[str, Mapping[str, frozenset[Code]]]] = {
     "planner": {
         "controller": frozenset({*_TRANSFER, Code.TRAJECTORY, Code.LUT_CHANGE, Code.STOP}),
         "operator": frozenset({Code.TASK_RESULT}),
+        "vision": frozenset({Code.WORLD_REQUEST}),
     },
     "controller": {
         "planner": frozenset({Code.VIA_POINT, Code.NEW_DEMAND, Code.COLLISION, Code.STATE}),

@@ -27,7 +27,6 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from contextlib import AsyncExitStack
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -159,10 +158,8 @@ async def _print_liveliness(transport: Transport, cell: str) -> None:
 
 
 async def _watch(args: argparse.Namespace) -> None:
-    config = bus_config_from_args(args)
     # Only listens: the read-only observer's credentials do (the Bus party is never used).
-    config = replace(config, user=config.user or user_name(config.cell, OBSERVER))
-    async with open_bus(config, "operator") as bus:
+    async with open_bus(bus_config_from_args(args).as_observer(), "operator") as bus:
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(wait_for_signals(), name="watch.signals")

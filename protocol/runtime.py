@@ -21,12 +21,13 @@ import logging
 import signal
 from collections.abc import AsyncIterator, Sequence
 from contextlib import AsyncExitStack, asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NoReturn
 
 import zenoh
 
+from protocol.acl import OBSERVER
 from protocol.bus import Bus
 from protocol.credentials import Credentials, credentials_from, user_name, users_file
 from protocol.errors import TransportError
@@ -203,6 +204,12 @@ class BusConfig:
         around its access control; a party that joins a router is the router's client.
         """
         return self.mode or ("client" if self.connect else None)
+
+    def as_observer(self) -> BusConfig:
+        """This config logging in as the cell's read-only observer (unless a `user` is set):
+        for tools that only listen (`workcell watch`, the monitor); the router lets them
+        receive the whole cell and put nothing."""
+        return replace(self, user=self.user or user_name(self.cell, OBSERVER))
 
     def credentials_for(self, party: str) -> Credentials | None:
         """The credentials `party` authenticates with; None: none (no file, or `auth` off).

@@ -41,6 +41,7 @@ class CellCommand:
         serial_g64: the sim also emulates the serial G64 bridge on a pseudo-terminal.
         credentials: the users file each daemon authenticates with (`--credentials`);
             None: the daemon's default, the cell's own file.
+        contacts: the sim's contact file (`workcell sim --contacts`); None: none.
         extra: per daemon, further arguments appended verbatim (e.g. `-v`).
     """
 
@@ -51,6 +52,7 @@ class CellCommand:
     g64: str | None = None
     serial_g64: bool = False
     credentials: str | None = None
+    contacts: str | None = None
     extra: Mapping[str, Sequence[str]] = field(default_factory=dict)
 
 
@@ -74,6 +76,7 @@ def daemon_argv(cmd: CellCommand, daemon: str) -> list[str]:
     """The argv (after `workcell`) that starts `daemon` for this cell."""
     if daemon == "sim":
         own = ["sim", "--scenario", cmd.scenario, *(["--serial-g64"] if cmd.serial_g64 else [])]
+        own += ["--contacts", cmd.contacts] if cmd.contacts else []
     elif daemon == "controller":
         own = ["controller", "--g64", cmd.g64 or f"zenoh:?mode=client&connect={cmd.connect}"]
     elif daemon in ("vision", "planner"):

@@ -111,6 +111,8 @@ def test_the_table_is_the_catalogue() -> None:
     assert senders[Code.G64_REPLY] == {"sim", "bridge"}
     assert senders[Code.STOP] == senders[Code.TRAJECTORY] == {"planner"}
     assert senders[Code.TASK] == {"operator"}
+    assert senders[Code.WORLD_REQUEST] == {"planner"}
+    assert all(senders[code] for code in Code), "a catalogued message nobody may send"
     assert may_send("controller", "sim", Code.G64_REQUEST)
     assert not may_send("vision", "controller", Code.STOP)
 

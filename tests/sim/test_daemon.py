@@ -24,6 +24,7 @@ from protocol.g64 import G64Arm, RemoteRegisterMap
 from protocol.g64.registers import DAC_ADDRESSES, ENCODER_ADDRESSES
 from protocol.messages import Frame, MotorCurrents, SimEvent
 from protocol.transport.zenoh import ZenohTransport
+from sim.contacts import read_contacts
 from sim.daemon import CurrentsBatch, FrameJob, OutputSink, SimWorld, WorldEvent, WorldRegisterMap
 from sim.scenario import Scenario, parse_scenario
 from tests.processes import workcell_process
@@ -170,6 +171,32 @@ async def test_lockstep_register_map_advances_the_world_per_encoder_read() -> No
     assert world.t_s == pytest.approx(0.30)  # a refused cycle does not either
     kinds = {type(sink.queue.get_nowait()).__name__ for _ in range(sink.queue.qsize())}
     assert kinds == {"FrameJob", "CurrentsBatch"}
+
+
+async def test_world_watchdog_cuts_the_drive_when_the_cycles_stop_and_reports_it() -> None:
+    """Real time: the physics checks the watchdog every step, so it fires with no cycle at all."""
+    world = SimWorld(scenario())
+    regmap = WorldRegisterMap(world, None, OutputSink())
+    arm = G64Arm(regmap)
+    out: list[object] = []
+    for _ in range(100):  # a controller's 100 Hz: never trips
+        assert not (await arm.cycle((0xC0, 0x80, 0x70))).watchdog_tripped
+        out += world.advance(0.01)
+    t_last_write = world.t_s
+    await arm.cycle((0xC0, 0x80, 0x70))
+    while world.t_s < t_last_write + 0.1 - 1e-9:  # then the controller dies
+        out += world.advance(0.01)
+    trips = [o for o in out if isinstance(o, WorldEvent) and o.kind == "watchdog-tripped"]
+    assert len(trips) == 1, trips
+    assert trips[0].t_sim_s == pytest.approx(t_last_write + 0.03)
+    assert trips[0].detail == {
+        "t_sim_s": trips[0].t_sim_s,
+        "dacs": [0xC0, 0x80, 0x70],
+        "zeroed": ["base", "elbow"],
+    }
+    assert world.plant.dacs == (0x80, 0x80, 0x80)
+    assert (await arm.cycle((0xC0, 0x80, 0x70))).watchdog_tripped  # latched, drive refused
+    assert world.plant.dacs == (0x80, 0x80, 0x80)
 
 
 def test_render_cli_writes_a_png_that_opencv_reads(tmp_path: Path) -> None:
@@ -381,6 +408,8 @@ def test_sim_cli_refuses_bad_input_clearly(
     assert main(["sim", "--scenario", str(tmp_path / "missing.toml")]) == 2
     with pytest.raises(SystemExit):
         main(["sim", "--scenario", str(bad), "--speed", "0"])
+    with pytest.raises(SystemExit):
+        main(["sim", "--scenario", str(bad), "--watchdog-ms", "0"])
 
 
 def test_frames_show_a_gliding_obstacle_where_it_is() -> None:
@@ -405,3 +434,45 @@ def test_sim_without_a_router_gives_up_clearly(
     args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}", "--open-timeout", "0.5"]
     assert main(["sim", "--scenario", str(path), *args]) == 1
     assert "workcell sim:" in capsys.readouterr().err
+
+
+POST_GLIDING_INTO_THE_ARM = (
+    '[[obstacle]]\nshape = "cylinder"\nname = "post"\n'
+    "centre = [300.0, 250.0]\ndiameter = 60\nheight = 300\n"
+    '[[event]]\nt_s = 0.3\nmove = "post"\nby_mm = [0.0, -250.0]\nduration_s = 0.5\n'
+)
+"""A tall post pushed onto the parked arm's forearm (it lies along +X): a contact at ~0.7 s."""
+
+
+async def test_contacts_are_in_the_file_before_their_sim_event_even_after_kill_9(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    """`--contacts FILE`: each contact is appended (flushed) before its SIM-EVENT goes out,
+    so once the event is heard the file holds it, and a kill -9 right then loses nothing."""
+    path, contacts = tmp_path / "sc.toml", tmp_path / "contacts.jsonl"
+    path.write_text(QUIET + POST_GLIDING_INTO_THE_ARM)
+    bus_args = ["--mode", "client", "--connect", f"tcp/127.0.0.1:{tcp_port}"]
+    async with (
+        router(tcp_port),
+        ZenohTransport("client", connect=[f"tcp/127.0.0.1:{tcp_port}"]) as t,
+    ):
+        operator = Bus(t, party="operator")
+        async with (
+            operator.subscribe(Code.SIM_EVENT, sender="sim") as events,
+            sim_process(
+                ["--scenario", str(path), "--contacts", str(contacts), *bus_args],
+                tmp_path / "sim.log",
+            ) as proc,
+        ):
+            async with asyncio.timeout(TIMEOUT_S):
+                while True:
+                    event = (await anext(events)).message
+                    assert isinstance(event, SimEvent)
+                    if event.kind == "collision":
+                        break
+            proc.kill()
+            assert await asyncio.wait_for(proc.wait(), TIMEOUT_S) == -signal.SIGKILL
+    records = read_contacts(contacts)
+    assert records and {k: v for k, v in records[0].items() if k != "t"} == event.detail
+    assert abs(records[0]["t"] - event.t) < 1.0  # real time: each is stamped when taken
+    assert records[0]["obstacle"] == "post" and records[0]["depth_mm"] >= 0.0
