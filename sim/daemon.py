@@ -35,7 +35,7 @@ import math
 import time
 from collections.abc import Sequence
 from contextlib import AsyncExitStack
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +48,7 @@ from protocol.g64 import serve_register_map
 from protocol.g64.registers import ENCODER_ADDRESSES, READABLE
 from protocol.g64.watchdog import DEFAULT_WATCHDOG_S, DriveWatchdog
 from protocol.messages import Frame, Message, MotorCurrents, SimEvent
-from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from protocol.runtime import BusConfig, Shutdown, open_bus, wait_for_signals
 from sim.camera import Camera
 from sim.contacts import ContactFile
 from sim.plant import Plant
@@ -386,7 +386,7 @@ class SimConfig:
         serial_g64: also emulate the serial G64 bridge on a pseudo-terminal.
         contacts_file: append every contact to this JSON Lines file as it begins.
         watchdog_s: the drive watchdog's timeout, simulated seconds.
-        bus: the `protocol.runtime.add_bus_arguments` settings (argparse namespace or mapping).
+        bus: how to join the cell (`protocol.runtime.bus_config_from_args`).
         chunk_s: simulated time stepped between two yields to the event loop.
     """
 
@@ -397,7 +397,7 @@ class SimConfig:
     serial_g64: bool = False
     contacts_file: Path | None = None
     watchdog_s: float = DEFAULT_WATCHDOG_S
-    bus: object = None
+    bus: BusConfig = field(default_factory=BusConfig)
     chunk_s: float = 0.002
 
     def __post_init__(self) -> None:
@@ -527,7 +527,7 @@ async def run(cfg: SimConfig, scenario: Scenario) -> None:
     sink = OutputSink()
     regmap = WorldRegisterMap(world, cfg.lockstep_dt_s, sink, cfg.duration_s)
     async with AsyncExitStack() as stack:
-        bus = await stack.enter_async_context(open_bus(cfg.bus or {}, "sim"))
+        bus = await stack.enter_async_context(open_bus(cfg.bus, "sim"))
         publisher = Publisher(bus, world, cfg.real_time, time.time())
         if cfg.contacts_file is not None:
             sink.contacts = await ContactFile.open(cfg.contacts_file, publisher.stamp)

@@ -26,10 +26,11 @@ from cell.cspace import warm_up
 from protocol.bus import Bus
 from protocol.codec import decode
 from protocol.codes import Code
+from protocol.credentials import users_file
 from protocol.errors import DecodeError
 from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
-from protocol.runtime import add_bus_arguments, open_bus
+from protocol.runtime import BusConfig, add_bus_arguments, bus_config_from_args, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
 from protocol.transport.serial import LineMonitor
 from services.cellup.commands import (
@@ -84,8 +85,10 @@ class CellOptions:
         verbose: -v flags passed to every daemon.
         extra: per daemon, further arguments (e.g. the controller's `--no-calibrate`).
         embedded_router: start `workcell router`; False = join the router already on `port`
-            (a second cell on the same network).
+            (a second cell on the same network: that router must admit this cell).
         daemons: which daemons to run (default all four).
+        guest_cells: further cells the embedded router admits (each joins it with
+            `embedded_router=False`); their credentials are made with the router's.
         contacts_file: where the sim keeps its own contact list (emptied at the start);
             None: a temporary file, gone with the cell.
         monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
@@ -101,6 +104,7 @@ class CellOptions:
     extra: dict[str, list[str]] = field(default_factory=dict)
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
+    guest_cells: tuple[str, ...] = ()
     contacts_file: Path | None = None
     monitor_port: int | None = None
 
@@ -111,11 +115,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def operator_config(cmd: CellCommand) -> argparse.Namespace:
+def operator_config(cmd: CellCommand) -> BusConfig:
     """The operator's bus settings, parsed by the daemons' own parser so they match."""
     parser = argparse.ArgumentParser()
     add_bus_arguments(parser)
-    return parser.parse_args(bus_argv(cmd, "operator"))
+    return bus_config_from_args(parser.parse_args(bus_argv(cmd, "operator")))
 
 
 async def wait_for_port(port: int, timeout_s: float) -> None:
@@ -144,8 +148,13 @@ class Cell:
         self.alive: set[str] = set()
         self.port = options.port or _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # Every party of the cell authenticates from the cell's users file, which the
+        # embedded router makes on first use (mode 0600, outside the repository).
         self.command = CellCommand(
-            connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
+            connect=self.endpoint,
+            cell=options.cell,
+            scenario=str(options.scenario),
+            credentials=str(users_file(options.cell)),
         )
         self.bus: Bus | None = None
         self.cables: dict[str, PtyPair] = {}
@@ -210,7 +219,7 @@ class Cell:
         self._stack.push_async_callback(self.reconcile_contacts)
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
-        for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
+        for party in self.options.daemons:  # the G64 bridge is the controller: no token of its own
             self._spawn(self._watch(party), f"cellup.alive.{party}")
         self._spawn(self._status(), "cellup.status")
         for name in self.options.daemons:
@@ -281,7 +290,8 @@ class Cell:
 
     async def start_router(self) -> None:
         """Start (or restart, after a test killed it) the embedded router on the cell's port."""
-        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+        cells = (self.options.cell, *self.options.guest_cells)
+        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint, cells)))
 
     async def reconcile_contacts(self) -> int:
         """Add the contacts of the sim's own file that never arrived as SIM-EVENTs to the
