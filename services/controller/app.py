@@ -8,11 +8,17 @@
 
 The arm is reached only through a `RegisterMap` (`--g64 URL`, or handed in by a test).
 Every servo cycle also reads the drive watchdog's status (`protocol.g64.watchdog`): when
-the board says it has tripped (it zeroed the DACs because no write came for ~3 periods)
-the controller does not drive on from where it was: it stops the arm (zero drive until a
-new locus, `Supervisor.stop`), counts the trip, and re-arms the watchdog with that
-zero-drive write.  A trip during calibration ends the calibration as a fault.  Failed
-bus cycles, clock overruns and watchdog trips go out in every STATE.
+the board says it has tripped (it zeroed the DACs because no write came for ~3 periods:
+the controller or its link was late) the controller counts the trip and re-arms at once;
+the board ignores the re-arming cycle's DACs, so drive resumes only from the next cycle,
+decided on a fresh reading — never on a stale command.  Trips that keep coming
+(`TRIPS_TO_STOP` within `TRIP_WINDOW_S`) stop the arm (zero drive until a new locus,
+`Supervisor.stop`), and so do bus cycles failing for `LINK_OUTAGE_TO_STOP_S`; a shorter
+hiccup only costs its cycles (the watchdog cut the drive meanwhile).  Why not stop at
+every trip: on a loaded 2-core machine a live controller misses three periods now and then,
+and a stop strands the task until the planner sends a new locus.  A trip during calibration
+ends the calibration as a fault.  Failed bus cycles, clock overruns and watchdog trips go
+out in every STATE.
 Whatever ends the daemon — SIGINT/SIGTERM, cancellation, an unhandled fault — the
 `finally` writes zero drive (0x80) to every DAC before the register map closes.  On
 SIGINT/SIGTERM the arm is parked first when that is safe (bounded by
@@ -78,6 +84,17 @@ SEND_TIMEOUT_S = 1.0
 SHUTDOWN_TIMEOUT_S = 2.0
 FIRST_READING_RETRY_S = 0.5
 LINK_FAILURES_TO_STOP = 3
+"""Consecutive failed bus cycles after which the calibration gives up."""
+LINK_OUTAGE_TO_STOP_S = 0.5
+"""Bus cycles failing for this long stop the arm (zero drive until a new locus).  A shorter
+hiccup (a loaded machine misses a few 50 ms deadlines) only costs those cycles: the drive
+watchdog has cut the drive meanwhile, and the next good reading carries on from where the
+arm is."""
+TRIPS_TO_STOP = 3
+TRIP_WINDOW_S = 2.0
+"""This many drive watchdog trips within the window stop the arm: the link is not healthy.
+An isolated trip (the board cut the drive after ~3 late periods) is re-armed at once and
+the arm carries on from the fresh reading."""
 """Consecutive failed bus cycles after which the supervisor stops the arm."""
 
 
@@ -143,6 +160,7 @@ class ControllerApp:
         self._on_cycle = on_cycle
         self._dacs: tuple[int, int, int] = ZERO_DACS
         self._tripped = False
+        self._trip_times: list[float] = []
         """The last reading's watchdog latch (a trip is acted on once, when it appears)."""
 
     # ------------------------------------------------------------------ run
@@ -222,6 +240,16 @@ class ControllerApp:
             )
         return new
 
+    def _on_trip(self, now_s: float) -> None:
+        """A new drive watchdog trip: go on (re-armed), unless trips keep coming."""
+        self._trip_times = [t for t in self._trip_times if now_s - t < TRIP_WINDOW_S] + [now_s]
+        if len(self._trip_times) >= TRIPS_TO_STOP:
+            self.supervisor.stop(
+                f"drive watchdog tripped {len(self._trip_times)} times in {TRIP_WINDOW_S:g} s"
+            )
+        else:
+            log.warning("drive watchdog trip: re-armed, going on from the fresh reading")
+
     async def _cycle(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches, float]:
         """Wait for the next cycle, then one bus cycle (used by the calibration)."""
         dt = await self.clock.tick()
@@ -288,7 +316,7 @@ class ControllerApp:
             self.supervisor.servo.reset()
         self.supervisor.start(counts)
         self.ready.set()
-        failures = 0
+        failures, outage_stopped, outage_since_s = 0, False, 0.0
         while True:
             dt = await self.clock.tick()
             try:
@@ -300,20 +328,26 @@ class ControllerApp:
                 # alone does not starve it.
                 counts, reading = await self._read(self._dacs)
                 if self._watchdog_seen(reading.watchdog_tripped):
-                    self.supervisor.stop("drive watchdog tripped: the board cut the drive")
+                    self._on_trip(self.clock.now())
                 dacs = self.supervisor.cycle(counts, dt)
-                # Re-arm only with zero drive (the board ignores this cycle's DACs anyway).
-                rearm = reading.watchdog_tripped and dacs == ZERO_DACS
-                await self.arm.write_dacs(dacs, rearm=rearm)
+                # Re-arm at once: the board ignores the re-arming cycle's DACs, so the drive
+                # resumes only with the next cycle's, decided on a fresh reading.
+                await self.arm.write_dacs(dacs, rearm=reading.watchdog_tripped)
             except (TransportError, RegisterError) as err:
                 failures += 1
                 self.stats.link_failures += 1
+                now_s = self.clock.now()  # real time, or simulated time against a lock-step arm
+                if failures == 1:
+                    outage_since_s = now_s
                 log.warning("G64 cycle failed (%d in a row): %s", failures, err)
-                if failures == LINK_FAILURES_TO_STOP:
-                    self.supervisor.stop(f"G64 link failing: {err}")
+                if not outage_stopped and now_s - outage_since_s >= LINK_OUTAGE_TO_STOP_S:
+                    outage_stopped = True
+                    self.supervisor.stop(
+                        f"G64 link failing for {now_s - outage_since_s:.2f} s: {err}"
+                    )
                 self._dacs = ZERO_DACS
                 continue
-            failures = 0
+            failures, outage_stopped = 0, False
             self.stats.cycles += 1
             self._dacs = dacs
             if self.supervisor.mode is ArmMode.PARKED:

@@ -23,6 +23,7 @@ from protocol.messages import (
     ViaPoint,
 )
 from protocol.transfer import TransferSender, encode_locus
+from services.controller.app import LINK_OUTAGE_TO_STOP_S, TRIPS_TO_STOP
 from services.controller.calibration import CalibrationError
 from sim.registers import PlantRegisterMap
 from tests.controller.helpers import CPD, FIG_7_6, locus, make_config, open_rig
@@ -127,7 +128,11 @@ async def test_unhandled_fault_zeroes_the_dacs() -> None:
         assert rig.app.supervisor.mode.value == "fault"
 
 
-async def test_register_errors_stop_the_arm_and_the_daemon_keeps_running() -> None:
+async def test_a_bus_hiccup_costs_its_cycles_and_a_lasting_outage_stops_the_arm() -> None:
+    """Five failed cycles (50 ms: a loaded machine's late replies) are counted and the arm
+    goes on to its goal; cycles failing for longer than LINK_OUTAGE_TO_STOP_S stop it (zero
+    drive) until a new locus, and the daemon keeps running."""
+
     class Refusing(FailingMap):
         async def exchange(self, values: dict[int, int], addresses: list[int]) -> bytes:
             self.cycles += 1
@@ -138,16 +143,23 @@ async def test_register_errors_stop_the_arm_and_the_daemon_keeps_running() -> No
     async with open_rig() as rig:
         await rig.send_locus(locus(1, ((120.0, 0.0, 180.0),)))
         await rig.sim_sleep(0.3)
-        rig.app.arm.regmap = Refusing(rig.app.arm.regmap, after=5)  # type: ignore[assignment]
-        await rig.until(
-            lambda: rig.app.stats.link_failures == 5 and rig.plant.dacs == ZERO, wall_s=10
-        )
-        assert rig.app.supervisor.mode.value == "stopped"
+        plant_map = rig.app.arm.regmap
+        rig.app.arm.regmap = Refusing(plant_map, after=5)  # type: ignore[assignment]
+        await rig.until(lambda: any(v.path_id == 1 for v in rig.received(ViaPoint)), wall_s=20)
+        assert rig.app.stats.link_failures == 5 and rig.app.supervisor.stats.stops == 0
         await rig.until(
             lambda: any(isinstance(s, State) and s.missed_cycles == 5 for s in rig.received(State))
         )
         await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
-        await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
+        await rig.sim_sleep(0.3)
+        outage = round(1.5 * LINK_OUTAGE_TO_STOP_S * rig.app.cfg.servo.rate_hz)
+        rig.app.arm.regmap = Refusing(plant_map, after=outage)  # type: ignore[assignment]
+        await rig.until(
+            lambda: rig.app.supervisor.mode.value == "stopped" and rig.plant.dacs == ZERO,
+            wall_s=20,
+        )
+        await rig.send_locus(locus(3, ((30.0, 0.0, 180.0),)))
+        await rig.until(lambda: any(v.path_id == 3 for v in rig.received(ViaPoint)), wall_s=20)
 
 
 class LosingWrites:
@@ -170,12 +182,12 @@ class LosingWrites:
         return await self.inner.exchange({} if self._lost(values) else values, addresses)
 
 
-async def test_a_watchdog_trip_stops_the_arm_re_arms_and_is_reported_in_state() -> None:
+async def test_a_watchdog_trip_is_re_armed_and_repeated_trips_stop_the_arm() -> None:
     """The DAC writes of five bus cycles lost (each servo period is two: the read re-asserts
     the drive, then the new drive is written): the plant's watchdog cuts the drive 30 ms
-    after the last write that arrived; the controller sees the latch in that reading, stops
-    (zero drive until a new locus), re-arms with its zero-drive write and counts the trip
-    in STATE."""
+    after the last write that arrived; the controller sees the latch in that reading, counts
+    the trip, re-arms at once and goes on from the fresh reading to its goal.  Trips that
+    keep coming (TRIPS_TO_STOP within TRIP_WINDOW_S) stop the arm until a new locus."""
     async with open_rig() as rig:
         await rig.send_locus(locus(1, ((120.0, 60.0, 120.0),)))
         await rig.sim_sleep(0.3)
@@ -183,24 +195,26 @@ async def test_a_watchdog_trip_stops_the_arm_re_arms_and_is_reported_in_state() 
         plant_map = rig.app.arm.regmap
         assert isinstance(plant_map, PlantRegisterMap)
         watchdog = plant_map.watchdog
-        rig.app.arm.regmap = LosingWrites(plant_map, lose=5)  # type: ignore[assignment]
+        losing = LosingWrites(plant_map, lose=5)
+        rig.app.arm.regmap = losing  # type: ignore[assignment]
         await rig.until(lambda: rig.app.stats.watchdog_trips == 1, wall_s=10)
-        assert rig.app.supervisor.mode.value == "stopped"
-        assert watchdog.trips == 1
         await rig.until(lambda: not watchdog.tripped)
-        await rig.until(
-            lambda: any(
-                isinstance(s, State) and (s.watchdog_trips, s.mode, s.dacs) == (1, "stopped", ZERO)
-                for s in rig.received(State)
-            )
-        )
+        await rig.until(lambda: any(v.path_id == 1 for v in rig.received(ViaPoint)), wall_s=20)
+        assert rig.app.supervisor.stats.stops == 0 and watchdog.trips == 1
+        assert any(isinstance(s, State) and s.watchdog_trips == 1 for s in rig.received(State))
+        # Trips in a row: the link is not healthy.
+        await rig.send_locus(locus(2, ((-120.0, 60.0, 120.0),)))
+        await rig.sim_sleep(0.3)
+        for n in range(2, TRIPS_TO_STOP + 2):  # trip 1 is out of the window by now
+            await rig.until(lambda: rig.plant.dacs != ZERO)  # driving again after the re-arm
+            losing.lose = 5
+            await rig.until(lambda n=n: rig.app.stats.watchdog_trips == n, wall_s=10)  # type: ignore[misc]
+        await rig.until(lambda: rig.app.supervisor.mode.value == "stopped")
         await rig.sim_sleep(0.2)
-        assert rig.plant.dacs == ZERO and rig.app.supervisor.mode.value == "stopped"
-        assert watchdog.trips == 1 and watchdog.refused_writes == 0
+        assert rig.plant.dacs == ZERO and not watchdog.tripped
         # A new locus moves the arm again.
-        await rig.send_locus(locus(2, ((0.0, 0.0, 180.0),)))
-        await rig.until(lambda: any(v.path_id == 2 for v in rig.received(ViaPoint)))
-        assert rig.app.stats.watchdog_trips == 1
+        await rig.send_locus(locus(3, ((30.0, 0.0, 180.0),)))
+        await rig.until(lambda: any(v.path_id == 3 for v in rig.received(ViaPoint)), wall_s=20)
 
 
 async def test_stop_from_the_planner_zeroes_the_drive() -> None:
