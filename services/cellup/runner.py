@@ -49,6 +49,14 @@ from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
 
+NICENESS: dict[str, int] = {"vision": 5, "planner": 5}
+"""Scheduling priority below the controller and the sim, whose 100 Hz bus cycle (and the
+drive watchdog's 30 ms behind it) must keep time on a busy machine; vision and the planner
+work on camera frames and re-plans, which tolerate a few ms more.  Measured on a loaded
+2-core machine: the controller missed its period hundreds of times a run, the watchdog
+tripped 1–3 times per run, and (with a single trip stopping the arm) the demonstration
+stalled."""
+
 G64_BAUD = 230_400
 """The G64 cable's line rate (the inter-daemon cables keep 115,200)."""
 
@@ -285,8 +293,11 @@ class Cell:
         ]
 
     async def start_daemon(self, name: str) -> None:
-        """Start (or restart) one daemon with its argv from the shared builder."""
-        await self.supervisor.start(name, workcell_argv(daemon_argv(self.command, name)))
+        """Start (or restart) one daemon with its argv from the shared builder; the soft
+        real-time daemons run below the servo loop and the plant it drives (`NICENESS`)."""
+        await self.supervisor.start(
+            name, workcell_argv(daemon_argv(self.command, name)), niceness=NICENESS.get(name, 0)
+        )
 
     async def start_router(self) -> None:
         """Start (or restart, after a test killed it) the embedded router on the cell's port."""

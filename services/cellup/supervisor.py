@@ -44,9 +44,12 @@ _GUARD = (
     f"    ctypes.CDLL(None, use_errno=True).prctl({_PR_SET_PDEATHSIG}, signal.SIGTERM)\n"
     "if os.getppid() != int(sys.argv[1]):\n"  # the supervisor died before prctl took effect
     "    sys.exit(1)\n"
-    "os.execv(sys.argv[2], sys.argv[2:])\n"
+    "if int(sys.argv[2]):\n"
+    "    os.nice(int(sys.argv[2]))\n"
+    "os.execv(sys.argv[3], sys.argv[3:])\n"
 )
-"""Runs in the fresh child before exec: no threads yet, so prctl is safe (unlike preexec_fn)."""
+"""Runs in the fresh child before exec: no threads yet, so prctl is safe (unlike preexec_fn);
+it also lowers the child's scheduling priority by the niceness it is given."""
 
 
 def workcell_argv(argv: Sequence[str]) -> list[str]:
@@ -54,9 +57,10 @@ def workcell_argv(argv: Sequence[str]) -> list[str]:
     return [sys.executable, "-m", "services.cli", *argv]
 
 
-def guarded(argv: Sequence[str]) -> list[str]:
-    """`argv` behind the launcher that asks for SIGTERM when this process dies."""
-    return [sys.executable, "-c", _GUARD, str(os.getpid()), *argv]
+def guarded(argv: Sequence[str], niceness: int = 0) -> list[str]:
+    """`argv` behind the launcher that asks for SIGTERM when this process dies (and runs it
+    `niceness` steps below this process's priority)."""
+    return [sys.executable, "-c", _GUARD, str(os.getpid()), str(niceness), *argv]
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +125,7 @@ class Child:
     wanted: bool = True
     reader: asyncio.Task[None] | None = None
     restarter: asyncio.Task[None] | None = None
+    niceness: int = 0
 
     @property
     def running(self) -> bool:
@@ -158,9 +163,10 @@ class Supervisor:
     async def __aexit__(self, *exc: object) -> None:
         await self.stop_all()
 
-    async def start(self, name: str, argv: Sequence[str]) -> Child:
-        """Start (or restart) child `name` running the full command line `argv`; a restart
-        the policy had scheduled is superseded."""
+    async def start(self, name: str, argv: Sequence[str], *, niceness: int = 0) -> Child:
+        """Start (or restart) child `name` running the full command line `argv`, `niceness`
+        steps below this process's scheduling priority; a restart the policy had scheduled
+        is superseded."""
         child = self.children.get(name)
         if child is not None and child.running:
             raise RuntimeError(f"{name} is already running (pid {child.process.pid})")  # type: ignore[union-attr]
@@ -169,13 +175,13 @@ class Supervisor:
         if child.restarter is not None:
             child.restarter.cancel()
             child.restarter = None
-        child.argv, child.wanted = list(argv), True
+        child.argv, child.wanted, child.niceness = list(argv), True, niceness
         await self._spawn(child)
         return child
 
     async def _spawn(self, child: Child) -> None:
         child.process = await asyncio.create_subprocess_exec(
-            *guarded(child.argv),
+            *guarded(child.argv, child.niceness),
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.STDOUT,
