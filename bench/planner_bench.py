@@ -38,7 +38,7 @@ import numpy as np
 
 from cell.collision import clearance_mm
 from cell.cspace import blocked_units
-from cell.grid import JointGrid
+from cell.grid import JointGrid, segments_clear
 from cell.obstacles import Obstacle, Sphere
 from cell.robot import LOWER_DEG, UPPER_DEG, RobotModel
 from cell.scene import Scene, load_scene
@@ -46,7 +46,6 @@ from cell.static_env import default_cache_dir, static_blocked, static_obstacles
 from services.planner.global_planner import GlobalPlanner
 from services.planner.local import LocalPlanner
 from services.planner.search import NoPath, l1_deg
-from services.planner.smoothing import segments_clear
 from services.planner.world import Infeasible, WorldModel
 
 ROOT = Path(__file__).resolve().parents[1]

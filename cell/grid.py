@@ -113,5 +113,74 @@ class JointGrid:
         return bits.astype(np.bool_).reshape(self.shape)
 
 
+_T_EPS = 5e-10
+"""Where a unit is read after each boundary crossing, in segment parameter t: a piece shorter
+than 2·_T_EPS (rounding between crossings that coincide at an edge or corner of units) lies on
+the shared boundary, which belongs to the closed units on both sides."""
+
+
+def segments_clear(
+    blocked: BoolArray, grid: JointGrid, a_deg: npt.ArrayLike, b_deg: npt.ArrayLike
+) -> BoolArray:
+    """Whether each straight joint-space segment a → b crosses only CLEAR units.
+
+    Every unit the segment passes through is visited exactly: the segment starts in one unit
+    and enters a new one wherever it crosses a unit boundary (half a step from a node) in any
+    joint; the unit just after each crossing (at t + `_T_EPS`) is the one the next piece lies
+    in.  No sort is needed, so all the segments of a batch are checked in a few numpy calls.
+    A point on a boundary belongs to the (closed) units on both sides, so if the pieces'
+    units are CLEAR, the whole segment is.
+
+    Args:
+        blocked: BLOCKED units of `grid`.
+        grid: the joint grid.
+        a_deg: segment starts (m, 3) or (3,).
+        b_deg: segment ends, same shape.
+
+    Returns:
+        (m,) bool.  Segments leaving the joint limits are not clear.
+    """
+    lo = np.asarray(grid.lower_deg)
+    hi = np.asarray(grid.upper_deg)
+    a = np.asarray(a_deg, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b_deg, dtype=np.float64).reshape(-1, 3)
+    m = len(a)
+    inside = np.all(
+        (a >= lo - 1e-9) & (a <= hi + 1e-9) & (b >= lo - 1e-9) & (b <= hi + 1e-9), axis=1
+    )
+    ua = (a - lo) / grid.step_deg
+    d = (b - lo) / grid.step_deg - ua
+    u_min = np.minimum(ua, ua + d)
+    first = np.ceil(u_min - 0.5)
+    moving = np.abs(d) > 1e-12
+    count = np.where(moving, np.maximum(np.floor(u_min + np.abs(d) - 0.5) - first + 1, 0), 0)
+    count = count.astype(np.int64).ravel()  # (m·3,) crossings per segment and joint
+    seg_all = np.arange(m)
+    t_all = np.full(m, _T_EPS)
+    total = int(count.sum())
+    if total:
+        flat = np.repeat(np.arange(3 * m), count)  # segment·3 + joint of each crossing
+        k = first.ravel()[flat] + (np.arange(total) - (np.cumsum(count) - count)[flat]) + 0.5
+        step = d.ravel()[flat]
+        t = (k - ua.ravel()[flat]) / step + _T_EPS
+        keep = t < 1.0 - _T_EPS  # a crossing at the very end starts no piece
+        flat, k, step = flat[keep], k[keep], step[keep]
+        seg_all = np.concatenate([seg_all, flat // 3])
+        t_all = np.concatenate([t_all, t[keep]])
+    pts = ua[seg_all] + np.minimum(t_all, 1.0)[:, np.newaxis] * d[seg_all]
+    idx = np.rint(pts).astype(np.int64)
+    # A start on a boundary lies in the unit it moves into (same reason as below).
+    edge = moving & (np.abs(ua - np.floor(ua) - 0.5) < 1e-12)
+    idx[:m] = np.where(edge, np.rint(ua + np.where(d > 0, 0.5, -0.5)), idx[:m])
+    if total:
+        # The crossing joint enters the unit beyond the boundary, even if t + _T_EPS does
+        # not move it off the boundary in floating point (a very slow joint).
+        idx[m + np.arange(len(k)), flat % 3] = (k + np.where(step > 0, 0.5, -0.5)).astype(np.int64)
+    idx = np.clip(idx, 0, np.asarray(grid.shape) - 1)
+    hit = blocked[idx[:, 0], idx[:, 1], idx[:, 2]]
+    hits = np.bincount(seg_all[hit], minlength=m) > 0
+    return np.asarray(inside & ~hits)
+
+
 DEFAULT_GRID = JointGrid()
 """The 5° grid of §6.4 (immutable, so safe as a default argument)."""

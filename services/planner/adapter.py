@@ -28,10 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from cell.grid import JointGrid
+from cell.grid import JointGrid, segments_clear
 from cell.robot import LOWER_DEG, UPPER_DEG
 from protocol.messages import LutChange, MoveFlags
-from services.planner.smoothing import segments_clear
 from services.planner.timing import TimingConfig, motion_time_s
 
 log = logging.getLogger(__name__)

@@ -15,12 +15,12 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import numpy.typing as npt
 
+from cell.grid import segments_clear
 from services.planner.plan import PlanResult
 from services.planner.search import CostModel, GridSearch
 from services.planner.smoothing import (
     merge_diagonals,
     remove_constant_steps,
-    segments_clear,
     shortcut,
 )
 from services.planner.world import Anchor, WorldModel

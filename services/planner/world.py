@@ -28,10 +28,9 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.collision import clearance_mm
-from cell.grid import JointGrid
+from cell.grid import JointGrid, segments_clear
 from cell.obstacles import HalfSpace, Obstacle
 from cell.robot import LOWER_DEG, UPPER_DEG, RobotModel, as_configurations, in_limits
-from services.planner.smoothing import segments_clear
 
 log = logging.getLogger(__name__)
 

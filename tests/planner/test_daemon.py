@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cell.cspace import blocked_units
-from cell.grid import JointGrid
+from cell.grid import JointGrid, segments_clear
 from cell.obstacles import HalfSpace, Sphere
 from protocol.bus import Bus
 from protocol.codes import Code
@@ -28,7 +28,6 @@ from protocol.transfer import Locus, TransferReceiver, decode_locus, encode_bloc
 from protocol.transport.zenoh import ZenohTransport
 from services.planner import app
 from services.planner.config import PlannerConfig
-from services.planner.smoothing import segments_clear
 from services.planner.world import WorldModel
 
 GRID = JointGrid(5.0)

@@ -5,14 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cell.grid import JointGrid
+from cell.grid import JointGrid, segments_clear
 from services.planner.search import CostModel, Metric, NoPath, search
 from services.planner.smoothing import (
     cheapest_subsequence,
     intermediate,
     merge_diagonals,
     remove_constant_steps,
-    segments_clear,
     shortcut,
     string_pull,
 )

@@ -9,7 +9,7 @@ import pytest
 
 from cell.collision import clearance_mm, in_collision
 from cell.cspace import blocked_units
-from cell.grid import JointGrid
+from cell.grid import JointGrid, segments_clear
 from cell.obstacles import HalfSpace, Obstacle
 from cell.robot import elbow_and_foretip
 from cell.scene import load_scene
@@ -18,7 +18,6 @@ from services.planner.config import PlannerConfig
 from services.planner.global_planner import GlobalPlanner
 from services.planner.local import LocalPlanner
 from services.planner.search import NoPath
-from services.planner.smoothing import segments_clear
 from services.planner.tasks import TaskPlanner, inverse_kinematics_deg
 from services.planner.world import Infeasible, WorldModel
 
