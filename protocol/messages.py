@@ -200,13 +200,22 @@ class Collision(Message):
 
 
 class ArmMode(StrEnum):
-    """What the controller is doing: STATE's `mode`."""
+    """What the controller is doing: STATE's `mode` (services/controller/README.md has the
+    state diagram)."""
 
     CALIBRATING = "calibrating"
+    PARKING = "parking"
+    """The straight move to park after calibration (then the idle task)."""
     PARKED = "parked"
     IDLE = "idle-task"
     FOLLOWING = "following"
+    KEEPING_OUT = "keeping-out"
+    """ENVIRONMENT-CHANGED: moving on, but holding before the camera's area, until a new locus."""
+    FINISHING = "finishing"
+    """The planner went mid-path: the current move is finished, then the arm holds."""
     HOLDING = "holding"
+    SHUTTING_DOWN = "shutting-down"
+    """SIGINT/SIGTERM: the straight move to park, then parked."""
     STOPPED = "stopped"
     FAULT = "fault"
 

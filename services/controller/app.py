@@ -1,8 +1,11 @@
 """The controller daemon: one TaskGroup owning servo loop, inbox, outbox and watchdog.
 
-    servo     fixed-rate loop: G64 bus cycle → Supervisor.cycle → DACs (calibration first)
+    servo     fixed-rate loop: G64 bus cycle → Supervisor.cycle → DACs (calibrating first:
+              a mode of the supervisor, in the same loop)
     inbox     messages addressed to the controller → the supervisor (trajectory transfers
               through protocol.transfer.TransferReceiver: only complete, intact loci)
+    world     vision's BLOCKED transfers to the planner, overheard → the supervisor's own
+              locus check (DESIGN.md §6a)
     outbox    the supervisor's messages → the bus (bounded; telemetry is dropped first)
     watchdog  the planner's liveliness → Supervisor.planner_alive
 
@@ -30,9 +33,11 @@ from protocol.codes import Code
 from protocol.errors import DecodeError, RegisterError, TransportError
 from protocol.g64 import EncoderUnwrapper, G64Arm, RegisterMap, open_register_map
 from protocol.messages import (
+    CONTENT_BLOCKED,
     CONTENT_TRAJECTORY,
     AllClear,
     ArmMode,
+    Blocked,
     EndOfFile,
     EnvironmentChanged,
     LutChange,
@@ -45,8 +50,8 @@ from protocol.messages import (
     Trajectory,
 )
 from protocol.runtime import Shutdown, open_bus, wait_for_signals
-from protocol.transfer import Locus, TransferReceiver, decode_locus
-from services.controller.calibration import Calibrator, Switches
+from protocol.transfer import Locus, TransferReceiver, decode_blocked, decode_locus
+from services.controller.calibration import Switches
 from services.controller.config import ControllerConfig
 from services.controller.servo import ZERO_DACS, CycleClock
 from services.controller.supervisor import Supervisor, WorkArea
@@ -65,6 +70,8 @@ INBOX_CODES: tuple[Code, ...] = (
     Code.STOP,
 )
 """What the controller listens to (DESIGN.md §4)."""
+WORLD_CODES: tuple[Code, ...] = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE)
+"""Vision's transfers to the planner, which the controller overhears for its own check."""
 
 SEND_TIMEOUT_S = 1.0
 SHUTDOWN_TIMEOUT_S = 2.0
@@ -123,6 +130,7 @@ class ControllerApp:
         self.outbox: asyncio.Queue[Message] = asyncio.Queue(cfg.telemetry.outbox_size)
         self.supervisor = Supervisor(cfg, area, self._emit, self.clock.now)
         self.receiver = TransferReceiver(CONTENT_TRAJECTORY)
+        self.world_receiver = TransferReceiver(CONTENT_BLOCKED)
         self.unwrapper = EncoderUnwrapper()
         self.stats = AppStats()
         self.ready = asyncio.Event()
@@ -139,10 +147,16 @@ class ControllerApp:
                 inbox = await stack.enter_async_context(
                     self.bus.subscribe(*INBOX_CODES, maxsize=1024)
                 )
+                world = await stack.enter_async_context(
+                    self.bus.subscribe(
+                        *WORLD_CODES, sender="vision", recipient="planner", maxsize=1024
+                    )
+                )
                 await stack.enter_async_context(self.bus.announce())
                 async with asyncio.TaskGroup() as tg:
                     tg.create_task(self._outbox_loop(), name="controller.outbox")
                     tg.create_task(self._inbox_loop(inbox), name="controller.inbox")
+                    tg.create_task(self._world_loop(world), name="controller.world")
                     tg.create_task(self._watchdog(), name="controller.watchdog")
                     tg.create_task(self._servo_loop(), name="controller.servo")
                     if signals:
@@ -195,27 +209,6 @@ class ControllerApp:
         counts = np.asarray(self.unwrapper.update(reading.counts), dtype=np.int64)
         return counts, reading.limits
 
-    async def _cycle(self, dacs: tuple[int, int, int]) -> tuple[IntArray, Switches, float]:
-        """Wait for the next cycle, then one bus cycle (used by the calibration)."""
-        dt = await self.clock.tick()
-        for attempt in range(1, LINK_FAILURES_TO_STOP + 1):
-            try:
-                counts, limits = await self._read(dacs)
-                break
-            except (TransportError, RegisterError) as err:
-                self.stats.link_failures += 1
-                log.warning("G64 cycle failed during calibration (%d in a row): %s", attempt, err)
-                if attempt == LINK_FAILURES_TO_STOP:
-                    raise
-        self.stats.cycles += 1
-        self._dacs = dacs
-        self.supervisor.counts, self.supervisor.dacs = counts, dacs
-        if self.stats.cycles % self.supervisor.state_every == 0:
-            self.supervisor.send_state()
-        if self._on_cycle is not None:
-            self._on_cycle(self.supervisor)
-        return counts, limits, dt
-
     async def _first_reading(self) -> tuple[IntArray, Switches]:
         """The first bus cycle, retried while the arm's server is not up yet."""
         attempts = 0
@@ -231,33 +224,18 @@ class ControllerApp:
 
     async def _servo_loop(self) -> None:
         counts, limits = await self._first_reading()
-        if self.cfg.calibration.enabled:
-            self.supervisor.mode = ArmMode.CALIBRATING
-            calibrator = Calibrator(
-                self.cfg.calibration,
-                self.supervisor.servo,
-                self.supervisor.strategic.optimum,
-                self._cycle,
-                (counts, limits),
-                self.cfg.servo.period_s,
-                self.supervisor.detector,
-            )
-            offsets = await calibrator.run()
-            self.supervisor.detector.reset()
-            counts = calibrator.counts + offsets
-            self.unwrapper.reset((int(counts[0]), int(counts[1]), int(counts[2])))
-            self.supervisor.servo.reset()
-        self.supervisor.start(counts)
-        self.ready.set()
+        self.supervisor.start(counts, limits)
         failures = 0
         while True:
+            if self.supervisor.mode is not ArmMode.CALIBRATING:
+                self.ready.set()
             dt = await self.clock.tick()
             try:
                 # Read, decide, write at once: the drive acts on this reading.  Writing it with
                 # the next cycle's read instead would add a whole period of dead time, which
                 # makes the phase-plane law chatter round the target on a remote (real-time) arm.
-                counts, _ = await self._read(None)
-                dacs = self.supervisor.cycle(counts, dt)
+                counts, limits = await self._read(None)
+                dacs = self.supervisor.cycle(counts, dt, limits)
                 await self.arm.write_dacs(dacs)
             except (TransportError, RegisterError) as err:
                 failures += 1
@@ -304,6 +282,31 @@ class ControllerApp:
     async def _inbox_loop(self, inbox: object) -> None:
         async for envelope in inbox:  # type: ignore[attr-defined]
             self.handle(envelope.message)
+
+    async def _world_loop(self, world: object) -> None:
+        async for envelope in world:  # type: ignore[attr-defined]
+            self.overhear(envelope.message)
+
+    def overhear(self, msg: Message) -> None:
+        """One message of vision's transfer to the planner: a complete world → the locus check.
+
+        A broken transfer changes nothing (`TransferReceiver`); a body that does not decode
+        or does not fit a joint grid is logged, counted and dropped, keeping the last world.
+        """
+        if not isinstance(msg, StartOfFile | Blocked | EndOfFile):
+            return
+        body = self.world_receiver.offer(msg)
+        if body is None:
+            return
+        if not body:
+            self.supervisor.world.clear_world()
+            return
+        try:
+            step_deg, blocked = decode_blocked(body)
+            self.supervisor.world.set_blocked(step_deg, blocked)
+        except (DecodeError, ValueError) as err:
+            self.stats.reject("bad world")
+            log.warning("world from vision dropped: %s", err)
 
     def handle(self, msg: Message) -> None:
         """Apply one message to the controller; bad input is logged, counted and ignored."""

@@ -12,12 +12,16 @@ the joint backs off `backoff_deg` and comes back at `slow_speed_deg_s`, so the
 switch's edge is caught to within a count or two.  A switch already made at the
 start is first backed off.  The other joints hold still throughout.  Parking
 afterwards is the supervisor's first move.
+
+Calibration is a mode of the one servo loop (`ArmMode.CALIBRATING`), not a loop of its own:
+the procedure is written as a generator that yields once per servo cycle, and
+`Calibrator.step` advances it by one reading, returning that cycle's DACs.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Awaitable, Callable
+from collections.abc import Generator
 
 import numpy as np
 import numpy.typing as npt
@@ -33,13 +37,14 @@ log = logging.getLogger(__name__)
 
 IntArray = npt.NDArray[np.int64]
 Switches = tuple[bool, bool, bool]
-Cycle = Callable[[tuple[int, int, int]], Awaitable[tuple[IntArray, Switches, float]]]
-"""Write the DACs, wait for the next cycle, return (continuous counts, limit switches, dt_s)."""
 
 CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 _RELEASE_DEG = 10.0
 _BACKOFF_TOL_COUNTS = 4
 _BACKOFF_WAIT_S = 3.0
+
+_Procedure = Generator[tuple[int, int, int], tuple[IntArray, Switches, float], None]
+"""Yields one cycle's DACs; is sent the next reading (continuous counts, switches, dt_s)."""
 
 
 class CalibrationError(WorkcellError):
@@ -51,14 +56,13 @@ class CalibrationError(WorkcellError):
 
 
 class Calibrator:
-    """Runs the §3.6 procedure through one `Cycle` callable.
+    """The §3.6 procedure, one servo cycle per `step`.
 
     Args:
         cfg: the calibration settings.
         servo: the joint servo (its integrator helps the slow tracking).
         stack: the tables to servo with (the optimum ones).
-        cycle: one bus cycle.
-        first: the state read before calibration starts: (counts, switches).
+        first: the reading before calibration starts: (continuous counts, switches).
         period_s: the nominal cycle period.
         detector: the §7.4b collision rule: a joint that stalls short of its switch (a
             jam, or an end stop with a failed switch) ends the calibration at once.
@@ -69,7 +73,6 @@ class Calibrator:
         cfg: CalibrationConfig,
         servo: JointServo,
         stack: TableStack,
-        cycle: Cycle,
         first: tuple[IntArray, Switches],
         period_s: float,
         detector: CollisionDetector,
@@ -77,33 +80,60 @@ class Calibrator:
         self._cfg = cfg
         self._servo = servo
         self._stack = stack
-        self._cycle = cycle
         self.counts, self.switches = first[0].copy(), first[1]
         self._target = self.counts.astype(np.float64)
         self._dt_s = period_s
         self._detector = detector
         self._t_s = 0.0
-        self.dacs: tuple[int, int, int] = (0x80, 0x80, 0x80)
+        self._error = np.zeros(3, dtype=np.int64)
+        self.offsets: IntArray | None = None
+        """The counts to add to the continuous counts, once every joint is calibrated."""
+        self._procedure = self._run()
+        self._dacs = next(self._procedure)
 
-    async def run(self) -> IntArray:
-        """Calibrate every joint; returns the offsets to add to the relative counts."""
+    def step(self, counts: IntArray, switches: Switches, dt_s: float) -> tuple[int, int, int]:
+        """One servo cycle: the reading in, this cycle's DACs out (zero drive once done).
+
+        Raises:
+            CalibrationError: a switch was not found, did not release, or a joint stalled.
+        """
+        if self.offsets is not None:
+            return self._dacs
+        self.counts, self.switches, self._dt_s = counts.copy(), switches, dt_s
+        self._t_s += dt_s
+        joint = self._detector.update(self._t_s, self.counts, self._error)
+        if joint is not None:
+            raise CalibrationError(
+                joint, "stalled before its limit switch made (jammed, or at an end stop)"
+            )
+        try:
+            self._dacs = self._procedure.send((self.counts, switches, dt_s))
+        except StopIteration:
+            self._dacs = (0x80, 0x80, 0x80)
+        return self._dacs
+
+    def _run(self) -> _Procedure:
         offsets = np.zeros(3, dtype=np.int64)
         for joint in self._cfg.order:
-            offsets[joint] = await self._joint(joint)
+            offsets[joint] = yield from self._joint(joint)
         log.info("calibrated: offsets %s counts", offsets.tolist())
-        return offsets
+        self.offsets = offsets
 
-    async def _joint(self, joint: int) -> int:
+    def _joint(self, joint: int) -> Generator[tuple[int, int, int], object, int]:
         cfg = self._cfg
         sign = cfg.direction[joint]
         if self.switches[joint]:
-            await self._seek(
+            yield from self._seek(
                 joint, -sign, cfg.speed_deg_s, until_made=False, travel_deg=_RELEASE_DEG
             )
-        await self._seek(joint, sign, cfg.speed_deg_s, until_made=True, travel_deg=cfg.travel_deg)
-        await self._seek(joint, -sign, cfg.speed_deg_s, until_made=False, travel_deg=_RELEASE_DEG)
-        await self._travel(joint, -sign, cfg.speed_deg_s, cfg.backoff_deg)
-        await self._seek(
+        yield from self._seek(
+            joint, sign, cfg.speed_deg_s, until_made=True, travel_deg=cfg.travel_deg
+        )
+        yield from self._seek(
+            joint, -sign, cfg.speed_deg_s, until_made=False, travel_deg=_RELEASE_DEG
+        )
+        yield from self._travel(joint, -sign, cfg.speed_deg_s, cfg.backoff_deg)
+        yield from self._seek(
             joint,
             sign,
             cfg.slow_speed_deg_s,
@@ -114,46 +144,43 @@ class Calibrator:
         log.info("%s switch at relative count %d", JOINT_NAMES[joint], self.counts[joint])
         return offset
 
-    async def _step(self) -> None:
+    def _drive(self) -> Generator[tuple[int, int, int], object, None]:
+        """Servo to the current target for one cycle."""
         out = self._servo.step(
             self.counts, np.rint(self._target).astype(np.int64), np.ones(3), self._stack, self._dt_s
         )
-        self.dacs = out.dacs
-        self.counts, self.switches, self._dt_s = await self._cycle(out.dacs)
-        self._t_s += self._dt_s
-        joint = self._detector.update(self._t_s, self.counts, out.error_counts)
-        if joint is not None:
-            raise CalibrationError(
-                joint, "stalled before its limit switch made (jammed, or at an end stop)"
-            )
+        self._error = out.error_counts
+        yield out.dacs
 
-    async def _seek(
+    def _seek(
         self, joint: int, sign: int, speed_deg_s: float, *, until_made: bool, travel_deg: float
-    ) -> None:
+    ) -> Generator[tuple[int, int, int], object, None]:
         """Move the joint's target at `speed_deg_s` until its switch is (un)made; hold there."""
         travelled = 0.0
         while self.switches[joint] != until_made:
-            step = speed_deg_s * (self._dt_s)
+            step = speed_deg_s * self._dt_s
             travelled += step
             if travelled > travel_deg:
                 state = "make" if until_made else "release"
                 raise CalibrationError(joint, f"switch did not {state} within {travel_deg:g}°")
             self._target[joint] += sign * step * CPD[joint]
-            await self._step()
+            yield from self._drive()
         self._target[joint] = float(self.counts[joint])
 
-    async def _travel(self, joint: int, sign: int, speed_deg_s: float, distance_deg: float) -> None:
+    def _travel(
+        self, joint: int, sign: int, speed_deg_s: float, distance_deg: float
+    ) -> Generator[tuple[int, int, int], object, None]:
         """Move the joint's target `distance_deg` and wait until the joint is there."""
         goal = self._target[joint] + sign * distance_deg * CPD[joint]
         while sign * (goal - self._target[joint]) > 0:
             step = speed_deg_s * self._dt_s * CPD[joint]
             self._target[joint] += sign * min(step, abs(goal - self._target[joint]))
-            await self._step()
+            yield from self._drive()
         waited_s = 0.0
         while abs(self.counts[joint] - goal) > _BACKOFF_TOL_COUNTS:
             if waited_s > _BACKOFF_WAIT_S:
                 raise CalibrationError(
                     joint, f"did not back off {distance_deg:g}° within {_BACKOFF_WAIT_S:g} s"
                 )
-            await self._step()
+            yield from self._drive()
             waited_s += self._dt_s

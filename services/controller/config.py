@@ -22,6 +22,9 @@ from cell.robot import COUNTS_PER_DEG, LOWER_DEG, PARK_DEG, UPPER_DEG
 from protocol.tomlconfig import override
 from services.controller.luts import LawParams
 
+SKIN_MM = 10.0
+"""The safety margin the robot model's radii include over the physical arm (§3.6)."""
+
 
 def _positive(obj: object, name: str) -> None:
     value = getattr(obj, name)
@@ -184,6 +187,12 @@ class SafetyConfig:
         watch_planner: finish the current move and hold when the planner's liveliness goes.
         park_on_shutdown_s: on SIGINT/SIGTERM, park first (at most this long), then zero the
             DACs; 0 = zero the DACs at once.
+        encoder_margin_deg: a reading this far outside a joint's limits is a fault, not a
+            position (the end stops sit 2° beyond them).
+        following_margin_mm: the part of the robot model's 10 mm safety skin the following-error
+            guard lets a joint use outside its commanded move (the rest is for stopping);
+            converted to degrees by `safety.per_joint_skin_deg`.
+        area_min_interval_s: ROBOT-ENTERING / ROBOT-LEAVING never closer together than this.
     """
 
     reading_period_s: float = 0.05
@@ -192,10 +201,21 @@ class SafetyConfig:
     readings: int = 3
     watch_planner: bool = True
     park_on_shutdown_s: float = 6.0
+    encoder_margin_deg: float = 5.0
+    following_margin_mm: float = 7.0
+    area_min_interval_s: float = 0.2
 
     def __post_init__(self) -> None:
-        _positive(self, "reading_period_s")
-        _positive(self, "low_speed_deg_s")
+        for name in (
+            "reading_period_s",
+            "low_speed_deg_s",
+            "encoder_margin_deg",
+            "following_margin_mm",
+            "area_min_interval_s",
+        ):
+            _positive(self, name)
+        if self.following_margin_mm > SKIN_MM:
+            raise ValueError(f"safety.following_margin_mm cannot exceed the {SKIN_MM} mm skin")
         if self.readings < 1 or self.large_error_counts < 1:
             raise ValueError("safety.readings and safety.large_error_counts must be >= 1")
         if self.park_on_shutdown_s < 0:

@@ -1,29 +1,18 @@
-"""The supervisory level (§3.3, §6.5, §7.3–7.4): what the arm should be doing, cycle by cycle.
+"""The supervisory level (§3.3, §6.5, §7.3–7.4): an explicit state machine over the arm.
 
-`Supervisor.cycle(counts, dt_s)` is called once per servo cycle with the calibrated
-encoder counts and returns the three DAC bytes; everything that happens in between
-(a locus accepted, a move begun or passed, the arm about to enter the camera's area,
-a collision) goes out as protocol messages through `emit`, which never blocks.
+`Supervisor.cycle(counts, dt_s)` is called once per servo cycle with the encoder counts
+and returns the three DAC bytes; everything that happens in between (a locus accepted, a
+move begun or passed, the arm about to enter the camera's area, a collision) goes out as
+protocol messages through `emit`, which never blocks.
 
-The work, in order of precedence:
+The state is `mode` (an `ArmMode`) and nothing else: every change goes through `_go`,
+which checks it against `TRANSITIONS` and logs it.  Beside the mode the supervisor keeps
+only data of the state it is in: the move being made (a hold is a move too, one that never
+completes) and the moves planned after it.  The README has the state diagram.
 
-* **stopped** (STOP from the planner, or the §7.4b collision rule): zero drive until a
-  new locus arrives;
-* **holding**: servo on a fixed point — after ENVIRONMENT-CHANGED when the next
-  motion would enter the camera's area, when the planner's liveliness went mid-motion
-  (after finishing the current move), or on an empty locus;
-* **following** a locus: move by move; NEW-DEMAND as each destination is generated,
-  VIA-POINT as each is passed (the goal too, within the goal tolerance);
-* **idle task** (§6.5): the waist swings across its range; after a path the arm first
-  retraces its trail — every configuration it passed since it set out, through every
-  locus it followed (a task's repetitions and re-plans) — back to the first one inside
-  the idle task's waist range, then resumes the swing.  The straight move into the swing
-  is made only if it stays out of the camera's area or inside that waist range (the idle
-  region is free of obstacles by design); otherwise the arm holds.
-
-Moves of the idle task and of the retrace are announced with NEW-DEMAND too (path_id
-0), because the overseer takes any current transient without a new demand for a
-collision (§7.4c).
+Moves of the idle task and of the retrace are announced with NEW-DEMAND too (path_id 0),
+because the overseer takes any current transient without a new demand for a collision
+(§7.4c).
 """
 
 from __future__ import annotations
@@ -32,12 +21,12 @@ import logging
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
 
 from cell.robot import COUNTS_PER_DEG, PARK_DEG, in_limits
+from protocol.errors import WorkcellError
 from protocol.messages import (
     ArmMode,
     Collision,
@@ -46,16 +35,24 @@ from protocol.messages import (
     MoveFlags,
     NewDemand,
     Q,
-    RobotEntering,
-    RobotLeaving,
     State,
     ViaPoint,
 )
 from protocol.transfer import Locus
+from services.controller.area import AreaWatch
+from services.controller.calibration import CalibrationError, Calibrator, Switches
 from services.controller.config import ControllerConfig
+from services.controller.locus_check import LocusCheck
 from services.controller.luts import Selection, StrategicLevel, TableKind
-from services.controller.safety import CollisionDetector
+from services.controller.moves import CPD, Move, Purpose, hold_at, to_counts, to_q
+from services.controller.safety import (
+    CollisionDetector,
+    EncoderPlausibility,
+    FollowingGuard,
+    per_joint_skin_deg,
+)
 from services.controller.servo import ZERO_DACS, JointServo
+from services.controller.trail import Trail
 
 log = logging.getLogger(__name__)
 
@@ -64,58 +61,44 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 WorkArea = Callable[[FloatArray], BoolArray]
 
-CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
-_LOOKAHEAD_SAMPLES = 6
-_IDLE_ENTRY_MARGIN_DEG = 2.0
-"""A retrace ends at the first trail point this far inside the idle waist range."""
+M = ArmMode
+_ZERO_DRIVE = frozenset({M.STOPPED, M.FAULT})
+
+TRANSITIONS: dict[ArmMode, frozenset[ArmMode]] = {
+    M.CALIBRATING: frozenset({M.PARKING, M.IDLE, M.HOLDING, M.PARKED, M.FAULT}),
+    M.PARKING: frozenset(
+        {M.IDLE, M.HOLDING, M.PARKED, M.FOLLOWING, M.KEEPING_OUT, M.SHUTTING_DOWN, M.STOPPED}
+    ),
+    M.PARKED: frozenset({M.FOLLOWING, M.HOLDING, M.SHUTTING_DOWN, M.STOPPED}),
+    M.IDLE: frozenset(
+        {M.FOLLOWING, M.HOLDING, M.PARKED, M.KEEPING_OUT, M.SHUTTING_DOWN, M.STOPPED}
+    ),
+    M.FOLLOWING: frozenset(
+        {M.IDLE, M.HOLDING, M.PARKED, M.KEEPING_OUT, M.FINISHING, M.SHUTTING_DOWN, M.STOPPED}
+    ),
+    M.KEEPING_OUT: frozenset({M.FOLLOWING, M.HOLDING, M.PARKED, M.SHUTTING_DOWN, M.STOPPED}),
+    M.FINISHING: frozenset({M.FOLLOWING, M.HOLDING, M.SHUTTING_DOWN, M.STOPPED}),
+    M.HOLDING: frozenset({M.FOLLOWING, M.SHUTTING_DOWN, M.STOPPED}),
+    M.SHUTTING_DOWN: frozenset({M.PARKED, M.HOLDING, M.STOPPED}),
+    M.STOPPED: frozenset({M.FOLLOWING, M.HOLDING}),
+    M.FAULT: frozenset(),
+}
+"""Which mode may follow which (any mode may go to FAULT; a mode may stay as it is)."""
+
+_MODE_OF: dict[Purpose, ArmMode] = {
+    Purpose.PARK: M.PARKING,
+    Purpose.PATH: M.FOLLOWING,
+    Purpose.RETRACE: M.IDLE,
+    Purpose.IDLE: M.IDLE,
+}
 
 
-class Purpose(StrEnum):
-    """Why a move is made."""
+class TransitionNotAllowed(WorkcellError):
+    """A bug: the supervisor tried a mode change its table does not allow."""
 
-    PARK = "park"
-    PATH = "path"
-    RETRACE = "retrace"
-    IDLE = "idle"
-
-
-@dataclass(frozen=True, slots=True)
-class Move:
-    """One destination for the three joints.
-
-    Args:
-        target_counts: calibrated counts. Shape (3,).
-        flags: the §7.3 flag byte.
-        speed: cap on the drive (fraction of full).
-        number: move number within its locus (or a running count for the idle task).
-        path_id: the locus (0 for park, retrace and idle moves).
-        final: the goal: reached within the goal tolerance, settled.
-        purpose: why.
-    """
-
-    target_counts: IntArray
-    flags: MoveFlags
-    speed: float
-    number: int
-    path_id: int
-    final: bool
-    purpose: Purpose
-
-    @property
-    def target_deg(self) -> Q:
-        """The destination in degrees."""
-        q = self.target_counts / CPD
-        return (float(q[0]), float(q[1]), float(q[2]))
-
-
-def to_counts(q_deg: Q | FloatArray) -> IntArray:
-    """Degrees → calibrated counts (rounded)."""
-    counts: IntArray = np.rint(np.asarray(q_deg, dtype=np.float64) * CPD).astype(np.int64)
-    return counts
-
-
-def _q(values: FloatArray) -> Q:
-    return (float(values[0]), float(values[1]), float(values[2]))
+    def __init__(self, old: ArmMode, new: ArmMode, why: str) -> None:
+        self.old, self.new = old, new
+        super().__init__(f"mode {old.value} -> {new.value} is not allowed ({why})")
 
 
 @dataclass(slots=True)
@@ -124,6 +107,7 @@ class SupervisorStats:
 
     loci_accepted: int = 0
     loci_rejected: int = 0
+    loci_refused_by_world: int = 0
     lut_changes: int = 0
     lut_changes_rejected: int = 0
     via_points: int = 0
@@ -131,6 +115,9 @@ class SupervisorStats:
     stops: int = 0
     env_changes: int = 0
     env_holds: int = 0
+    encoder_faults: int = 0
+    following_errors: int = 0
+    transitions: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
     def reject(self, reason: str) -> None:
@@ -156,7 +143,6 @@ class Supervisor:
         now: Callable[[], float],
     ) -> None:
         self._cfg = cfg
-        self._work_area = work_area
         self._emit = emit
         self._now = now
         servo = cfg.servo
@@ -179,69 +165,113 @@ class Supervisor:
             servo.joint_values("bias_max"),
         )
         self.detector = CollisionDetector(cfg.safety, COUNTS_PER_DEG)
+        self.area = AreaWatch(
+            work_area,
+            emit,
+            np.array([law.decel_cpp2 for law in self._laws]),
+            np.asarray(servo.full_speed_cpp()),
+            servo.via_tol_counts,
+            servo.period_s,
+            cfg.safety.area_min_interval_s,
+        )
+        self.trail = Trail(cfg.idle, servo.via_tol_counts, work_area)
+        self.world = LocusCheck()
+        self.plausibility = EncoderPlausibility(cfg.safety.encoder_margin_deg)
+        self.guard = FollowingGuard(
+            per_joint_skin_deg(cfg.safety.following_margin_mm), servo.via_tol_counts
+        )
         self.stats = SupervisorStats()
-        self._decel_cpp2 = np.array([law.decel_cpp2 for law in self._laws])
         self.state_every = max(1, round(servo.rate_hz / cfg.telemetry.state_rate_hz))
         self._cycles = 0
 
         self.mode = ArmMode.CALIBRATING
         self.path_id = 0
         self._task_id: int | None = None
-        self._locus: Locus | None = None
-        self._plan: deque[Move] = deque()
+        self._calibrator: Calibrator | None = None
+        self._offsets = np.zeros(3, dtype=np.int64)
         self._move: Move | None = None
+        self._plan: deque[Move] = deque()
         self._selection: Selection = self.strategic.select(0, MoveFlags.VITAL, final=True)
         self._direction = np.ones(3)
         self._latched = np.zeros(3, dtype=bool)
-        self._hold_counts: IntArray | None = None
-        self._stopped = False
-        self._env_hold = False
-        self._finish_then_hold = False
-        self._in_area = False
-        self._idle_number = 0
-        self._idle_side = 1
-        # configurations (counts) the arm passed since it left the idle task, in order:
-        # reversed, the way back to it (empty while in the idle task); and whether the
-        # arm set out from the straight move to park (then the way back finishes that move)
-        self._trail: list[IntArray] = []
-        self._trail_from_park = False
-        self._shutting_down = False
         self.counts = np.zeros(3, dtype=np.int64)
         self.dacs: tuple[int, int, int] = ZERO_DACS
 
-    # ------------------------------------------------------------------ inputs
+    # ------------------------------------------------------------------ the state
+
+    def _go(self, new: ArmMode, why: str) -> None:
+        """The one place the mode changes: checked against `TRANSITIONS`, logged."""
+        old = self.mode
+        if new is old:
+            return
+        if new is not M.FAULT and new not in TRANSITIONS[old]:
+            raise TransitionNotAllowed(old, new, why)
+        self.stats.transitions += 1
+        log.info("mode %s -> %s: %s", old.value, new.value, why)
+        self.mode = new
 
     @property
     def q_deg(self) -> Q:
         """The arm's configuration at the last cycle."""
-        return _q(self.counts / CPD)
+        return to_q(self.counts / CPD)
 
     @property
     def move_number(self) -> int:
         """The current move's number (0 when none)."""
         return self._move.number if self._move is not None else 0
 
-    @property
-    def env_hold(self) -> bool:
-        """ENVIRONMENT-CHANGED seen and no new locus since."""
-        return self._env_hold
+    # ------------------------------------------------------------------ inputs
 
-    def start(self, counts: IntArray) -> None:
-        """Begin after calibration: park (if configured), then the idle task."""
+    def start(self, counts: IntArray, switches: Switches | None = None) -> None:
+        """Begin with the first reading: calibrate (if configured), else check the reading.
+
+        Without calibration the counters' power-up value is taken as zero, so a reading
+        outside the joint limits (plus `safety.encoder_margin_deg`) means the zero is wrong:
+        the supervisor faults and does not drive.
+
+        Args:
+            counts: the continuous encoder counts of the first reading. Shape (3,).
+            switches: the limit switches at that reading (needed to calibrate).
+        """
         self.counts = counts.copy()
-        self._in_area = bool(self._work_area(self.counts[np.newaxis, :] / CPD)[0])
-        if self._cfg.calibration.park:
-            self._plan.append(
-                Move(to_counts(PARK_DEG), MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
+        if self._cfg.calibration.enabled:
+            if switches is None:
+                raise ValueError("calibration needs the limit switches of the first reading")
+            self._calibrator = Calibrator(
+                self._cfg.calibration,
+                self.servo,
+                self.strategic.optimum,
+                (counts, switches),
+                self._cfg.servo.period_s,
+                self.detector,
             )
-        self._next_move()
+            log.info("calibrating against the limit switches")
+            return
+        why = self.plausibility.implausible(self.counts)
+        if why is not None:
+            self.stats.encoder_faults += 1
+            self.fault(
+                f"not calibrating (--no-calibrate), but the first encoder readings cannot be "
+                f"the arm's configuration: {why}; not driving (calibrate instead)"
+            )
+            return
+        self._calibrated()
+
+    def _calibrated(self) -> None:
+        """Calibration done (or skipped): park (if configured), then the idle task."""
+        self.area.reset(self.counts)
+        if self._cfg.calibration.park:
+            park = Move(to_counts(PARK_DEG), MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
+            self._plan.append(park)
+        self._begin_next(self.counts, "calibrated")
 
     def accept_locus(self, locus: Locus) -> bool:
         """A complete, intact trajectory transfer: follow it from its first move.
 
-        A locus with a configuration outside the joint limits or a bad speed is
-        refused whole (logged, counted); nothing changes.  An empty locus means
-        "no trajectory": the arm holds where it is.
+        Refused whole, changing nothing (logged, counted): a configuration outside the joint
+        limits, a bad speed, or a mode that takes no locus (calibrating, fault, shutting down).
+        Refused whole and the arm holds: a segment into the bench or across a unit vision
+        BLOCKED (`LocusCheck`).  An empty locus means "no trajectory": the arm holds.
         """
         q = np.array([m.q_deg for m in locus.moves], dtype=np.float64).reshape(-1, 3)
         speeds = np.array([m.speed for m in locus.moves], dtype=np.float64)
@@ -249,18 +279,25 @@ class Supervisor:
             return self._refuse_locus(locus, "configuration outside the joint limits")
         if np.any(~(speeds > 0) | (speeds > 1)):
             return self._refuse_locus(locus, "move speed outside (0, 1]")
+        if self.mode in (M.CALIBRATING, M.FAULT, M.SHUTTING_DOWN):
+            return self._refuse_locus(locus, f"no locus while {self.mode.value}")
+        if q.size:
+            why = self.world.refusal(self.counts / CPD, q)
+            if why is not None:
+                self.stats.loci_refused_by_world += 1
+                self._refuse_locus(locus, f"{why}")
+                if self.mode not in _ZERO_DRIVE:
+                    self._hold(self.counts, M.HOLDING, f"locus {locus.path_id} refused")
+                self.send_state()
+                return False
         if self._task_id is not None and locus.task_id != self._task_id:
             self.strategic.clear_changes()
         self._task_id = locus.task_id
         self.stats.loci_accepted += 1
-        # where the arm sets out from, or leaves the superseded locus or its way back
-        if not self._trail:
-            self._trail_from_park = self._move is not None and self._move.purpose is Purpose.PARK
-        self._trail.append(self.counts.copy())
-        self._locus = locus
+        move = self._move
+        on_way_to_park = move is not None and move.purpose is Purpose.PARK
+        self.trail.set_out(self.counts, on_way_to_park)
         self.path_id = locus.path_id
-        self._stopped = self._env_hold = self._finish_then_hold = False
-        self._hold_counts = None
         self.detector.reset()
         n = len(locus.moves)
         self._plan = deque(
@@ -275,12 +312,11 @@ class Supervisor:
             )
             for i, m in enumerate(locus.moves)
         )
-        self._move = None
         log.info("locus %d accepted: %d moves (task %d)", locus.path_id, n, locus.task_id)
         if n == 0:
-            self._hold_here("empty locus")
-        else:
-            self._next_move()
+            self._hold(self.counts, M.HOLDING, "empty locus")
+        else:  # a new locus lifts a keep-out, a finishing move, a stop
+            self._start_move(self._plan.popleft(), self.counts, M.FOLLOWING)
         self.send_state()
         return True
 
@@ -306,24 +342,43 @@ class Supervisor:
         return True
 
     def environment_changed(self) -> None:
-        """Vision saw a change: keep the arm out of the camera's area until a new locus."""
+        """Vision saw a change: keep the arm out of the camera's area until a new locus.
+
+        Moving (parking, the idle task, a locus): keep-out.  Finishing a move without a
+        planner: hold at once (nobody will re-plan).  Otherwise nothing moves anyway.
+        """
         self.stats.env_changes += 1
-        self._env_hold = True
-        log.info("environment changed: keeping out of the camera area until a new locus")
+        if self.mode in (M.PARKING, M.IDLE, M.FOLLOWING):
+            self._go(M.KEEPING_OUT, "environment changed: out of the camera area until a locus")
+        elif self.mode is M.FINISHING:
+            self._hold(self.counts, M.HOLDING, "environment changed without a planner")
+        else:
+            log.info("environment changed (%s: nothing to keep out)", self.mode.value)
 
     def stop(self, reason: str) -> None:
-        """STOP from the planner: zero drive until a new locus."""
+        """STOP from the planner (or a failing link): zero drive until a new locus.
+
+        While calibrating the encoder zero is not known yet, so a stop then is a fault.
+        """
         self.stats.stops += 1
-        self._stop(f"stop: {reason}")
+        if self.mode is M.CALIBRATING:
+            self.fault(f"stop while calibrating: {reason}")
+        elif self.mode is not M.FAULT:
+            self._stop(f"stop: {reason}")
 
     def planner_alive(self, alive: bool) -> None:
         """The planner's liveliness changed; lost mid-path: finish this move, then hold."""
-        if not alive and self._cfg.safety.watch_planner and self._move is not None:
-            if self._move.purpose is Purpose.PATH:
-                log.warning(
-                    "planner lost mid-path: finishing move %d, then holding", self._move.number
-                )
-                self._finish_then_hold = True
+        move = self._move
+        if alive or not self._cfg.safety.watch_planner or move is None:
+            return
+        if move.purpose is not Purpose.PATH:
+            return
+        if self.mode is M.FOLLOWING:
+            log.warning("planner lost mid-path: finishing move %d, then holding", move.number)
+            self._plan.clear()
+            self._go(M.FINISHING, "planner lost mid-path")
+        elif self.mode is M.KEEPING_OUT:
+            self._hold(self.counts, M.HOLDING, "planner lost while keeping out of the area")
 
     def park_for_shutdown(self) -> bool:
         """Shutdown: drive straight to park and stay there; False (hold) when that is unsafe.
@@ -332,86 +387,115 @@ class Supervisor:
         to park would cross the camera's area (where obstacles are) outside the waist range
         of the idle task (which is free of obstacles by design, §6.5).
         """
-        if self._stopped or self.mode in (ArmMode.CALIBRATING, ArmMode.FAULT):
+        if self.mode in (M.STOPPED, M.CALIBRATING, M.FAULT):
             return False
         park = to_counts(PARK_DEG)
-        if not self._straight_is_safe(park):
-            self._hold_here("shutdown: the way to park crosses the camera area")
+        if not self.trail.straight_is_safe(self.counts, park):
+            self._hold(self.counts, M.HOLDING, "shutdown: the way to park crosses the camera area")
             return False
-        self._shutting_down = True
-        self._finish_then_hold = False
-        self._env_hold = False
         self._plan.clear()
-        self._move = None
-        self._plan.append(Move(park, MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK))
-        self._next_move()
+        move = Move(park, MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
+        self._start_move(move, self.counts, M.SHUTTING_DOWN)
         return True
 
     def fault(self, reason: str) -> None:
-        """An unhandled fault: zero drive, mode fault (the app writes the DACs)."""
+        """A fault: zero drive, mode fault, for good (the app writes the DACs)."""
         log.error("fault: %s", reason)
-        self._stopped = True
-        self.mode = ArmMode.FAULT
+        self._go(M.FAULT, reason)
+        self._move = None
+        self._plan.clear()
+        self.guard.release()
+        self.servo.reset()
         self.dacs = ZERO_DACS
+        self.send_state()
 
     # ------------------------------------------------------------------ the cycle
 
-    def cycle(self, counts: IntArray, dt_s: float) -> tuple[int, int, int]:
-        """One servo cycle: the calibrated counts in, the DAC bytes out."""
+    def cycle(
+        self, counts: IntArray, dt_s: float, switches: Switches | None = None
+    ) -> tuple[int, int, int]:
+        """One servo cycle: the encoder counts in, the DAC bytes out.
+
+        Args:
+            counts: the continuous encoder counts (the supervisor adds the calibration
+                offsets it found). Shape (3,).
+            dt_s: time since the previous cycle.
+            switches: the limit switches (needed while calibrating).
+
+        Raises:
+            CalibrationError: calibration failed (the mode is then fault, the DACs zero).
+        """
         self._cycles += 1
-        self.counts = counts.copy()
-        if self._stopped:
-            self.servo.reset()
-            self.dacs = ZERO_DACS
+        if self.mode is M.CALIBRATING:
+            self.dacs = self._calibrate(counts, dt_s, switches)
         else:
-            self.dacs = self._drive(counts, dt_s)
+            self.counts = counts + self._offsets
+            why = None if self.mode is M.FAULT else self.plausibility.implausible(self.counts)
+            if why is not None:
+                self.stats.encoder_faults += 1
+                self.fault(f"implausible encoder reading: {why}")
+            if self.mode in _ZERO_DRIVE:
+                self.servo.reset()
+                self.dacs = ZERO_DACS
+            else:
+                self.dacs = self._drive(self.counts, dt_s)
         if self._cycles % self.state_every == 0:
             self.send_state()
         return self.dacs
 
+    def _calibrate(
+        self, counts: IntArray, dt_s: float, switches: Switches | None
+    ) -> tuple[int, int, int]:
+        self.counts = counts.copy()
+        if self._calibrator is None:  # not started yet
+            return ZERO_DACS
+        if switches is None:
+            raise ValueError("calibrating needs the limit switches every cycle")
+        try:
+            dacs = self._calibrator.step(counts, switches, dt_s)
+        except CalibrationError as err:
+            self.fault(str(err))
+            raise
+        offsets = self._calibrator.offsets
+        if offsets is not None:
+            self._calibrator = None
+            self._offsets = offsets
+            self.counts = counts + offsets
+            self.detector.reset()
+            self.servo.reset()
+            self._calibrated()
+        return dacs
+
     def _drive(self, counts: IntArray, dt_s: float) -> tuple[int, int, int]:
-        rate = self.servo.rate_cpp(counts, dt_s)
-        self._watch_area(counts, rate)
         move = self._move
-        if self._hold_counts is not None or move is None:
-            target = self._hold_counts if self._hold_counts is not None else counts
-            stack, direction, limit = self.strategic.optimum, np.ones(3), 1.0
+        assert move is not None, f"no move in mode {self.mode.value}"
+        rate = self.servo.rate_cpp(counts, dt_s)
+        now_in, ahead_in = self.area.predict(counts, rate)
+        if self.mode is M.KEEPING_OUT and not now_in and ahead_in:
+            self.stats.env_holds += 1
+            self._hold(counts, M.HOLDING, "environment changed: next motion would enter the area")
+            move = self._move
+            assert move is not None
+        holding = move.purpose is Purpose.HOLD
+        # braking onto a hold point outside: only a real entry counts, not the prediction
+        self.area.update(self._now(), counts, now_in if holding else ahead_in)
+        if holding:
+            stack, direction = self.strategic.optimum, np.ones(3)
         else:
-            target, stack, direction, limit = (
-                move.target_counts,
-                self._selection.stack,
-                self._direction,
-                move.speed,
-            )
-        out = self.servo.step(counts, target, direction, stack, dt_s, limit)
+            stack, direction = self._selection.stack, self._direction
+        out = self.servo.step(counts, move.target_counts, direction, stack, dt_s, move.speed)
         joint = self.detector.update(self._now(), counts, out.error_counts)
         if joint is not None:
             self._collision(joint, out.error_counts)
             return ZERO_DACS
-        if move is not None and self._hold_counts is None:
+        off = self.guard.off_course(counts)
+        if off is not None:
+            self.stats.following_errors += 1
+            self._stop(f"following error: {off}")
+            return ZERO_DACS
+        if not holding:
             self._check_arrival(move, out.error_counts, rate)
         return out.dacs
-
-    def _watch_area(self, counts: IntArray, rate_cpp: FloatArray) -> None:
-        """ROBOT-ENTERING / -LEAVING from the predicted stopping configuration; the env hold."""
-        q = counts / CPD
-        stop_counts = rate_cpp * np.abs(rate_cpp) / (2.0 * self._decel_cpp2) * 1.5
-        stop_counts += np.sign(rate_cpp) * self._cfg.servo.via_tol_counts
-        f = np.linspace(0.0, 1.0, _LOOKAHEAD_SAMPLES)[:, np.newaxis]
-        samples = q + f * (stop_counts / CPD)
-        inside = self._work_area(samples)
-        now_in, ahead_in = bool(inside[0]), bool(np.any(inside))
-        if self._env_hold and not now_in and ahead_in and self._hold_counts is None:
-            self.stats.env_holds += 1
-            self._hold_here("environment changed: next motion would enter the camera area")
-        if self._hold_counts is not None:
-            ahead_in = now_in  # braking onto a point outside: only a real entry counts
-        if ahead_in and not self._in_area:
-            self._in_area = True
-            self._emit(RobotEntering(q_deg=_q(q)))
-        elif not ahead_in and self._in_area:
-            self._in_area = False
-            self._emit(RobotLeaving(q_deg=_q(q)))
 
     def _check_arrival(self, move: Move, error: IntArray, rate_cpp: FloatArray) -> None:
         tol = self._cfg.servo.goal_tol_counts if move.final else self._cfg.servo.via_tol_counts
@@ -432,52 +516,57 @@ class Supervisor:
         if move.purpose is Purpose.PATH:
             self.stats.via_points += 1
             self._emit(ViaPoint(move.path_id, move.number, move.flags, self.q_deg, t))
-            self._trail.append(move.target_counts)
+            self.trail.passed(move.target_counts)
         elif move.purpose is Purpose.RETRACE:
-            del self._trail[move.number + 1 :]  # back at trail[number] (-1: at park)
-        self._move = None
-        if self._finish_then_hold:
-            self._finish_then_hold = False
-            self._hold_at(move.target_counts, "planner lost: move finished, holding")
+            self.trail.returned_to(move.number)  # back at trail[number] (-1: at park)
+        if self.mode is M.FINISHING:
+            self._hold(move.target_counts, M.HOLDING, "planner lost: move finished, holding")
             return
-        if (
-            self._env_hold
-            and self._in_area
-            and move.purpose in (Purpose.PATH, Purpose.RETRACE, Purpose.IDLE)
-        ):
-            self._hold_at(
-                move.target_counts, "environment changed: move finished inside the area, holding"
+        if self.mode is M.KEEPING_OUT and self.area.inside and move.purpose is not Purpose.PARK:
+            self._hold(
+                move.target_counts,
+                M.HOLDING,
+                "environment changed: move finished inside the area, holding",
             )
             return
         if move.purpose is Purpose.PATH and move.final:
-            self._plan_retrace()
-        self._next_move()
+            self._plan.extend(self.trail.retrace())
+            if self._cfg.idle.enabled:
+                self.path_id = 0
+        self._begin_next(move.target_counts, f"move {move.number} ({move.purpose.value}) done")
 
-    def _next_move(self) -> None:
+    def _begin_next(self, start: IntArray, why: str) -> None:
+        """Make the next planned move from `start` (the previous target, or where the arm
+        is); with nothing planned, the idle task, else hold (parked, if at park)."""
+        if not self._plan and self.mode is not M.SHUTTING_DOWN:
+            if not (self.mode is M.KEEPING_OUT and self.area.inside):
+                idle = self.trail.idle_move(self.counts)
+                if idle is not None:
+                    self._plan.append(idle)
+                elif self._cfg.idle.enabled and self.mode is not M.HOLDING:
+                    log.warning("no clear way into the idle task from %s: holding", self.q_deg)
         if not self._plan:
-            self._plan_idle()
-        if not self._plan:
-            self.mode = (
-                ArmMode.PARKED
-                if np.all(
-                    np.abs(self.counts - to_counts(PARK_DEG)) <= self._cfg.servo.via_tol_counts
-                )
-                else ArmMode.HOLDING
-            )
-            self._hold_counts = self.counts.copy()
+            tol = self._cfg.servo.via_tol_counts
+            at_park = bool(np.all(np.abs(self.counts - to_counts(PARK_DEG)) <= tol))
+            self._hold(self.counts, M.PARKED if at_park else M.HOLDING, why)
             return
         move = self._plan.popleft()
+        if self.mode is M.KEEPING_OUT:
+            mode = M.KEEPING_OUT
+        elif self.mode is M.SHUTTING_DOWN:
+            mode = M.SHUTTING_DOWN
+        else:
+            mode = _MODE_OF[move.purpose]
+        self._start_move(move, start, mode)
+
+    def _start_move(self, move: Move, start: IntArray, mode: ArmMode) -> None:
+        self._go(mode, f"{move.purpose.value} move {move.number} to {move.target_deg}")
         self._move = move
-        self._hold_counts = None
         delta = move.target_counts - self.counts
         self._direction = np.where(delta >= 0, 1.0, -1.0)
         self._select_tables(move)
-        self.mode = {
-            Purpose.PARK: ArmMode.CALIBRATING,
-            Purpose.PATH: ArmMode.FOLLOWING,
-            Purpose.RETRACE: ArmMode.IDLE,
-            Purpose.IDLE: ArmMode.IDLE,
-        }[move.purpose]
+        beyond = self._plan[0].target_counts if self._plan and not move.final else None
+        self.guard.command(start, move.target_counts, beyond)
         self._emit(NewDemand(move.path_id, move.number, move.flags, move.target_deg, self._now()))
 
     def _select_tables(self, move: Move) -> None:
@@ -500,84 +589,20 @@ class Supervisor:
         same: BoolArray = (np.abs(now) > tol) & (np.abs(nxt) > tol) & (np.sign(now) == np.sign(nxt))
         return same
 
-    def _in_idle_range(self, counts: IntArray) -> bool:
-        """Inside the idle task's waist range by `_IDLE_ENTRY_MARGIN_DEG` (so the arm, which
-        passes a retrace point within the via tolerance, is still inside when it gets there)."""
-        waist, margin = self._cfg.idle.waist_deg, _IDLE_ENTRY_MARGIN_DEG
-        return bool(waist[0] + margin <= counts[0] / CPD[0] <= waist[1] - margin)
-
-    def _straight_is_safe(self, target: IntArray) -> bool:
-        """Whether the straight joint-space move from here to `target` keeps out of the
-        camera's area (where obstacles are) outside the idle task's waist range (free of
-        obstacles by design, §6.5)."""
-        along = self.counts + np.linspace(0.0, 1.0, 33)[:, np.newaxis] * (target - self.counts)
-        q = along / CPD
-        waist = self._cfg.idle.waist_deg
-        risky = self._work_area(q) & ((q[:, 0] < waist[0]) | (q[:, 0] > waist[1]))
-        return not bool(np.any(risky))
-
-    def _plan_retrace(self) -> None:
-        """After the goal: back along the trail (clear when planned) to the idle range.
-
-        Loops are cut: where the trail came back to a configuration it had passed before
-        (a repetition returning to its via point), the way back goes on from the earlier
-        visit.  A retrace move's number is the trail index it returns to, so a locus that
-        comes during the retrace continues the trail from where the arm got back to.
-        """
-        if not self._cfg.idle.enabled:
-            self._trail = []  # no way back is needed: the arm holds at the goal
-            return
-        trail = np.array(self._trail, dtype=np.int64).reshape(-1, 3)
-        tol = self._cfg.servo.via_tol_counts
-        j = len(trail) - 1  # the goal: the arm is there
-        while j > 0:
-            same = np.flatnonzero(np.all(np.abs(trail[:j] - trail[j]) <= tol, axis=1))
-            if same.size:
-                j = int(same[0])  # the same configuration, visited earlier: no move
-            if j == 0 or self._in_idle_range(trail[j]):
-                break
-            j -= 1
-            self._plan.append(Move(trail[j], MoveFlags.VITAL, 1.0, j, 0, False, Purpose.RETRACE))
-        if j == 0 and self._trail_from_park and not self._in_idle_range(trail[0]):
-            # back where the locus found it on its straight way to park: finish that move
-            park = to_counts(PARK_DEG)
-            self._plan.append(Move(park, MoveFlags.VITAL, 0.5, -1, 0, False, Purpose.RETRACE))
-        self.path_id = 0
-
-    def _plan_idle(self) -> None:
-        idle = self._cfg.idle
-        if not idle.enabled or self._shutting_down or self._env_hold and self._in_area:
-            return
-        waist = idle.waist_deg[1] if self._idle_side < 0 else idle.waist_deg[0]
-        target = to_counts((waist, *idle.pose_deg))
-        if not self._straight_is_safe(target):
-            if self.mode is not ArmMode.HOLDING:
-                log.warning("no clear way into the idle task from %s: holding", self.q_deg)
-            return
-        self._idle_side = -self._idle_side
-        self._idle_number += 1
-        self._trail = []
-        self._plan.append(
-            Move(target, MoveFlags.VITAL, 1.0, self._idle_number, 0, False, Purpose.IDLE)
-        )
-
-    def _hold_here(self, why: str) -> None:
-        self._hold_at(self.counts, why)
-
-    def _hold_at(self, counts: IntArray, why: str) -> None:
-        log.info("holding at %s: %s", _q(counts / CPD), why)
-        self._hold_counts = counts.copy()
-        self._move = None
+    def _hold(self, counts: IntArray, mode: ArmMode, why: str) -> None:
+        """Servo on `counts` from now on (`mode` HOLDING or PARKED)."""
+        log.info("holding at %s: %s", to_q(counts / CPD), why)
+        self._go(mode, why)
+        self._move = hold_at(counts, self.path_id)
         self._plan.clear()
-        self.mode = ArmMode.HOLDING
+        self.guard.command(counts, counts)
 
     def _stop(self, why: str) -> None:
         log.warning("arm stopped: %s", why)
-        self._stopped = True
+        self._go(M.STOPPED, why)
         self._move = None
         self._plan.clear()
-        self._hold_counts = None
-        self.mode = ArmMode.STOPPED
+        self.guard.release()
         self.servo.reset()
         self.detector.reset()
         self.dacs = ZERO_DACS
@@ -593,11 +618,7 @@ class Supervisor:
 
     def send_state(self) -> None:
         """Emit one STATE (telemetry, and at once on accepting a locus)."""
-        target = (
-            self._move.target_deg
-            if self._move is not None
-            else (_q(self._hold_counts / CPD) if self._hold_counts is not None else self.q_deg)
-        )
+        target = self._move.target_deg if self._move is not None else self.q_deg
         self._emit(
             State(
                 t=self._now(),
