@@ -101,6 +101,8 @@ class ServoConfig:
         g64_timeout_s: deadline of one remote register-map cycle, not retried: a late reply
             costs a cycle (three in a row stop the arm) instead of leaving the last drive on
             the DACs for the transport's usual, longer timeouts.
+        coordinated: keep every move on its straight joint-space segment (coordination.py);
+            off: each joint runs to its target on its own, as in 1990.
         joints: base, shoulder, elbow.
     """
 
@@ -109,6 +111,7 @@ class ServoConfig:
     goal_tol_counts: int = 4
     settle_cpp: float = 1.0
     g64_timeout_s: float = 0.05
+    coordinated: bool = True
     joints: tuple[JointConfig, JointConfig, JointConfig] = (
         JointConfig(),
         JointConfig(kd=0.1),  # more damping: gravity and the spring pull the shoulder
@@ -189,9 +192,10 @@ class SafetyConfig:
             DACs; 0 = zero the DACs at once.
         encoder_margin_deg: a reading this far outside a joint's limits is a fault, not a
             position (the end stops sit 2° beyond them).
-        following_margin_mm: the part of the robot model's 10 mm safety skin the following-error
-            guard lets a joint use outside its commanded move (the rest is for stopping);
-            converted to degrees by `safety.per_joint_skin_deg`.
+        following_margin_mm: how much of the robot model's 10 mm safety skin the arm may use
+            off its commanded straight segment before the following-error guard stops it
+            (`safety.displacement_bound_mm` of the deviation in degrees; in any pose at
+            least 1.02° for 10 mm, `safety.skin_deg`).
         area_min_interval_s: ROBOT-ENTERING / ROBOT-LEAVING never closer together than this.
     """
 
@@ -202,7 +206,7 @@ class SafetyConfig:
     watch_planner: bool = True
     park_on_shutdown_s: float = 6.0
     encoder_margin_deg: float = 5.0
-    following_margin_mm: float = 7.0
+    following_margin_mm: float = SKIN_MM
     area_min_interval_s: float = 0.2
 
     def __post_init__(self) -> None:

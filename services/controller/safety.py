@@ -19,12 +19,22 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import COUNTS_PER_DEG, FOREARM_MM, JOINT_NAMES, LOWER_DEG, REACH_MM, UPPER_DEG
+from cell.robot import (
+    COUNTS_PER_DEG,
+    FOREARM_MM,
+    JOINT_NAMES,
+    LOWER_DEG,
+    REACH_MM,
+    UPPER_ARM_MM,
+    UPPER_DEG,
+)
 from services.controller.config import SafetyConfig
 
 log = logging.getLogger(__name__)
 
 IntArray = npt.NDArray[np.int64]
+FloatArray = npt.NDArray[np.float64]
+_CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 
 
 class CollisionDetector:
@@ -78,19 +88,45 @@ class CollisionDetector:
         return None
 
 
-def per_joint_skin_deg(margin_mm: float) -> float:
-    """How far (degrees, in every joint at once) the arm may be off a checked configuration
-    before its surface can leave the robot model's `margin_mm` safety skin.
+def displacement_bound_mm(q_deg: FloatArray, delta_deg: FloatArray) -> float:
+    """An upper bound on how far any point of the links moves when the joints turn by
+    `delta_deg` into the configuration `q_deg` (mm).
 
-    A joint turning by δ moves a point at distance r from its axis by at most r·δ (the
-    chord is shorter than the arc), so turning all three by at most δ each moves any point of
-    the links by at most (R1 + R2 + R3)·δ, with R the largest distance of a link point from
-    each axis: the base and shoulder axes meet at the origin, so R1 = R2 = L1 + L2 = 380 mm
-    (the fore-tip, stretched out); the elbow moves the forearm only, R3 = L2 = 160 mm.  The
-    capsule axes are straight between the origin, the elbow and the fore-tip, so their points
-    move no more than their ends.  Hence δ = margin / 920 mm per radian: 0.62° for 10 mm.
+    Turn the elbow first, then the shoulder, then the base.  A joint turning by δ moves a
+    point at distance r from its axis by at most r·|δ| (a chord is shorter than its arc), and
+    the three moves add up (triangle inequality), so the bound is R1|δ1| + R2|δ2| + R3|δ3|
+    with Ri the largest distance of a link point from axis i while it turns: R3 = L2 (the
+    elbow moves the forearm only); R2 = max(L1, |fore-tip|), the fore-tip's distance from the
+    origin depending on θ3 alone (the shoulder turns with the elbow already at q3); R1 = the
+    largest horizontal reach of the elbow or the fore-tip, which depends on θ2, θ3 only (the
+    base turns last).  The capsules' axes run straight between the origin, the elbow and the
+    fore-tip, so no point of them is further from an axis than those.
+
+    Args:
+        q_deg: the configuration the joints turn into. Shape (3,).
+        delta_deg: how far each joint turns. Shape (3,).
     """
-    lever_mm = 2.0 * REACH_MM + FOREARM_MM
+    t2, t3 = math.radians(float(q_deg[1])), math.radians(float(q_deg[2]))
+    fore = t2 + t3 - math.pi
+    elbow_r = UPPER_ARM_MM * abs(math.cos(t2))
+    tip_r = abs(UPPER_ARM_MM * math.cos(t2) + FOREARM_MM * math.cos(fore))
+    tip_dist = math.sqrt(
+        UPPER_ARM_MM**2 + FOREARM_MM**2 - 2.0 * UPPER_ARM_MM * FOREARM_MM * math.cos(t3)
+    )
+    levers = (max(elbow_r, tip_r), max(UPPER_ARM_MM, tip_dist), FOREARM_MM)
+    return sum(r * math.radians(abs(float(d))) for r, d in zip(levers, delta_deg, strict=True))
+
+
+def skin_deg(margin_mm: float) -> float:
+    """The pose-independent form of `displacement_bound_mm`: how far (degrees, the Euclidean
+    norm over the three joints) the arm may be from a checked configuration, in any pose,
+    before its surface can leave the robot model's `margin_mm` skin.
+
+    At worst R1 = R2 = L1 + L2 = 380 mm (stretched out) and R3 = L2 = 160 mm, and
+    R1|δ1| + R2|δ2| + R3|δ3| ≤ ‖R‖·‖δ‖ (Cauchy–Schwarz) with ‖R‖ = 560.9 mm per radian,
+    9.79 mm per degree: the 10 mm skin of §3.6 allows 1.02°.
+    """
+    lever_mm = math.sqrt(2.0 * REACH_MM**2 + FOREARM_MM**2)
     return math.degrees(margin_mm / lever_mm)
 
 
@@ -106,67 +142,100 @@ class EncoderPlausibility:
     def __init__(self, margin_deg: float) -> None:
         self._lo = np.asarray(LOWER_DEG) - margin_deg
         self._hi = np.asarray(UPPER_DEG) + margin_deg
-        self.faults = 0
 
     def implausible(self, counts: IntArray) -> str | None:
         """Why the reading cannot be the arm's configuration, or None."""
-        q = counts / np.asarray(COUNTS_PER_DEG, dtype=np.float64)
+        q = counts / _CPD
         bad = np.flatnonzero((q < self._lo) | (q > self._hi))
         if not bad.size:
             return None
-        self.faults += 1
         return ", ".join(
             f"{JOINT_NAMES[j]} reads {q[j]:.1f}° (plausible {self._lo[j]:.0f}..{self._hi[j]:.0f}°)"
             for j in bad
         )
 
 
-class FollowingGuard:
-    """Stops the arm when a joint leaves the corridor of its commanded move.
+def nearest_on_segment(q_deg: FloatArray, a_deg: FloatArray, b_deg: FloatArray) -> FloatArray:
+    """The point of the joint-space segment a → b nearest to `q_deg` (Euclidean, degrees)."""
+    d = b_deg - a_deg
+    length2 = float(d @ d)
+    t = 0.0 if length2 == 0.0 else min(1.0, max(0.0, float((q_deg - a_deg) @ d) / length2))
+    nearest: FloatArray = a_deg + t * d
+    return nearest
 
-    The joint servo drives each joint on its own (fig 3.17), from where the previous move
-    ended (its target) towards the current target, so a joint that keeps to its command lies
-    between the two — give or take the via tolerance, within which a move counts as passed,
-    and a pass-through joint's creep on towards the next target.  A joint outside that
-    corridor by more than `per_joint_skin_deg` (of the part of the skin the guard may use) is
-    being pushed, has lost its drive, or is running away; the arm is stopped while it is still
-    inside the safety skin around the configurations the move commanded.
+
+class FollowingGuard:
+    """Stops the arm when it leaves the straight segment it was commanded along.
+
+    The segment runs from where the move set out (the previous move's target, or where the
+    arm was when a locus came) to the move's target; the moves are coordinated to keep to it
+    (coordination.py).  The arm is also allowed the previous segment, which it is still
+    leaving when the next move begins (a via point counts as passed within the via
+    tolerance, and a new locus finds the arm moving along the old one).  The deviation is
+    the joint-space difference δ (degrees) from the nearest point of those segments; the arm
+    is held (supervisor) when that could have moved a point of its links more than
+    `margin_mm` (`displacement_bound_mm(q, δ)`; at worst 1.02° for the 10 mm skin,
+    `skin_deg`): it is being pushed, is jammed while the others go on, has lost its drive or
+    runs away, and its surface is still inside the safety skin of a configuration that was
+    checked.
+
+    It guards the moves of a locus, whose segments the planner and the controller's own check
+    (locus_check.py) proved free.  Not the controller's own moves — parking, the idle swing,
+    the retrace, holds — which run where the cell is free by design: measured in real time
+    against the remote sim, the shoulder rises up to 2.6° under the balance spring when the
+    servo takes over an arm that moved at zero drive (start-up, after a stop), which no
+    segment guard could tell from a push.
+
+    A reading off course counts only when it lasts `persist_s` of controller time, and a
+    cycle that came late (over 1.5 periods after the last) restarts that count, as §7.4's
+    collision rule discards a reading after too long an interval: late cycles leave the arm
+    on a stale drive, and off its path for reasons of the link, not of the arm (measured
+    against the remote sim at load 12 on two cores: 15–50 mm off on the first move, with most
+    cycles late).  A jammed or pushed joint stays off while the servo keeps its rate.
 
     Args:
-        allowance_deg: the allowed excursion per joint, degrees.
-        via_tol_counts: a move counts as passed this far short of its target.
+        margin_mm: how much of the robot model's safety skin the deviation may use.
+        persist_s: how long the arm must stay off course before the guard trips.
     """
 
-    def __init__(self, allowance_deg: float, via_tol_counts: int) -> None:
-        self.allowance_counts = allowance_deg * np.asarray(COUNTS_PER_DEG, dtype=np.float64)
-        self._slack = self.allowance_counts + via_tol_counts
-        self._lo: npt.NDArray[np.float64] | None = None
-        self._hi: npt.NDArray[np.float64] | None = None
-        self.trips = 0
+    def __init__(self, margin_mm: float, persist_s: float) -> None:
+        self.margin_mm = margin_mm
+        self._persist_s = persist_s
+        self._off_since_s: float | None = None
+        self.allowance_deg = skin_deg(margin_mm)
+        """The least deviation (Euclidean, degrees) that can trip the guard, in any pose."""
+        self._segments: list[tuple[FloatArray, FloatArray]] = []
 
-    def command(self, start: IntArray, target: IntArray, beyond: IntArray | None = None) -> None:
-        """A new move from `start` (the previous target) to `target`; `beyond`: the next
-        target, for joints that pass through this one towards it."""
-        ends = [start, target] if beyond is None else [start, target, beyond]
-        pts = np.asarray(ends, dtype=np.float64)
-        self._lo = pts.min(axis=0) - self._slack
-        self._hi = pts.max(axis=0) + self._slack
+    def command(self, start: IntArray, target: IntArray) -> None:
+        """A new move (or hold) from `start` to `target` (calibrated counts)."""
+        segment = (start / _CPD, target / _CPD)
+        self._segments = [*self._segments[-1:], segment]
 
     def release(self) -> None:
-        """No move commanded (holding, stopped): nothing to guard."""
-        self._lo = self._hi = None
+        """No move commanded (stopped, faulted): nothing to guard."""
+        self._segments = []
 
-    def off_course(self, counts: IntArray) -> str | None:
-        """Why the arm has left its corridor, or None."""
-        if self._lo is None or self._hi is None:
+    def off_course(self, t_s: float, counts: IntArray, on_time: bool) -> str | None:
+        """Why the arm has left its segments (for `persist_s` up to controller time `t_s`),
+        or None; `on_time`: this cycle came at its period."""
+        if not self._segments or not on_time:
+            self._off_since_s = None
             return None
-        below, above = self._lo - counts, counts - self._hi
-        out = np.maximum(below, above)
-        bad = np.flatnonzero(out > 0)
-        if not bad.size:
+        q = counts / _CPD
+        nearest = [nearest_on_segment(q, a, b) for a, b in self._segments]
+        moved_mm = min(displacement_bound_mm(q, q - p) for p in nearest)
+        if moved_mm <= self.margin_mm:
+            self._off_since_s = None
             return None
-        self.trips += 1
-        cpd = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
-        return ", ".join(
-            f"{JOINT_NAMES[j]} {out[j] / cpd[j]:.2f}° outside its commanded move" for j in bad
+        if self._off_since_s is None:
+            self._off_since_s = t_s
+        if t_s - self._off_since_s < self._persist_s - 1e-9:
+            return None
+        a, b = self._segments[-1]
+        off = min(float(np.linalg.norm(q - p)) for p in nearest)
+        self._off_since_s = None
+        return (
+            f"{off:.2f}° ({moved_mm:.1f} mm) off the segment {np.round(a, 1).tolist()} -> "
+            f"{np.round(b, 1).tolist()} at {np.round(q, 2).tolist()} "
+            f"(allowed {self.margin_mm:g} mm)"
         )

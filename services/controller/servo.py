@@ -44,6 +44,18 @@ def drive_to_dacs(drive: FloatArray, dac_sign: FloatArray) -> tuple[int, int, in
     return (int(raw[0]), int(raw[1]), int(raw[2]))
 
 
+def measured_rate_cpp(
+    counts: IntArray, last_counts: IntArray | None, dt_s: float, period_s: float
+) -> FloatArray:
+    """Change of position per nominal period between two readings `dt_s` apart (the interval
+    clamped to 0.5–2 periods, like §7.4's `TempTime`); zeros without a previous reading."""
+    if last_counts is None:
+        return np.zeros(3)
+    scale = period_s / min(max(dt_s, 0.5 * period_s), 2.0 * period_s)
+    rate: FloatArray = (counts - last_counts).astype(np.float64) * scale
+    return rate
+
+
 class CycleClock:
     """Fixed-rate cycle deadlines, throttled on the event loop or in simulated time.
 
@@ -181,11 +193,7 @@ class JointServo:
 
     def rate_cpp(self, counts: IntArray, dt_s: float) -> FloatArray:
         """Change of position per nominal period, from the last reading; zeros on the first."""
-        if self._last_counts is None:
-            return np.zeros(3)
-        scale = self._period_s / min(max(dt_s, 0.5 * self._period_s), 2.0 * self._period_s)
-        rate: FloatArray = (counts - self._last_counts).astype(np.float64) * scale
-        return rate
+        return measured_rate_cpp(counts, self._last_counts, dt_s, self._period_s)
 
     def step(
         self,

@@ -42,6 +42,7 @@ from protocol.transfer import Locus
 from services.controller.area import AreaWatch
 from services.controller.calibration import CalibrationError, Calibrator, Switches
 from services.controller.config import ControllerConfig
+from services.controller.coordination import SegmentTracker
 from services.controller.locus_check import LocusCheck
 from services.controller.luts import Selection, StrategicLevel, TableKind
 from services.controller.moves import CPD, Move, Purpose, hold_at, to_counts, to_q
@@ -49,9 +50,8 @@ from services.controller.safety import (
     CollisionDetector,
     EncoderPlausibility,
     FollowingGuard,
-    per_joint_skin_deg,
 )
-from services.controller.servo import ZERO_DACS, JointServo
+from services.controller.servo import ZERO_DACS, JointServo, measured_rate_cpp
 from services.controller.trail import Trail
 
 log = logging.getLogger(__name__)
@@ -174,12 +174,19 @@ class Supervisor:
             servo.period_s,
             cfg.safety.area_min_interval_s,
         )
+        safety = cfg.safety
+        self.guard = FollowingGuard(
+            safety.following_margin_mm, safety.readings * safety.reading_period_s
+        )
+        # brake first when the motion across a new move would use half the guard's allowance;
+        # the leader waits for a follower that falls behind by 0.3 to 0.6 of it
+        half = 0.5 * self.guard.allowance_deg * float(CPD.min())
+        self.tracker = SegmentTracker(self._laws, half, 1.2 * half) if servo.coordinated else None
+        self._rate = np.zeros(3)
+        self._last_counts: IntArray | None = None
         self.trail = Trail(cfg.idle, servo.via_tol_counts, work_area)
         self.world = LocusCheck()
         self.plausibility = EncoderPlausibility(cfg.safety.encoder_margin_deg)
-        self.guard = FollowingGuard(
-            per_joint_skin_deg(cfg.safety.following_margin_mm), servo.via_tol_counts
-        )
         self.stats = SupervisorStats()
         self.state_every = max(1, round(servo.rate_hz / cfg.telemetry.state_rate_hz))
         self._cycles = 0
@@ -430,6 +437,10 @@ class Supervisor:
             self.dacs = self._calibrate(counts, dt_s, switches)
         else:
             self.counts = counts + self._offsets
+            self._rate = measured_rate_cpp(
+                self.counts, self._last_counts, dt_s, self._cfg.servo.period_s
+            )
+            self._last_counts = self.counts
             why = None if self.mode is M.FAULT else self.plausibility.implausible(self.counts)
             if why is not None:
                 self.stats.encoder_faults += 1
@@ -469,7 +480,7 @@ class Supervisor:
     def _drive(self, counts: IntArray, dt_s: float) -> tuple[int, int, int]:
         move = self._move
         assert move is not None, f"no move in mode {self.mode.value}"
-        rate = self.servo.rate_cpp(counts, dt_s)
+        rate = self._rate
         now_in, ahead_in = self.area.predict(counts, rate)
         if self.mode is M.KEEPING_OUT and not now_in and ahead_in:
             self.stats.env_holds += 1
@@ -483,18 +494,25 @@ class Supervisor:
             stack, direction = self.strategic.optimum, np.ones(3)
         else:
             stack, direction = self._selection.stack, self._direction
-        out = self.servo.step(counts, move.target_counts, direction, stack, dt_s, move.speed)
+        aim = move.target_counts
+        if not holding and self.tracker is not None:
+            aim = self.tracker.targets(counts, rate)
+            if self.tracker.rebased is not None:  # braked: the move sets out from here
+                if move.purpose is Purpose.PATH:
+                    self.guard.command(self.tracker.rebased, move.target_counts)
+                self.tracker.rebased = None
+        out = self.servo.step(counts, aim, direction, stack, dt_s, move.speed)
         joint = self.detector.update(self._now(), counts, out.error_counts)
         if joint is not None:
             self._collision(joint, out.error_counts)
             return ZERO_DACS
-        off = self.guard.off_course(counts)
+        on_time = dt_s <= 1.5 * self._cfg.servo.period_s
+        off = self.guard.off_course(self._now(), counts, on_time)
         if off is not None:
-            self.stats.following_errors += 1
-            self._stop(f"following error: {off}")
-            return ZERO_DACS
+            self._following_error(off, out.error_counts)
+            return self._drive(counts, dt_s)  # this cycle already holds
         if not holding:
-            self._check_arrival(move, out.error_counts, rate)
+            self._check_arrival(move, move.target_counts - counts, rate)
         return out.dacs
 
     def _check_arrival(self, move: Move, error: IntArray, rate_cpp: FloatArray) -> None:
@@ -565,8 +583,17 @@ class Supervisor:
         delta = move.target_counts - self.counts
         self._direction = np.where(delta >= 0, 1.0, -1.0)
         self._select_tables(move)
-        beyond = self._plan[0].target_counts if self._plan and not move.final else None
-        self.guard.command(start, move.target_counts, beyond)
+        if self.tracker is not None:
+            tables = self._selection.stack.tables
+            laws = (tables[0].params, tables[1].params, tables[2].params)
+            self.tracker.begin(start, move.target_counts, laws, self.counts, self._rate)
+        braking = self.tracker is not None and self.tracker.braking_to is not None
+        if move.purpose is not Purpose.PATH or braking:
+            # the controller's own moves (see FollowingGuard), or the arm is first brought to
+            # rest: the guard takes the move up where it sets out
+            self.guard.release()
+        else:
+            self.guard.command(start, move.target_counts)
         self._emit(NewDemand(move.path_id, move.number, move.flags, move.target_deg, self._now()))
 
     def _select_tables(self, move: Move) -> None:
@@ -595,7 +622,7 @@ class Supervisor:
         self._go(mode, why)
         self._move = hold_at(counts, self.path_id)
         self._plan.clear()
-        self.guard.command(counts, counts)
+        self.guard.release()
 
     def _stop(self, why: str) -> None:
         log.warning("arm stopped: %s", why)
@@ -606,6 +633,23 @@ class Supervisor:
         self.servo.reset()
         self.detector.reset()
         self.dacs = ZERO_DACS
+        self.send_state()
+
+    def _following_error(self, why: str, error: IntArray) -> None:
+        """Off the commanded segment: a COLLISION report (the planner ends the task) and hold.
+
+        Hold, not zero drive: at zero drive the balance spring lifts the shoulder and gravity
+        drops the forearm, moving the arm further off.  Holding where it is leaves a jammed
+        joint without force; a joint being pushed resists, and the growing error with no
+        speed is then the §7.4b collision, which does zero the drive.
+        """
+        self.stats.following_errors += 1
+        joint = int(np.argmax(np.abs(error) / CPD))
+        reason = f"following error: {why}"
+        log.warning("arm held: %s", reason)
+        self._emit(Collision("controller", joint, self.q_deg, self._now(), reason))
+        self.detector.reset()
+        self._hold(self.counts, M.HOLDING, reason)
         self.send_state()
 
     def _collision(self, joint: int, error: IntArray) -> None:

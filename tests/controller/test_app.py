@@ -274,8 +274,15 @@ async def test_a_locus_taken_on_the_way_to_park_returns_by_finishing_that_move()
         await rig.until(lambda: bool(rig.q_trace) and rig.q_trace[-1][0] < 110.0)  # parking
         await rig.send_locus(locus(7, ((100.0, 40.0, 150.0), (150.0, 5.0, 100.0))))
         await rig.until(lambda: any(v.path_id == 7 and v.move == 1 for v in rig.received(ViaPoint)))
-        await rig.until(lambda: rig.modes[-1] == "idle-task" and rig.q_trace[-1][0] < 25.0)
+        n = len(rig.received(NewDemand))
+        await rig.until(lambda: any(_swing(d) for d in rig.received(NewDemand)[n:]))
         assert np.abs(np.array(rig.q_trace[-1])[1:] - (0.0, 180.0)).max() < 2.0
+
+
+def _swing(demand: object) -> bool:
+    """A NEW-DEMAND of the idle task's waist swing (path 0, the idle pose)."""
+    assert isinstance(demand, NewDemand)
+    return demand.path_id == 0 and demand.target_deg in ((-30.0, 0.0, 180.0), (30.0, 0.0, 180.0))
 
 
 async def test_no_straight_move_into_the_idle_task_across_the_camera_area() -> None:
