@@ -170,9 +170,12 @@ class SegmentTracker:
         # (a follower still short of the segment's start counts as behind it too)
         raw = (counts - self._start) / np.where(moving, d, 1.0)
         behind = (s - float(np.minimum(progress, raw)[moving].min())) * float(np.linalg.norm(d))
-        speed[lead] = self._full[lead] * float(np.clip(2.0 - 2.0 * behind / self._wait, 0, 1))
+        pace = float(np.clip(2.0 - 2.0 * behind / self._wait, 0.0, 1.0))
+        speed[lead] = self._full[lead] * pace
         sign = np.sign(d)
         aim = self._start + s * d + sign * lead_counts(self._params, speed)
+        if pace == 1.0:
+            aim[lead] = self._target[lead]  # nobody to wait for: straight to its destination
         # never past the destination (in the direction of the move)
         aim = np.where(sign * (aim - self._target) > 0, self._target, aim)
         return np.rint(aim).astype(np.int64)

@@ -202,6 +202,8 @@ class FollowingGuard:
         self.margin_mm = margin_mm
         self._persist_s = persist_s
         self._off_since_s: float | None = None
+        self.worst_joint = 0
+        """After a trip: the joint furthest off the segment."""
         self.allowance_deg = skin_deg(margin_mm)
         """The least deviation (Euclidean, degrees) that can trip the guard, in any pose."""
         self._segments: list[tuple[FloatArray, FloatArray]] = []
@@ -232,7 +234,9 @@ class FollowingGuard:
         if t_s - self._off_since_s < self._persist_s - 1e-9:
             return None
         a, b = self._segments[-1]
-        off = min(float(np.linalg.norm(q - p)) for p in nearest)
+        best = min(nearest, key=lambda p: float(np.linalg.norm(q - p)))
+        off = float(np.linalg.norm(q - best))
+        self.worst_joint = int(np.argmax(np.abs(q - best)))
         self._off_since_s = None
         return (
             f"{off:.2f}° ({moved_mm:.1f} mm) off the segment {np.round(a, 1).tolist()} -> "

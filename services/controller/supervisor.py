@@ -183,6 +183,8 @@ class Supervisor:
         half = 0.5 * self.guard.allowance_deg * float(CPD.min())
         self.tracker = SegmentTracker(self._laws, half, 1.2 * half) if servo.coordinated else None
         self._rate = np.zeros(3)
+        self._coordinated = False
+        self._move_adapted = False
         self._last_counts: IntArray | None = None
         self.trail = Trail(cfg.idle, servo.via_tol_counts, work_area)
         self.world = LocusCheck()
@@ -346,6 +348,10 @@ class Supervisor:
         move = self._move
         if move is not None and move.purpose is Purpose.PATH and move.number == msg.move:
             self._select_tables(move)
+            if self._adapted(move):  # from now on, as its tables say
+                self._move_adapted = True
+                self._coordinated = False
+                self.guard.release()
         return True
 
     def environment_changed(self) -> None:
@@ -485,8 +491,11 @@ class Supervisor:
         if self.mode is M.KEEPING_OUT and not now_in and ahead_in:
             self.stats.env_holds += 1
             self._hold(counts, M.HOLDING, "environment changed: next motion would enter the area")
-            move = self._move
-            assert move is not None
+        off = self.guard.off_course(self._now(), counts, dt_s <= 1.5 * self._cfg.servo.period_s)
+        if off is not None:
+            self._following_error(off)
+        move = self._move
+        assert move is not None
         holding = move.purpose is Purpose.HOLD
         # braking onto a hold point outside: only a real entry counts, not the prediction
         self.area.update(self._now(), counts, now_in if holding else ahead_in)
@@ -495,22 +504,18 @@ class Supervisor:
         else:
             stack, direction = self._selection.stack, self._direction
         aim = move.target_counts
-        if not holding and self.tracker is not None:
+        if not holding and self.tracker is not None and self._coordinated:
             aim = self.tracker.targets(counts, rate)
             if self.tracker.rebased is not None:  # braked: the move sets out from here
                 if move.purpose is Purpose.PATH:
                     self.guard.command(self.tracker.rebased, move.target_counts)
                 self.tracker.rebased = None
         out = self.servo.step(counts, aim, direction, stack, dt_s, move.speed)
+        # §7.4b: "a large error demand" is this cycle's (a joint coordination holds back has none)
         joint = self.detector.update(self._now(), counts, out.error_counts)
         if joint is not None:
             self._collision(joint, out.error_counts)
             return ZERO_DACS
-        on_time = dt_s <= 1.5 * self._cfg.servo.period_s
-        off = self.guard.off_course(self._now(), counts, on_time)
-        if off is not None:
-            self._following_error(off, out.error_counts)
-            return self._drive(counts, dt_s)  # this cycle already holds
         if not holding:
             self._check_arrival(move, move.target_counts - counts, rate)
         return out.dacs
@@ -583,18 +588,34 @@ class Supervisor:
         delta = move.target_counts - self.counts
         self._direction = np.where(delta >= 0, 1.0, -1.0)
         self._select_tables(move)
-        if self.tracker is not None:
+        # a §7.3 adapted move, or the one after it (the arm comes in running on, by design)
+        after_adapted = self._move_adapted
+        self._move_adapted = self._adapted(move)
+        self._coordinated = self.tracker is not None and not (self._move_adapted or after_adapted)
+        if self.tracker is not None and self._coordinated:
             tables = self._selection.stack.tables
             laws = (tables[0].params, tables[1].params, tables[2].params)
             self.tracker.begin(start, move.target_counts, laws, self.counts, self._rate)
         braking = self.tracker is not None and self.tracker.braking_to is not None
-        if move.purpose is not Purpose.PATH or braking:
-            # the controller's own moves (see FollowingGuard), or the arm is first brought to
-            # rest: the guard takes the move up where it sets out
+        if move.purpose is not Purpose.PATH or not self._coordinated or braking:
+            # the controller's own moves (see FollowingGuard), a §7.3 adapted one, or the arm
+            # is first brought to rest: the guard takes the move up where it sets out
             self.guard.release()
         else:
             self.guard.command(start, move.target_counts)
         self._emit(NewDemand(move.path_id, move.number, move.flags, move.target_deg, self._now()))
+
+    def _adapted(self, move: Move) -> bool:
+        """A locus move whose tables the §7.3 adaption changed (a CHANGE_LUT flag or a
+        LUT-CHANGE): its irrelevant stops run on past the point and its irregular stops turn
+        back short of it by design, so it — and the move after it, which the arm enters
+        running — is neither coordinated nor held to its segment."""
+        if move.purpose is not Purpose.PATH:
+            return False
+        changes = self.strategic.changes
+        return bool(move.flags & MoveFlags.CHANGE_LUT) or any(
+            (move.number, joint) in changes for joint in range(3)
+        )
 
     def _select_tables(self, move: Move) -> None:
         if move.purpose is Purpose.PATH:
@@ -621,6 +642,7 @@ class Supervisor:
         log.info("holding at %s: %s", to_q(counts / CPD), why)
         self._go(mode, why)
         self._move = hold_at(counts, self.path_id)
+        self._move_adapted = False
         self._plan.clear()
         self.guard.release()
 
@@ -628,6 +650,7 @@ class Supervisor:
         log.warning("arm stopped: %s", why)
         self._go(M.STOPPED, why)
         self._move = None
+        self._move_adapted = False
         self._plan.clear()
         self.guard.release()
         self.servo.reset()
@@ -635,7 +658,7 @@ class Supervisor:
         self.dacs = ZERO_DACS
         self.send_state()
 
-    def _following_error(self, why: str, error: IntArray) -> None:
+    def _following_error(self, why: str) -> None:
         """Off the commanded segment: a COLLISION report (the planner ends the task) and hold.
 
         Hold, not zero drive: at zero drive the balance spring lifts the shoulder and gravity
@@ -644,7 +667,7 @@ class Supervisor:
         speed is then the §7.4b collision, which does zero the drive.
         """
         self.stats.following_errors += 1
-        joint = int(np.argmax(np.abs(error) / CPD))
+        joint = self.guard.worst_joint
         reason = f"following error: {why}"
         log.warning("arm held: %s", reason)
         self._emit(Collision("controller", joint, self.q_deg, self._now(), reason))

@@ -146,6 +146,7 @@ def test_a_jammed_joint_leaving_its_segment_trips_the_guard_before_the_collision
     assert sup.mode is ArmMode.HOLDING and sup.stats.collisions == 0
     report = arm.of(Collision)
     assert len(report) == 1 and "following error" in report[0].reason  # type: ignore[attr-defined]
+    assert report[0].joint == 1  # type: ignore[attr-defined]
     q = np.array(arm.plant.q_deg)
     moved = np.abs(q - q_jam)
     assert moved[1] < 0.2 and moved[0] < 5.0  # caught within a few degrees of the base
