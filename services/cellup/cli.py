@@ -1,12 +1,18 @@
 """`workcell up`: the whole cell on this machine, with one live console.
 
     workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
-                [--cell NAME] [--port P] [--serial-links] [--g64-serial] [-v]
+                [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--g64-serial]
+                [--monitor [PORT]] [-v]
 
 An embedded router on a free loopback port, then the sim, vision, planner and
 controller as separate processes in client mode; the scenario's [[task]] entries go to
-the planner at their times.  Ctrl-C or SIGTERM (or the end of --duration) stops the
-controller first (it parks and zeroes its DACs), then the rest, then the router.
+the planner at their times.  A daemon that dies is restarted with back-off.  Ctrl-C or
+SIGTERM (or the end of --duration) stops the controller first (it parks and zeroes its
+DACs), then the rest, then the router.
+
+Exit status: 0 a clean run; 1 the cell did not come up; 2 bad input (no such scenario);
+3 the sim recorded a collision (its ground truth, SIM-EVENTs and its own contact file).
+--monitor also serves the live web page (`workcell monitor`) on http://127.0.0.1:PORT/.
 """
 
 from __future__ import annotations
@@ -20,9 +26,14 @@ from pathlib import Path
 
 from protocol.messages import Task
 from protocol.runtime import Shutdown, configure_logging, wait_for_signals
+from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions, default_scenario
+from services.monitor import DEFAULT_PORT as MONITOR_PORT
 
 log = logging.getLogger(__name__)
+
+EXIT_COLLISION = 3
+"""`workcell up`'s exit status when the sim recorded a collision."""
 
 
 def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
@@ -30,6 +41,14 @@ def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
     from sim.scenario import load_scenario  # the operator reads the scenario file, as the sim does
 
     return load_scenario(path).task_messages
+
+
+def tcp_port(text: str) -> int:
+    """An argparse type: a TCP port number, 0 (pick a free one) to 65535."""
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
+    return port
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,10 +70,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--plot", type=Path, default=None, help="joint angles and motor currents over time (PNG)"
     )
     parser.add_argument(
+        "--contacts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="keep the sim's own contact list here (JSON Lines; default: a temporary file)",
+    )
+    parser.add_argument(
         "--cell", default="rm501", help="the <cell> part of every key (default rm501)"
     )
     parser.add_argument(
-        "--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)"
+        "--port", type=tcp_port, default=0, help="router port on 127.0.0.1 (default: a free one)"
     )
     parser.add_argument(
         "--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)"
@@ -64,6 +90,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--no-calibrate", action="store_true", help="controller skips the limit-switch calibration"
+    )
+    parser.add_argument(
+        "--monitor",
+        type=tcp_port,
+        nargs="?",
+        const=MONITOR_PORT,
+        default=None,
+        metavar="PORT",
+        help=f"serve the live web page on 127.0.0.1:PORT (default PORT {MONITOR_PORT})",
     )
     parser.add_argument(
         "--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline"
@@ -89,8 +124,10 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         ready_timeout_s=args.ready_timeout,
         verbose=args.verbose,
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
+        contacts_file=args.contacts,
+        monitor_port=args.monitor,
     )
-    cell = Cell(options)
+    cell = Cell(options, Console(markers=args.verbose > 0))
     try:
         # Signals are watched from the very start, so a SIGTERM while the daemons are still
         # starting stops them too (the Cell's exit stops whatever it had started).
@@ -130,7 +167,16 @@ def main(argv: list[str]) -> int:
     configure_logging(args.verbose)
     status = 0
     try:
-        asyncio.run(run(args))
+        report = asyncio.run(run(args))
+        collisions = report["collisions"]
+        if collisions:
+            assert isinstance(collisions, list)
+            log.error(
+                "the sim recorded %d collision(s): %s",
+                len(collisions),
+                ", ".join(f"{c.get('obstacle')} at t={c.get('t_sim_s')}" for c in collisions),
+            )
+            status = EXIT_COLLISION
     except* FileNotFoundError as group:
         log.error("%s", group.exceptions[0])
         status = 2

@@ -14,10 +14,11 @@ import contextlib
 import logging
 import signal
 import socket
+import tempfile
 import time
 from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from contextlib import AsyncExitStack
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +31,7 @@ from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
 from protocol.runtime import add_bus_arguments, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
-from protocol.transport.framing import FrameDecoder, MessageFrame, parse_content
-from protocol.transport.serial import MAX_FRAME_BYTES
+from protocol.transport.serial import LineMonitor
 from services.cellup.commands import (
     DAEMONS,
     DEFAULT_SCENARIO,
@@ -44,11 +44,17 @@ from services.cellup.console import Console
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
 from services.cellup.supervisor import Supervisor, workcell_argv
+from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
 
+G64_BAUD = 230_400
+"""The G64 cable's line rate (the inter-daemon cables keep 115,200)."""
+
 STATE_KEY = "controller>planner:state"
 """The recorder's count of the controller's STATEs (see `Recorder.counts`)."""
+WORLD_KEY = "vision>planner:end-of-file"
+"""The recorder's count of vision's BLOCKED transfers to the planner (their ends)."""
 
 LINKS: tuple[tuple[str, str], ...] = (
     ("vision", "planner"),
@@ -80,6 +86,9 @@ class CellOptions:
         embedded_router: start `workcell router`; False = join the router already on `port`
             (a second cell on the same network).
         daemons: which daemons to run (default all four).
+        contacts_file: where the sim keeps its own contact list (emptied at the start);
+            None: a temporary file, gone with the cell.
+        monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
     """
 
     scenario: Path
@@ -92,6 +101,8 @@ class CellOptions:
     extra: dict[str, list[str]] = field(default_factory=dict)
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
+    contacts_file: Path | None = None
+    monitor_port: int | None = None
 
 
 def _free_port() -> int:
@@ -137,6 +148,7 @@ class Cell:
             connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
         )
         self.bus: Bus | None = None
+        self.contacts_file: Path | None = None
         self.sim_up_t = 0.0
         self._stack = AsyncExitStack()
         self._tg: asyncio.TaskGroup | None = None
@@ -169,17 +181,31 @@ class Cell:
             load_s = await asyncio.to_thread(warm_up)
             self.console.line("cell", f"C-space kernel ready in {load_s:.1f} s")
         # Unwound in reverse: daemons stop first (the console still watches the controller
-        # park), then the watchers, the operator's session, the cables, and the router last.
+        # park), then the sim's contact file is read, then the watchers, the operator's
+        # session, the cables, the router, and the temporary contact file last.
+        self.contacts_file = (
+            self.options.contacts_file
+            or Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="workcell-")))
+            / "contacts.jsonl"
+        )
+        await asyncio.to_thread(self.contacts_file.write_text, "")
         if self.options.embedded_router:
             self._stack.push_async_callback(self.supervisor.stop, "router")
-            await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+            await self.start_router()
         await wait_for_port(self.port, self.options.ready_timeout_s)
-        self.command = await self._wire()
+        self.command = replace(await self._wire(), contacts=str(self.contacts_file))
+        if self.options.monitor_port is not None:  # a listener: stops after the daemons
+            self._stack.push_async_callback(self.supervisor.stop, "monitor")
+            argv = ["monitor", "--port", str(self.options.monitor_port)]
+            await self.supervisor.start(
+                "monitor", workcell_argv(argv + bus_argv(self.command, "operator"))
+            )
         self.bus = await self._stack.enter_async_context(
             open_bus(operator_config(self.command), "operator")
         )
         self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
         self._stack.push_async_callback(self._cancel_tasks)
+        self._stack.push_async_callback(self.reconcile_contacts)
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
         for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
@@ -197,6 +223,11 @@ class Cell:
             await self.wait_until(
                 lambda: self.recorder.counts.get(STATE_KEY, 0) >= seen + 3,
                 self.options.ready_timeout_s,
+            )
+        if {"vision", "planner"} <= set(self.options.daemons):
+            # ... and a world model from vision, without which it refuses every task.
+            await self.wait_until(
+                lambda: self.recorder.counts.get(WORLD_KEY, 0) >= 1, self.options.ready_timeout_s
             )
         self.console.line("cell", f"all daemons up on {self.endpoint} (cell {self.options.cell!r})")
 
@@ -218,7 +249,10 @@ class Cell:
         g64 = None
         if self.options.g64_serial:
             cable = await self._stack.enter_async_context(PtyPair("g64"))
-            g64, self._bridge_url = cable.url("a"), cable.url("b")
+            # 230,400 baud: the servo cycle's 84 bytes take 3.6 ms of a 10 ms period
+            # (protocol/PROTOCOL.md, "G64 line rate")
+            g64 = cable.url("a", baud=G64_BAUD)
+            self._bridge_url = cable.url("b", baud=G64_BAUD)
             self.console.line(
                 "cell", f"cable controller G64 {cable.a_path} <-> bridge {cable.b_path}"
             )
@@ -241,6 +275,23 @@ class Cell:
     async def start_daemon(self, name: str) -> None:
         """Start (or restart) one daemon with its argv from the shared builder."""
         await self.supervisor.start(name, workcell_argv(daemon_argv(self.command, name)))
+
+    async def start_router(self) -> None:
+        """Start (or restart, after a test killed it) the embedded router on the cell's port."""
+        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+
+    async def reconcile_contacts(self) -> int:
+        """Add the contacts of the sim's own file that never arrived as SIM-EVENTs to the
+        report's collisions (the cell does this once its daemons have stopped); how many."""
+        if self.contacts_file is None:
+            return 0
+        records = await asyncio.to_thread(read_contacts, self.contacts_file)
+        added = self.recorder.reconcile(records)
+        if added:
+            self.console.line(
+                "cell", f"{added} contact(s) in the sim's contact file never came as SIM-EVENTs"
+            )
+        return added
 
     async def _stop_daemons(self) -> None:
         """The controller first, so it parks and zeroes its DACs while the sim still answers;
@@ -309,18 +360,16 @@ class Cell:
 
     def _tap(self, cable: str) -> Callable[[str, bytes], None]:
         """A line monitor for one cable: decode the frames going each way, as `_observe` does."""
-        decoders = {way: FrameDecoder(MAX_FRAME_BYTES) for way in ("a>b", "b>a")}
+        monitor = LineMonitor()
 
         def tap(way: str, data: bytes) -> None:
-            for content in decoders[way].feed(data):
+            for message in monitor.feed(way, data):
                 try:
-                    parsed = parse_content(content)
-                    if isinstance(parsed, MessageFrame):
-                        self._on_message(
-                            parsed.key, decode(parsed.payload, expected=parsed.key.code)
-                        )
+                    self._on_message(
+                        message.key, decode(message.payload, expected=message.key.code)
+                    )
                 except DecodeError as err:  # the daemons' own receivers count and drop it too
-                    log.debug("%s: undecodable frame on the line: %s", cable, err)
+                    log.debug("%s: undecodable message on the line: %s", cable, err)
 
         return tap
 
@@ -438,14 +487,24 @@ class Cell:
             verdict = "accepted" if result.ok else f"refused: {result.reason}"
             self.console.line("cell", f"task {task.task_id} {verdict} ({result.plan_ms:.1f} ms)")
 
-    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
-        """Signal one daemon's process group (the planner-kill test)."""
-        self.supervisor.signal(name, sig)
+    def kill(self, name: str, sig: int = signal.SIGKILL, *, restart: bool = True) -> None:
+        """Signal one daemon's process group (the kill tests).
+
+        Args:
+            restart: True: if it dies, the supervisor restarts it with back-off, as after a
+                crash; False: it stays down until `start_daemon` / `start_router`.
+        """
+        self.supervisor.signal(name, sig, restart=restart)
 
     def report(self) -> dict[str, Any]:
         """The recorder's report plus the processes' exit statuses."""
         data = self.recorder.report()
-        data["exits"] = {name: child.exits for name, child in self.supervisor.children.items()}
+        children = self.supervisor.children
+        data["exits"] = {name: child.exits for name, child in children.items()}
+        data["restarts"] = {
+            name: [asdict(r) for r in child.restarts] for name, child in children.items()
+        }
+        data["contact_file"] = str(self.contacts_file) if self.contacts_file else None
         data["endpoint"] = self.endpoint
         data["cell"] = self.options.cell
         data["scenario"] = str(self.options.scenario)

@@ -143,10 +143,10 @@ def test_a_jammed_joint_leaving_its_segment_trips_the_guard_before_the_collision
     q_jam = np.array(arm.plant.q_deg)
     arm.plant.jam(1)
     assert arm.run(1.0, until=lambda: sup.stats.following_errors == 1)
-    assert sup.mode is ArmMode.HOLDING and sup.stats.collisions == 0
-    report = arm.of(Collision)
-    assert len(report) == 1 and "following error" in report[0].reason  # type: ignore[attr-defined]
-    assert report[0].joint == 1  # type: ignore[attr-defined]
+    assert sup.mode.value == "holding" and sup.stats.collisions == 0
+    report = [m for m in arm.messages if isinstance(m, Collision)]
+    assert len(report) == 1 and "following error" in report[0].reason
+    assert report[0].joint == 1
     q = np.array(arm.plant.q_deg)
     moved = np.abs(q - q_jam)
     assert moved[1] < 0.2 and moved[0] < 5.0  # caught within a few degrees of the base
@@ -157,8 +157,8 @@ def test_a_jammed_joint_leaving_its_segment_trips_the_guard_before_the_collision
 def test_coordinated_moves_keep_to_their_segment() -> None:
     """Without coordination this move leaves its straight segment by 35°."""
     start, goal = np.array((0.0, 0.0, 180.0)), np.array((120.0, 60.0, 120.0))
-    arm = lockstep(tuple(start))  # type: ignore[arg-type]
-    assert arm.supervisor.accept_locus(locus(1, (tuple(goal),)))  # type: ignore[arg-type]
+    arm = lockstep((0.0, 0.0, 180.0))
+    assert arm.supervisor.accept_locus(locus(1, ((120.0, 60.0, 120.0),)))
     assert arm.run(5.0, until=lambda: bool(arm.of(ViaPoint)))
     q = np.array(arm.q_trace)
     d = goal - start
@@ -215,10 +215,12 @@ async def test_a_forged_planner_locus_through_the_can_after_visions_transfer_is_
         await rig.until(lambda: sup.stats.loci_refused_by_world == 1)
         await rig.sim_sleep(0.5)
         assert sup.mode is ArmMode.HOLDING
-        assert not any(d.path_id == 9 for d in rig.received(NewDemand))
+        assert not any(d.path_id == 9 for d in rig.received(NewDemand) if isinstance(d, NewDemand))
         assert clearance_mm(np.array(rig.q_trace), [CAN]).min() > 0.0
         await rig.send_locus(locus(10, ABOVE_CAN))
-        await rig.until(lambda: any(v.path_id == 10 for v in rig.received(ViaPoint)))
+        await rig.until(
+            lambda: any(isinstance(v, ViaPoint) and v.path_id == 10 for v in rig.received(ViaPoint))
+        )
         # an empty transfer from vision is "all clear": the same locus is taken then
         await rig.vision.send_transfer("planner", CONTENT_BLOCKED, b"")
         await rig.until(lambda: sup.world.world_version == 2)
@@ -319,7 +321,7 @@ def test_stop_while_calibrating_is_a_fault() -> None:
     assert sup.mode is ArmMode.CALIBRATING
     assert sup.cycle(np.zeros(3, dtype=np.int64), 0.01, (False, False, False)) != ZERO
     sup.stop("G64 link failing")
-    assert sup.mode is ArmMode.FAULT
+    assert sup.mode.value == "fault"
     assert not sup.accept_locus(locus(1, ((10.0, 0.0, 180.0),)))
 
 
@@ -333,4 +335,4 @@ def test_environment_changed_keeps_out_then_a_locus_lifts_it() -> None:
     assert arm.run(3.0, until=lambda: sup.mode is ArmMode.HOLDING)
     assert sup.stats.env_holds == 1
     assert sup.accept_locus(locus(2, ((90.0, 0.0, 180.0),)))
-    assert sup.mode is ArmMode.FOLLOWING
+    assert sup.mode.value == "following"
