@@ -3,7 +3,11 @@
 The schema is read from the dataclasses in `protocol.messages` (their type hints),
 so a new message needs no codec change.  Encoding coerces at the boundary (numpy
 scalars and arrays become plain ints, floats and arrays); decoding checks every
-field's type and rejects anything else with a `DecodeError` that names the field.
+field's type, then its meaning (the `protocol.bounds.Bound` each field declares:
+finite, in range, bounded length and depth), and rejects anything else with a
+`DecodeError` that names the field.  Encoding checks types only, so a sender's bad
+value is refused by the receivers (logged, counted) instead of raising in its send loop;
+`check(msg)` runs the decoder's meaning check on a message in hand.
 """
 
 from __future__ import annotations
@@ -19,12 +23,22 @@ from typing import Any
 import msgpack
 
 from protocol import messages
+from protocol.bounds import (
+    BOUND_KEY,
+    MAX_PAYLOAD_BYTES,
+    UNPACK_LIMITS,
+    Blob,
+    Bound,
+    Each,
+    Fixed,
+    Num,
+    Text,
+    Tree,
+)
 from protocol.codes import Code
 from protocol.errors import DecodeError
 from protocol.messages import SCHEMA_VERSION, Message, MoveFlags
 
-MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
-"""Largest message accepted: a 640×480 gray8 frame (300 KB) with room to spare."""
 
 Convert = Callable[[Any, str], Any]
 """(value, field path) → converted value; raises TypeError/ValueError with the path."""
@@ -142,25 +156,57 @@ def _converter(hint: Any) -> Convert:
     raise TypeError(f"no wire form for type {hint!r}")
 
 
+def _bound_fits(hint: Any, b: Bound | None) -> bool:
+    """Whether bound `b` has the shape of type hint `hint` (None: nothing to check)."""
+    if hint in (bool, MoveFlags):  # the type is the whole meaning (flags: a byte, by type)
+        return b is None
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        (inner,) = (a for a in args if a is not type(None))
+        return _bound_fits(inner, b)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return isinstance(b, Each) and _bound_fits(args[0], b.item)
+    if origin is tuple:
+        return (
+            isinstance(b, Fixed)
+            and len(b.items) == len(args)
+            and all(_bound_fits(a, i) for a, i in zip(args, b.items, strict=True))
+        )
+    kinds: dict[object, type[Bound]] = {int: Num, float: Num, str: Text, bytes: Blob}
+    if origin is dict:
+        return isinstance(b, Tree)
+    return hint in kinds and isinstance(b, kinds[hint])
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class _Schema:
     cls: type[Message]
     fields: dict[str, Convert]
+    bounds: dict[str, Bound]
     required: frozenset[str]
 
 
 def _schemas() -> dict[Code, _Schema]:
+    """Every message's converters and bounds; a field without a fitting bound is an error
+    here, at import, so no message can reach a daemon unchecked."""
     found: dict[Code, _Schema] = {}
     for obj in vars(messages).values():
         if isinstance(obj, type) and issubclass(obj, Message) and dataclasses.is_dataclass(obj):
             hints = typing.get_type_hints(obj, vars(messages))
             fields = {f.name: _converter(hints[f.name]) for f in dataclasses.fields(obj)}
+            bounds: dict[str, Bound] = {}
+            for f in dataclasses.fields(obj):
+                b = f.metadata.get(BOUND_KEY)
+                if not _bound_fits(hints[f.name], b):
+                    raise TypeError(f"{obj.__name__}.{f.name}: bound {b!r} does not fit its type")
+                if b is not None:
+                    bounds[f.name] = b
             required = frozenset(
                 f.name
                 for f in dataclasses.fields(obj)
                 if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
             )
-            found[obj.code] = _Schema(obj, fields, required)
+            found[obj.code] = _Schema(obj, fields, bounds, required)
     missing = set(Code) - set(found)
     if missing:
         raise RuntimeError(f"codes without a message class: {sorted(c.value for c in missing)}")
@@ -198,6 +244,38 @@ def encode(msg: Message) -> bytes:
     return payload
 
 
+def unpack(payload: bytes, what: str = "payload") -> Any:
+    """msgpack → plain values within `protocol.bounds.UNPACK_LIMITS` (no container or string
+    longer than any field may hold, no extension types, msgpack's own nesting limit);
+    DecodeError naming `what` otherwise."""
+    try:
+        return msgpack.unpackb(
+            payload, raw=False, strict_map_key=True, use_list=True, **UNPACK_LIMITS
+        )
+    except Exception as err:  # msgpack raises several unrelated types for bad input
+        raise DecodeError(f"{what} is not msgpack within limits: {err!r}") from None
+
+
+def _check_fields(schema: _Schema, values: dict[str, Any]) -> None:
+    """The meaning check: every present, non-nil field within its bound (ValueError)."""
+    for name, b in schema.bounds.items():
+        value = values.get(name)
+        if value is not None:
+            b.check(value, f"{schema.cls.code.value}.{name}")
+
+
+def check(msg: Message) -> None:
+    """Raise DecodeError if `msg` is outside its fields' bounds (what `decode` refuses).
+
+    For senders and tests that want to know before sending; `encode` does not call it.
+    """
+    schema = SCHEMAS[type(msg).code]
+    try:
+        _check_fields(schema, {n: getattr(msg, n) for n in schema.fields})
+    except (TypeError, ValueError) as err:
+        raise DecodeError(str(err)) from None
+
+
 def decode(payload: bytes, expected: Code | None = None) -> Message:
     """Decode and check one message.
 
@@ -207,14 +285,12 @@ def decode(payload: bytes, expected: Code | None = None) -> Message:
 
     Raises:
         DecodeError: bad msgpack, wrong version, unknown or unexpected code, missing,
-            unknown or mistyped field, or more than MAX_PAYLOAD_BYTES.
+            unknown or mistyped field, a field outside its bound (NaN, out of range,
+            too long, too deep), or more than MAX_PAYLOAD_BYTES.
     """
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-    try:
-        wire = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
-    except Exception as err:  # msgpack raises several unrelated types for bad input
-        raise DecodeError(f"not msgpack: {err}") from err
+    wire = unpack(payload)
     if not isinstance(wire, dict):
         raise DecodeError(f"expected a msgpack map, got {_type_name(wire)}")
     version = wire.pop("v", None)
@@ -236,6 +312,7 @@ def decode(payload: bytes, expected: Code | None = None) -> Message:
         raise DecodeError(f"{code.value}: missing field(s) {sorted(missing)}")
     try:
         values = {n: schema.fields[n](v, f"{code.value}.{n}") for n, v in wire.items()}
+        _check_fields(schema, values)
     except (TypeError, ValueError) as err:
         raise DecodeError(str(err)) from None
     return schema.cls(**values)

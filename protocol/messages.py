@@ -3,6 +3,10 @@
 Every message is encoded by `protocol.codec` as a msgpack map
 ``{"v": SCHEMA_VERSION, "c": <code>, ...fields}``.  Angles are degrees, times are
 seconds (Unix epoch unless noted), currents amperes.
+
+Every field declares what it may mean — `field(metadata=bound(...))`, the vocabulary in
+`protocol.bounds` — and `protocol.codec.decode` checks it: a message that decodes is
+within its bounds (finite, inside the joint limits, bytes 0–255, bounded lengths).
 """
 
 from __future__ import annotations
@@ -11,6 +15,40 @@ from dataclasses import dataclass, field
 from enum import IntFlag, StrEnum
 from typing import ClassVar
 
+from protocol.bounds import (
+    APPROACH_MM,
+    COMMANDED_DEG,
+    CREEP,
+    CURRENTS,
+    DACS,
+    DATA,
+    DETAIL,
+    DURATION_MS,
+    DURATION_S,
+    FRAME_SIDE,
+    G64_DATA,
+    G64_READS,
+    G64_WRITES,
+    GAIN,
+    ID,
+    JOINT,
+    MAX_TRANSFER_BYTES,
+    MOVE,
+    NAME,
+    NAME_MAX,
+    PATH_MAX,
+    RATE_HZ,
+    READING_DEG,
+    REPEAT,
+    TEXT,
+    TIME,
+    VIA_MAX,
+    Blob,
+    Each,
+    Num,
+    Text,
+    bound,
+)
 from protocol.codes import Code
 
 SCHEMA_VERSION = 1
@@ -46,6 +84,16 @@ CONTENT_BLOCKED = "blocked"
 CONTENT_TRAJECTORY = "trajectory"
 """A transfer of a trajectory locus, planner → controller."""
 
+# Bounds of the fields below that belong to this catalogue (the rest: protocol.bounds).
+CONTENT = Text(NAME_MAX, frozenset({CONTENT_BLOCKED, CONTENT_TRAJECTORY}))
+TRANSFER_SIZE = Num(0, MAX_TRANSFER_BYTES)
+"""A transfer's byte count, and its chunk count (a chunk holds at least a byte)."""
+DIGEST = Blob(64)
+"""A transfer digest (BLAKE2b-128 is 16 bytes; the receiver checks the exact length)."""
+VIA = Each(VIA_MAX, COMMANDED_DEG)
+VITAL = Each(VIA_MAX + 1)
+PATH = Each(PATH_MAX, COMMANDED_DEG)
+
 
 @dataclass(frozen=True, slots=True)
 class StartOfFile(Message):
@@ -60,11 +108,11 @@ class StartOfFile(Message):
     """
 
     code: ClassVar[Code] = Code.START_OF_FILE
-    transfer_id: int
-    content: str
-    chunks: int
-    size: int
-    digest: bytes
+    transfer_id: int = field(metadata=bound(ID))
+    content: str = field(metadata=bound(CONTENT))
+    chunks: int = field(metadata=bound(TRANSFER_SIZE))
+    size: int = field(metadata=bound(TRANSFER_SIZE))
+    digest: bytes = field(metadata=bound(DIGEST))
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,9 +120,9 @@ class Blocked(Message):
     """One chunk of a blocked-node transfer body (see protocol/transfer.py for the body)."""
 
     code: ClassVar[Code] = Code.BLOCKED
-    transfer_id: int
-    seq: int
-    data: bytes
+    transfer_id: int = field(metadata=bound(ID))
+    seq: int = field(metadata=bound(ID))
+    data: bytes = field(metadata=bound(DATA))
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,9 +130,9 @@ class Trajectory(Message):
     """One chunk of a trajectory-locus transfer body."""
 
     code: ClassVar[Code] = Code.TRAJECTORY
-    transfer_id: int
-    seq: int
-    data: bytes
+    transfer_id: int = field(metadata=bound(ID))
+    seq: int = field(metadata=bound(ID))
+    data: bytes = field(metadata=bound(DATA))
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,7 +140,7 @@ class EndOfFile(Message):
     """Closes a transfer."""
 
     code: ClassVar[Code] = Code.END_OF_FILE
-    transfer_id: int
+    transfer_id: int = field(metadata=bound(ID))
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,9 +154,9 @@ class EnvironmentChanged(Message):
     """
 
     code: ClassVar[Code] = Code.ENVIRONMENT_CHANGED
-    seq: int
-    reason: str
-    frame_t: float
+    seq: int = field(metadata=bound(ID))
+    reason: str = field(metadata=bound(NAME))
+    frame_t: float = field(metadata=bound(TIME))
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,7 +164,7 @@ class AllClear(Message):
     """The work cell is empty again (dark-pixel count below the background noise, §3.4)."""
 
     code: ClassVar[Code] = Code.ALL_CLEAR
-    frame_t: float
+    frame_t: float = field(metadata=bound(TIME))
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,7 +172,7 @@ class RobotEntering(Message):
     """The arm is about to pass under the camera (§3.4 c); `q_deg` is its configuration."""
 
     code: ClassVar[Code] = Code.ROBOT_ENTERING
-    q_deg: Q
+    q_deg: Q = field(metadata=bound(READING_DEG))
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,7 +180,7 @@ class RobotLeaving(Message):
     """The arm has left the camera's area."""
 
     code: ClassVar[Code] = Code.ROBOT_LEAVING
-    q_deg: Q
+    q_deg: Q = field(metadata=bound(READING_DEG))
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,11 +196,11 @@ class LutChange(Message):
     """
 
     code: ClassVar[Code] = Code.LUT_CHANGE
-    move: int
+    move: int = field(metadata=bound(MOVE))
     flags: MoveFlags
-    joint: int
-    gain: float = 1.0
-    creep: float = 0.0
+    joint: int = field(metadata=bound(JOINT))
+    gain: float = field(default=1.0, metadata=bound(GAIN))
+    creep: float = field(default=0.0, metadata=bound(CREEP))
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,7 +208,7 @@ class Stop(Message):
     """Stop the arm now (collision from the peak detector, §7.4a, or an operator)."""
 
     code: ClassVar[Code] = Code.STOP
-    reason: str
+    reason: str = field(metadata=bound(TEXT))
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,11 +216,11 @@ class ViaPoint(Message):
     """The controller passed via point `move` of locus `path_id`."""
 
     code: ClassVar[Code] = Code.VIA_POINT
-    path_id: int
-    move: int
+    path_id: int = field(metadata=bound(ID))
+    move: int = field(metadata=bound(MOVE))
     flags: MoveFlags
-    q_deg: Q
-    t: float
+    q_deg: Q = field(metadata=bound(READING_DEG))
+    t: float = field(metadata=bound(TIME))
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,11 +228,11 @@ class NewDemand(Message):
     """The controller generated the demand for move `move` (the next destination)."""
 
     code: ClassVar[Code] = Code.NEW_DEMAND
-    path_id: int
-    move: int
+    path_id: int = field(metadata=bound(ID))
+    move: int = field(metadata=bound(MOVE))
     flags: MoveFlags
-    target_deg: Q
-    t: float
+    target_deg: Q = field(metadata=bound(READING_DEG))
+    t: float = field(metadata=bound(TIME))
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,11 +240,11 @@ class Collision(Message):
     """A collision stop (§7.4): who detected it, which joint, where."""
 
     code: ClassVar[Code] = Code.COLLISION
-    detector: str
-    joint: int
-    q_deg: Q
-    t: float
-    reason: str
+    detector: str = field(metadata=bound(NAME))
+    joint: int = field(metadata=bound(JOINT))
+    q_deg: Q = field(metadata=bound(READING_DEG))
+    t: float = field(metadata=bound(TIME))
+    reason: str = field(metadata=bound(TEXT))
 
 
 class ArmMode(StrEnum):
@@ -209,6 +257,10 @@ class ArmMode(StrEnum):
     HOLDING = "holding"
     STOPPED = "stopped"
     FAULT = "fault"
+
+
+MODE = Text(NAME_MAX, frozenset(m.value for m in ArmMode))
+"""STATE's mode: one of `ArmMode`."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,13 +276,13 @@ class State(Message):
     """
 
     code: ClassVar[Code] = Code.STATE
-    t: float
-    q_deg: Q
-    target_deg: Q
-    dacs: tuple[int, int, int]
-    mode: str
-    path_id: int
-    move: int
+    t: float = field(metadata=bound(TIME))
+    q_deg: Q = field(metadata=bound(READING_DEG))
+    target_deg: Q = field(metadata=bound(READING_DEG))
+    dacs: tuple[int, int, int] = field(metadata=bound(DACS))
+    mode: str = field(metadata=bound(MODE))
+    path_id: int = field(metadata=bound(ID))
+    move: int = field(metadata=bound(MOVE))
 
 
 @dataclass(frozen=True, slots=True)
@@ -238,9 +290,9 @@ class MotorCurrents(Message):
     """A batch of motor-current samples, rows t0 + i/rate_hz, columns base/shoulder/elbow (A)."""
 
     code: ClassVar[Code] = Code.MOTOR_CURRENTS
-    t0: float
-    rate_hz: float
-    samples: tuple[tuple[float, float, float], ...]
+    t0: float = field(metadata=bound(TIME))
+    rate_hz: float = field(metadata=bound(RATE_HZ))
+    samples: tuple[tuple[float, float, float], ...] = field(metadata=bound(CURRENTS))
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,13 +311,13 @@ class Task(Message):
     """
 
     code: ClassVar[Code] = Code.TASK
-    task_id: int
-    goal_deg: Q
-    start_deg: Q | None = None
-    via_deg: tuple[Q, ...] = ()
-    vital: tuple[bool, ...] = ()
-    repeat: int = 1
-    approach_mm: float = 0.0
+    task_id: int = field(metadata=bound(ID))
+    goal_deg: Q = field(metadata=bound(COMMANDED_DEG))
+    start_deg: Q | None = field(default=None, metadata=bound(COMMANDED_DEG))
+    via_deg: tuple[Q, ...] = field(default=(), metadata=bound(VIA))
+    vital: tuple[bool, ...] = field(default=(), metadata=bound(VITAL))
+    repeat: int = field(default=1, metadata=bound(REPEAT))
+    approach_mm: float = field(default=0.0, metadata=bound(APPROACH_MM))
 
 
 @dataclass(frozen=True, slots=True)
@@ -273,12 +325,12 @@ class TaskResult(Message):
     """The planner's answer to TASK: accepted with a plan, or refused with a reason."""
 
     code: ClassVar[Code] = Code.TASK_RESULT
-    task_id: int
+    task_id: int = field(metadata=bound(ID))
     ok: bool
-    reason: str = ""
-    path_deg: tuple[Q, ...] = ()
-    motion_time_s: float = 0.0
-    plan_ms: float = 0.0
+    reason: str = field(default="", metadata=bound(TEXT))
+    path_deg: tuple[Q, ...] = field(default=(), metadata=bound(PATH))
+    motion_time_s: float = field(default=0.0, metadata=bound(DURATION_S))
+    plan_ms: float = field(default=0.0, metadata=bound(DURATION_MS))
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,12 +338,12 @@ class Frame(Message):
     """A camera frame (sim → vision).  `encoding`: "gray8" (raw rows) or "png"."""
 
     code: ClassVar[Code] = Code.FRAME
-    seq: int
-    t: float
-    width: int
-    height: int
-    encoding: str
-    data: bytes
+    seq: int = field(metadata=bound(ID))
+    t: float = field(metadata=bound(TIME))
+    width: int = field(metadata=bound(FRAME_SIDE))
+    height: int = field(metadata=bound(FRAME_SIDE))
+    encoding: str = field(metadata=bound(NAME))
+    data: bytes = field(metadata=bound(DATA))
 
 
 @dataclass(frozen=True, slots=True)
@@ -303,9 +355,9 @@ class SimEvent(Message):
     """
 
     code: ClassVar[Code] = Code.SIM_EVENT
-    t: float
-    kind: str
-    detail: dict[str, object] = field(default_factory=dict)
+    t: float = field(metadata=bound(TIME))
+    kind: str = field(metadata=bound(NAME))
+    detail: dict[str, object] = field(default_factory=dict, metadata=bound(DETAIL))
 
 
 @dataclass(frozen=True, slots=True)
@@ -319,9 +371,9 @@ class G64Request(Message):
     """
 
     code: ClassVar[Code] = Code.G64_REQUEST
-    req_id: int
-    writes: tuple[tuple[int, int], ...] = ()
-    reads: tuple[int, ...] = ()
+    req_id: int = field(metadata=bound(ID))
+    writes: tuple[tuple[int, int], ...] = field(default=(), metadata=bound(G64_WRITES))
+    reads: tuple[int, ...] = field(default=(), metadata=bound(G64_READS))
 
 
 @dataclass(frozen=True, slots=True)
@@ -329,6 +381,6 @@ class G64Reply(Message):
     """The answer to G64-REQUEST: the bytes read, or `error` (nothing was written then)."""
 
     code: ClassVar[Code] = Code.G64_REPLY
-    req_id: int
-    data: bytes = b""
-    error: str = ""
+    req_id: int = field(metadata=bound(ID))
+    data: bytes = field(default=b"", metadata=bound(G64_DATA))
+    error: str = field(default="", metadata=bound(TEXT))

@@ -36,6 +36,19 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
+from cell.grid import JointGrid
+from protocol.bounds import (
+    BYTE,
+    COMMANDED_DEG,
+    ID,
+    MAX_TRANSFER_BYTES,
+    PATH_MAX,
+    SPEED,
+    Each,
+    Fixed,
+    Num,
+)
+from protocol.codec import unpack
 from protocol.errors import DecodeError, TransferError
 from protocol.messages import (
     CONTENT_BLOCKED,
@@ -55,9 +68,12 @@ log = logging.getLogger(__name__)
 BoolArray = npt.NDArray[np.bool_]
 
 DEFAULT_CHUNK_BYTES = 16 * 1024
-MAX_TRANSFER_BYTES = 64 * 1024 * 1024
 MAX_NODES = 1 << 26
 """Largest grid a blocked body may describe (a 0.5° grid has 30.6 M nodes)."""
+STEP_DEG = Num(1e-3, 180.0)
+"""A grid step a blocked body may claim (then it must divide every joint range)."""
+LOCUS_MOVES = Each(PATH_MAX, Fixed((*COMMANDED_DEG.items, BYTE, SPEED)))
+"""A locus's rows [θ1, θ2, θ3, flags, speed]: inside the joint limits, a flag byte, (0, 1]."""
 DIGEST_BYTES = 16
 
 _HEADER = struct.Struct("<BdHHH")
@@ -134,24 +150,48 @@ def _inflate(stream: bytes, limit: int) -> bytes:
         data = inflater.decompress(stream, limit)
     except zlib.error as err:
         raise DecodeError(f"blocked body: bad zlib stream: {err}") from None
-    if inflater.unconsumed_tail or not inflater.eof:
-        raise DecodeError("blocked body: zlib stream truncated or larger than its grid")
+    if inflater.unconsumed_tail or not inflater.eof or inflater.unused_data:
+        raise DecodeError("blocked body: zlib stream truncated, larger than its grid or trailed")
     return data
 
 
+def _claimed_grid(step_deg: float, shape: tuple[int, ...]) -> int:
+    """The node count of the grid a body claims; DecodeError unless `step_deg` is a grid step
+    (`cell.grid.JointGrid`: it divides every joint range) and `shape` is that grid's shape."""
+    try:
+        STEP_DEG.check(step_deg, "blocked body: grid step")
+        grid = JointGrid(step_deg)
+    except ValueError as err:
+        raise DecodeError(str(err)) from None
+    if shape != grid.shape or grid.size > MAX_NODES:
+        raise DecodeError(
+            f"blocked body: shape {shape} is not the {step_deg:g}° grid's {grid.shape}"
+            f" (or exceeds {MAX_NODES} nodes)"
+        )
+    return grid.size
+
+
 def decode_blocked(body: bytes) -> tuple[float, BoolArray]:
-    """Decode a BLOCKED body → (step_deg, bool array of the grid's shape).  Raises DecodeError."""
+    """Decode a BLOCKED body → (step_deg, bool array of the grid's shape).
+
+    The body must describe exactly the joint grid it claims (the step divides the joint
+    ranges, the shape is that grid's) and its stream must expand to exactly that grid:
+    a bitmap of ⌈N/8⌉ bytes, or node indices inside it; no bytes may trail the stream.
+    Raises DecodeError otherwise.
+    """
     if len(body) < _HEADER.size:
         raise DecodeError(f"blocked body of {len(body)} bytes is shorter than its header")
-    encoding, step_deg, *shape = _HEADER.unpack_from(body)
-    size = int(np.prod(shape))
-    if not step_deg > 0 or min(shape) < 1 or size > MAX_NODES:
-        raise DecodeError(f"blocked body: bad grid step {step_deg} or shape {tuple(shape)}")
+    encoding, step_deg, *dims = _HEADER.unpack_from(body)
+    shape = tuple(dims)
+    size = _claimed_grid(step_deg, shape)
     stream = body[_HEADER.size :]
     if encoding == BlockedEncoding.BITMAP_ZLIB:
         packed = _inflate(stream, (size + 7) // 8)
         if len(packed) != (size + 7) // 8:
             raise DecodeError(f"blocked body: bitmap of {len(packed)} bytes for {size} nodes")
+        spare = 8 * len(packed) - size
+        if spare and packed[-1] & ((1 << spare) - 1):
+            raise DecodeError("blocked body: bitmap bits set past the last node")
         bits = np.unpackbits(np.frombuffer(packed, dtype=np.uint8), count=size)
         return step_deg, bits.astype(np.bool_).reshape(shape)
     if encoding == BlockedEncoding.DELTA_ZLIB:
@@ -202,11 +242,10 @@ def encode_locus(locus: Locus) -> bytes:
 
 
 def decode_locus(body: bytes) -> Locus:
-    """Inverse of `encode_locus`; raises DecodeError naming what is wrong."""
-    try:
-        wire = msgpack.unpackb(body, raw=False, strict_map_key=True)
-    except Exception as err:  # msgpack raises several unrelated types for bad input
-        raise DecodeError(f"locus body is not msgpack: {err}") from err
+    """Inverse of `encode_locus`; raises DecodeError naming what is wrong: besides the types,
+    every move inside the joint limits with a flag byte and a speed in (0, 1], at most
+    `PATH_MAX` moves, non-negative ids (the bounds of `protocol.bounds`)."""
+    wire = unpack(body, "locus body")
     if not isinstance(wire, dict) or set(wire) != {"v", "path_id", "task_id", "moves"}:
         raise DecodeError("locus body must be a map of v, path_id, task_id, moves")
     if wire["v"] != SCHEMA_VERSION:
@@ -222,8 +261,14 @@ def decode_locus(body: bytes) -> Locus:
         for r in rows
     ):
         raise DecodeError("locus moves must be [θ1, θ2, θ3, flags, speed] number rows")
-    if not all(isinstance(r[3], int) and 0 <= r[3] <= 0xFF for r in rows):
+    if not all(isinstance(r[3], int) for r in rows):
         raise DecodeError("locus move flags must be byte integers")
+    try:
+        ID.check(ids[0], "locus.path_id")
+        ID.check(ids[1], "locus.task_id")
+        LOCUS_MOVES.check(rows, "locus.moves")
+    except ValueError as err:
+        raise DecodeError(str(err)) from None
     moves = tuple(
         LocusMove((float(r[0]), float(r[1]), float(r[2])), MoveFlags(r[3]), float(r[4]))
         for r in rows
@@ -290,8 +335,19 @@ class _Pending:
     received_bytes: int = 0
 
 
+MAX_SENDERS = 16
+"""Transfers one receiver keeps open at once (one per sender; the cell has six parties)."""
+
+
 class TransferReceiver:
-    """Reassembles transfers of one content from one sender; hands over only intact ones.
+    """Reassembles transfers of one content, one open transfer per sender; hands over only
+    intact ones.
+
+    Each sender's transfer is tracked on its own, so a start-of-file, chunk or end-of-file
+    from one sender (a forged one, or a second party sending the same content) never drops
+    or completes another sender's transfer in flight.  Pass the key's sender with every
+    message (`offer(env.message, env.key.sender)`); a caller that hears a single sender may
+    leave it out.
 
     Args:
         content: "blocked" or "trajectory"; other transfers' messages are ignored.
@@ -300,66 +356,74 @@ class TransferReceiver:
     def __init__(self, content: str) -> None:
         self.content = content
         self._chunk_type = _chunk_type(content)
-        self._pending: _Pending | None = None
+        self._pending: dict[str, _Pending] = {}  # by sender, oldest first
         self.stats = TransferStats()
 
     @property
     def in_progress(self) -> int | None:
-        """The id of the transfer being received, if any."""
-        return self._pending.start.transfer_id if self._pending else None
+        """The id of the transfer being received (the latest started, if several senders'
+        are open), None if none is."""
+        return next(reversed(self._pending.values())).start.transfer_id if self._pending else None
 
-    def _drop(self, transfer_id: int, reason: str) -> None:
+    def _drop(self, sender: str, transfer_id: int, reason: str) -> None:
         error = TransferError(transfer_id, reason)
-        log.warning("%s %s", self.content, error)
+        log.warning("%s %s%s", self.content, error, f" (from {sender})" if sender else "")
+        kind = reason.split(":")[0]
         self.stats.dropped += 1
-        self.stats.reasons[reason.split(":")[0]] = (
-            self.stats.reasons.get(reason.split(":")[0], 0) + 1
-        )
+        self.stats.reasons[kind] = self.stats.reasons.get(kind, 0) + 1
         self.stats.last_error = error
-        self._pending = None
+        pending = self._pending.get(sender)
+        if pending is not None and pending.start.transfer_id == transfer_id:
+            del self._pending[sender]
 
     def _ignore(self, msg: Message, why: str) -> None:
         log.warning("%s transfer: ignored %s: %s", self.content, type(msg).__name__, why)
         self.stats.ignored += 1
         self.stats.reasons[why] = self.stats.reasons.get(why, 0) + 1
 
-    def offer(self, msg: Message) -> bytes | None:
-        """Feed one message; returns the body when an intact transfer completes, else None."""
+    def offer(self, msg: Message, sender: str = "") -> bytes | None:
+        """Feed one message from `sender`; returns the body when an intact transfer of that
+        sender completes, else None."""
         if isinstance(msg, StartOfFile):
-            self._start(msg)
+            self._start(sender, msg)
             return None
         if isinstance(msg, self._chunk_type):
-            self._chunk(msg)
+            self._chunk(sender, msg)
             return None
         if isinstance(msg, EndOfFile):
-            return self._end(msg)
+            return self._end(sender, msg)
         self._ignore(msg, "not part of a transfer of this content")
         return None
 
-    def _start(self, sof: StartOfFile) -> None:
+    def _start(self, sender: str, sof: StartOfFile) -> None:
         if sof.content != self.content:
             self._ignore(sof, f"start-of-file for {sof.content!r}")
-            return None
-        if self._pending is not None:
+            return
+        previous = self._pending.get(sender)
+        if previous is not None:
             self._drop(
-                self._pending.start.transfer_id,
+                sender,
+                previous.start.transfer_id,
                 f"superseded: start-of-file {sof.transfer_id} before end-of-file",
             )
         if (
             sof.chunks < 0
             or not 0 <= sof.size <= MAX_TRANSFER_BYTES
             or (sof.chunks == 0) != (sof.size == 0)
+            or sof.chunks > sof.size
         ):
-            self._drop(sof.transfer_id, f"bad header: {sof.chunks} chunks, {sof.size} bytes")
-            return None
+            self._drop(sender, sof.transfer_id, f"bad header: {sof.chunks} chunks, {sof.size} bytes")
+            return
         if len(sof.digest) != DIGEST_BYTES:
-            self._drop(sof.transfer_id, f"bad header: digest of {len(sof.digest)} bytes")
-            return None
-        self._pending = _Pending(sof)
-        return None
+            self._drop(sender, sof.transfer_id, f"bad header: digest of {len(sof.digest)} bytes")
+            return
+        if len(self._pending) >= MAX_SENDERS:
+            oldest, stale = next(iter(self._pending.items()))
+            self._drop(oldest, stale.start.transfer_id, f"evicted: {MAX_SENDERS} senders open")
+        self._pending[sender] = _Pending(sof)
 
-    def _chunk(self, chunk: Blocked | Trajectory) -> None:
-        pending = self._pending
+    def _chunk(self, sender: str, chunk: Blocked | Trajectory) -> None:
+        pending = self._pending.get(sender)
         if pending is None:
             self._ignore(chunk, "chunk without start-of-file")
             return
@@ -369,13 +433,16 @@ class TransferReceiver:
         expected = len(pending.parts)
         if chunk.seq != expected:
             what = "duplicated" if chunk.seq < expected else "lost or reordered"
-            self._drop(chunk.transfer_id, f"{what}: chunk {chunk.seq} where {expected} was due")
+            self._drop(
+                sender, chunk.transfer_id, f"{what}: chunk {chunk.seq} where {expected} was due"
+            )
             return
         if (
             expected >= pending.start.chunks
             or pending.received_bytes + len(chunk.data) > pending.start.size
         ):
             self._drop(
+                sender,
                 chunk.transfer_id,
                 f"oversize: more than {pending.start.chunks} chunks / {pending.start.size} bytes",
             )
@@ -383,23 +450,27 @@ class TransferReceiver:
         pending.parts.append(chunk.data)
         pending.received_bytes += len(chunk.data)
 
-    def _end(self, eof: EndOfFile) -> bytes | None:
-        pending = self._pending
+    def _end(self, sender: str, eof: EndOfFile) -> bytes | None:
+        pending = self._pending.get(sender)
         if pending is None:
             self._ignore(eof, "end-of-file without start-of-file")
             return None
         start = pending.start
         if eof.transfer_id != start.transfer_id:
-            self._drop(start.transfer_id, f"mismatched: end-of-file of transfer {eof.transfer_id}")
+            self._drop(
+                sender, start.transfer_id, f"mismatched: end-of-file of transfer {eof.transfer_id}"
+            )
             return None
         if len(pending.parts) != start.chunks or pending.received_bytes != start.size:
-            self._drop(start.transfer_id, f"incomplete: {len(pending.parts)}/{start.chunks} chunks")
+            self._drop(
+                sender, start.transfer_id, f"incomplete: {len(pending.parts)}/{start.chunks} chunks"
+            )
             return None
         body = b"".join(pending.parts)
         if digest(body) != start.digest:
-            self._drop(start.transfer_id, "corrupt: digest mismatch")
+            self._drop(sender, start.transfer_id, "corrupt: digest mismatch")
             return None
-        self._pending = None
+        del self._pending[sender]
         self.stats.completed += 1
         log.debug("%s transfer %d complete: %d bytes", self.content, start.transfer_id, len(body))
         return body

@@ -19,6 +19,8 @@ import abc
 from collections.abc import Mapping, Sequence
 from typing import Self
 
+from cell.robot import COUNTS_PER_DEG as COUNTS_PER_DEG
+from protocol.bounds import ADDRESS_MAX as ADDRESS_MAX
 from protocol.errors import RegisterError
 
 DAC_ADDRESSES: tuple[int, int, int] = (0xAF404, 0xAF406, 0xAF504)
@@ -28,9 +30,7 @@ ENCODER_ADDRESSES: tuple[tuple[int, int], tuple[int, int], tuple[int, int]] = (
     (0xAF500, 0xAF501),
 )
 LIMIT_SWITCH_ADDRESS = 0xAF408
-ADDRESS_MAX = (1 << 17) * 8 - 1  # 17 address lines on a 16-bit bus; &AFxxx fits comfortably
 DAC_ZERO = 0x80
-COUNTS_PER_DEG: tuple[int, int, int] = (80, 83, 80)
 COUNTER_MODULUS = 1 << 16
 
 READABLE: frozenset[int] = frozenset(a for pair in ENCODER_ADDRESSES for a in pair) | {

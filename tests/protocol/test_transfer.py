@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import struct
 import zlib
 
 import numpy as np
@@ -66,16 +68,39 @@ def test_one_degree_grid_is_compact() -> None:
 
 @settings(max_examples=50, deadline=None)
 @given(
-    shape=st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)),
+    step_deg=st.sampled_from([2.5, 5.0, 10.0]),
     density=st.floats(0, 1),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_blocked_round_trips_for_any_grid(
-    shape: tuple[int, int, int], density: float, seed: int
-) -> None:
-    blocked = np.random.default_rng(seed).random(shape) < density
-    step, back = decode_blocked(encode_blocked(2.5, blocked))
-    assert step == 2.5 and np.array_equal(back, blocked)
+def test_blocked_round_trips_for_any_grid(step_deg: float, density: float, seed: int) -> None:
+    blocked = np.random.default_rng(seed).random(JointGrid(step_deg).shape) < density
+    step, back = decode_blocked(encode_blocked(step_deg, blocked))
+    assert step == step_deg and np.array_equal(back, blocked)
+
+
+def test_blocked_body_must_be_the_grid_it_claims() -> None:
+    """A body is refused unless it is exactly a joint grid: a step that divides the joint
+    ranges, that step's shape, and a stream that expands to that grid and no further."""
+    grid = JointGrid(5.0)
+    units = grid.empty()
+    units[3, 4, 5] = True
+    good = encode_blocked(5.0, units)
+    header, stream = good[:15], good[15:]
+    n1, n2, n3 = grid.shape
+    bitmap = zlib.compress(grid.pack(units))
+    padded = bytearray(grid.pack(units))
+    padded[-1] |= 1  # a bit past the last node
+    for bad, match in [
+        (encode_blocked(5.0, np.zeros((2, 3, 4), bool)), "is not the 5° grid"),
+        (encode_blocked(7.0, np.zeros((43, 21, 13), bool)), "does not divide"),
+        (struct.pack("<BdHHH", 2, math.inf, 1, 1, 1) + stream, "grid step"),
+        (struct.pack("<BdHHH", 2, math.nan, n1, n2, n3) + stream, "grid step"),
+        (header + stream + b"\x00", "trailed"),
+        (struct.pack("<BdHHH", 1, 5.0, n1, n2, n3) + bitmap + b"junk", "trailed"),
+        (struct.pack("<BdHHH", 1, 5.0, n1, n2, n3) + zlib.compress(bytes(padded)), "past the"),
+    ]:
+        with pytest.raises(DecodeError, match=match):
+            decode_blocked(bad)
 
 
 @settings(deadline=None)  # a loaded 2-core CI box must not fail on timing
