@@ -162,7 +162,9 @@ class Tree(Bound):
                 if isinstance(v, Mapping):
                     for k, item in v.items():
                         if not isinstance(k, str) or len(k) > self.max_text:
-                            raise ValueError(f"{where}: a key must be a string of ≤ {self.max_text}")
+                            raise ValueError(
+                                f"{where}: a key must be a string of ≤ {self.max_text}"
+                            )
                         todo.append((item, f"{where}.{k[:40]}", depth + 1))
                 else:
                     todo.extend((item, f"{where}[{i}]", depth + 1) for i, item in enumerate(v))
@@ -241,7 +243,8 @@ LIMIT_TOL_DEG = 1e-6
 """Float noise allowed on a joint limit."""
 COMMANDED_DEG = Fixed(
     tuple(
-        Num(lo - LIMIT_TOL_DEG, hi + LIMIT_TOL_DEG) for lo, hi in zip(LOWER_DEG, UPPER_DEG, strict=True)
+        Num(lo - LIMIT_TOL_DEG, hi + LIMIT_TOL_DEG)
+        for lo, hi in zip(LOWER_DEG, UPPER_DEG, strict=True)
     )
 )
 """A configuration the arm is asked to reach: inside the joint limits."""

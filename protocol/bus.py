@@ -5,7 +5,14 @@ A Bus wraps a default transport plus optional per-peer links
 that link, everything else over the default transport; subscriptions listen on
 all of them, so any inter-daemon link can be a serial cable (issue 8).
 Undecodable input is logged, counted in `bus.stats` and skipped; it never ends a
-subscription.
+subscription.  What decodes but still makes a handler raise is caught by `bus.guard`
+(a `MessageGuard`), one line at each daemon's inbox loop:
+
+    async for env in inbox:
+        with bus.guard(env):
+            handle(env.message)
+
+so no single message can stop a daemon.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import logging
 from collections.abc import AsyncIterator, Mapping
 from contextlib import AsyncExitStack, asynccontextmanager
 from dataclasses import dataclass
+from types import TracebackType
 
 from protocol.codec import decode, encode
 from protocol.codes import PARTIES, Code
@@ -34,6 +42,67 @@ class Envelope:
 
     key: Key
     message: Message
+
+
+class MessageGuard:
+    """Keeps one message's handler exception from ending the loop that handles messages.
+
+    `with guard(envelope):` around the handling of one message: an exception there (any
+    `Exception`; cancellation and `KeyboardInterrupt` pass) is counted under its kind — the
+    message's key and the exception's type — in `failures` and in `stats` ("handler-error"),
+    and logged rate-limited: the first of a kind at ERROR with its traceback, later ones one
+    line at counts 2, 4, 8 … (as queue drops are).  Then the loop goes on with the next
+    message.  Handlers stay responsible for what they half-applied; the guard is the net
+    under them, not a licence to raise.
+
+    Args:
+        owner: who handles (a party name), for log lines.
+        stats: counters to charge; default a fresh `TransportStats`.
+    """
+
+    def __init__(self, owner: str, stats: TransportStats | None = None) -> None:
+        self.owner = owner
+        self.stats = stats if stats is not None else TransportStats()
+        self.failures: dict[str, int] = {}
+
+    def __call__(self, what: Envelope | Key) -> _Handling:
+        """A context manager for handling the message of `what` (an envelope or its key)."""
+        k = what.key if isinstance(what, Envelope) else what
+        return _Handling(self, f"{k.sender}>{k.recipient}:{k.code.value}")
+
+    def failed(self, where: str, err: BaseException) -> None:
+        """Count and (rate-limited) log one failure of handling `where`."""
+        kind = f"{where} {type(err).__name__}"
+        count = self.failures[kind] = self.failures.get(kind, 0) + 1
+        self.stats.reject("handler-error")
+        if count == 1:
+            log.error("%s: handling %s failed; going on", self.owner, where, exc_info=err)
+        elif count & (count - 1) == 0:  # 2, 4, 8 ...: visible but never a flood
+            log.error("%s: handling %s failed %d times: %s", self.owner, where, count, err)
+
+
+class _Handling:
+    """One message under a `MessageGuard`: swallows (after counting) what its body raises."""
+
+    __slots__ = ("_guard", "_where")
+
+    def __init__(self, guard: MessageGuard, where: str) -> None:
+        self._guard = guard
+        self._where = where
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> bool:
+        if exc is None or not isinstance(exc, Exception):
+            return False  # nothing raised, or cancellation: let it through
+        self._guard.failed(self._where, exc)
+        return True
 
 
 class Bus:
@@ -64,6 +133,8 @@ class Bus:
         self.party = party
         self.links: dict[str, Transport] = links
         self.stats = TransportStats()
+        self.guard = MessageGuard(party, self.stats)
+        """Wrap each message's handling in `with bus.guard(envelope):` (see `MessageGuard`)."""
         self._transfers = TransferSender()
         self._subscriptions = 0  # active `subscribe` contexts, for `announce_when_subscribed`
         self._subscribed = asyncio.Event()

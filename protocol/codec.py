@@ -25,7 +25,6 @@ import msgpack
 from protocol import messages
 from protocol.bounds import (
     BOUND_KEY,
-    MAX_PAYLOAD_BYTES,
     UNPACK_LIMITS,
     Blob,
     Bound,
@@ -35,10 +34,10 @@ from protocol.bounds import (
     Text,
     Tree,
 )
+from protocol.bounds import MAX_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES
 from protocol.codes import Code
 from protocol.errors import DecodeError
 from protocol.messages import SCHEMA_VERSION, Message, MoveFlags
-
 
 Convert = Callable[[Any, str], Any]
 """(value, field path) → converted value; raises TypeError/ValueError with the path."""
@@ -244,7 +243,7 @@ def encode(msg: Message) -> bytes:
     return payload
 
 
-def unpack(payload: bytes, what: str = "payload") -> Any:
+def unpack(payload: bytes, what: str = "") -> Any:
     """msgpack → plain values within `protocol.bounds.UNPACK_LIMITS` (no container or string
     longer than any field may hold, no extension types, msgpack's own nesting limit);
     DecodeError naming `what` otherwise."""
@@ -253,7 +252,10 @@ def unpack(payload: bytes, what: str = "payload") -> Any:
             payload, raw=False, strict_map_key=True, use_list=True, **UNPACK_LIMITS
         )
     except Exception as err:  # msgpack raises several unrelated types for bad input
-        raise DecodeError(f"{what} is not msgpack within limits: {err!r}") from None
+        prefix = f"{what}: " if what else ""
+        raise DecodeError(
+            f"{prefix}not msgpack (within limits): {type(err).__name__}: {err}"
+        ) from None
 
 
 def _check_fields(schema: _Schema, values: dict[str, Any]) -> None:

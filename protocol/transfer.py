@@ -412,7 +412,9 @@ class TransferReceiver:
             or (sof.chunks == 0) != (sof.size == 0)
             or sof.chunks > sof.size
         ):
-            self._drop(sender, sof.transfer_id, f"bad header: {sof.chunks} chunks, {sof.size} bytes")
+            self._drop(
+                sender, sof.transfer_id, f"bad header: {sof.chunks} chunks, {sof.size} bytes"
+            )
             return
         if len(sof.digest) != DIGEST_BYTES:
             self._drop(sender, sof.transfer_id, f"bad header: digest of {len(sof.digest)} bytes")

@@ -17,8 +17,9 @@ from collections.abc import AsyncIterator, Mapping, Sequence
 from contextlib import AsyncExitStack
 
 from protocol.bus import Bus, Envelope
+from protocol.codec import check
 from protocol.codes import Code
-from protocol.errors import LinkTimeout, RegisterError
+from protocol.errors import DecodeError, LinkTimeout, RegisterError
 from protocol.g64.registers import RegisterMap
 from protocol.keys import DEFAULT_CELL
 from protocol.messages import G64Reply, G64Request
@@ -94,14 +95,15 @@ class RemoteRegisterMap(RegisterMap):
 
     async def _receive(self, replies: AsyncIterator[Envelope]) -> None:
         async for envelope in replies:
-            reply = envelope.message
-            if not isinstance(reply, G64Reply):
-                continue
-            future = self._waiting.get(reply.req_id)
-            if future is None or future.done():
-                log.debug("late or unknown G64 reply %d", reply.req_id)
-                continue
-            future.set_result(reply)
+            with self.bus.guard(envelope):
+                reply = envelope.message
+                if not isinstance(reply, G64Reply):
+                    continue
+                future = self._waiting.get(reply.req_id)
+                if future is None or future.done():
+                    log.debug("late or unknown G64 reply %d", reply.req_id)
+                    continue
+                future.set_result(reply)
 
     async def close(self) -> None:
         """Stop listening (and close an owned transport); pending cycles fail with LinkTimeout."""
@@ -114,6 +116,10 @@ class RemoteRegisterMap(RegisterMap):
         await self.open()
         writes = tuple((int(a), int(v)) for a, v in values.items())
         reads = tuple(int(a) for a in addresses)
+        try:  # what the server's decoder would refuse (a byte over 255 …) fails here, at once
+            check(G64Request(0, writes, reads))
+        except DecodeError as err:
+            raise RegisterError(str(err)) from None
         loop = asyncio.get_running_loop()
         for attempt in range(self.retries + 1):
             req_id = next(self._ids)
@@ -160,16 +166,20 @@ async def serve_register_map(bus: Bus, regmap: RegisterMap, *, sender: str = "*"
     """
     async with bus.subscribe(Code.G64_REQUEST, sender=sender, maxsize=1024) as requests:
         async for envelope in requests:
-            request = envelope.message
-            if not isinstance(request, G64Request):
-                continue
-            try:
-                data = await regmap.exchange(dict(request.writes), request.reads)
-                reply = G64Reply(request.req_id, data=data)
-            except RegisterError as err:
-                bus.stats.reject("register")
-                log.warning(
-                    "G64 request %d from %s refused: %s", request.req_id, envelope.key.sender, err
-                )
-                reply = G64Reply(request.req_id, error=str(err))
-            await bus.send(envelope.key.sender, reply)
+            with bus.guard(envelope):
+                request = envelope.message
+                if not isinstance(request, G64Request):
+                    continue
+                try:
+                    data = await regmap.exchange(dict(request.writes), request.reads)
+                    reply = G64Reply(request.req_id, data=data)
+                except RegisterError as err:
+                    bus.stats.reject("register")
+                    log.warning(
+                        "G64 request %d from %s refused: %s",
+                        request.req_id,
+                        envelope.key.sender,
+                        err,
+                    )
+                    reply = G64Reply(request.req_id, error=str(err))
+                await bus.send(envelope.key.sender, reply)

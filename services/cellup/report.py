@@ -16,7 +16,8 @@ anything.  Definitions (where the issue was silent, these are our decisions):
   NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
   `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
   superseded (`superseded_by`) or the run ended first.
-- **collisions** are the sim's ground truth (SIM-EVENT kind "collision"), plus any COLLISION
+- **collisions** are the sim's ground truth (SIM-EVENT kind "collision", from the sim only:
+  a SIM-EVENT another party sends is counted, never taken for ground truth), plus any COLLISION
   the controller or planner reported, kept apart as `detected_collisions`.
 """
 
@@ -167,7 +168,7 @@ class Recorder:
                 move.start_t = msg.t
         elif isinstance(msg, ViaPoint):
             self._on_via(msg)
-        elif isinstance(msg, SimEvent) and msg.kind == "collision":
+        elif isinstance(msg, SimEvent) and key.sender == "sim" and msg.kind == "collision":
             self.collisions.append({"t": msg.t, **msg.detail})
         elif isinstance(msg, Collision):
             self.detected_collisions.append(asdict(msg))

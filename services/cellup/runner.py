@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.cspace import warm_up
-from protocol.bus import Bus
+from protocol.bus import Bus, MessageGuard
 from protocol.codec import decode
 from protocol.codes import Code
 from protocol.errors import DecodeError
@@ -146,6 +146,8 @@ class Cell:
         self._tasks: list[asyncio.Task[None]] = []
         self._trajectories = TransferReceiver(CONTENT_TRAJECTORY)
         self._blocked = TransferReceiver(CONTENT_BLOCKED)
+        self.guard = MessageGuard("operator")
+        """No message stops the operator: a handler's exception is counted and logged."""
 
     # -- start and stop ---------------------------------------------------------------
     async def __aenter__(self) -> Cell:
@@ -293,19 +295,21 @@ class Cell:
 
     def _on_message(self, key: Key, msg: Message) -> None:
         """One message seen on the network or tapped off a cable."""
-        self.console.event(key, msg)
-        self.recorder.offer(key, msg, time.time())
-        if key.code in (Code.START_OF_FILE, Code.TRAJECTORY, Code.BLOCKED, Code.END_OF_FILE):
-            if key.sender == "planner" and key.recipient == "controller":
-                body = self._trajectories.offer(msg)
-                if body is not None:
-                    self._on_locus(body)
-            elif key.sender == "vision" and key.recipient == "planner":
-                body = self._blocked.offer(msg)
-                if body is not None:
-                    self._on_blocked(body)
+        with self.guard(key):
+            self.console.event(key, msg)
+            self.recorder.offer(key, msg, time.time())
+            if key.code in (Code.START_OF_FILE, Code.TRAJECTORY, Code.BLOCKED, Code.END_OF_FILE):
+                if key.sender == "planner" and key.recipient == "controller":
+                    body = self._trajectories.offer(msg, key.sender)
+                    if body is not None:
+                        self._on_locus(body)
+                elif key.sender == "vision" and key.recipient == "planner":
+                    body = self._blocked.offer(msg, key.sender)
+                    if body is not None:
+                        self._on_blocked(body)
         for waiter in list(self._waiters):
-            waiter(key.code, msg)
+            with self.guard(key):
+                waiter(key.code, msg)
 
     def _tap(self, cable: str) -> Callable[[str, bytes], None]:
         """A line monitor for one cable: decode the frames going each way, as `_observe` does."""
@@ -446,6 +450,7 @@ class Cell:
         """The recorder's report plus the processes' exit statuses."""
         data = self.recorder.report()
         data["exits"] = {name: child.exits for name, child in self.supervisor.children.items()}
+        data["operator_handler_errors"] = dict(self.guard.failures)
         data["endpoint"] = self.endpoint
         data["cell"] = self.options.cell
         data["scenario"] = str(self.options.scenario)

@@ -303,13 +303,16 @@ class ControllerApp:
 
     async def _inbox_loop(self, inbox: object) -> None:
         async for envelope in inbox:  # type: ignore[attr-defined]
-            self.handle(envelope.message)
+            with self.bus.guard(envelope):
+                self.handle(envelope.message, envelope.key.sender)
 
-    def handle(self, msg: Message) -> None:
-        """Apply one message to the controller; bad input is logged, counted and ignored."""
+    def handle(self, msg: Message, sender: str = "") -> None:
+        """Apply one message from `sender` to the controller; bad input is logged, counted and
+        ignored.  Transfers are reassembled per sender: another party's start-of-file never
+        drops the planner's locus in flight."""
         sup = self.supervisor
         if isinstance(msg, StartOfFile | Trajectory | EndOfFile):
-            body = self.receiver.offer(msg)
+            body = self.receiver.offer(msg, sender)
             if body is None:
                 return
             if not body:

@@ -118,14 +118,15 @@ class Overseer:
         codes = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE, Code.ENVIRONMENT_CHANGED)
         async with self.bus.subscribe(*codes, sender="vision", maxsize=4096) as inbox:
             async for env in inbox:
-                if isinstance(env.message, EnvironmentChanged):
-                    log.info("environment changed (%s): re-planning", env.message.reason)
-                    self._env_pending = True  # vision's new world model is on its way
-                    self._replan.set()
-                    continue
-                body = self._receiver.offer(env.message)
-                if body is not None:
-                    await self._apply_transfer(body)
+                with self.bus.guard(env):
+                    if isinstance(env.message, EnvironmentChanged):
+                        log.info("environment changed (%s): re-planning", env.message.reason)
+                        self._env_pending = True  # vision's new world model is on its way
+                        self._replan.set()
+                        continue
+                    body = self._receiver.offer(env.message, env.key.sender)
+                    if body is not None:
+                        await self._apply_transfer(body)
 
     async def _apply_transfer(self, body: bytes) -> None:
         grid = self.world.grid
@@ -158,7 +159,8 @@ class Overseer:
         """TASK messages from anyone (the operator's `workcell task`)."""
         async with self.bus.subscribe(Code.TASK, maxsize=64) as inbox:
             async for env in inbox:
-                await self._on_task(env)
+                with self.bus.guard(env):
+                    await self._on_task(env)
 
     async def _on_task(self, env: Envelope) -> None:
         task = env.message
@@ -280,19 +282,20 @@ class Overseer:
         codes = (Code.STATE, Code.NEW_DEMAND, Code.VIA_POINT, Code.COLLISION)
         async with self.bus.subscribe(*codes, sender="controller", maxsize=1024) as inbox:
             async for env in inbox:
-                msg = env.message
-                if isinstance(msg, State):
-                    self.current_deg = msg.q_deg
-                elif isinstance(msg, NewDemand):
-                    self.detector.new_demand(msg.move, msg.t)
-                    self._demand_move = (
-                        msg.move if self.active and msg.path_id == self.active.path_id else -1
-                    )
-                elif isinstance(msg, ViaPoint):
-                    self.current_deg = msg.q_deg
-                    await self._on_via_point(msg)
-                elif isinstance(msg, Collision):
-                    await self._on_collision(msg)
+                with self.bus.guard(env):
+                    msg = env.message
+                    if isinstance(msg, State):
+                        self.current_deg = msg.q_deg
+                    elif isinstance(msg, NewDemand):
+                        self.detector.new_demand(msg.move, msg.t)
+                        self._demand_move = (
+                            msg.move if self.active and msg.path_id == self.active.path_id else -1
+                        )
+                    elif isinstance(msg, ViaPoint):
+                        self.current_deg = msg.q_deg
+                        await self._on_via_point(msg)
+                    elif isinstance(msg, Collision):
+                        await self._on_collision(msg)
 
     async def _on_via_point(self, msg: ViaPoint) -> None:
         active = self.active
@@ -354,26 +357,31 @@ class Overseer:
         """Motor currents → Peak Detector → transient markers and collision STOPs."""
         async with self.bus.subscribe(Code.MOTOR_CURRENTS, maxsize=256) as inbox:
             async for env in inbox:
-                msg = env.message
-                assert isinstance(msg, MotorCurrents)
-                try:
-                    events = self.detector.feed(msg.t0, msg.rate_hz, msg.samples)
-                except ValueError as err:
-                    self._reject("bad motor currents", err)
-                    continue
-                for e in events:
-                    if e.kind == "transient" and self.active is not None and self._demand_move >= 0:
-                        self.active.adapter.marker(
-                            _task_move(self.active, self._demand_move), e.joint, e.marker
-                        )
-                    elif e.kind == "collision" and (
-                        e.reason == "level" or self.cfg.stop_on_unexpected_transient
-                    ):
-                        self.stats.stops += 1
-                        await self._send(
-                            "controller",
-                            Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"),
-                        )
+                with self.bus.guard(env):
+                    msg = env.message
+                    assert isinstance(msg, MotorCurrents)
+                    try:
+                        events = self.detector.feed(msg.t0, msg.rate_hz, msg.samples)
+                    except ValueError as err:
+                        self._reject("bad motor currents", err)
+                        continue
+                    for e in events:
+                        if (
+                            e.kind == "transient"
+                            and self.active is not None
+                            and self._demand_move >= 0
+                        ):
+                            self.active.adapter.marker(
+                                _task_move(self.active, self._demand_move), e.joint, e.marker
+                            )
+                        elif e.kind == "collision" and (
+                            e.reason == "level" or self.cfg.stop_on_unexpected_transient
+                        ):
+                            self.stats.stops += 1
+                            await self._send(
+                                "controller",
+                                Stop(f"peak detector: joint {e.joint} {e.reason} at t={e.t:.3f}"),
+                            )
 
     async def _send(self, recipient: str | None, msg: TaskResult | Stop | LutChange) -> None:
         if recipient is None:  # the planner's own way home: nobody asked

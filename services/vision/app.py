@@ -175,13 +175,14 @@ class VisionApp:
             Code.ROBOT_ENTERING, Code.ROBOT_LEAVING, sender=CONTROLLER, maxsize=64
         ) as envelopes:
             async for env in envelopes:
-                msg = env.message
-                if isinstance(msg, RobotEntering):
-                    log.info("robot entering at %s", msg.q_deg)
-                    self.core.robot_entering(msg.q_deg, time.monotonic())
-                elif isinstance(msg, RobotLeaving):
-                    log.info("robot leaving at %s", msg.q_deg)
-                    self.core.robot_leaving()
+                with self.bus.guard(env):
+                    msg = env.message
+                    if isinstance(msg, RobotEntering):
+                        log.info("robot entering at %s", msg.q_deg)
+                        self.core.robot_entering(msg.q_deg, time.monotonic())
+                    elif isinstance(msg, RobotLeaving):
+                        log.info("robot leaving at %s", msg.q_deg)
+                        self.core.robot_leaving()
 
     async def state_loop(self) -> None:
         """The controller's State telemetry (to whomever): the arm's configuration."""
@@ -189,8 +190,9 @@ class VisionApp:
             Code.STATE, sender=CONTROLLER, recipient="*", maxsize=4, latest_only=True
         ) as envelopes:
             async for env in envelopes:
-                if isinstance(env.message, State):
-                    self.on_state(env.message)
+                with self.bus.guard(env):
+                    if isinstance(env.message, State):
+                        self.on_state(env.message)
 
     def on_state(self, msg: State) -> None:
         """Place the arm's mask; not while calibrating, whose angles are uncalibrated (a

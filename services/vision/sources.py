@@ -60,7 +60,10 @@ def decode_frame(frame: Frame) -> Image:
             )
         return np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width).copy()
     if frame.encoding == "png":
-        img = cv2.imdecode(np.frombuffer(frame.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+        try:
+            img = cv2.imdecode(np.frombuffer(frame.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+        except cv2.error:  # e.g. an empty buffer: OpenCV asserts instead of returning None
+            img = None
         if img is None:
             raise FrameError("unreadable", f"frame {frame.seq}: PNG data does not decode")
         return as_gray(img)

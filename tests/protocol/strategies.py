@@ -104,14 +104,14 @@ def _fields(cls: type[Message]) -> list[tuple[dataclasses.Field[Any], Any]]:
 
 def message_of(cls: type[Message]) -> st.SearchStrategy[Message]:
     """Valid instances of one message class (every field inside its bound)."""
-    return st.builds(  # type: ignore[type-var]
+    return st.builds(
         cls, **{f.name: for_bound(h, f.metadata.get(BOUND_KEY)) for f, h in _fields(cls)}
     )
 
 
 def wild_message_of(cls: type[Message]) -> st.SearchStrategy[Message]:
     """Instances of one message class with any value of each field's type."""
-    return st.builds(cls, **{f.name: for_hint(h) for f, h in _fields(cls)})  # type: ignore[type-var]
+    return st.builds(cls, **{f.name: for_hint(h) for f, h in _fields(cls)})
 
 
 any_message: st.SearchStrategy[Message] = st.one_of(

@@ -179,7 +179,7 @@ async def test_messages_both_directions_over_ptys_with_noise(pty_cable: PtyCable
 
 async def test_transfer_over_ptys_in_small_chunks(pty_cable: PtyCable) -> None:
     locus = Locus(
-        9, tuple(LocusMove((float(i), 10.0, 170.0), MoveFlags(i % 4)) for i in range(300))
+        9, tuple(LocusMove((float(i - 150), 10.0, 170.0), MoveFlags(i % 4)) for i in range(300))
     )
     async with SerialTransport(pty_cable.a_path) as a, SerialTransport(pty_cable.b_path) as b:
         planner, controller = Bus(a, party="planner"), Bus(b, party="controller")
