@@ -252,10 +252,14 @@ def unpack(payload: bytes, what: str = "") -> Any:
             payload, raw=False, strict_map_key=True, use_list=True, **UNPACK_LIMITS
         )
     except Exception as err:  # msgpack raises several unrelated types for bad input
+        if "max_ext_len" in str(err):
+            why = "an extension type (msgpack Timestamp, ExtType) is no protocol value"
+        elif isinstance(err, msgpack.StackError):
+            why = "nested deeper than msgpack's stack"
+        else:
+            why = f"{type(err).__name__}: {err}"
         prefix = f"{what}: " if what else ""
-        raise DecodeError(
-            f"{prefix}not msgpack (within limits): {type(err).__name__}: {err}"
-        ) from None
+        raise DecodeError(f"{prefix}not msgpack (within limits): {why}") from None
 
 
 def _check_fields(schema: _Schema, values: dict[str, Any]) -> None:

@@ -20,6 +20,8 @@ from protocol.messages import Message
 
 SHOWN_BYTES = 16
 """Bytes fields longer than this are shown as their length and first bytes (frames are 300 KB)."""
+MAX_LINE_CHARS = 4096
+"""A description longer than this is cut (a 10,000-sample MOTOR-CURRENTS would fill screens)."""
 
 
 def _plain(value: Any) -> Any:
@@ -42,16 +44,32 @@ def describe_message(msg: Message) -> str:
     return f"{msg.code.value} {json.dumps(fields, ensure_ascii=False)}"
 
 
+def _one_line(text: str) -> str:
+    text = text.replace("\r", "\\r").replace("\n", "\\n")
+    if len(text) <= MAX_LINE_CHARS:
+        return text
+    return f"{text[:MAX_LINE_CHARS]}… ({len(text)} characters)"
+
+
 def describe(key: object, payload: bytes) -> str:
-    """One line for one sample; never raises (bad input is described, not hidden)."""
+    """One line for one sample; never raises (bad input is described, not hidden).
+
+    What the cell's receivers refuse — not msgpack, a msgpack Timestamp or other extension
+    type, nesting past the bounds, a payload over `MAX_PAYLOAD_BYTES`, a field out of its
+    bound — comes out as `<undecodable: why>`; anything else that goes wrong (a payload that
+    is not bytes at all) as `<undescribable: why>`.
+    """
     try:
-        code = parse(str(key)).code
-    except DecodeError:
-        code = None
-    try:
-        return describe_message(decode_message(payload, expected=code))
-    except DecodeError as err:
-        return f"<undecodable: {err}>"
+        try:
+            code = parse(str(key)).code
+        except DecodeError:
+            code = None
+        try:
+            return _one_line(describe_message(decode_message(bytes(payload), expected=code)))
+        except DecodeError as err:
+            return _one_line(f"<undecodable: {err}>")
+    except Exception as err:  # a display plugin must never take its host down
+        return _one_line(f"<undescribable: {type(err).__name__}: {err}>")
 
 
 def decode(key: object, value: bytes) -> str:

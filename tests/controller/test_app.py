@@ -219,7 +219,8 @@ async def test_bad_lut_change_is_counted_and_ignored() -> None:
             "controller", LutChange(move=0, flags=MoveFlags.CHANGE_LUT, joint=0, gain=0.5)
         )
         await rig.until(lambda: rig.app.supervisor.stats.lut_changes == 1)
-        assert rig.app.supervisor.stats.lut_changes_rejected == 1
+        # joint 7 is no joint: refused by the wire's bounds (protocol/bounds.py) at decode
+        assert rig.app.bus.stats.reasons == {"undecodable": 1}
         assert rig.app.supervisor.strategic.changes == {(0, 0): (0x80, 0.5, 0.0)}
 
 
