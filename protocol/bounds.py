@@ -35,11 +35,23 @@ from __future__ import annotations
 
 import abc
 import math
+import reprlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from cell.robot import LOWER_DEG, UPPER_DEG
+
+_SHOWN = reprlib.Repr()
+_SHOWN.maxstring = _SHOWN.maxother = 40
+_SHOWN.maxlevel = 3
+
+
+def shown(value: object) -> str:
+    """A short repr of untrusted input for an error message: cut, never recursing deep (a
+    value nested 1,000 deep has no full repr within Python's recursion limit)."""
+    return _SHOWN.repr(value)
+
 
 BOUND_KEY = "bound"
 """The dataclass field metadata key a field's `Bound` is stored under."""
@@ -69,7 +81,7 @@ class Num(Bound):
         above = value > self.lo if self.lo_open else value >= self.lo
         below = value < self.hi if self.hi_open else value <= self.hi
         if not (above and below):  # NaN compares false both ways
-            raise ValueError(f"{path}: {value!r} outside {self}")
+            raise ValueError(f"{path}: {shown(value)} outside {self}")
 
     def __str__(self) -> str:
         lo, hi = (str(x) if isinstance(x, int) else f"{x:g}" for x in (self.lo, self.hi))
@@ -88,7 +100,7 @@ class Text(Bound):
         if len(value) > self.max_len:
             raise ValueError(f"{path}: string of {len(value)} characters > {self.max_len}")
         if self.choices is not None and value not in self.choices:
-            raise ValueError(f"{path}: {value[:40]!r} is not one of {sorted(self.choices)}")
+            raise ValueError(f"{path}: {shown(value)} is not one of {sorted(self.choices)}")
 
 
 @dataclass(frozen=True, slots=True)

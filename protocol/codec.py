@@ -33,6 +33,7 @@ from protocol.bounds import (
     Num,
     Text,
     Tree,
+    shown,
 )
 from protocol.bounds import MAX_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES
 from protocol.codes import Code
@@ -301,12 +302,14 @@ def decode(payload: bytes, expected: Code | None = None) -> Message:
         raise DecodeError(f"expected a msgpack map, got {_type_name(wire)}")
     version = wire.pop("v", None)
     if version != SCHEMA_VERSION:
-        raise DecodeError(f"schema version {version!r}, this end speaks {SCHEMA_VERSION}")
+        raise DecodeError(f"schema version {shown(version)}, this end speaks {SCHEMA_VERSION}")
     name = wire.pop("c", None)
-    try:
-        code = Code(name)
+    try:  # a str first: Enum's own error message reprs the whole value (deep: RecursionError)
+        code = Code(name) if isinstance(name, str) else None
     except ValueError:
-        raise DecodeError(f"unknown message code {name!r}") from None
+        code = None
+    if code is None:
+        raise DecodeError(f"unknown message code {shown(name)}")
     if expected is not None and code is not expected:
         raise DecodeError(f"message {code.value!r} where {expected.value!r} was expected")
     schema = SCHEMAS[code]

@@ -47,6 +47,7 @@ from protocol.bounds import (
     Each,
     Fixed,
     Num,
+    shown,
 )
 from protocol.codec import unpack
 from protocol.errors import DecodeError, TransferError
@@ -249,7 +250,9 @@ def decode_locus(body: bytes) -> Locus:
     if not isinstance(wire, dict) or set(wire) != {"v", "path_id", "task_id", "moves"}:
         raise DecodeError("locus body must be a map of v, path_id, task_id, moves")
     if wire["v"] != SCHEMA_VERSION:
-        raise DecodeError(f"locus schema version {wire['v']!r}, this end speaks {SCHEMA_VERSION}")
+        raise DecodeError(
+            f"locus schema version {shown(wire['v'])}, this end speaks {SCHEMA_VERSION}"
+        )
     ids = (wire["path_id"], wire["task_id"])
     if not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
         raise DecodeError("locus path_id and task_id must be integers")
@@ -397,7 +400,7 @@ class TransferReceiver:
 
     def _start(self, sender: str, sof: StartOfFile) -> None:
         if sof.content != self.content:
-            self._ignore(sof, f"start-of-file for {sof.content!r}")
+            self._ignore(sof, f"start-of-file for {shown(sof.content)}")
             return
         previous = self._pending.get(sender)
         if previous is not None:
