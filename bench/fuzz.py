@@ -7,9 +7,10 @@ One process, one seeded generator per family.  For each input it counts:
 - **crashes**: any exception other than the family's expected refusal (`DecodeError`;
   none at all for `FrameDecoder.feed`, `TransferReceiver.offer` and the zenoh-cli decoder,
   which must never raise).  The first example of each kind is printed (hex, cut).
-- **hangs**: inputs that took longer than `--hang-s` (default 0.5 s).  A watchdog
-  (SIGALRM) also interrupts an input that runs past 20 × that bound, so a real hang is
-  counted rather than stopping the run.
+- **hangs**: inputs that took more than `--hang-s` (default 0.5 s) of CPU time (the
+  thread's, so the other engineers' load on a shared machine does not count).  A
+  watchdog (SIGALRM, wall clock) also interrupts an input that runs past 20 × that bound,
+  so a real hang is counted rather than stopping the run.
 - **corrupt deliveries**: something handed over that was never sent — a transfer body that
   differs from every body its sender sent, a decoded message or locus outside its bounds, a
   BLOCKED array that is not its grid's shape, a serial frame that passed its CRC though it
@@ -302,6 +303,9 @@ class Tally:
     corrupt: int = 0
     missed: int = 0
     slowest_s: float = 0.0
+    """The most CPU time one case took (not wall time: the machine is shared)."""
+    slowest_case: str = ""
+    slowest_wall_s: float = 0.0
     elapsed_s: float = 0.0
     examples: dict[str, str] = field(default_factory=dict)
     notes: Counter[str] = field(default_factory=Counter)
@@ -348,7 +352,7 @@ def run_cases(
     try:
         while tally.inputs < inputs:
             data, run = make(rng)
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.thread_time()
             fed: int | None = None
             signal.setitimer(signal.ITIMER_REAL, WATCHDOG_FACTOR * hang_s)
             try:
@@ -361,10 +365,13 @@ def run_cases(
                 tally.crash(err, data)
             finally:
                 signal.setitimer(signal.ITIMER_REAL, 0)
-            took = time.perf_counter() - t0
-            if took > hang_s:
+            took, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
+            if cpu > hang_s:
                 tally.hangs += 1
-            tally.slowest_s = max(tally.slowest_s, took)
+            if cpu > tally.slowest_s:
+                tally.slowest_s = cpu
+                tally.slowest_case = data.hex()[:96] if isinstance(data, bytes) else repr(data)[:96]
+            tally.slowest_wall_s = max(tally.slowest_wall_s, took)
             tally.inputs += 1 if fed is None else fed
             tally.cases += 1
     finally:
@@ -699,17 +706,22 @@ def report(tallies: list[Tally], hang_s: float) -> str:
     """The results table (and the first example of each crash)."""
     lines = [
         f"{'family':<10} {'inputs':>9} {'cases':>9} {'accepted':>9} {'refused':>9} {'crashes':>7}"
-        f" {'hangs':>5} {'corrupt':>7} {'missed':>6} {'slowest':>9} {'time':>7}",
+        f" {'hangs':>5} {'corrupt':>7} {'missed':>6} {'slowest':>9} {'wall':>8} {'time':>7}",
     ]
     for t in tallies:
         lines.append(
             f"{t.family:<10} {t.inputs:>9,} {t.cases:>9,} {t.accepted:>9,} {t.refused:>9,}"
             f" {t.crash_count:>7}"
             f" {t.hangs:>5} {t.corrupt:>7} {t.missed:>6} {t.slowest_s * 1e3:>7.1f}ms"
+            f" {t.slowest_wall_s * 1e3:>6.0f}ms"
             f" {t.elapsed_s:>6.0f}s"
         )
-    lines.append(f"(hang bound {hang_s * 1e3:.0f} ms per input)")
+    lines.append(
+        f"(slowest: most CPU time of one case; wall: most wall time of one case;"
+        f" hang bound {hang_s * 1e3:.0f} ms CPU per case)"
+    )
     for t in tallies:
+        lines.append(f"  {t.family} slowest case: {t.slowest_case}")
         for name, count in t.notes.items():
             lines.append(f"  {t.family}: {name}: {count:,}")
         for name, example in t.examples.items():

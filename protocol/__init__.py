@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import logging
 
-from protocol.bus import Bus, Envelope
-from protocol.codec import MAX_PAYLOAD_BYTES, MESSAGE_TYPES, decode, encode
+from protocol.bus import Bus, Envelope, MessageGuard
+from protocol.codec import MAX_PAYLOAD_BYTES, MESSAGE_TYPES, check, decode, encode
 from protocol.codes import CODE_NUMBERS, CODES_BY_NUMBER, PARTIES, Code
 from protocol.errors import (
     DecodeError,
@@ -93,6 +93,7 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
     "Message",
+    "MessageGuard",
     "MotorCurrents",
     "MoveFlags",
     "NewDemand",
@@ -120,6 +121,7 @@ __all__ = [
     "WorkcellError",
     "addressed_to",
     "alive",
+    "check",
     "decode",
     "decode_blocked",
     "decode_locus",

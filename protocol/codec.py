@@ -315,7 +315,7 @@ def decode(payload: bytes, expected: Code | None = None) -> Message:
     schema = SCHEMAS[code]
     unknown = set(wire) - set(schema.fields)
     if unknown:
-        raise DecodeError(f"{code.value}: unknown field(s) {sorted(map(str, unknown))}")
+        raise DecodeError(f"{code.value}: unknown field(s) {shown(sorted(map(str, unknown)))}")
     missing = schema.required - set(wire)
     if missing:
         raise DecodeError(f"{code.value}: missing field(s) {sorted(missing)}")

@@ -164,11 +164,12 @@ def _claimed_grid(step_deg: float, shape: tuple[int, ...]) -> int:
         grid = JointGrid(step_deg)
     except ValueError as err:
         raise DecodeError(str(err)) from None
-    if shape != grid.shape or grid.size > MAX_NODES:
+    if shape != grid.shape:
         raise DecodeError(
             f"blocked body: shape {shape} is not the {step_deg:g}° grid's {grid.shape}"
-            f" (or exceeds {MAX_NODES} nodes)"
         )
+    if grid.size > MAX_NODES:
+        raise DecodeError(f"blocked body: the {step_deg:g}° grid exceeds {MAX_NODES} nodes")
     return grid.size
 
 
