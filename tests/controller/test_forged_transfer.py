@@ -22,5 +22,7 @@ async def test_a_forged_sof_mid_transfer_leaves_the_planners_locus_intact() -> N
         await rig.vision.send("controller", forged[0])  # another party, the same transfer id
         for m in msgs[2:]:
             await rig.planner.send("controller", m)
-        await rig.until(lambda: any(s.path_id == 12 for s in rig.received(State)))
+        await rig.until(
+            lambda: any(isinstance(s, State) and s.path_id == 12 for s in rig.received(State))
+        )
         assert rig.app.receiver.stats.completed == 1 and rig.app.receiver.stats.dropped == 0
