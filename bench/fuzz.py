@@ -82,6 +82,7 @@ from protocol.messages import (  # noqa: E402
     TaskResult,
     Trajectory,
     ViaPoint,
+    WorldRequest,
 )
 from protocol.transfer import (  # noqa: E402
     Locus,
@@ -137,7 +138,7 @@ def corpus_messages() -> list[Message]:
         ViaPoint(4, 1, MoveFlags.VITAL, q, 1.7e9 + 2.0),
         NewDemand(4, 2, MoveFlags.NONE, (60.0, 5.0, 100.0), 1.7e9 + 2.1),
         Collision("controller", 2, q, 1.7e9 + 3.0, "joint 2: 0.10 deg/s, error 90 counts"),
-        State(1.7e9, q, (60.0, 5.0, 100.0), (128, 140, 100), "following", 4, 2),
+        State(1.7e9, q, (60.0, 5.0, 100.0), (128, 140, 100), "following", 4, 2, 3, 1, 0),
         MotorCurrents(1.7e9, 1000.0, tuple((0.1 * i, -0.2, 0.05) for i in range(50))),
         Task(11, (150.0, 5.0, 100.0), (30.0, 5.0, 100.0), ((90.0, 40.0, 120.0),), (True, False)),
         TaskResult(11, True, "", ((30.0, 5.0, 100.0), (150.0, 5.0, 100.0)), 2.5, 3.8),
@@ -156,6 +157,7 @@ def corpus_messages() -> list[Message]:
         G64Request(1, ((0xAF404, 0x90), (0xAF406, 0x80), (0xAF504, 0x70)), (0xAF400, 0xAF401)),
         G64Reply(1, b"\x1f\x40\x05"),
         G64Reply(2, error="&AF400 is not writable"),
+        WorldRequest("vision is back"),
     ]
     missing = set(Code) - {m.code for m in msgs}
     assert not missing, f"corpus lacks {sorted(c.value for c in missing)}"

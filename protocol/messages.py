@@ -273,6 +273,11 @@ class State(Message):
         mode: an `ArmMode` value.
         path_id: the locus being followed (0 = none).
         move: current move number.
+        missed_cycles: G64 bus cycles that failed since the controller started.
+        overruns: servo deadlines the controller's clock skipped (cycles too late).
+        watchdog_trips: drive watchdog trips the controller has seen (the board zeroed
+            the DACs: no DAC write for ~3 periods).  The three counters are cumulative;
+            a payload without them (an older sender) decodes as 0.
     """
 
     code: ClassVar[Code] = Code.STATE
@@ -283,6 +288,9 @@ class State(Message):
     mode: str = field(metadata=bound(MODE))
     path_id: int = field(metadata=bound(ID))
     move: int = field(metadata=bound(MOVE))
+    missed_cycles: int = field(default=0, metadata=bound(ID))
+    overruns: int = field(default=0, metadata=bound(ID))
+    watchdog_trips: int = field(default=0, metadata=bound(ID))
 
 
 @dataclass(frozen=True, slots=True)
@@ -350,8 +358,9 @@ class Frame(Message):
 class SimEvent(Message):
     """Ground truth from the simulator for tests and reports (collision, scenario step).
 
-    `kind`: "collision", "obstacle-added", "obstacle-moved", "obstacle-removed";
-    `detail` is free-form.
+    `kind`: "collision", "obstacle-added", "obstacle-moved", "obstacle-removed",
+    "watchdog-tripped" (the drive watchdog zeroed the DACs: detail `t_sim_s`, `dacs`,
+    `zeroed`); `detail` is free-form.
     """
 
     code: ClassVar[Code] = Code.SIM_EVENT
@@ -384,3 +393,21 @@ class G64Reply(Message):
     req_id: int = field(metadata=bound(ID))
     data: bytes = field(default=b"", metadata=bound(G64_DATA))
     error: str = field(default="", metadata=bound(TEXT))
+
+
+@dataclass(frozen=True, slots=True)
+class WorldRequest(Message):
+    """Planner → vision: send me your current world again (DESIGN.md §6a, world continuity).
+
+    Sender: the planner; recipient: vision.  The planner sends it while it has no world
+    model from vision: at start, and once it sees vision again after losing it (a router
+    outage, a restarted vision), repeated until a BLOCKED transfer arrives.  Vision answers
+    with its latest BLOCKED transfer, or the empty one (SOF then EOF) when the bench is
+    clear, and with nothing before it has seen its first picture (that one goes out anyway).
+
+    Args:
+        reason: why the planner asks, for the logs ("start", "vision is back", ...).
+    """
+
+    code: ClassVar[Code] = Code.WORLD_REQUEST
+    reason: str = field(default="", metadata=bound(TEXT))

@@ -41,7 +41,7 @@ def test_a_message_the_handlers_choke_on_is_counted_and_the_next_one_handled() -
         "sim>planner:motor-currents ZeroDivisionError": 3,
         "sim>operator:sim-event RecursionError": 1,
     }
-    assert cell.recorder.collisions[-1] == {"t": 2.0, "depth_mm": 3.0}
+    assert cell.recorder.collisions[-1] == {"t": 2.0, "depth_mm": 3.0, "source": "sim-event"}
     assert cell.report()["operator_handler_errors"] == cell.guard.failures
 
 
@@ -60,9 +60,9 @@ def test_a_forged_start_of_file_does_not_drop_the_locus_the_operator_follows() -
 def test_ground_truth_comes_from_the_sim_only() -> None:
     rec = Recorder()
     hit = {"obstacle": "can", "depth_mm": 2.0}
-    rec.offer(
-        Key("rm501", "operator", "operator", Code.SIM_EVENT), SimEvent(1.0, "collision", hit), 1.0
-    )
-    rec.offer(Key("rm501", "sim", "operator", Code.SIM_EVENT), SimEvent(2.0, "collision", hit), 2.0)
-    assert rec.collisions == [{"t": 2.0, **hit}]
+    for t, sender in ((1.0, "operator"), (2.0, "sim")):
+        rec.offer(
+            Key("rm501", sender, "operator", Code.SIM_EVENT), SimEvent(t, "collision", hit), t
+        )
+    assert rec.collisions == [{"t": 2.0, **hit, "source": "sim-event"}]
     assert rec.counts["operator>operator:sim-event"] == 1

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
+from pathlib import Path
 
 from protocol.codes import Code
 from protocol.keys import Key
@@ -19,6 +21,7 @@ from protocol.messages import (
 )
 from services.cellup.console import Console, describe
 from services.cellup.report import Recorder
+from sim.contacts import ContactFile, read_contacts
 
 CELL = "rm501"
 
@@ -131,7 +134,51 @@ def test_collisions_come_from_the_sims_ground_truth() -> None:
         SimEvent(6.0, "collision", {"obstacle": "can", "joint": 0}),
         6.0,
     )
-    assert rec.report()["collisions"] == [{"t": 6.0, "obstacle": "can", "joint": 0}]
+    assert rec.report()["collisions"] == [
+        {"t": 6.0, "obstacle": "can", "joint": 0, "source": "sim-event"}
+    ]
+
+
+async def test_a_contact_whose_sim_event_was_lost_is_kept_from_the_sims_contact_file(
+    tmp_path: Path,
+) -> None:
+    """Two contacts, the second during a router outage: only the first came as a SIM-EVENT.
+    The report takes the second from the sim's own file (written by the sim's writer),
+    marked as such, once; the one heard is not counted twice."""
+    heard = {"obstacle": "can", "q_deg": [90.0, 20.0, 150.0], "depth_mm": 0.3, "t_sim_s": 4.5}
+    lost = {"obstacle": "post", "q_deg": [10.0, 0.0, 180.0], "depth_mm": 1.2, "t_sim_s": 9.25}
+    path = tmp_path / "contacts.jsonl"
+    contacts = await ContactFile.open(path, lambda t_sim_s: 1000.0 + t_sim_s)
+    for detail in (heard, lost):
+        await contacts.append(detail)
+    await contacts.close()
+    with path.open("a") as f:
+        f.write('{"torn": ')  # a write cut short: skipped, not fatal
+    rec = Recorder()
+    rec.offer(k("sim", "operator", Code.SIM_EVENT), SimEvent(1004.5, "collision", heard), 1004.5)
+    assert rec.reconcile(read_contacts(path)) == 1
+    assert rec.reconcile(read_contacts(path)) == 0
+    assert rec.report()["collisions"] == [
+        {"t": 1004.5, **heard, "source": "sim-event"},
+        {"t": 1009.25, **lost, "source": "contact-file"},
+    ]
+
+
+def test_watchdog_trips_and_the_controllers_counters_are_reported() -> None:
+    rec = Recorder()
+    trip = {"t_sim_s": 7.03, "dacs": [200, 128, 128], "zeroed": ["base"]}
+    rec.offer(k("sim", "operator", Code.SIM_EVENT), SimEvent(7.03, "watchdog-tripped", trip), 7.1)
+    rec.offer(k("controller", "planner", Code.STATE), state(1.0, 0), 1.0)  # an older sender
+    assert rec.report()["controller_counters"] == {
+        "missed_cycles": 0,
+        "overruns": 0,
+        "watchdog_trips": 0,
+    }
+    later = dataclasses.replace(state(2.0, 0), missed_cycles=4, overruns=2, watchdog_trips=1)
+    rec.offer(k("controller", "planner", Code.STATE), later, 2.0)
+    report = rec.report()
+    assert report["watchdog_trips"] == [{"t": 7.03, **trip}]
+    assert report["controller_counters"] == {"missed_cycles": 4, "overruns": 2, "watchdog_trips": 1}
 
 
 def test_the_controllers_own_idle_task_is_not_a_move() -> None:
@@ -160,6 +207,32 @@ def test_console_prints_events_and_summarises_streams() -> None:
         k("controller", "planner", Code.VIA_POINT),
         ViaPoint(1, 0, MoveFlags.VITAL, (1.0, 2.0, 3.0), 0.0),
     )
+
+
+def test_console_counts_move_markers_unless_asked_to_show_them() -> None:
+    marker = NewDemand(1, 0, MoveFlags.VITAL, (10.0, 0.0, 170.0), 1.0)
+    quiet_out, loud_out = io.StringIO(), io.StringIO()
+    quiet, loud = Console(quiet_out), Console(loud_out, markers=True)
+    for console in (quiet, loud):
+        for _ in range(4):
+            console.event(k("controller", "planner", Code.NEW_DEMAND), marker)
+    assert "new-demand" not in quiet_out.getvalue() and quiet.summarised["new-demand"] == 4
+    assert loud_out.getvalue().count("new-demand") == 1  # the same line thrice more: counted
+    quiet.status({"planner"})
+    assert "new-demand" in quiet_out.getvalue().splitlines()[-1]
+
+
+def test_console_collapses_a_daemon_line_repeated_word_for_word() -> None:
+    out = io.StringIO()
+    console = Console(out)
+    for ms in range(25):
+        console.line("vision", f"2026-12-16 17:27:31,{ms:03d} INFO    x: the same thing")
+    console.line("vision", "2026-12-16 17:27:32,000 INFO    x: something else")
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 3
+    assert "the same thing" in lines[0]
+    assert "repeated 24 more times" in lines[1]
+    assert "something else" in lines[2]
 
 
 def test_a_restarted_planner_reusing_a_path_id_is_a_new_move() -> None:

@@ -1,4 +1,5 @@
-"""Overseer: a repeated task over a memory bus — markers, §7.3 LUT changes, the next repetition."""
+"""Overseer over a memory bus: a repeated task (markers, §7.3 LUT changes, the next
+repetition), world continuity (no task without a world from vision), the controller's return."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from cell.robot import PARK_DEG
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.messages import (
+    CONTENT_BLOCKED,
     CONTENT_TRAJECTORY,
     LutChange,
     MotorCurrents,
@@ -23,12 +25,13 @@ from protocol.messages import (
     Task,
     TaskResult,
     ViaPoint,
+    WorldRequest,
 )
 from protocol.transfer import Locus, TransferReceiver, decode_locus
 from protocol.transport.memory import MemoryTransport
 from services.planner import app
 from services.planner.config import PlannerConfig
-from services.planner.overseer import HOME_TASK_ID
+from services.planner.overseer import HOME_TASK_ID, NO_WORLD_YET, VISION_LOST
 from services.planner.world import WorldModel
 
 TIMEOUT_S = 10.0
@@ -51,8 +54,8 @@ async def test_repeated_task_learns_lut_changes() -> None:
     hub = MemoryTransport("overseer-test")
     try:
         async with hub:
-            controller, operator, sim = (
-                Bus(hub, party=p) for p in ("controller", "operator", "sim")
+            controller, operator, sim, vision = (
+                Bus(hub, party=p) for p in ("controller", "operator", "sim", "vision")
             )
             async with (
                 controller.subscribe(
@@ -72,6 +75,8 @@ async def test_repeated_task_learns_lut_changes() -> None:
                     raise AssertionError("no locus")
 
                 await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
+                await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
+                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")  # all clear
                 park = (0.0, 0.0, 180.0)
                 await controller.send(
                     "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
@@ -141,6 +146,132 @@ async def test_repeated_task_learns_lut_changes() -> None:
                     async with asyncio.timeout(0.3):
                         extra = await next_locus()
                         raise AssertionError(f"unexpected locus {extra.path_id}")
+    finally:
+        daemon.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await daemon
+
+
+async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() -> None:
+    """A planner that has heard no world from vision refuses a task with the reason; it asks
+    vision (WORLD-REQUEST) once vision is there, plans once the world comes, and refuses
+    again once vision goes (its puts may be lost from then on) until it re-sends."""
+    grid = JointGrid(5.0)
+    world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
+    cfg = PlannerConfig(bus={"transport": "memory://world-test"}, world_request_s=0.2)
+    daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
+    hub = MemoryTransport("world-test")
+    try:
+        async with hub:
+            controller, operator, vision = (
+                Bus(hub, party=p) for p in ("controller", "operator", "vision")
+            )
+            async with (
+                operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
+                vision.subscribe(Code.WORLD_REQUEST, sender="planner") as requests,
+            ):
+
+                async def answer(task_id: int) -> TaskResult:
+                    await operator.send("planner", Task(task_id, (90.0, 20.0, 150.0)))
+                    async with asyncio.timeout(TIMEOUT_S):
+                        while True:
+                            result = (await anext(results)).message
+                            if isinstance(result, TaskResult) and result.task_id == task_id:
+                                return result
+
+                await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
+                await operator.wait_matched("planner", Code.TASK, TIMEOUT_S)
+                park = (0.0, 0.0, 180.0)
+                await controller.send(
+                    "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
+                )
+                refused = await answer(1)
+                assert not refused.ok and refused.reason.startswith(NO_WORLD_YET)
+
+                async with vision.announce():  # vision appears: the planner asks for the world
+                    async with asyncio.timeout(TIMEOUT_S):
+                        request = (await anext(requests)).message
+                    assert isinstance(request, WorldRequest) and request.reason == NO_WORLD_YET
+                    async with asyncio.timeout(TIMEOUT_S):  # ... and asks again while unanswered
+                        assert isinstance((await anext(requests)).message, WorldRequest)
+                    await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
+                    accepted = await answer(2)
+                    assert accepted.ok, accepted.reason
+                # vision has gone: its world may be out of date
+                refused = await answer(3)
+                assert not refused.ok and refused.reason.startswith(VISION_LOST)
+                async with vision.announce():
+                    async with asyncio.timeout(TIMEOUT_S):
+                        while (await anext(requests)).message != WorldRequest(VISION_LOST):
+                            pass
+                    await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
+                    assert (await answer(4)).ok
+    finally:
+        daemon.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await daemon
+
+
+async def test_the_active_task_is_re_planned_when_the_controller_comes_back() -> None:
+    """The controller's token goes (a crash, a router outage): it holds or stops and waits
+    for a new locus, and nobody knows where the arm is.  Tasks are refused meanwhile; at
+    its first STATE back (not calibrating) the active task is re-planned from there."""
+    grid = JointGrid(5.0)
+    world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
+    cfg = PlannerConfig(bus={"transport": "memory://resync-test"}, go_home=False)
+    daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
+    hub = MemoryTransport("resync-test")
+    try:
+        async with hub:
+            controller, operator, vision = (
+                Bus(hub, party=p) for p in ("controller", "operator", "vision")
+            )
+            async with (
+                controller.subscribe(
+                    Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
+                ) as loci,
+                operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
+            ):
+                receiver = TransferReceiver(CONTENT_TRAJECTORY)
+
+                async def next_locus() -> Locus:
+                    async with asyncio.timeout(TIMEOUT_S):
+                        async for env in loci:
+                            body = receiver.offer(env.message)
+                            if body is not None:
+                                return decode_locus(body)
+                    raise AssertionError("no locus")
+
+                async def answer(task: Task) -> TaskResult:
+                    await operator.send("planner", task)
+                    async with asyncio.timeout(TIMEOUT_S):
+                        result = (await anext(results)).message
+                    assert isinstance(result, TaskResult) and result.task_id == task.task_id
+                    return result
+
+                await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
+                await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
+                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
+                park, goal = (0.0, 0.0, 180.0), (90.0, 20.0, 150.0)
+                async with controller.announce():
+                    await controller.send(
+                        "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
+                    )
+                    assert (await answer(Task(7, goal))).ok
+                    first = await next_locus()
+                # the controller is gone: where the arm is, nobody knows
+                refused = await answer(Task(8, goal))
+                assert not refused.ok and "configuration is unknown" in refused.reason
+                here = (40.0, 10.0, 165.0)
+                async with controller.announce():
+                    calibrating = State(1.0, here, here, (0, 0, 0), "calibrating", 0, 0)
+                    await controller.send("planner", calibrating)
+                    held = State(2.0, here, here, (128, 128, 128), "holding", first.path_id, 3)
+                    await controller.send("planner", held)
+                    again = await next_locus()
+                assert again.task_id == 7 and again.path_id > first.path_id
+                assert np.allclose(again.moves[-1].q_deg, goal)
+                assert np.abs(np.subtract(again.moves[0].q_deg, here)).max() <= 5.0 + 1e-9
     finally:
         daemon.cancel()
         with contextlib.suppress(asyncio.CancelledError):
