@@ -24,7 +24,8 @@ USER_ERRORS = (ValueError, OSError, WorkcellError)
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.cellup.cli", "run the whole cell: router, sim, vision, planner, controller"),
-    "router": ("protocol.cli", "run an embedded Zenoh router"),
+    "router": ("protocol.cli", "run an embedded Zenoh router (access control on)"),
+    "acl": ("protocol.cli", "write the router's access-control config and the cell's secrets"),
     "send": ("protocol.cli", "publish one protocol message"),
     "watch": ("protocol.cli", "print decoded protocol traffic"),
     "bridge": ("services.cellup.bridge", "join a serial line to the Zenoh network as one party"),
@@ -40,6 +41,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("services.monitor.cli", "serve a live web page of the cell on 127.0.0.1"),
     "plot": ("services.cellup.plot", "draw joint-space slices, fore-tip clouds and planned paths"),
     "bench": ("services.cellup.bench", "print the dissertation's headline figures beside ours"),
+    "soak": (
+        "services.cellup.soak",
+        "fault campaign: random runs of the cell with faults injected",
+    ),
 }
 
 

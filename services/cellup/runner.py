@@ -26,10 +26,11 @@ from cell.cspace import warm_up
 from protocol.bus import Bus, MessageGuard
 from protocol.codec import decode
 from protocol.codes import Code
+from protocol.credentials import users_file
 from protocol.errors import DecodeError
 from protocol.keys import Key
 from protocol.messages import CONTENT_BLOCKED, CONTENT_TRAJECTORY, Message, Task, TaskResult
-from protocol.runtime import add_bus_arguments, open_bus
+from protocol.runtime import BusConfig, add_bus_arguments, bus_config_from_args, open_bus
 from protocol.transfer import TransferReceiver, decode_blocked, decode_locus
 from protocol.transport.serial import LineMonitor
 from services.cellup.commands import (
@@ -47,6 +48,14 @@ from services.cellup.supervisor import Supervisor, workcell_argv
 from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
+
+NICENESS: dict[str, int] = {"vision": 5, "planner": 5}
+"""Scheduling priority below the controller and the sim, whose 100 Hz bus cycle (and the
+drive watchdog's 30 ms behind it) must keep time on a busy machine; vision and the planner
+work on camera frames and re-plans, which tolerate a few ms more.  Measured on a loaded
+2-core machine: the controller missed its period hundreds of times a run, the watchdog
+tripped 1–3 times per run, and (with a single trip stopping the arm) the demonstration
+stalled."""
 
 G64_BAUD = 230_400
 """The G64 cable's line rate (the inter-daemon cables keep 115,200)."""
@@ -84,8 +93,10 @@ class CellOptions:
         verbose: -v flags passed to every daemon.
         extra: per daemon, further arguments (e.g. the controller's `--no-calibrate`).
         embedded_router: start `workcell router`; False = join the router already on `port`
-            (a second cell on the same network).
+            (a second cell on the same network: that router must admit this cell).
         daemons: which daemons to run (default all four).
+        guest_cells: further cells the embedded router admits (each joins it with
+            `embedded_router=False`); their credentials are made with the router's.
         contacts_file: where the sim keeps its own contact list (emptied at the start);
             None: a temporary file, gone with the cell.
         monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
@@ -101,6 +112,7 @@ class CellOptions:
     extra: dict[str, list[str]] = field(default_factory=dict)
     embedded_router: bool = True
     daemons: tuple[str, ...] = DAEMONS
+    guest_cells: tuple[str, ...] = ()
     contacts_file: Path | None = None
     monitor_port: int | None = None
 
@@ -111,11 +123,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def operator_config(cmd: CellCommand) -> argparse.Namespace:
+def operator_config(cmd: CellCommand) -> BusConfig:
     """The operator's bus settings, parsed by the daemons' own parser so they match."""
     parser = argparse.ArgumentParser()
     add_bus_arguments(parser)
-    return parser.parse_args(bus_argv(cmd, "operator"))
+    return bus_config_from_args(parser.parse_args(bus_argv(cmd, "operator")))
 
 
 async def wait_for_port(port: int, timeout_s: float) -> None:
@@ -144,10 +156,17 @@ class Cell:
         self.alive: set[str] = set()
         self.port = options.port or _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # Every party of the cell authenticates from the cell's users file, which the
+        # embedded router makes on first use (mode 0600, outside the repository).
         self.command = CellCommand(
-            connect=self.endpoint, cell=options.cell, scenario=str(options.scenario)
+            connect=self.endpoint,
+            cell=options.cell,
+            scenario=str(options.scenario),
+            credentials=str(users_file(options.cell)),
         )
         self.bus: Bus | None = None
+        self.cables: dict[str, PtyPair] = {}
+        """The open pty cables by name ("vision-planner", …, "g64"), e.g. to add line noise."""
         self.contacts_file: Path | None = None
         self.sim_up_t = 0.0
         self._stack = AsyncExitStack()
@@ -210,7 +229,7 @@ class Cell:
         self._stack.push_async_callback(self.reconcile_contacts)
         self._stack.push_async_callback(self._stop_daemons)
         self._spawn(self._observe(), "cellup.observe")
-        for party in (*self.options.daemons, *(("bridge",) if self.options.g64_serial else ())):
+        for party in self.options.daemons:  # the G64 bridge is the controller: no token of its own
             self._spawn(self._watch(party), f"cellup.alive.{party}")
         self._spawn(self._status(), "cellup.status")
         for name in self.options.daemons:
@@ -245,12 +264,13 @@ class Cell:
             for left, right in LINKS:
                 name = f"{left}-{right}"
                 cable = await self._stack.enter_async_context(PtyPair(name, self._tap(name)))
+                self.cables[name] = cable
                 links.setdefault(left, {})[right] = cable.url("a")
                 links.setdefault(right, {})[left] = cable.url("b")
                 self.console.line("cell", f"cable {left} {cable.a_path} <-> {right} {cable.b_path}")
         g64 = None
         if self.options.g64_serial:
-            cable = await self._stack.enter_async_context(PtyPair("g64"))
+            cable = self.cables["g64"] = await self._stack.enter_async_context(PtyPair("g64"))
             # 230,400 baud: the servo cycle's 84 bytes take 3.6 ms of a 10 ms period
             # (protocol/PROTOCOL.md, "G64 line rate")
             g64 = cable.url("a", baud=G64_BAUD)
@@ -275,12 +295,16 @@ class Cell:
         ]
 
     async def start_daemon(self, name: str) -> None:
-        """Start (or restart) one daemon with its argv from the shared builder."""
-        await self.supervisor.start(name, workcell_argv(daemon_argv(self.command, name)))
+        """Start (or restart) one daemon with its argv from the shared builder; the soft
+        real-time daemons run below the servo loop and the plant it drives (`NICENESS`)."""
+        await self.supervisor.start(
+            name, workcell_argv(daemon_argv(self.command, name)), niceness=NICENESS.get(name, 0)
+        )
 
     async def start_router(self) -> None:
         """Start (or restart, after a test killed it) the embedded router on the cell's port."""
-        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint)))
+        cells = (self.options.cell, *self.options.guest_cells)
+        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint, cells)))
 
     async def reconcile_contacts(self) -> int:
         """Add the contacts of the sim's own file that never arrived as SIM-EVENTs to the

@@ -35,7 +35,7 @@ from aiohttp import WSCloseCode, WSMsgType, web
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.messages import Frame
-from protocol.runtime import Shutdown, open_bus, wait_for_signals
+from protocol.runtime import Shutdown, bus_config_from_args, open_bus, wait_for_signals
 from services.monitor import DEFAULT_PORT
 from services.monitor.state import OBSERVED, WATCHED_PARTIES, MonitorState
 
@@ -45,9 +45,9 @@ HOST = "127.0.0.1"
 """The page is served on loopback only: it shows the cell to whoever can reach it."""
 
 BUS_PARTY = "operator"
-"""Who the monitor is on the bus.  The one line to change for the `observer` role of the
-router's access control, once it exists (its credentials come in through the same
-`add_bus_arguments` options as every command's)."""
+"""Who the monitor is on the bus (it never sends); to the router it is the read-only
+`observer` (`BusConfig.as_observer`), credentials from the same `add_bus_arguments` options
+as every command's."""
 
 STATIC = files("services.monitor") / "static"
 _CONTENT_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
@@ -282,7 +282,7 @@ async def run(args: argparse.Namespace, options: MonitorOptions) -> None:
     def ready(url: str) -> None:
         print(f"monitor on {url}", flush=True)  # the line `workcell up --monitor` shows
 
-    async with open_bus(args, BUS_PARTY) as bus:
+    async with open_bus(bus_config_from_args(args).as_observer(), BUS_PARTY) as bus:
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(wait_for_signals(), name="monitor.signals")

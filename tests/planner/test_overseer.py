@@ -27,6 +27,7 @@ from protocol.messages import (
     ViaPoint,
     WorldRequest,
 )
+from protocol.runtime import BusConfig
 from protocol.transfer import Locus, TransferReceiver, decode_locus
 from protocol.transport.memory import MemoryTransport
 from services.planner import app
@@ -49,7 +50,7 @@ def currents_with_transient(t0: float, joint: int, delta_a: float) -> MotorCurre
 async def test_repeated_task_learns_lut_changes() -> None:
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
-    cfg = PlannerConfig(bus={"transport": "memory://overseer-test"})
+    cfg = PlannerConfig(bus=BusConfig(transport="memory://overseer-test"))
     daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
     hub = MemoryTransport("overseer-test")
     try:
@@ -158,7 +159,7 @@ async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() 
     again once vision goes (its puts may be lost from then on) until it re-sends."""
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
-    cfg = PlannerConfig(bus={"transport": "memory://world-test"}, world_request_s=0.2)
+    cfg = PlannerConfig(bus=BusConfig(transport="memory://world-test"), world_request_s=0.2)
     daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
     hub = MemoryTransport("world-test")
     try:
@@ -218,7 +219,7 @@ async def test_the_active_task_is_re_planned_when_the_controller_comes_back() ->
     its first STATE back (not calibrating) the active task is re-planned from there."""
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
-    cfg = PlannerConfig(bus={"transport": "memory://resync-test"}, go_home=False)
+    cfg = PlannerConfig(bus=BusConfig(transport="memory://resync-test"), go_home=False)
     daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
     hub = MemoryTransport("resync-test")
     try:
