@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import logging
 
-from protocol.bus import Bus, Envelope
-from protocol.codec import MAX_PAYLOAD_BYTES, MESSAGE_TYPES, decode, encode
+from protocol.bus import Bus, Envelope, MessageGuard
+from protocol.codec import MAX_PAYLOAD_BYTES, MESSAGE_TYPES, check, decode, encode
 from protocol.codes import CODE_NUMBERS, CODES_BY_NUMBER, PARTIES, Code
 from protocol.errors import (
     DecodeError,
@@ -94,6 +94,7 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
     "Message",
+    "MessageGuard",
     "MotorCurrents",
     "MoveFlags",
     "NewDemand",
@@ -122,6 +123,7 @@ __all__ = [
     "WorldRequest",
     "addressed_to",
     "alive",
+    "check",
     "decode",
     "decode_blocked",
     "decode_locus",

@@ -32,6 +32,8 @@ import abc
 from collections.abc import Mapping, Sequence
 from typing import Self
 
+from cell.robot import COUNTS_PER_DEG as COUNTS_PER_DEG
+from protocol.bounds import ADDRESS_MAX as ADDRESS_MAX
 from protocol.errors import RegisterError
 
 DAC_ADDRESSES: tuple[int, int, int] = (0xAF404, 0xAF406, 0xAF504)
@@ -44,9 +46,7 @@ LIMIT_SWITCH_ADDRESS = 0xAF408
 STATUS_ADDRESS = 0xAF409
 """The drive watchdog's status register (bit 0 tripped, latched; write bit 0 to re-arm)."""
 STATUS_WATCHDOG_TRIPPED = 0x01
-ADDRESS_MAX = (1 << 17) * 8 - 1  # 17 address lines on a 16-bit bus; &AFxxx fits comfortably
 DAC_ZERO = 0x80
-COUNTS_PER_DEG: tuple[int, int, int] = (80, 83, 80)
 COUNTER_MODULUS = 1 << 16
 
 READABLE: frozenset[int] = frozenset(a for pair in ENCODER_ADDRESSES for a in pair) | {

@@ -16,8 +16,9 @@ anything.  Definitions (where the issue was silent, these are our decisions):
   NEW-DEMAND of its first move to the VIA-POINT of its final move (`duration_s`);
   `goal_reached` is true when that final VIA-POINT arrived, false when the locus was
   superseded (`superseded_by`) or the run ended first.
-- **collisions** are the sim's ground truth: each SIM-EVENT kind "collision" heard
-  (`source` "sim-event"), and, reconciled at the end against the sim's own contact file
+- **collisions** are the sim's ground truth: each SIM-EVENT kind "collision" heard from
+  the sim (`source` "sim-event"; a SIM-EVENT another party sends is counted, never taken
+  for ground truth), and, reconciled at the end against the sim's own contact file
   (`reconcile`), every contact of that file no SIM-EVENT announced (`source`
   "contact-file": its message was lost, e.g. put while the router was down).  Any
   COLLISION the controller or planner reported is kept apart as `detected_collisions`.
@@ -176,9 +177,9 @@ class Recorder:
                 move.start_t = msg.t
         elif isinstance(msg, ViaPoint):
             self._on_via(msg)
-        elif isinstance(msg, SimEvent) and msg.kind == "collision":
+        elif isinstance(msg, SimEvent) and key.sender == "sim" and msg.kind == "collision":
             self.collisions.append({"t": msg.t, **msg.detail, "source": "sim-event"})
-        elif isinstance(msg, SimEvent) and msg.kind == "watchdog-tripped":
+        elif isinstance(msg, SimEvent) and key.sender == "sim" and msg.kind == "watchdog-tripped":
             self.watchdog_trips.append({"t": msg.t, **msg.detail})
         elif isinstance(msg, Collision):
             self.detected_collisions.append(asdict(msg))

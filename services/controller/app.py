@@ -366,13 +366,15 @@ class ControllerApp:
 
     async def _inbox_loop(self, inbox: object) -> None:
         async for envelope in inbox:  # type: ignore[attr-defined]
-            self.handle(envelope.message)
+            with self.bus.guard(envelope):
+                self.handle(envelope.message, envelope.key.sender)
 
     async def _world_loop(self, world: object) -> None:
         async for envelope in world:  # type: ignore[attr-defined]
-            self.overhear(envelope.message)
+            with self.bus.guard(envelope):
+                self.overhear(envelope.message, envelope.key.sender)
 
-    def overhear(self, msg: Message) -> None:
+    def overhear(self, msg: Message, sender: str = "") -> None:
         """One message of vision's transfer to the planner: a complete world → the locus check.
 
         A broken transfer changes nothing (`TransferReceiver`); a body that does not decode
@@ -380,7 +382,7 @@ class ControllerApp:
         """
         if not isinstance(msg, StartOfFile | Blocked | EndOfFile):
             return
-        body = self.world_receiver.offer(msg)
+        body = self.world_receiver.offer(msg, sender)
         if body is None:
             return
         if not body:
@@ -393,11 +395,13 @@ class ControllerApp:
             self.stats.reject("bad world")
             log.warning("world from vision dropped: %s", err)
 
-    def handle(self, msg: Message) -> None:
-        """Apply one message to the controller; bad input is logged, counted and ignored."""
+    def handle(self, msg: Message, sender: str = "") -> None:
+        """Apply one message from `sender` to the controller; bad input is logged, counted and
+        ignored.  Transfers are reassembled per sender: another party's start-of-file never
+        drops the planner's locus in flight."""
         sup = self.supervisor
         if isinstance(msg, StartOfFile | Trajectory | EndOfFile):
-            body = self.receiver.offer(msg)
+            body = self.receiver.offer(msg, sender)
             if body is None:
                 return
             if not body:

@@ -107,7 +107,8 @@ class Monitor:
         """Feed every decoded message of the cell to the state."""
         async with bus.subscribe(*OBSERVED, sender="*", recipient="*", maxsize=4096) as envelopes:
             async for envelope in envelopes:
-                self.state.offer(envelope.key, envelope.message, time.time())
+                with bus.guard(envelope):
+                    self.state.offer(envelope.key, envelope.message, time.time())
 
     async def watch_frames(self, bus: Bus) -> None:
         """Keep the newest camera frame (sim → vision); older ones are dropped unread."""
@@ -115,8 +116,9 @@ class Monitor:
             Code.FRAME, sender="sim", recipient="vision", maxsize=1, latest_only=True
         ) as frames:
             async for envelope in frames:
-                if isinstance(envelope.message, Frame):
-                    self.state.offer_frame(envelope.message)
+                with bus.guard(envelope):
+                    if isinstance(envelope.message, Frame):
+                        self.state.offer_frame(envelope.message)
 
     async def watch_alive(self, bus: Bus, party: str) -> None:
         """Follow one daemon's liveliness token."""

@@ -206,11 +206,11 @@ class MonitorState:
 
     def _on_transfer(self, key: Key, msg: Message, rx_t: float) -> None:
         if key.sender == "planner" and key.recipient == "controller":
-            body = self._trajectories.offer(msg)
+            body = self._trajectories.offer(msg, key.sender)
             if body is not None:
                 self._on_locus(body, rx_t)
         elif key.sender == "vision" and key.recipient == "planner":
-            body = self._blocked.offer(msg)
+            body = self._blocked.offer(msg, key.sender)
             if body is not None:
                 self._on_blocked(body, rx_t)
 

@@ -205,8 +205,9 @@ class VisionApp:
         """WORLD-REQUEST from the planner (it has no world model from vision)."""
         async with self.bus.subscribe(Code.WORLD_REQUEST, sender=PLANNER, maxsize=16) as inbox:
             async for env in inbox:
-                if isinstance(env.message, WorldRequest):
-                    await self.resend_world(f"the planner asks ({env.message.reason})")
+                with self.bus.guard(env):
+                    if isinstance(env.message, WorldRequest):
+                        await self.resend_world(f"the planner asks ({env.message.reason})")
 
     async def planner_alive_loop(self) -> None:
         """The planner's liveliness appearing: a new planner, or one back after an outage,
@@ -222,13 +223,14 @@ class VisionApp:
             Code.ROBOT_ENTERING, Code.ROBOT_LEAVING, sender=CONTROLLER, maxsize=64
         ) as envelopes:
             async for env in envelopes:
-                msg = env.message
-                if isinstance(msg, RobotEntering):
-                    log.info("robot entering at %s", msg.q_deg)
-                    self.core.robot_entering(msg.q_deg, time.monotonic())
-                elif isinstance(msg, RobotLeaving):
-                    log.info("robot leaving at %s", msg.q_deg)
-                    self.core.robot_leaving()
+                with self.bus.guard(env):
+                    msg = env.message
+                    if isinstance(msg, RobotEntering):
+                        log.info("robot entering at %s", msg.q_deg)
+                        self.core.robot_entering(msg.q_deg, time.monotonic())
+                    elif isinstance(msg, RobotLeaving):
+                        log.info("robot leaving at %s", msg.q_deg)
+                        self.core.robot_leaving()
 
     async def state_loop(self) -> None:
         """The controller's State telemetry (to whomever): the arm's configuration."""
@@ -236,8 +238,9 @@ class VisionApp:
             Code.STATE, sender=CONTROLLER, recipient="*", maxsize=4, latest_only=True
         ) as envelopes:
             async for env in envelopes:
-                if isinstance(env.message, State):
-                    self.on_state(env.message)
+                with self.bus.guard(env):
+                    if isinstance(env.message, State):
+                        self.on_state(env.message)
 
     def on_state(self, msg: State) -> None:
         """Place the arm's mask; while the controller calibrates (its angles are not yet

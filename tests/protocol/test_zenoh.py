@@ -253,7 +253,7 @@ def _state() -> State:
         q_deg=(0.0, 0.0, 180.0),
         target_deg=(0.0, 0.0, 180.0),
         dacs=(128, 128, 128),
-        mode="idle",
+        mode="idle-task",
         path_id=0,
         move=0,
     )
