@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/protocol_bench.py [--messages 2000]
 
-Prints our figures next to the reference ones (DESIGN.md §7 for zenoh; the 1990 RS-232
+Prints our figures next to the reference ones (docs/ARCHITECTURE.md §7 for zenoh; the 1990 RS-232
 link for the transfer).  A pty does not throttle to the baud rate, so line time is
 modelled: 8N1 framing = 10 bits on the wire per byte.
 """
@@ -97,7 +97,7 @@ async def zenoh_latency(n: int) -> None:
             print(f"  ours:      p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {worst:.3f} ms")
             print(
                 "  reference: p50 ≈ 0.25 ms  p99 ≈ 1 ms "
-                "(DESIGN.md §7, raw zenoh-python, three processes)"
+                "(docs/ARCHITECTURE.md §7, raw zenoh-python, three processes)"
             )
 
         payload = os.urandom(32)

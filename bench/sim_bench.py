@@ -9,7 +9,7 @@ Prints, next to the dissertation's numbers:
 * the §8.4i static test (figs 8.13–8.22: D2g against shoulder angle, each elbow angle);
 * the §8.4ii base motion test (figs 8.26–8.27: base velocity against shoulder angle);
 * the §8.7 path-time experiments with the §8.6 rules, run by a simple saturated
-  proportional controller (via tolerance 80 counts, goal 4 counts, §3.7 / DESIGN.md).
+  proportional controller (via tolerance 80 counts, goal 4 counts, §3.7 / docs/ARCHITECTURE.md).
 
     .venv/bin/python bench/sim_bench.py [--quick] [--out bench/results/sim.md]
 """

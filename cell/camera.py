@@ -14,7 +14,7 @@ Why this mapping: §6.1 puts the "camera base" (the back-lit board the camera lo
 at Y = 170 mm, central on the X axis.  With 256 columns × 1.85 mm = 473.6 mm along X and
 160 rows × 1.55 mm = 248 mm along Y, the field spans X ∈ [−236.8, 236.8] mm and
 Y ∈ [170, 418] mm: its near corners are at base angles 35.7° and 144.3° and it reaches
-to the arm's 380 mm reach, i.e. it "covers base angles ≈ 30°…150°" (DESIGN.md §3), and
+to the arm's 380 mm reach, i.e. it "covers base angles ≈ 30°…150°" (docs/ARCHITECTURE.md §3), and
 it contains every obstacle position the dissertation quotes (X = 0, Y = 310 in §4.9;
 X = −5.8, Y = 325.5 in fig 5.13; X = 0, Y = 210 in §6.6).  The other orientation
 (columns along Y) would start at 54° and reach 640 mm, mostly beyond the arm.

@@ -1,6 +1,6 @@
 """The Mitsubishi RM-501's first three joints: constants and vectorised forward kinematics.
 
-Frame (DESIGN.md §3, dissertation §3.6): origin at the shoulder/base joint centre,
+Frame (docs/ARCHITECTURE.md §3, dissertation §3.6): origin at the shoulder/base joint centre,
 X front-to-back, Y along the bench, Z up.  Angles are degrees at every public
 boundary; arrays have configurations in rows and the joints (θ1 base, θ2 shoulder,
 θ3 elbow) in columns.
@@ -33,7 +33,7 @@ COUNTS_PER_DEG: tuple[int, int, int] = (80, 83, 80)
 
 @dataclass(frozen=True, slots=True)
 class RobotModel:
-    """The collision model: two capsules and a gripper sphere (DESIGN.md §3).
+    """The collision model: two capsules and a gripper sphere (docs/ARCHITECTURE.md §3).
 
     Radii include the 10 mm safety margin of §3.6.
 

@@ -1,6 +1,6 @@
 """Who may say what to whom: the cell's one access table, and the router's ACL derived from it.
 
-`SENDS` is the message catalogue (DESIGN.md §4, docs/INTERFACES.md) as a table: for
+`SENDS` is the message catalogue (docs/ARCHITECTURE.md §4, docs/INTERFACES.md) as a table: for
 each sender, for each recipient, the messages it may send.  From it, `access_control`
 builds zenoh's `access_control` config, enforced by the router (default: deny):
 

@@ -3,7 +3,7 @@
 The codec checks types (an angle is a number); this module says which numbers make sense
 (a finite angle inside the joint limits), so garbage that decodes — NaN, an angle of 1e300,
 a DAC of 300, a rate of zero, a million samples, a map nested a thousand deep — is refused
-at the wire, before any daemon's logic sees it (DESIGN.md §6a, "meaning-level validation").
+at the wire, before any daemon's logic sees it (docs/ARCHITECTURE.md §6a).
 
 Each message field declares its bound once, beside the field, in `protocol.messages`:
 

@@ -1,6 +1,6 @@
 """The interrupt codes of the original RS-232 links (§3.4, §7.3), as message names.
 
-The names are the protocol's (DESIGN.md §4): extend the catalogue, don't rename it.
+The names are the protocol's (docs/ARCHITECTURE.md §4): extend the catalogue, don't rename it.
 Each code has a one-byte number for the serial framing; the numbers are stable.
 """
 

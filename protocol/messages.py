@@ -1,4 +1,4 @@
-"""Typed messages of the catalogue (DESIGN.md §4).  One frozen dataclass per code.
+"""Typed messages of the catalogue (docs/ARCHITECTURE.md §4).  One frozen dataclass per code.
 
 Every message is encoded by `protocol.codec` as a msgpack map
 ``{"v": SCHEMA_VERSION, "c": <code>, ...fields}``.  Angles are degrees, times are
@@ -406,7 +406,7 @@ class G64Reply(Message):
 
 @dataclass(frozen=True, slots=True)
 class WorldRequest(Message):
-    """Planner → vision: send me your current world again (DESIGN.md §6a, world continuity).
+    """Planner → vision: send me your current world again (docs/ARCHITECTURE.md §6a).
 
     Sender: the planner; recipient: vision.  The planner sends it while it has no world
     model from vision: at start, and once it sees vision again after losing it (a router

@@ -1,4 +1,4 @@
-"""The sim's own contact list: ground truth that no lost message can take away (DESIGN.md §6a).
+"""The sim's own contact list: ground truth, never lost with a message (docs/ARCHITECTURE.md §6a).
 
 A contact reaches the operator as a SIM-EVENT, and a put while the router is down is lost
 silently.  So `workcell sim --contacts FILE` also appends every contact to FILE as it

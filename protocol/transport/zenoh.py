@@ -3,7 +3,7 @@
 Zenoh calls our callbacks on its own threads.  They never block and never call
 zenoh: they copy the payload and hop to the loop with `call_soon_threadsafe`
 into a bounded `Channel` (drop policy counted in `stats`); that keeps order
-(DESIGN.md §7).  Sessions are closed in `close()` — an unclosed session hangs the
+(docs/ARCHITECTURE.md §7).  Sessions are closed in `close()` — an unclosed session hangs the
 interpreter.
 
 A session listens narrowly unless told otherwise: peers on `tcp/127.0.0.1:0`, routers

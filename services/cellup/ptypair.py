@@ -3,7 +3,7 @@
 Why not socat: it is one more package to install; this is the same thing (`socat
 pty,raw,echo=0 pty,raw,echo=0`) in a few lines.  Each end is a real tty device that
 pyserial opens by path, so the daemons exercise their real serial transport.  A pty
-does not throttle to the baud rate (DESIGN.md §7): this cable is as fast as the host,
+does not throttle to the baud rate (docs/ARCHITECTURE.md §7): this cable is as fast as the host,
 unless `line_baud` models a line (each burst read is handed on when its last bit would
 have arrived at 10 bits a byte).  `bit_error_rate` makes it a noisy line: every data bit
 relayed is flipped with that probability, from a seeded generator per direction, so a

@@ -35,7 +35,7 @@ Definitions (the issue was silent on these; they are ours):
   sim takes its bench with it) at times over the `VISION_LOOKBACK_S` before the line, the
   nearest position counting (the picture is confirmed over frames taken before it).  A
   phantom seen again in the next picture at the same place is not counted twice.
-  A SIM-EVENT put while the router is down is lost (DESIGN.md §7), so the bench is also
+  A SIM-EVENT put while the router is down is lost (docs/ARCHITECTURE.md §7), so the bench is also
   read from the sim's own log lines ("t=14.390 s: add can-1", "… put down, the arm is
   clear", "… move …", "… remove …", which reach the campaign through the daemon's pipe),
   with the geometry from the run's scenario: a logged event counts where no SIM-EVENT of

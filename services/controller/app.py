@@ -5,7 +5,7 @@
     inbox     messages addressed to the controller → the supervisor (trajectory transfers
               through protocol.transfer.TransferReceiver: only complete, intact loci)
     world     vision's BLOCKED transfers to the planner, overheard → the supervisor's own
-              locus check (DESIGN.md §6a)
+              locus check (docs/ARCHITECTURE.md §6a)
     outbox    the supervisor's messages → the bus (bounded; telemetry is dropped first)
     watchdog  the planner's liveliness → Supervisor.planner_alive
 
@@ -83,7 +83,7 @@ INBOX_CODES: tuple[Code, ...] = (
     Code.LUT_CHANGE,
     Code.STOP,
 )
-"""What the controller listens to (DESIGN.md §4)."""
+"""What the controller listens to (docs/ARCHITECTURE.md §4)."""
 WORLD_CODES: tuple[Code, ...] = (Code.START_OF_FILE, Code.BLOCKED, Code.END_OF_FILE)
 """Vision's transfers to the planner, which the controller overhears for its own check."""
 

@@ -1,4 +1,4 @@
-"""The controller's own check of a locus (DESIGN.md §6a): defence in depth behind the planner.
+"""The controller's own check of a locus: defence in depth (docs/ARCHITECTURE.md §6a).
 
 Before a locus is followed, every move and the straight joint-space segment into it (from
 where the arm is, then from move to move) is checked against

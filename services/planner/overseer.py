@@ -5,7 +5,7 @@ It owns the planner daemon's state and reacts to five streams and two liveliness
 * vision: SOF / BLOCKED… / EOF transfers build a new `WorldModel` (swapped atomically —
   one reference assignment on the loop); ENVIRONMENT-CHANGED and every changed world model
   trigger a re-plan of the active task from the arm's current configuration;
-* vision's liveliness (world continuity, DESIGN.md §6a): until the first transfer from
+* vision's liveliness (world continuity, docs/ARCHITECTURE.md §6a): until the first transfer from
   vision, and again from the moment vision's token goes (its puts may be lost from then
   on), the planner has no world model from vision: it refuses tasks with that reason and
   sends WORLD-REQUEST to vision once a `world_request_s` while vision is there;

@@ -8,7 +8,7 @@
     vision.planner-alive  the planner's liveliness appearing → the current world again
     vision.signals  SIGINT/SIGTERM → Shutdown
 
-What goes out (DESIGN.md §4):
+What goes out (docs/ARCHITECTURE.md §4):
 
 - a confirmed change → ENVIRONMENT-CHANGED(seq, reason, frame_t) to the planner and
   the controller, then the BLOCKED transfer to the planner (empty = SOF, EOF);

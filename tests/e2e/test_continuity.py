@@ -1,4 +1,4 @@
-"""Continuity across faults, on real processes and a real router (DESIGN.md §6a): a planner
+"""Continuity across faults, on real processes and a real router: a planner
 killed and restarted by the supervisor hears the world before it plans, the cell re-syncs
 after a router outage and takes tasks again, and a contact whose SIM-EVENT was lost in a
 router outage still reaches the report (the sim's own contact file).
