@@ -168,6 +168,9 @@ class Supervisor:
         steps below this process's scheduling priority; a restart the policy had scheduled
         is superseded."""
         child = self.children.get(name)
+        if child is not None and child.running and not child.wanted:
+            # signalled to die (a test's kill): a SIGKILLed group may take a moment to go
+            await self.wait(name, self.stop_timeout_s)
         if child is not None and child.running:
             raise RuntimeError(f"{name} is already running (pid {child.process.pid})")  # type: ignore[union-attr]
         if child is None:
