@@ -53,14 +53,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.errors import WorkcellError
 from protocol.g64 import RemoteRegisterMap
 from protocol.g64.registers import DAC_ADDRESSES
 from protocol.messages import Task
-from protocol.runtime import configure_logging
+from protocol.runtime import configure_logging, open_bus
 from services.cellup.console import Console
-from services.cellup.runner import Cell, CellOptions
+from services.cellup.runner import Cell, CellOptions, operator_config
 from services.cellup.soakgen import FAULT_KINDS, KILL_TARGETS, Fault, RunPlan, generate_run
 from services.cellup.soakreport import (
     PROBE_PERIOD_S,
@@ -114,10 +115,18 @@ async def _pump(queue: asyncio.Queue[Any], observer: SoakObserver) -> None:
 
 
 async def _probe(cell: Cell, observer: SoakObserver) -> None:
-    """Read the sim's DACs every PROBE_PERIOD_S (reads only: the drive is never touched)."""
-    assert cell.bus is not None
+    """Read the sim's DACs every PROBE_PERIOD_S (reads only: the drive is never touched).
+
+    The router admits G64 requests only from the controller, so the probe reads with the
+    controller's credentials from the cell's users file (a harness of the cell's owner, on
+    its own session; the controller ignores replies to req_ids it did not send)."""
+    async with open_bus(operator_config(cell.command), "controller") as bus:
+        await _probe_with(bus, cell, observer)
+
+
+async def _probe_with(bus: Bus, cell: Cell, observer: SoakObserver) -> None:
     regmap = RemoteRegisterMap(
-        cell.bus, cell.options.cell, "sim", timeout_s=2 * PROBE_PERIOD_S, retries=0
+        bus, cell.options.cell, "sim", timeout_s=2 * PROBE_PERIOD_S, retries=0
     )
     try:
         while True:

@@ -18,7 +18,8 @@ from protocol.codes import Code
 from protocol.g64 import G64Arm, RemoteRegisterMap
 from protocol.g64.registers import COUNTS_PER_DEG, DAC_ZERO
 from protocol.messages import Message, SimEvent, State
-from services.cellup.runner import Cell, CellOptions
+from protocol.runtime import open_bus
+from services.cellup.runner import Cell, CellOptions, operator_config
 from sim.scenario import load_scenario
 from tests.e2e.conftest import FAST_START, SHORT_DEMO, next_message
 
@@ -46,7 +47,7 @@ async def test_controller_killed_mid_motion_the_drive_watchdog_stops_the_arm() -
             assert (await cell.request_task(TASK)).ok
             moving = await next_message(queue, driving_hard, 30, "the arm driven along a path")
             assert isinstance(moving, State)
-            cell.kill("controller", signal.SIGKILL)
+            cell.kill("controller", signal.SIGKILL, restart=False)  # the test restarts it
             trip = await next_message(
                 queue,
                 lambda m: (
@@ -59,7 +60,12 @@ async def test_controller_killed_mid_motion_the_drive_watchdog_stops_the_arm() -
             # Ground truth: the plant's encoders, read as the hardware shows them (reads do
             # not feed the watchdog), once per motor-current batch the sim sends.
             counts = []
-            async with RemoteRegisterMap(cell.bus, server_party="sim", timeout_s=2.0) as regmap:
+            # The router admits G64 requests only from the controller: read as the (dead)
+            # controller, with its credentials from the cell's users file.
+            async with (
+                open_bus(operator_config(cell.command), "controller") as bus,
+                RemoteRegisterMap(bus, server_party="sim", timeout_s=2.0) as regmap,
+            ):
                 arm = G64Arm(regmap)
                 for _ in range(SAMPLES):
                     await next_message(
