@@ -83,6 +83,14 @@ async def wait_for_signals(signals: Sequence[int] = (signal.SIGINT, signal.SIGTE
     raise Shutdown(signum)
 
 
+def tcp_port(text: str) -> int:
+    """An argparse type: a TCP port number, 0 (pick a free one) to 65535."""
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
+    return port
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every daemon takes to join the cell (read back by `bus_config_from_args`)."""
     group = parser.add_argument_group("bus")

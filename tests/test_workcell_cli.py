@@ -42,6 +42,7 @@ def test_version_and_help(capsys: pytest.CaptureFixture[str]) -> None:
         (["planner", "--cell", "a/b"], "not a valid key chunk"),
         (["planner", "--transport", "bogus://x"], "unknown transport URL"),
         (["up", "--port", "99999"], "port must be 0-65535"),
+        (["monitor", "--port", "99999"], "port must be 0-65535"),
     ],
 )
 def test_a_bad_invocation_is_one_line_not_a_traceback(args: list[str], says: str) -> None:

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from protocol.messages import Task
-from protocol.runtime import Shutdown, configure_logging, wait_for_signals
+from protocol.runtime import Shutdown, configure_logging, tcp_port, wait_for_signals
 from services.cellup.console import Console
 from services.cellup.runner import Cell, CellOptions, default_scenario
 from services.monitor import DEFAULT_PORT as MONITOR_PORT
@@ -41,14 +41,6 @@ def scenario_tasks(path: Path) -> tuple[tuple[float, Task], ...]:
     from sim.scenario import load_scenario  # the operator reads the scenario file, as the sim does
 
     return load_scenario(path).task_messages
-
-
-def tcp_port(text: str) -> int:
-    """An argparse type: a TCP port number, 0 (pick a free one) to 65535."""
-    port = int(text)
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
-    return port
 
 
 def build_parser() -> argparse.ArgumentParser:

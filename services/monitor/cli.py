@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 
-from protocol.runtime import add_bus_arguments, configure_logging
+from protocol.runtime import add_bus_arguments, configure_logging, tcp_port
 from services.monitor import DEFAULT_PORT
 from services.monitor.app import MonitorOptions, run
 
@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="workcell monitor", description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--port",
-        type=int,
+        type=tcp_port,
         default=DEFAULT_PORT,
         help="serve the page on 127.0.0.1:PORT (0: a free one; default %(default)s)",
     )
