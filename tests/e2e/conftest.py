@@ -6,8 +6,13 @@ import asyncio
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
+from cell.collision import clearance_mm
+from cell.obstacles import Obstacle
 from protocol.messages import Message
 from services.cellup.runner import Cell
+from sim.truth import PHYSICAL_MODEL
 
 HERE = Path(__file__).resolve().parent
 FAST_START = {"controller": ["--no-calibrate"]}
@@ -35,3 +40,14 @@ async def until(cell: Cell, check: Callable[[], bool], timeout_s: float, what: s
         await cell.wait_until(check, timeout_s)
     except TimeoutError:
         raise AssertionError(f"{what}: not within {timeout_s:g} s") from None
+
+
+def path_clearance_mm(
+    path_deg: tuple[tuple[float, float, float], ...], obstacles: list[Obstacle]
+) -> float:
+    """Smallest gap between the physical arm (the sim's truth model) and `obstacles` along the
+    straight joint-space segments of a path, mm."""
+    path = np.asarray(path_deg, dtype=np.float64)
+    t = np.linspace(0.0, 1.0, 50)[:, None, None]
+    samples = (path[:-1][None] + t * (path[1:] - path[:-1])[None]).reshape(-1, 3)
+    return float(clearance_mm(samples, obstacles, PHYSICAL_MODEL).min())

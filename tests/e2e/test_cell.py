@@ -16,9 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.collision import clearance_mm
 from cell.obstacles import Cylinder
-from cell.robot import RobotModel
 from protocol.codes import Code
 from protocol.errors import TransportError
 from protocol.messages import Message, State, TaskResult
@@ -27,11 +25,17 @@ from services.cellup.commands import DAEMONS, daemon_argv
 from services.cellup.runner import WORLD_KEY, Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
 from sim.scenario import load_scenario
-from tests.e2e.conftest import FAST_START, HERE, SHORT_DEMO, next_message, until
+from tests.e2e.conftest import (
+    FAST_START,
+    HERE,
+    SHORT_DEMO,
+    next_message,
+    path_clearance_mm,
+    until,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(110)]
 
-REAL_ARM = RobotModel(upper_arm_radius_mm=70.0, forearm_radius_mm=50.0, gripper_radius_mm=50.0)
 """The arm itself: the default model less its 10 mm safety margin (§3.6), as the sim's truth."""
 CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
 TASKS = load_scenario(SHORT_DEMO).task_messages
@@ -101,7 +105,7 @@ async def test_demonstration_replans_around_the_can_and_back(tmp_path: Path) -> 
     # The path planned with the can on the bench keeps clear of it; the one after the
     # all-clear is direct: straight joint-space legs that turn only at task configurations.
     assert avoiding and direct
-    assert _min_clearance(avoiding[0].path_deg) > 0
+    assert path_clearance_mm(avoiding[0].path_deg, [CAN]) > 0
     task = TASKS[0][1]
     task_points = np.array([first_start, *task.via_deg, task.goal_deg])
     for corner in _corners(direct[0].path_deg):
@@ -124,14 +128,6 @@ def _corners(path_deg: tuple[tuple[float, float, float], ...]) -> np.ndarray:
     u = d / np.linalg.norm(d, axis=1, keepdims=True)
     turn = np.degrees(np.arccos(np.clip((u[:-1] * u[1:]).sum(axis=1), -1.0, 1.0)))
     return path[1:-1][turn > 3.0]
-
-
-def _min_clearance(path_deg: tuple[tuple[float, float, float], ...]) -> float:
-    """Smallest gap to the can along the straight joint-space segments of a path, mm."""
-    path = np.asarray(path_deg, dtype=np.float64)
-    t = np.linspace(0.0, 1.0, 50)[:, None, None]
-    samples = (path[:-1][None] + t * (path[1:] - path[:-1])[None]).reshape(-1, 3)
-    return float(clearance_mm(samples, [CAN], REAL_ARM).min())
 
 
 async def test_planner_killed_mid_motion_controller_holds_then_recovers() -> None:

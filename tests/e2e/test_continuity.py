@@ -10,17 +10,14 @@ import asyncio
 import signal
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from cell.collision import clearance_mm
 from cell.obstacles import Cylinder
 from protocol.messages import Task
 from services.cellup.commands import DAEMONS
 from services.cellup.runner import STATE_KEY, WORLD_KEY, Cell, CellOptions
 from sim.contacts import read_contacts
-from sim.truth import PHYSICAL_MODEL
-from tests.e2e.conftest import FAST_START, HERE, until
+from tests.e2e.conftest import FAST_START, HERE, path_clearance_mm, until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
@@ -29,14 +26,6 @@ RAM = HERE / "ram.toml"
 CAN = Cylinder(centre_mm=(0.0, 310.0), diameter_mm=60.0, height_mm=140.0, name="beer-can")
 TASK = Task(1, goal_deg=(150.0, 5.0, 100.0), via_deg=((30.0, 5.0, 100.0),), vital=(True, True))
 """The §6.6 task: its direct path runs through the can."""
-
-
-def min_clearance_mm(path_deg: tuple[tuple[float, float, float], ...]) -> float:
-    """Smallest gap between the arm itself and the can along a path's straight joint segments."""
-    path = np.asarray(path_deg, dtype=np.float64)
-    t = np.linspace(0.0, 1.0, 50)[:, None, None]
-    samples = (path[:-1][None] + t * (path[1:] - path[:-1])[None]).reshape(-1, 3)
-    return float(clearance_mm(samples, [CAN], PHYSICAL_MODEL).min())
 
 
 async def test_a_restarted_planner_hears_the_world_before_it_plans() -> None:
@@ -58,7 +47,7 @@ async def test_a_restarted_planner_hears_the_world_before_it_plans() -> None:
         await until(cell, lambda: cell.recorder.counts[STATE_KEY] >= states + 2, 10, "two STATEs")
         result = await cell.request_task(TASK)
         assert result.ok, result.reason
-        assert min_clearance_mm(result.path_deg) > 0.0, result.path_deg
+        assert path_clearance_mm(result.path_deg, [CAN]) > 0.0, result.path_deg
     report = cell.report()
     assert report["collisions"] == [], report["collisions"]
     (restart,) = report["restarts"]["planner"]
@@ -88,7 +77,7 @@ async def test_after_a_router_outage_the_world_is_re_sent_and_tasks_go_on() -> N
         await until(cell, lambda: cell.recorder.counts[STATE_KEY] >= states + 2, 10, "two STATEs")
         result = await cell.request_task(TASK)
         assert result.ok, result.reason
-        assert min_clearance_mm(result.path_deg) > 0.0, result.path_deg
+        assert path_clearance_mm(result.path_deg, [CAN]) > 0.0, result.path_deg
         for name in DAEMONS:
             assert cell.supervisor.children[name].exits == [], f"{name} died in the outage"
     assert cell.report()["collisions"] == []
