@@ -337,7 +337,7 @@ async def campaign(
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell soak` options."""
     parser = argparse.ArgumentParser(prog="workcell soak", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", type=int, default=5, help="how many runs (default 5)")
+    parser.add_argument("--runs", type=_positive, default=5, help="how many runs (default 5)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the first run (default 1)")
     parser.add_argument(
         "--faults",
@@ -345,7 +345,11 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"comma-separated fault kinds to draw from (default all: {','.join(FAULT_KINDS)})",
     )
     parser.add_argument(
-        "--faults-per-run", type=int, default=None, metavar="K", help="faults per run (default 1–3)"
+        "--faults-per-run",
+        type=_positive,
+        default=None,
+        metavar="K",
+        help="faults per run (default 1–3)",
     )
     parser.add_argument(
         "--duration", type=float, default=30.0, metavar="S", help="cell time per run (default 30)"
@@ -355,6 +359,14 @@ def build_parser() -> argparse.ArgumentParser:
         "-v", "--verbose", action="count", default=0, help="show the cell's console"
     )
     return parser
+
+
+def _positive(text: str) -> int:
+    """An argparse type: an integer ≥ 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def main(argv: list[str]) -> int:

@@ -437,6 +437,8 @@ def generate_run(
     unknown = sorted(set(faults) - set(FAULT_KINDS))
     if unknown:
         raise ValueError(f"unknown fault(s) {unknown}; expected some of {', '.join(FAULT_KINDS)}")
+    if not duration_s >= FIRST_FAULT_S + TAIL_S:  # also refuses NaN
+        raise ValueError(f"a run needs at least {FIRST_FAULT_S + TAIL_S:g} s, got {duration_s!r}")
     rng = np.random.default_rng(seed)
     kinds = templates or load_templates()
     bounds = CameraCalibration().bounds_mm

@@ -144,6 +144,13 @@ def test_bad_faults_and_too_short_runs_are_refused() -> None:
     with pytest.raises(ValueError, match="at least"):
         generate_run(1, duration_s=20.0, faults_per_run=4)
     assert soak_main(["soak", "--faults", "kill-everything", "--runs", "1"]) == 2
+    for duration_s in (0.0, 1.5, float("nan"), FIRST_FAULT_S + TAIL_S - 0.1):
+        with pytest.raises(ValueError, match="a run needs at least"):
+            generate_run(1, duration_s=duration_s)
+    assert soak_main(["soak", "--duration", "0", "--runs", "1"]) == 2
+    for bad in (["--runs", "0"], ["--faults-per-run", "-1"]):
+        with pytest.raises(SystemExit):
+            soak_main(["soak", *bad])
 
 
 # -- the judge ---------------------------------------------------------------------------
