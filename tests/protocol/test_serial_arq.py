@@ -358,6 +358,10 @@ async def test_an_end_that_restarts_resynchronises() -> None:
                 async with asyncio.timeout(TIMEOUT_S):
                     assert (await anext(at_a)).payload == encode(Stop("1"))
                     assert (await anext(at_b)).payload == encode(Stop("x"))
+                    # "1" acknowledged before the far end goes (a loaded host may close it
+                    # first: then "1" is rightly re-sent to the new end, unacknowledged)
+                    while not all(s.idle for s in b.link.senders):  # noqa: ASYNC110 - no event for an ACK
+                        await asyncio.sleep(0.005)
             await b.publish(to_controller, encode(Stop("2")))  # while the far end is down
             a_again = SerialTransport(cable.a_path)  # a new process: a new epoch, numbering from 0
             async with a_again, a_again.subscribe(to_controller) as at_a:
