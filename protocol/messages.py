@@ -265,6 +265,8 @@ class ArmMode(StrEnum):
     SHUTTING_DOWN = "shutting-down"
     """SIGINT/SIGTERM: the straight move to park, then parked."""
     STOPPED = "stopped"
+    BACKING_OFF = "backing-off"
+    """After a collision stop (§9.6): back along the path just followed, then holding."""
     FAULT = "fault"
 
 

@@ -422,7 +422,7 @@ class ControllerApp:
         elif isinstance(msg, LutChange):
             sup.lut_change(msg)
         elif isinstance(msg, Stop):
-            sup.stop(msg.reason)
+            sup.collision_stop(msg.reason)
         else:
             self.stats.reject(f"unexpected {msg.code.value}")
             log.warning("ignored unexpected %s", msg.code.value)

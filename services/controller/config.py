@@ -196,6 +196,11 @@ class SafetyConfig:
             off its commanded straight segment before the following-error guard stops it
             (`safety.displacement_bound_mm` of the deviation in degrees; in any pose at
             least 1.02° for 10 mm, `safety.skin_deg`).
+        stray_cap_mm: off its segment by more than `following_margin_mm` but no more than
+            this, with the arm (now and 50 ms ahead) in space the controller knows is free
+            (above the bench, in units vision's world leaves CLEAR), the arm is not held: it
+            strays where any path could go, and the servo brings it back (counted as
+            `strays`).  Beyond it, or heading for the bench or a BLOCKED unit, it is held.
         area_min_interval_s: ROBOT-ENTERING / ROBOT-LEAVING never closer together than this.
     """
 
@@ -207,6 +212,7 @@ class SafetyConfig:
     park_on_shutdown_s: float = 6.0
     encoder_margin_deg: float = 5.0
     following_margin_mm: float = SKIN_MM
+    stray_cap_mm: float = 3 * SKIN_MM
     area_min_interval_s: float = 0.2
 
     def __post_init__(self) -> None:
@@ -215,9 +221,12 @@ class SafetyConfig:
             "low_speed_deg_s",
             "encoder_margin_deg",
             "following_margin_mm",
+            "stray_cap_mm",
             "area_min_interval_s",
         ):
             _positive(self, name)
+        if self.stray_cap_mm < self.following_margin_mm:
+            raise ValueError("safety.stray_cap_mm cannot be less than safety.following_margin_mm")
         if self.following_margin_mm > SKIN_MM:
             raise ValueError(f"safety.following_margin_mm cannot exceed the {SKIN_MM} mm skin")
         if self.readings < 1 or self.large_error_counts < 1:
@@ -244,6 +253,36 @@ class IdleConfig:
         q = (self.waist_deg[0], *self.pose_deg), (self.waist_deg[1], *self.pose_deg)
         for config in q:
             _check_in_limits("idle", config)
+
+
+@dataclass(frozen=True, slots=True)
+class RecoveryConfig:
+    """After a real collision stop (§9.6): back off along the path just followed, restore the
+    look-up table selection, and hold for the planner's new locus.
+
+    Args:
+        enabled: back off at all (off: stay stopped at zero drive until a new locus).
+        pause_s: zero drive this long first, so the arm stops pushing and comes to rest.
+        back_off_deg: go back along the trail to the first point at least this far (largest
+            joint difference) from where the arm stopped, or to the trail's start.
+        speed: the drive cap while backing off (fraction of full).
+        max_per_task: collision stops of one task that are recovered from; after that the
+            arm stays stopped until a new locus.
+    """
+
+    enabled: bool = True
+    pause_s: float = 0.2
+    back_off_deg: float = 3.0
+    speed: float = 0.3
+    max_per_task: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("pause_s", "back_off_deg", "speed"):
+            _positive(self, name)
+        if self.speed > 1.0:
+            raise ValueError("recovery.speed must be at most 1 (full drive)")
+        if self.max_per_task < 0:
+            raise ValueError("recovery.max_per_task must be >= 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -315,6 +354,7 @@ class ControllerConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     idle: IdleConfig = field(default_factory=IdleConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def __post_init__(self) -> None:

@@ -109,6 +109,18 @@ class LocusCheck:
             return f"segment {i} (into move {i}) crosses a unit BLOCKED by vision"
         return None
 
+    def free(self, q_deg: npt.ArrayLike) -> bool:
+        """Whether every configuration (n, 3) is known to be free: above the bench with the
+        model's skin, and in a unit vision's world leaves CLEAR (its units are conservative,
+        so a configuration in a CLEAR unit keeps the skin from every obstacle it saw)."""
+        q = np.asarray(q_deg, dtype=np.float64).reshape(-1, 3)
+        if np.any(bench_clearance_mm(q, self._model) <= 0.0):
+            return False
+        if self.blocked is None or self.grid is None:
+            return True
+        nodes = self.grid.nearest(q)
+        return not bool(np.any(self.blocked[nodes[:, 0], nodes[:, 1], nodes[:, 2]]))
+
     def _escape_end(self, start: FloatArray, q: FloatArray) -> int | None:
         """Index of the first segment to check against the BLOCKED units (see the module doc)."""
         assert self.grid is not None and self.blocked is not None

@@ -25,6 +25,8 @@ class Purpose(StrEnum):
     PATH = "path"
     RETRACE = "retrace"
     IDLE = "idle"
+    BACK_OFF = "back-off"
+    """Back along the trail after a collision stop (§9.6)."""
     HOLD = "hold"
     """Servo on a fixed point; never completes."""
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -164,6 +165,21 @@ def nearest_on_segment(q_deg: FloatArray, a_deg: FloatArray, b_deg: FloatArray) 
     return nearest
 
 
+@dataclass(frozen=True, slots=True)
+class OffCourse:
+    """The arm has been off its segments for the guard's `persist_s`.
+
+    Args:
+        moved_mm: how far that could have moved a point of its links (the bound).
+        joint: the joint furthest off.
+        reason: for the log and the COLLISION report.
+    """
+
+    moved_mm: float
+    joint: int
+    reason: str
+
+
 class FollowingGuard:
     """Stops the arm when it leaves the straight segment it was commanded along.
 
@@ -202,8 +218,6 @@ class FollowingGuard:
         self.margin_mm = margin_mm
         self._persist_s = persist_s
         self._off_since_s: float | None = None
-        self.worst_joint = 0
-        """After a trip: the joint furthest off the segment."""
         self.allowance_deg = skin_deg(margin_mm)
         """The least deviation (Euclidean, degrees) that can trip the guard, in any pose."""
         self._segments: list[tuple[FloatArray, FloatArray]] = []
@@ -217,8 +231,8 @@ class FollowingGuard:
         """No move commanded (stopped, faulted): nothing to guard."""
         self._segments = []
 
-    def off_course(self, t_s: float, counts: IntArray, on_time: bool) -> str | None:
-        """Why the arm has left its segments (for `persist_s` up to controller time `t_s`),
+    def off_course(self, t_s: float, counts: IntArray, on_time: bool) -> OffCourse | None:
+        """How the arm has left its segments (for `persist_s` up to controller time `t_s`),
         or None; `on_time`: this cycle came at its period."""
         if not self._segments or not on_time:
             self._off_since_s = None
@@ -236,10 +250,11 @@ class FollowingGuard:
         a, b = self._segments[-1]
         best = min(nearest, key=lambda p: float(np.linalg.norm(q - p)))
         off = float(np.linalg.norm(q - best))
-        self.worst_joint = int(np.argmax(np.abs(q - best)))
         self._off_since_s = None
-        return (
+        return OffCourse(
+            moved_mm,
+            int(np.argmax(np.abs(q - best))),
             f"{off:.2f}° ({moved_mm:.1f} mm) off the segment {np.round(a, 1).tolist()} -> "
             f"{np.round(b, 1).tolist()} at {np.round(q, 2).tolist()} "
-            f"(allowed {self.margin_mm:g} mm)"
+            f"(allowed {self.margin_mm:g} mm)",
         )

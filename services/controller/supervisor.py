@@ -50,6 +50,7 @@ from services.controller.safety import (
     CollisionDetector,
     EncoderPlausibility,
     FollowingGuard,
+    OffCourse,
 )
 from services.controller.servo import ZERO_DACS, JointServo, measured_rate_cpp
 from services.controller.trail import Trail
@@ -63,6 +64,8 @@ WorkArea = Callable[[FloatArray], BoolArray]
 
 M = ArmMode
 _ZERO_DRIVE = frozenset({M.STOPPED, M.FAULT})
+STRAY_LOOKAHEAD_CYCLES = 5
+"""A stray off course is harmless only if the arm is also free this many cycles ahead."""
 
 TRANSITIONS: dict[ArmMode, frozenset[ArmMode]] = {
     M.CALIBRATING: frozenset({M.PARKING, M.IDLE, M.HOLDING, M.PARKED, M.FAULT}),
@@ -80,7 +83,8 @@ TRANSITIONS: dict[ArmMode, frozenset[ArmMode]] = {
     M.FINISHING: frozenset({M.FOLLOWING, M.HOLDING, M.SHUTTING_DOWN, M.STOPPED}),
     M.HOLDING: frozenset({M.FOLLOWING, M.SHUTTING_DOWN, M.STOPPED}),
     M.SHUTTING_DOWN: frozenset({M.PARKED, M.HOLDING, M.STOPPED}),
-    M.STOPPED: frozenset({M.FOLLOWING, M.HOLDING}),
+    M.STOPPED: frozenset({M.FOLLOWING, M.HOLDING, M.BACKING_OFF}),
+    M.BACKING_OFF: frozenset({M.FOLLOWING, M.HOLDING, M.SHUTTING_DOWN, M.STOPPED}),
     M.FAULT: frozenset(),
 }
 """Which mode may follow which (any mode may go to FAULT; a mode may stay as it is)."""
@@ -90,6 +94,7 @@ _MODE_OF: dict[Purpose, ArmMode] = {
     Purpose.PATH: M.FOLLOWING,
     Purpose.RETRACE: M.IDLE,
     Purpose.IDLE: M.IDLE,
+    Purpose.BACK_OFF: M.BACKING_OFF,
 }
 
 
@@ -117,6 +122,8 @@ class SupervisorStats:
     env_holds: int = 0
     encoder_faults: int = 0
     following_errors: int = 0
+    strays: int = 0
+    recoveries: int = 0
     transitions: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
@@ -185,6 +192,7 @@ class Supervisor:
         self._rate = np.zeros(3)
         self._coordinated = False
         self._move_adapted = False
+        self._strayed_this_move = False
         self._last_counts: IntArray | None = None
         self.trail = Trail(cfg.idle, servo.via_tol_counts, work_area)
         self.world = LocusCheck()
@@ -196,6 +204,9 @@ class Supervisor:
         self.mode = ArmMode.CALIBRATING
         self.path_id = 0
         self._task_id: int | None = None
+        self._back_off_at: float | None = None
+        """STOPPED after a collision: when to back off (None: stay stopped)."""
+        self._collisions_this_task = 0
         self._calibrator: Calibrator | None = None
         self._offsets = np.zeros(3, dtype=np.int64)
         self._move: Move | None = None
@@ -299,9 +310,12 @@ class Supervisor:
                     self._hold(self.counts, M.HOLDING, f"locus {locus.path_id} refused")
                 self.send_state()
                 return False
-        if self._task_id is not None and locus.task_id != self._task_id:
-            self.strategic.clear_changes()
+        if locus.task_id != self._task_id:
+            self._collisions_this_task = 0
+            if self._task_id is not None:
+                self.strategic.clear_changes()
         self._task_id = locus.task_id
+        self._back_off_at = None
         self.stats.loci_accepted += 1
         move = self._move
         on_way_to_park = move is not None and move.purpose is Purpose.PARK
@@ -369,7 +383,7 @@ class Supervisor:
             log.info("environment changed (%s: nothing to keep out)", self.mode.value)
 
     def stop(self, reason: str) -> None:
-        """STOP from the planner (or a failing link): zero drive until a new locus.
+        """A failing link: zero drive until a new locus.
 
         While calibrating the encoder zero is not known yet, so a stop then is a fault.
         """
@@ -378,6 +392,13 @@ class Supervisor:
             self.fault(f"stop while calibrating: {reason}")
         elif self.mode is not M.FAULT:
             self._stop(f"stop: {reason}")
+
+    def collision_stop(self, reason: str) -> None:
+        """STOP from the planner (its Peak Detector saw a collision, §7.4a): zero drive, then
+        the recovery of a collision stop (`_recover_later`)."""
+        self.stop(reason)
+        if self.mode is M.STOPPED:
+            self._recover_later()
 
     def planner_alive(self, alive: bool) -> None:
         """The planner's liveliness changed; lost mid-path: finish this move, then hold."""
@@ -451,6 +472,9 @@ class Supervisor:
             if why is not None:
                 self.stats.encoder_faults += 1
                 self.fault(f"implausible encoder reading: {why}")
+            if self.mode is M.STOPPED and self._back_off_at is not None:
+                if self._now() >= self._back_off_at:
+                    self._back_off()
             if self.mode in _ZERO_DRIVE:
                 self.servo.reset()
                 self.dacs = ZERO_DACS
@@ -492,7 +516,7 @@ class Supervisor:
             self.stats.env_holds += 1
             self._hold(counts, M.HOLDING, "environment changed: next motion would enter the area")
         off = self.guard.off_course(self._now(), counts, dt_s <= 1.5 * self._cfg.servo.period_s)
-        if off is not None:
+        if off is not None and not self._harmless_stray(off, counts, rate):
             self._following_error(off)
         move = self._move
         assert move is not None
@@ -540,8 +564,12 @@ class Supervisor:
             self.stats.via_points += 1
             self._emit(ViaPoint(move.path_id, move.number, move.flags, self.q_deg, t))
             self.trail.passed(move.target_counts)
-        elif move.purpose is Purpose.RETRACE:
+        elif move.purpose in (Purpose.RETRACE, Purpose.BACK_OFF):
             self.trail.returned_to(move.number)  # back at trail[number] (-1: at park)
+        if move.purpose is Purpose.BACK_OFF and move.final:
+            self._hold(move.target_counts, M.HOLDING, "backed off after the collision stop")
+            self.send_state()
+            return
         if self.mode is M.FINISHING:
             self._hold(move.target_counts, M.HOLDING, "planner lost: move finished, holding")
             return
@@ -585,6 +613,7 @@ class Supervisor:
     def _start_move(self, move: Move, start: IntArray, mode: ArmMode) -> None:
         self._go(mode, f"{move.purpose.value} move {move.number} to {move.target_deg}")
         self._move = move
+        self._strayed_this_move = False
         delta = move.target_counts - self.counts
         self._direction = np.where(delta >= 0, 1.0, -1.0)
         self._select_tables(move)
@@ -649,6 +678,7 @@ class Supervisor:
     def _stop(self, why: str) -> None:
         log.warning("arm stopped: %s", why)
         self._go(M.STOPPED, why)
+        self._back_off_at = None
         self._move = None
         self._move_adapted = False
         self._plan.clear()
@@ -658,7 +688,26 @@ class Supervisor:
         self.dacs = ZERO_DACS
         self.send_state()
 
-    def _following_error(self, why: str) -> None:
+    def _harmless_stray(self, off: OffCourse, counts: IntArray, rate_cpp: FloatArray) -> bool:
+        """Off course by no more than `safety.stray_cap_mm`, still moving (faster than the
+        §7.4b rule's low speed), with the arm now and `STRAY_LOOKAHEAD_CYCLES` ahead in space
+        known to be free (`LocusCheck.free`): the skin the guard keeps is there for the
+        obstacles, and none is near (measured: the remote servo strays 15 mm on time under
+        load, in the open).  A jammed joint stalls the coordinated move, so it is held."""
+        safety = self._cfg.safety
+        speed_deg_s = float(np.abs(rate_cpp / CPD).max()) / self._cfg.servo.period_s
+        if off.moved_mm > safety.stray_cap_mm or speed_deg_s <= safety.low_speed_deg_s:
+            return False
+        ahead = counts + STRAY_LOOKAHEAD_CYCLES * rate_cpp
+        if not self.world.free(np.stack([counts / CPD, ahead / CPD])):
+            return False
+        self.stats.strays += 1
+        if not self._strayed_this_move:  # the guard asks again every persist_s
+            log.info("off course in free space, not held: %s", off.reason)
+        self._strayed_this_move = True
+        return True
+
+    def _following_error(self, off: OffCourse) -> None:
         """Off the commanded segment: a COLLISION report (the planner ends the task) and hold.
 
         Hold, not zero drive: at zero drive the balance spring lifts the shoulder and gravity
@@ -667,10 +716,9 @@ class Supervisor:
         speed is then the §7.4b collision, which does zero the drive.
         """
         self.stats.following_errors += 1
-        joint = self.guard.worst_joint
-        reason = f"following error: {why}"
+        reason = f"following error: {off.reason}"
         log.warning("arm held: %s", reason)
-        self._emit(Collision("controller", joint, self.q_deg, self._now(), reason))
+        self._emit(Collision("controller", off.joint, self.q_deg, self._now(), reason))
         self.detector.reset()
         self._hold(self.counts, M.HOLDING, reason)
         self.send_state()
@@ -682,6 +730,39 @@ class Supervisor:
         reason = f"joint {joint}: {speed:.2f} deg/s, error {int(error[joint])} counts, {n} readings"
         self._emit(Collision("controller", joint, self.q_deg, self._now(), reason))
         self._stop(f"collision, {reason}")
+        self._recover_later()
+
+    def _recover_later(self) -> None:
+        """After a collision stop (§9.6): zero drive for `recovery.pause_s`, then back off
+        along the path just followed (`_back_off`) — unless recovery is off or this task
+        has had its `recovery.max_per_task` collisions (then stopped until a new locus)."""
+        rec = self._cfg.recovery
+        self._collisions_this_task += 1
+        if not rec.enabled or self._collisions_this_task > rec.max_per_task:
+            log.warning(
+                "collision %d of task %s: not backing off; stopped until a new locus",
+                self._collisions_this_task,
+                self._task_id,
+            )
+            return
+        self._back_off_at = self._now() + rec.pause_s
+
+    def _back_off(self) -> None:
+        """Back along the trail with the look-up table selection restored (the §7.3 changes
+        forgotten: they may be what made the arm meet the obstacle); holding at its end."""
+        self._back_off_at = None
+        rec = self._cfg.recovery
+        moves = self.trail.back_off(self.counts, rec.back_off_deg, rec.speed)
+        if not moves:
+            log.warning("collision stop with no path to back off along: stopped until a new locus")
+            return
+        self.stats.recoveries += 1
+        self.strategic.clear_changes()
+        self.servo.reset()
+        self.detector.reset()
+        self._plan = deque(moves[1:])
+        self._start_move(moves[0], self.counts, M.BACKING_OFF)
+        self.send_state()
 
     def send_state(self) -> None:
         """Emit one STATE (telemetry, and at once on accepting a locus)."""

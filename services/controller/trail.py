@@ -12,6 +12,7 @@ region is free of obstacles by design); otherwise there is no idle move and the 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -108,6 +109,26 @@ class Trail:
             # back where the locus found it on its straight way to park: finish that move
             park = to_counts(PARK_DEG)
             moves.append(Move(park, MoveFlags.VITAL, 0.5, -1, 0, False, Purpose.RETRACE))
+        return moves
+
+    def back_off(self, counts: IntArray, min_deg: float, speed: float) -> list[Move]:
+        """After a collision stop at `counts` (§9.6): the moves back along the trail — the path
+        just followed, clear when planned — to its first point at least `min_deg` (largest
+        joint difference) from the arm, or to where the trail began.  Empty: no trail (the
+        arm was in the idle task, parking or retracing, which run where the cell is free by
+        design), so there is nothing to back off along.
+
+        A back-off move's number is the trail index it returns to (as for the retrace), and
+        only the last is final (settled on).
+        """
+        trail = np.array(self._points, dtype=np.int64).reshape(-1, 3)
+        moves: list[Move] = []
+        for j in range(len(trail) - 1, -1, -1):
+            moves.append(Move(trail[j], MoveFlags.VITAL, speed, j, 0, False, Purpose.BACK_OFF))
+            if np.abs((trail[j] - counts) / CPD).max() >= min_deg:
+                break
+        if moves:
+            moves[-1] = dataclasses.replace(moves[-1], final=True)
         return moves
 
     def idle_move(self, counts: IntArray) -> Move | None:

@@ -127,7 +127,7 @@ def test_guard_trips_off_the_segment_only_when_it_lasts_and_on_time() -> None:
     assert guard.off_course(0.12, off, False) is None  # a late cycle starts the count again
     assert guard.off_course(0.13, off, True) is None
     why = guard.off_course(0.29, off, True)
-    assert why is not None and "off the segment" in why
+    assert why is not None and "off the segment" in why.reason
 
 
 def test_a_jammed_joint_leaving_its_segment_trips_the_guard_before_the_collision_rule() -> None:
