@@ -168,10 +168,17 @@ class CollisionTruth:
         return {name: self._exact_mm(ob, q) for name, ob in self._parts()}
 
     def _lower_bounds_mm(self, q: np.ndarray) -> dict[str, float]:
-        """Per obstacle: the cached clearance minus the motion since, or an exact one if <= 0."""
+        """Per obstacle: the cached clearance minus the motion since, or an exact one if <= 0.
+
+        An arm that has not moved since (jammed against an obstacle: in contact, every step)
+        keeps its cached clearance: the sim must keep real time while the arm is in contact.
+        """
         gaps = {}
         for name, ob in self._parts():
             cached = self._cache.get(name)
+            if cached is not None and np.array_equal(cached[0], q[0]):
+                gaps[name] = cached[1]
+                continue
             if cached is not None:
                 bound = cached[1] - motion_bound_mm(q[0] - cached[0])
                 if bound > 0.0:

@@ -266,18 +266,23 @@ class RecoveryConfig:
         back_off_deg: go back along the trail to the first point at least this far (largest
             joint difference) from where the arm stopped, or to the trail's start.
         speed: the drive cap while backing off (fraction of full).
+        timeout_s: not back within this: stopped (zero drive) until a new locus — the way
+            back is blocked too, and a small error pushing against it would never trip §7.4b.
         max_per_task: collision stops of one task that are recovered from; after that the
-            arm stays stopped until a new locus.
+            arm stays stopped until a new locus.  1: one more try, so a cause that is gone (a
+            moving obstacle, a §7.3 change, a false detection) costs one back off, and an
+            obstacle nobody sees is met at most twice.
     """
 
     enabled: bool = True
     pause_s: float = 0.2
     back_off_deg: float = 3.0
     speed: float = 0.3
-    max_per_task: int = 2
+    timeout_s: float = 3.0
+    max_per_task: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("pause_s", "back_off_deg", "speed"):
+        for name in ("pause_s", "back_off_deg", "speed", "timeout_s"):
             _positive(self, name)
         if self.speed > 1.0:
             raise ValueError("recovery.speed must be at most 1 (full drive)")

@@ -206,6 +206,8 @@ class Supervisor:
         self._task_id: int | None = None
         self._back_off_at: float | None = None
         """STOPPED after a collision: when to back off (None: stay stopped)."""
+        self._back_off_until = 0.0
+        """BACKING_OFF: stopped if not back by then (the way back is blocked too)."""
         self._collisions_this_task = 0
         self._calibrator: Calibrator | None = None
         self._offsets = np.zeros(3, dtype=np.int64)
@@ -395,7 +397,11 @@ class Supervisor:
 
     def collision_stop(self, reason: str) -> None:
         """STOP from the planner (its Peak Detector saw a collision, §7.4a): zero drive, then
-        the recovery of a collision stop (`_recover_later`)."""
+        the recovery of a collision stop (`_recover_later`).  Stopped already for a collision
+        the controller saw itself, it is the same one: nothing more to do."""
+        if self.mode is M.STOPPED and self._back_off_at is not None:
+            self.stats.stops += 1
+            return
         self.stop(reason)
         if self.mode is M.STOPPED:
             self._recover_later()
@@ -475,6 +481,8 @@ class Supervisor:
             if self.mode is M.STOPPED and self._back_off_at is not None:
                 if self._now() >= self._back_off_at:
                     self._back_off()
+            elif self.mode is M.BACKING_OFF and self._now() > self._back_off_until:
+                self._stop(f"backing off took over {self._cfg.recovery.timeout_s:g} s")
             if self.mode in _ZERO_DRIVE:
                 self.servo.reset()
                 self.dacs = ZERO_DACS
@@ -752,16 +760,16 @@ class Supervisor:
         forgotten: they may be what made the arm meet the obstacle); holding at its end."""
         self._back_off_at = None
         rec = self._cfg.recovery
-        moves = self.trail.back_off(self.counts, rec.back_off_deg, rec.speed)
-        if not moves:
+        move = self.trail.back_off(self.counts, rec.back_off_deg, rec.speed)
+        if move is None:
             log.warning("collision stop with no path to back off along: stopped until a new locus")
             return
         self.stats.recoveries += 1
         self.strategic.clear_changes()
         self.servo.reset()
         self.detector.reset()
-        self._plan = deque(moves[1:])
-        self._start_move(moves[0], self.counts, M.BACKING_OFF)
+        self._back_off_until = self._now() + rec.timeout_s
+        self._start_move(move, self.counts, M.BACKING_OFF)
         self.send_state()
 
     def send_state(self) -> None:

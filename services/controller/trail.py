@@ -12,7 +12,6 @@ region is free of obstacles by design); otherwise there is no idle move and the 
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -111,25 +110,22 @@ class Trail:
             moves.append(Move(park, MoveFlags.VITAL, 0.5, -1, 0, False, Purpose.RETRACE))
         return moves
 
-    def back_off(self, counts: IntArray, min_deg: float, speed: float) -> list[Move]:
-        """After a collision stop at `counts` (§9.6): the moves back along the trail — the path
-        just followed, clear when planned — to its first point at least `min_deg` (largest
-        joint difference) from the arm, or to where the trail began.  Empty: no trail (the
-        arm was in the idle task, parking or retracing, which run where the cell is free by
+    def back_off(self, counts: IntArray, min_deg: float, speed: float) -> Move | None:
+        """After a collision stop at `counts` (§9.6): the move back along the trail — the path
+        just followed, clear when planned — to its last point at least `min_deg` (largest
+        joint difference) from the arm, or to where the trail began.  The trail points nearer
+        than that are skipped: a via point counts as passed within the via tolerance, so the
+        last one may lie beyond the arm, in the obstacle's direction.  None: no trail (the arm
+        was in the idle task, parking or retracing, which run where the cell is free by
         design), so there is nothing to back off along.
 
-        A back-off move's number is the trail index it returns to (as for the retrace), and
-        only the last is final (settled on).
+        Its number is the trail index it returns to (as for the retrace).
         """
-        trail = np.array(self._points, dtype=np.int64).reshape(-1, 3)
-        moves: list[Move] = []
-        for j in range(len(trail) - 1, -1, -1):
-            moves.append(Move(trail[j], MoveFlags.VITAL, speed, j, 0, False, Purpose.BACK_OFF))
-            if np.abs((trail[j] - counts) / CPD).max() >= min_deg:
-                break
-        if moves:
-            moves[-1] = dataclasses.replace(moves[-1], final=True)
-        return moves
+        for j in range(len(self._points) - 1, -1, -1):
+            far = np.abs((self._points[j] - counts) / CPD).max() >= min_deg
+            if far or j == 0:
+                return Move(self._points[j], MoveFlags.VITAL, speed, j, 0, True, Purpose.BACK_OFF)
+        return None
 
     def idle_move(self, counts: IntArray) -> Move | None:
         """The next swing of the waist from `counts`, or None when there is no clear way."""

@@ -53,6 +53,9 @@ class PlannerConfig:
             world model before it plans in the last one.
         world_request_s: while there is no world model from vision, how often the planner
             asks vision for it (WORLD-REQUEST); tasks are refused until it comes.
+        recovery_timeout_s: after a collision (§9.6), how long the active task waits for
+            the controller to back off and hold; then the task fails (the controller stays
+            stopped when it cannot back off or the task collided too often).
         robot: the collision model.
         timing: the time model.
         peaks: Peak Detector thresholds.
@@ -74,6 +77,7 @@ class PlannerConfig:
     reply_timeout_s: float = 5.0
     world_wait_s: float = 2.0
     world_request_s: float = 1.0
+    recovery_timeout_s: float = 5.0
     robot: RobotModel = field(default_factory=RobotModel)
     timing: TimingConfig = field(default_factory=TimingConfig)
     peaks: PeakConfig = field(default_factory=PeakConfig)
@@ -89,6 +93,7 @@ class PlannerConfig:
             "reply_timeout_s",
             "world_wait_s",
             "world_request_s",
+            "recovery_timeout_s",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"planner.{name} must be > 0, got {getattr(self, name)!r}")

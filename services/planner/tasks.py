@@ -93,8 +93,9 @@ class TaskPlan:
     plan_ms: float
     lead: int = 0
 
-    def locus(self, path_id: int, max_step_deg: float) -> Locus:
-        """The trajectory locus with the §6.5 intermediate configurations.
+    def locus(self, path_id: int, max_step_deg: float) -> tuple[Locus, tuple[int, ...]]:
+        """The trajectory locus with the §6.5 intermediate configurations, and the locus move
+        number that ends at each task point after the first.
 
         Intermediate configurations are non-vital irrelevant moves (the joints go on in the
         same direction); each via point keeps its own flag byte and speed.
@@ -107,12 +108,8 @@ class TaskPlan:
                 last = i == via[k + 1]
                 flag = self.flags[k] if last else MoveFlags.IRRELEVANT
                 moves.append(LocusMove((q[0], q[1], q[2]), flag, self.speeds[k]))
-        return Locus(path_id=path_id, moves=tuple(moves), task_id=self.task_id)
-
-    def task_moves(self, max_step_deg: float) -> tuple[int, ...]:
-        """Locus move number that ends at each task point after the first (see `locus`)."""
-        _, via = intermediate(self.path_deg, max_step_deg)
-        return tuple(int(via[i]) - 1 for i in self.task_points[1:])
+        ends = tuple(int(via[i]) - 1 for i in self.task_points[1:])
+        return Locus(path_id=path_id, moves=tuple(moves), task_id=self.task_id), ends
 
 
 class TaskPlanner:

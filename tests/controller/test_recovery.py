@@ -56,6 +56,7 @@ def test_a_collision_stop_backs_off_along_the_path_and_holds_there() -> None:
     assert sup.accept_locus(locus(1, SWEEP, flags=[0, 1]))
     assert arm.run(8.0, until=lambda: bool(arm.of(Collision)))
     assert truth.contacts and sup.mode is ArmMode.STOPPED
+    sup.collision_stop("peak detector: joint 0 level")  # the planner saw the same collision
     hit_q = np.array(arm.plant.q_deg)
     assert arm.run(4.0, until=lambda: sup.mode is ArmMode.HOLDING)
     arm.run(0.5)
@@ -126,3 +127,18 @@ def test_a_stray_in_free_space_is_not_held_one_towards_a_blocked_unit_is() -> No
     # and a real can world leaves it free where the can is not
     sup.world.set_blocked(grid.step_deg, blocked_units([CAN], grid))
     assert sup._harmless_stray(off, counts, rate)
+
+
+def test_a_back_off_that_cannot_get_back_stops_the_arm() -> None:
+    """The way back is blocked too (here: the base jammed after the contact): a small error
+    pushing against it would never trip §7.4b, so the back off has a deadline."""
+    arm, _ = arm_against_the_can()
+    sup = arm.supervisor
+    assert sup.accept_locus(locus(1, SWEEP))
+    assert arm.run(8.0, until=lambda: bool(arm.of(Collision)))
+    arm.plant.jam(0)
+    assert arm.run(2.0, until=lambda: sup.mode is ArmMode.BACKING_OFF)
+    timeout_s = sup._cfg.recovery.timeout_s
+    assert arm.run(timeout_s + 1.0, until=lambda: sup.mode is ArmMode.STOPPED)
+    arm.run(0.5)
+    assert sup.mode is ArmMode.STOPPED and set(arm.dacs_trace[-40:]) == {(0x80, 0x80, 0x80)}

@@ -196,9 +196,8 @@ def test_task_with_approach_vital_flags_and_locus(static_units: np.ndarray) -> N
     assert plan.speeds[-1] == pytest.approx(1 / 3) and plan.speeds[0] == 1.0
     via_move = plan.task_points[1] - 1
     assert plan.flags[via_move] == MoveFlags.NONE  # the non-vital via point
-    locus = plan.locus(1, cfg.intermediate_step_deg)
+    locus, ends = plan.locus(1, cfg.intermediate_step_deg)
     assert np.abs(np.diff([m.q_deg for m in locus.moves], axis=0)).max() <= 5.0 + 1e-9
-    ends = plan.task_moves(cfg.intermediate_step_deg)
     assert (
         locus.moves[ends[0]].flags == MoveFlags.NONE
         and locus.moves[ends[1]].flags == MoveFlags.VITAL
