@@ -107,3 +107,27 @@ def leakage(dark: Mask, hidden: Mask) -> Mask:
     touching[labels[rim]] = True
     touching[0] = False
     return np.asarray(touching[labels])
+
+
+STALE_MIN_VISIBLE_PX = 20
+"""A remembered blob is judged by its part outside the held pixels only if it has this many."""
+STALE_FRACTION = 0.5
+"""... and is stale when less than this fraction of that part is still dark in the frame."""
+
+
+def stale_memory(memory: Mask, live: Mask, held: Mask) -> Mask:
+    """Held pixels whose remembered blob has gone: the part of the blob (8-connected, in the
+    picture's memory) that lies outside `held` is in view, and in this frame it is mostly
+    no longer dark — the object moved or was taken away while the arm covered the rest of
+    it.  Holding that rest would leave a piece of the old object behind, a phantom that
+    follows the arm's silhouette until the arm moves off it (seen in the fault campaign:
+    "unknown" objects 24–40 mm from a can that glided away under the arm)."""
+    count, labels = cv2.connectedComponents(memory.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return np.zeros_like(held)
+    visible = memory & ~held
+    shown = np.bincount(labels[visible], minlength=count)
+    still = np.bincount(labels[visible & live], minlength=count)
+    gone = (shown >= STALE_MIN_VISIBLE_PX) & (still < STALE_FRACTION * shown)
+    gone[0] = False
+    return np.asarray(gone[labels]) & held

@@ -23,7 +23,7 @@ import numpy.typing as npt
 
 from cell.camera import CameraCalibration
 from cell.robot import RobotModel
-from services.vision.armmask import ArmMasker, leakage
+from services.vision.armmask import ArmMasker, leakage, stale_memory
 from services.vision.config import VisionConfig
 from services.vision.pipeline import (
     Image,
@@ -208,10 +208,17 @@ class VisionCore:
             return None
         start = time.perf_counter()
         live = segment(img, self.reference, self.cfg.pipeline)
-        hidden = self.arm_mask(time.monotonic() if now_s is None else now_s)
-        if hidden is not None:
-            hidden = hidden | leakage(live, hidden)
-        picture = live if hidden is None else np.where(hidden, self._memory, live)
+        arm = self.arm_mask(time.monotonic() if now_s is None else now_s)
+        hidden = None
+        if arm is None:
+            picture = live
+        else:
+            hidden = arm | leakage(live, arm)
+            gone = stale_memory(self._memory, live, hidden)
+            # the arm's own pixels of a blob that has gone are empty (live, they show the arm)
+            picture = np.where(hidden & ~gone, self._memory, live & ~(gone & arm))
+            if gone.any():
+                self.stats["stale-memory-frames"] += 1
         self._memory = picture
         detections = describe(picture, self.finder, self.recogniser)
         dark_px = int(np.count_nonzero(picture))

@@ -240,3 +240,47 @@ def test_an_obstacle_beside_the_arm_is_still_seen(cfg: VisionConfig, camera: Cam
     seen = feed(core, camera, [BOX], cfg.events.debounce_frames, t0=20.0, q_deg=arm)
     assert [d.name for d in seen[-1].detections] == ["matchbox flat"]
     assert seen[-1].change is not None and seen[-1].change.reason == "appeared"
+
+
+ARM_HALF_OVER_CAN = (67.0, 15.0, 150.0)
+"""The forearm's silhouette covers about half of the can at (60, 330)."""
+
+
+def _can_glides_away_under_the_arm(core: VisionCore, camera: Camera) -> list[FrameResult]:
+    """The can is seen; the arm comes to rest over half of it; the can glides 120 mm away
+    (5 mm a frame) while the arm stays; then frames of the can at rest at its new place."""
+    n = core.cfg.events.debounce_frames
+    feed(core, camera, [CAN], n, t0=0.0)
+    for _ in range(2):
+        core.arm_state(ARM_HALF_OVER_CAN, now_s=0.0)
+    feed(core, camera, [CAN], 3, t0=10.0, q_deg=ARM_HALF_OVER_CAN)
+    results = []
+    for i in range(1, 25):
+        at = Cylinder((CAN.centre_mm[0] - 5.0 * i, CAN.centre_mm[1]), 60.0, 140.0, name=CAN.name)
+        results += feed(core, camera, [at], 1, t0=20.0 + i, q_deg=ARM_HALF_OVER_CAN)
+    return results + feed(core, camera, [at], n + 2, t0=50.0, q_deg=ARM_HALF_OVER_CAN)
+
+
+def test_a_can_gliding_away_from_under_the_arm_leaves_nothing_behind(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    """The half of the can the arm covered is held from memory only while the visible half
+    is still there; once that has gone, holding the rest would leave a phantom piece of the
+    can in the arm's silhouette (the fault campaign's "unknown" objects 24–40 mm from a can
+    that glided away)."""
+    results = _can_glides_away_under_the_arm(calibrated_core(cfg, camera), camera)
+    final = results[-1].detections
+    assert [d.name for d in final] == ["beer can upright"], final
+    assert abs(final[0].centre_mm[0] - (CAN.centre_mm[0] - 120.0)) < 10.0
+
+
+def test_without_the_stale_memory_rule_the_glide_leaves_a_phantom(
+    cfg: VisionConfig, camera: Camera, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The run above is a real test of the rule: with it switched off, a piece of the can
+    stays behind under the arm."""
+    import services.vision.core as core_module
+
+    monkeypatch.setattr(core_module, "stale_memory", lambda memory, live, held: np.zeros_like(held))
+    results = _can_glides_away_under_the_arm(calibrated_core(cfg, camera), camera)
+    assert len(results[-1].detections) == 2, results[-1].detections
