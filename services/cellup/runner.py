@@ -49,13 +49,16 @@ from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
 
-NICENESS: dict[str, int] = {"vision": 5, "planner": 5}
-"""Scheduling priority below the controller and the sim, whose 100 Hz bus cycle (and the
-drive watchdog's 30 ms behind it) must keep time on a busy machine; vision and the planner
-work on camera frames and re-plans, which tolerate a few ms more.  Measured on a loaded
-2-core machine: the controller missed its period hundreds of times a run, the watchdog
-tripped 1–3 times per run, and (with a single trip stopping the arm) the demonstration
-stalled."""
+NICENESS: dict[str, int] = {"vision": 5, "planner": 5, "controller": -5, "sim": -5}
+"""Scheduling priority: the controller and the sim, whose 100 Hz bus cycle (and the drive
+watchdog's 30 ms behind it) must keep time on a busy machine, 5 steps above the rest of the
+machine where the system allows it (root or CAP_SYS_NICE; otherwise they run at the normal
+priority, with a note); vision and the planner 5 steps below, as they work on camera frames
+and re-plans, which tolerate a few ms more.  Measured on a loaded 2-core machine: the
+controller missed its period hundreds of times a run, the watchdog tripped 1–3 times per
+run, and (with a single trip stopping the arm) the demonstration stalled; with the
+controller at the normal priority beside other engineers' test suites, a fault campaign had
+10 arm stops from repeated watchdog trips in 8 runs."""
 
 G64_BAUD = 230_400
 """The G64 cable's line rate (the inter-daemon cables keep 115,200)."""

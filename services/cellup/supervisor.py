@@ -45,11 +45,15 @@ _GUARD = (
     "if os.getppid() != int(sys.argv[1]):\n"  # the supervisor died before prctl took effect
     "    sys.exit(1)\n"
     "if int(sys.argv[2]):\n"
-    "    os.nice(int(sys.argv[2]))\n"
+    "    try:\n"
+    "        os.nice(int(sys.argv[2]))\n"
+    "    except PermissionError:\n"  # raising priority needs CAP_SYS_NICE: run as we are
+    "        print(f'note: cannot change the priority by {sys.argv[2]}', file=sys.stderr)\n"
     "os.execv(sys.argv[3], sys.argv[3:])\n"
 )
 """Runs in the fresh child before exec: no threads yet, so prctl is safe (unlike preexec_fn);
-it also lowers the child's scheduling priority by the niceness it is given."""
+it also changes the child's scheduling priority by the niceness it is given (a negative one,
+a higher priority, only where the system allows it: CAP_SYS_NICE or root)."""
 
 
 def workcell_argv(argv: Sequence[str]) -> list[str]:
@@ -59,7 +63,7 @@ def workcell_argv(argv: Sequence[str]) -> list[str]:
 
 def guarded(argv: Sequence[str], niceness: int = 0) -> list[str]:
     """`argv` behind the launcher that asks for SIGTERM when this process dies (and runs it
-    `niceness` steps below this process's priority)."""
+    `niceness` steps below this process's priority, or above it when negative and allowed)."""
     return [sys.executable, "-c", _GUARD, str(os.getpid()), str(niceness), *argv]
 
 

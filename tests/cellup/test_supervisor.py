@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+import subprocess
 import sys
 
 import pytest
@@ -196,3 +197,26 @@ def test_the_back_off_doubles_up_to_the_limit_and_resets_after_a_long_run() -> N
     assert policy.delay_s(10.0, 10.0) == 0.5
     with pytest.raises(ValueError, match="first_delay_s"):
         RestartPolicy(first_delay_s=0.0)
+
+
+def _may_raise_priority() -> bool:
+    """Whether this process may lower its niceness (root or CAP_SYS_NICE), tried in a child."""
+    probe = "import os, sys\ntry:\n    os.nice(-1)\nexcept PermissionError:\n    sys.exit(1)"
+    return subprocess.run([sys.executable, "-c", probe], check=False).returncode == 0
+
+
+@pytest.mark.parametrize("niceness", [3, -3])
+async def test_a_child_runs_at_the_niceness_it_is_given_where_allowed(niceness: int) -> None:
+    """Above the rest of the machine (the controller, the sim) only where the system allows it;
+    elsewhere the child runs as it is, with a note, and does not fail."""
+    lines = Lines()
+    mine = os.nice(0)
+    async with Supervisor(lines, stop_timeout_s=5) as sup:
+        await sup.start(
+            "nice", [sys.executable, "-c", "import os; print('at', os.nice(0))"], niceness=niceness
+        )
+        line = await lines.wait_for("at ")
+    allowed = niceness > 0 or _may_raise_priority()
+    assert line == f"at {mine + niceness if allowed else mine}"
+    if not allowed:
+        assert any("cannot change the priority" in text for _, text in lines.lines)
