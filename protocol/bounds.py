@@ -279,3 +279,5 @@ G64_WRITES = Each(G64_ITEMS_MAX, Fixed((ADDRESS, BYTE)))
 G64_READS = Each(G64_ITEMS_MAX, ADDRESS)
 G64_DATA = Blob(G64_ITEMS_MAX)
 DACS = Fixed((BYTE,) * 3)
+DAC_ROWS = Each(SAMPLES_MAX, DACS)
+"""The drive at each current sample (MOTOR-CURRENTS.dacs)."""

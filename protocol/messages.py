@@ -20,6 +20,7 @@ from protocol.bounds import (
     COMMANDED_DEG,
     CREEP,
     CURRENTS,
+    DAC_ROWS,
     DACS,
     DATA,
     DETAIL,
@@ -306,12 +307,20 @@ class State(Message):
 
 @dataclass(frozen=True, slots=True)
 class MotorCurrents(Message):
-    """A batch of motor-current samples, rows t0 + i/rate_hz, columns base/shoulder/elbow (A)."""
+    """A batch of motor-current samples, rows t0 + i/rate_hz, columns base/shoulder/elbow (A).
+
+    Args:
+        dacs: the drive in force at each sample (the DAC registers, read back by the board
+            that samples the currents), one row per sample; empty when the sender has none.
+            It lets the Peak Detector tell a transient the drive explains from one it does
+            not (§7.4c).
+    """
 
     code: ClassVar[Code] = Code.MOTOR_CURRENTS
     t0: float = field(metadata=bound(TIME))
     rate_hz: float = field(metadata=bound(RATE_HZ))
     samples: tuple[tuple[float, float, float], ...] = field(metadata=bound(CURRENTS))
+    dacs: tuple[tuple[int, int, int], ...] = field(default=(), metadata=bound(DAC_ROWS))
 
 
 @dataclass(frozen=True, slots=True)

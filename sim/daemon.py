@@ -82,10 +82,12 @@ class FrameJob:
 
 @dataclass(frozen=True, slots=True)
 class CurrentsBatch:
-    """Motor currents sampled every physics step since `t0_sim_s` (A, rows = samples)."""
+    """Motor currents sampled every physics step since `t0_sim_s` (A, rows = samples), and
+    the drive in force at each (the DAC registers, read back with the currents)."""
 
     t0_sim_s: float
     samples: tuple[tuple[float, float, float], ...]
+    dacs: tuple[tuple[int, int, int], ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,6 +185,7 @@ class SimWorld:
         self._contacts_seen = 0
         self._last_motion_update_s = -math.inf
         self._currents: list[tuple[float, float, float]] = []
+        self._drives: list[tuple[int, int, int]] = []
         self._currents_t0_s = 0.0
 
     @property
@@ -291,9 +294,12 @@ class SimWorld:
             if not self._currents:
                 self._currents_t0_s = self.t_s
             self._currents.append(self.plant.currents_a)
+            self._drives.append(self.plant.dacs)
             if len(self._currents) >= self.currents_per_batch:
-                out.append(CurrentsBatch(self._currents_t0_s, tuple(self._currents)))
-                self._currents = []
+                out.append(
+                    CurrentsBatch(self._currents_t0_s, tuple(self._currents), tuple(self._drives))
+                )
+                self._currents, self._drives = [], []
             out += self._frame_if_due()
         return out
 
@@ -453,7 +459,10 @@ class Publisher:
             recipient, msg = (
                 "planner",
                 MotorCurrents(
-                    t0=self.stamp(item.t0_sim_s), rate_hz=self.rate_hz, samples=item.samples
+                    t0=self.stamp(item.t0_sim_s),
+                    rate_hz=self.rate_hz,
+                    samples=item.samples,
+                    dacs=item.dacs,
                 ),
             )
         else:

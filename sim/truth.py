@@ -107,7 +107,8 @@ class CollisionTruth:
         self._obstacles: tuple[Obstacle, ...] = ()
         self._names: tuple[str, ...] = ()
         self._touching: dict[str, float] = {}
-        self._cache: dict[str, tuple[np.ndarray, float]] = {}
+        self._cache: dict[str, tuple[np.ndarray, float, bool]] = {}
+        """name → (configuration, clearance there or a lower bound of it, exact or not)."""
         self.exact_evaluations = 0
         self.set_obstacles(obstacles)
 
@@ -143,7 +144,7 @@ class CollisionTruth:
             old, cached = previous.get(name), self._cache.get(name)
             shift = _translation_mm(old, ob) if old is not None and cached is not None else None
             if cached is not None and shift is not None:
-                cache[name] = (cached[0], cached[1] - shift)
+                cache[name] = (cached[0], cached[1] - shift, cached[2] and shift == 0.0)
         self._cache = cache
 
     def _parts(self) -> list[tuple[str, Obstacle | None]]:
@@ -176,7 +177,7 @@ class CollisionTruth:
         gaps = {}
         for name, ob in self._parts():
             cached = self._cache.get(name)
-            if cached is not None and np.array_equal(cached[0], q[0]):
+            if cached is not None and cached[2] and np.array_equal(cached[0], q[0]):
                 gaps[name] = cached[1]
                 continue
             if cached is not None:
@@ -185,7 +186,7 @@ class CollisionTruth:
                     gaps[name] = bound
                     continue
             gap = self._exact_mm(ob, q)
-            self._cache[name] = (q[0].copy(), gap)
+            self._cache[name] = (q[0].copy(), gap, True)
             gaps[name] = gap
         return gaps
 

@@ -42,8 +42,11 @@ class PlannerConfig:
         intermediate_step_deg: §6.5 spacing of the configurations sent to the controller.
         approach_speed: speed scale of the last approach / first retreat move (§6.2: 1/3).
         adapt_rules: apply the §8.6 rules to every planned path.
-        stop_on_unexpected_transient: also STOP on a transient no NEW-DEMAND explains (§7.4c);
-            off by default because noise caused false stops (§7.5).
+        stop_on_unexpected_transient: also STOP on a transient that neither a NEW-DEMAND nor
+            a change of the drive explains (§7.4c; needs the DACs with the motor currents,
+            services/planner/peaks.py): a change of load with a steady drive, the arm meeting
+            something.  On by default: 0 of 170–180 such transients in 40 s of a contact-free
+            run on the sim's plant stay unexplained once the drive is known.
         go_home: after a task's last repetition, plan the way back to `home_deg` and send
             it as one more locus (the controller's idle task starts there, §6.5); off: the
             controller finds its own way back, retracing what it followed.
@@ -71,7 +74,7 @@ class PlannerConfig:
     intermediate_step_deg: float = 5.0
     approach_speed: float = 1.0 / 3.0
     adapt_rules: bool = True
-    stop_on_unexpected_transient: bool = False
+    stop_on_unexpected_transient: bool = True
     go_home: bool = True
     home_deg: tuple[float, float, float] = PARK_DEG
     reply_timeout_s: float = 5.0

@@ -408,7 +408,7 @@ class Overseer:
                     msg = env.message
                     assert isinstance(msg, MotorCurrents)
                     try:
-                        events = self.detector.feed(msg.t0, msg.rate_hz, msg.samples)
+                        events = self.detector.feed(msg.t0, msg.rate_hz, msg.samples, msg.dacs)
                     except ValueError as err:
                         self._reject("bad motor currents", err)
                         continue

@@ -15,7 +15,16 @@ Collisions (§7.4):
   demand window after a NEW-DEMAND the level is raised by `demand_level_factor`, because
   starting and reversing joints draw large currents;
 * (c) as the Overseer did: a transient that follows no NEW-DEMAND marker within the window
-  is unexpected — a collision.
+  is unexpected — a collision — unless the drive explains it.  The 1990 Overseer had only
+  the NEW-DEMAND markers, and §7.5 reports false stops; our phase-plane servo changes its
+  drive within a move (full drive, then braking onto the switching curve), and every such
+  change is a current transient (170–180 in 40 s of a contact-free run on the sim's plant).
+  So with the drive in force at each sample (MOTOR-CURRENTS `dacs`, read back from the DAC
+  registers), a transient on a joint whose DAC changed by `drive_step` codes or more within
+  `drive_window_s` before it is "driven": the servo's own doing.  One with a steady drive
+  is a change of load — the arm met something (at a contact the motor stalls, its back-EMF
+  vanishes and the current jumps within milliseconds).  Without `dacs` such a transient
+  cannot be judged: it is counted ("unjudged") and never stops the arm.
 
 Samples arrive in batches (MOTOR-CURRENTS); the last three samples and the counters are
 carried across batches so that a transient or a level run split between batches is found.
@@ -50,6 +59,8 @@ class PeakConfig:
         demand_level_factor: the level is this much higher inside the demand window.
         demand_lead_s: the window opens this long before the marker's time stamp (the
             marker and the currents travel separately).
+        drive_step: a DAC change of at least this many codes explains a transient (§7.4c).
+        drive_window_s: ... if it came at most this long before the transient.
     """
 
     gradient_a: float = 0.4
@@ -58,12 +69,16 @@ class PeakConfig:
     demand_window_s: float = 0.25
     demand_level_factor: float = 1.4
     demand_lead_s: float = 0.02
+    drive_step: int = 8
+    drive_window_s: float = 0.04
 
     def __post_init__(self) -> None:
         if self.gradient_a <= 0 or self.level_a <= 0 or self.level_s <= 0:
             raise ValueError("gradient_a, level_a and level_s must be > 0")
         if self.demand_window_s < 0 or self.demand_level_factor < 1:
             raise ValueError("demand_window_s must be >= 0 and demand_level_factor >= 1")
+        if self.drive_step < 1 or self.drive_window_s <= 0:
+            raise ValueError("drive_step must be >= 1 and drive_window_s > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,7 +86,9 @@ class PeakEvent:
     """What the detector found.
 
     Args:
-        kind: "transient" (expected: follows a NEW-DEMAND) or "collision".
+        kind: "transient" (expected: follows a NEW-DEMAND: a §7.3 marker), "driven" (the
+            drive changed just before it), "unjudged" (neither, and no drive known) or
+            "collision".
         joint: 0 base, 1 shoulder, 2 elbow.
         t: time of the sample that completed the detection.
         marker: the transient marker Tm (+1 / −1), 0 for level collisions.
@@ -108,7 +125,9 @@ class PeakDetector:
         self._level_run = np.zeros(joints, dtype=np.int64)
         self._demand_t = -np.inf
         self._move = -1
-        self.counts = {"transient": 0, "collision": 0}
+        self._drive = np.zeros((0, joints))  # the drive of the last drive_window_s of samples
+        self._drive_t = np.zeros(0)
+        self.counts = {"transient": 0, "driven": 0, "unjudged": 0, "collision": 0}
 
     def new_demand(self, move: int, t: float) -> None:
         """The controller generated a new destination (NEW-DEMAND marker)."""
@@ -120,16 +139,28 @@ class PeakDetector:
             t <= self._demand_t + self.cfg.demand_window_s
         )
 
-    def feed(self, t0: float, rate_hz: float, samples: npt.ArrayLike) -> list[PeakEvent]:
-        """Process one batch of samples (rows t0 + i / rate_hz, one column per joint)."""
+    def feed(
+        self, t0: float, rate_hz: float, samples: npt.ArrayLike, dacs: npt.ArrayLike = ()
+    ) -> list[PeakEvent]:
+        """Process one batch of samples (rows t0 + i / rate_hz, one column per joint) and,
+        if known, the drive (DAC codes) in force at each sample (same rows, or empty).
+
+        Raises:
+            ValueError: a bad rate, non-finite currents, or drive rows that do not match.
+        """
         s = np.asarray(samples, dtype=np.float64).reshape(-1, self.joints)
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if not np.all(np.isfinite(s)):
             raise ValueError("motor currents must be finite")
+        drive = np.asarray(dacs, dtype=np.float64).reshape(-1, self.joints)
+        if len(drive) not in (0, len(s)):
+            raise ValueError(f"{len(drive)} rows of drive for {len(s)} samples of current")
         t_new = t0 + np.arange(len(s)) / rate_hz
+        self._remember_drive(t_new, drive)
         count = max(1, int(round(self.cfg.level_s * rate_hz)))
-        events = self._levels(t_new, s, count) + self._transients(t_new, s)
+        events = self._levels(t_new, s, count) + self._transients(t_new, s, judged=len(drive) > 0)
+        self._forget_drive()
         keep = min(3, len(self._tail) + len(s))
         self._tail = np.vstack([self._tail, s])[-keep:] if keep else self._tail
         self._tail_t = np.concatenate([self._tail_t, t_new])[-keep:] if keep else self._tail_t
@@ -154,7 +185,28 @@ class PeakDetector:
                 self._level_run[j] = int(runs[-1])
         return events
 
-    def _transients(self, t_new: FloatArray, s_new: FloatArray) -> list[PeakEvent]:
+    def _remember_drive(self, t_new: FloatArray, drive: FloatArray) -> None:
+        """Add the batch's drive to the last `drive_window_s` of the ones before (a batch
+        without it: none known); `_forget_drive` trims it once the batch is judged."""
+        if not len(drive):
+            self._drive, self._drive_t = drive, t_new[:0]
+            return
+        self._drive = np.vstack([self._drive, drive])
+        self._drive_t = np.concatenate([self._drive_t, t_new])
+
+    def _forget_drive(self) -> None:
+        t = self._drive_t
+        if len(t):
+            keep = t >= t[-1] - self.cfg.drive_window_s - 1e-9
+            self._drive, self._drive_t = self._drive[keep], t[keep]
+
+    def _driven(self, joint: int, t: float) -> bool:
+        """Whether the joint's drive changed by `drive_step` within `drive_window_s` before t."""
+        near = (self._drive_t >= t - self.cfg.drive_window_s - 1e-9) & (self._drive_t <= t)
+        d = self._drive[near, joint]
+        return bool(d.size) and float(d.max() - d.min()) >= self.cfg.drive_step
+
+    def _transients(self, t_new: FloatArray, s_new: FloatArray, judged: bool) -> list[PeakEvent]:
         s = np.vstack([self._tail, s_new])
         t = np.concatenate([self._tail_t, t_new])
         if len(s) < 4:
@@ -176,6 +228,10 @@ class PeakDetector:
                 m = int(marker[i, j])
                 if self._expected(np.array([te]))[0]:
                     events.append(PeakEvent("transient", j, te, m, self._move))
+                elif not judged:
+                    events.append(PeakEvent("unjudged", j, te, m, self._move))
+                elif self._driven(j, te):
+                    events.append(PeakEvent("driven", j, te, m, self._move))
                 else:
                     events.append(
                         PeakEvent("collision", j, te, m, self._move, "unexpected transient")

@@ -27,8 +27,14 @@ def ramp(x: np.ndarray, joint: int, t_s: float, delta_a: float, length_s: float 
     x[i0 + n :, joint] += delta_a
 
 
-def run(x: np.ndarray, demands: list[tuple[int, float]], batch: int = 37) -> list[PeakEvent]:
-    """Feed in odd-sized batches (transients straddle batch edges), with the NEW-DEMAND markers."""
+def run(
+    x: np.ndarray,
+    demands: list[tuple[int, float]],
+    batch: int = 37,
+    drive: np.ndarray | None = None,
+) -> list[PeakEvent]:
+    """Feed in odd-sized batches (transients straddle batch edges), with the NEW-DEMAND markers
+    and, if given, the drive (DAC codes) at each sample."""
     det = PeakDetector(CFG)
     events: list[PeakEvent] = []
     pending = sorted(demands, key=lambda d: d[1])
@@ -36,7 +42,8 @@ def run(x: np.ndarray, demands: list[tuple[int, float]], batch: int = 37) -> lis
         t0 = start / RATE_HZ
         while pending and pending[0][1] <= t0 + batch / RATE_HZ:
             det.new_demand(*pending.pop(0))
-        events += det.feed(t0, RATE_HZ, x[start : start + batch])
+        dacs = () if drive is None else drive[start : start + batch]
+        events += det.feed(t0, RATE_HZ, x[start : start + batch], dacs)
     return events
 
 
@@ -87,13 +94,37 @@ def test_a_short_spike_above_the_level_is_not_a_collision() -> None:
     assert not [e for e in run(x, []) if e.reason == "level"]
 
 
-def test_transient_without_new_demand_is_unexpected() -> None:
-    """§7.4 c: the Overseer takes a transient no demand explains for a collision."""
+def test_transient_with_a_steady_drive_and_no_new_demand_is_a_collision() -> None:
+    """§7.4 c: a transient neither a demand nor the drive explains is a change of load."""
     rng = np.random.default_rng(42)
     x = trace(2.0, rng)
     ramp(x, 0, 1.2, 0.8)
-    events = run(x, [(1, 0.2)])
+    steady = np.full((len(x), 3), 200)
+    events = run(x, [(1, 0.2)], drive=steady)
     assert [(e.kind, e.reason) for e in events] == [("collision", "unexpected transient")]
+
+
+def test_a_transient_the_drive_explains_is_the_servos_own() -> None:
+    """The servo braking onto its switching curve within a move: the DAC changed just before."""
+    rng = np.random.default_rng(42)
+    x = trace(2.0, rng)
+    ramp(x, 0, 1.2, 0.8)
+    drive = np.full((len(x), 3), 200)
+    drive[int(1.19 * RATE_HZ) :, 0] = 60  # the drive stepped 10 ms before the transient
+    events = run(x, [(1, 0.2)], drive=drive)
+    assert [e.kind for e in events] == ["driven"]
+    # a drive change long before it explains nothing
+    drive = np.full((len(x), 3), 200)
+    drive[int(0.9 * RATE_HZ) :, 0] = 60
+    assert [e.reason for e in run(x, [(1, 0.2)], drive=drive)] == ["unexpected transient"]
+
+
+def test_without_the_drive_a_transient_is_not_judged() -> None:
+    """A sender without the DACs: the transient is counted, never taken for a collision."""
+    rng = np.random.default_rng(42)
+    x = trace(2.0, rng)
+    ramp(x, 0, 1.2, 0.8)
+    assert [e.kind for e in run(x, [(1, 0.2)])] == ["unjudged"]
 
 
 def test_starting_current_inside_the_demand_window_is_allowed_a_higher_level() -> None:
@@ -106,6 +137,8 @@ def test_starting_current_inside_the_demand_window_is_allowed_a_higher_level() -
 
 def test_bad_samples_are_refused() -> None:
     det = PeakDetector(CFG)
+    with pytest.raises(ValueError, match="rows of drive"):
+        det.feed(0.0, RATE_HZ, [[0.0, 0.0, 0.0]] * 3, [[128, 128, 128]] * 2)
     with pytest.raises(ValueError, match="finite"):
         det.feed(0.0, RATE_HZ, [[0.0, np.nan, 0.0]])
     with pytest.raises(ValueError, match="rate_hz"):

@@ -156,3 +156,17 @@ def test_a_gliding_obstacle_keeps_a_shifted_cache_and_is_still_caught() -> None:
             break
     assert [c.obstacle for c in truth.contacts] == ["beer-can"]
     assert by_check < k / 2  # far from the arm the shifted cache spares the exact checks
+
+
+def test_an_arm_jammed_in_contact_costs_no_exact_check_per_step() -> None:
+    """In contact the plant holds the arm still: its cached clearance stands, so the sim keeps
+    real time (an exact check every 1 ms step halved its speed and it stopped answering G64)."""
+    truth = CollisionTruth([CAN])
+    plant = Plant(quiet((30.0, 0.0, 180.0)), truth=truth)
+    plant.set_dacs((0xC0, 0x80, 0x80))
+    plant.step(1.7)
+    assert truth.contacts and plant.jammed[0]
+    before = truth.exact_evaluations
+    plant.step(0.5)
+    assert truth.exact_evaluations - before < 10
+    assert truth.depth_mm > 0.0  # still in contact, still known
