@@ -49,9 +49,16 @@ from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
 
-NICENESS: dict[str, int] = {"vision": 5, "planner": 5, "controller": -5, "sim": -5}
-"""Scheduling priority: the controller and the sim, whose 100 Hz bus cycle (and the drive
-watchdog's 30 ms behind it) must keep time on a busy machine, 5 steps above the rest of the
+NICENESS: dict[str, int] = {
+    "vision": 5,
+    "planner": 5,
+    "controller": -5,
+    "sim": -5,
+    "router": -5,
+}
+"""Scheduling priority: the controller, the sim and the router between them, whose 100 Hz bus
+cycle (and the drive watchdog's 30 ms behind it) must keep time on a busy machine, 5 steps
+above the rest of the
 machine where the system allows it (root or CAP_SYS_NICE; otherwise they run at the normal
 priority, with a note); vision and the planner 5 steps below, as they work on camera frames
 and re-plans, which tolerate a few ms more.  Measured on a loaded 2-core machine: the
@@ -307,7 +314,9 @@ class Cell:
     async def start_router(self) -> None:
         """Start (or restart, after a test killed it) the embedded router on the cell's port."""
         cells = (self.options.cell, *self.options.guest_cells)
-        await self.supervisor.start("router", workcell_argv(router_argv(self.endpoint, cells)))
+        await self.supervisor.start(
+            "router", workcell_argv(router_argv(self.endpoint, cells)), niceness=NICENESS["router"]
+        )
 
     async def reconcile_contacts(self) -> int:
         """Add the contacts of the sim's own file that never arrived as SIM-EVENTs to the
