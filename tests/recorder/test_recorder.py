@@ -1,0 +1,291 @@
+"""`workcell record` / `workcell replay` on a real, guarded Zenoh router (the generated ACL,
+every party logged in with the cell's credentials): what a recording holds, a recorded
+world replayed into a fresh planner, and bad input."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import AsyncExitStack, asynccontextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from cell.cspace import blocked_units
+from cell.grid import JointGrid
+from cell.obstacles import HalfSpace, Sphere
+from protocol.acl import ROLES, router_options
+from protocol.bus import Bus
+from protocol.codec import encode
+from protocol.codes import Code
+from protocol.credentials import ensure_users, users_file
+from protocol.messages import (
+    CONTENT_BLOCKED,
+    CONTENT_TRAJECTORY,
+    EnvironmentChanged,
+    Frame,
+    SimEvent,
+    State,
+)
+from protocol.runtime import BusConfig, open_bus
+from protocol.transfer import Locus, LocusMove, encode_blocked, encode_locus
+from protocol.transport.zenoh import ZenohTransport
+from services.cli import main as workcell
+from services.planner.config import PlannerConfig
+from services.planner.overseer import Overseer
+from services.planner.world import WorldModel
+from services.recorder.record import (
+    RecordingSink,
+    record_liveliness,
+    record_traffic,
+    recording,
+)
+from services.recorder.replay import BadRecording, Recording, replay
+from services.recorder.schemas import DERIVED, KIND, WIRE, WIRE_ENCODING
+from tests.processes import workcell_process
+
+CELL = "rec"
+GRID = JointGrid(5.0)
+TIMEOUT_S = 30.0
+
+
+@asynccontextmanager
+async def guarded_router(port: int) -> AsyncIterator[BusConfig]:
+    """The cell's router with access control on; yields the bus config its parties use."""
+    ensure_users(users_file(CELL), CELL, ROLES)
+    options = router_options([CELL], str(users_file(CELL)))
+    async with ZenohTransport("router", listen=[f"tcp/127.0.0.1:{port}"], options=options):
+        yield BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",), cell=CELL)
+
+
+async def until(condition: Callable[[], bool], what: str) -> None:
+    """Wait for `condition` (a counter another task or thread updates), or fail."""
+    try:
+        async with asyncio.timeout(TIMEOUT_S):
+            while not condition():  # noqa: ASYNC110 - a counter another thread updates
+                await asyncio.sleep(0.02)
+    except TimeoutError:
+        raise AssertionError(f"timed out waiting for {what}") from None
+
+
+@asynccontextmanager
+async def recorder(config: BusConfig, path: Path) -> AsyncIterator[RecordingSink]:
+    """`workcell record`'s tasks in this process, as the observer; finished on exit."""
+    async with (
+        open_bus(config.as_observer(), "operator") as bus,
+        recording(path, CELL) as sink,
+        asyncio.TaskGroup() as tg,
+    ):
+        traffic = tg.create_task(record_traffic(bus, sink), name="test.record")
+        alive = tg.create_task(record_liveliness(bus, sink), name="test.alive")
+        try:
+            yield sink
+        finally:
+            traffic.cancel()
+            alive.cancel()
+
+
+def frame(seq: int) -> Frame:
+    image = np.full((16, 24), 200, np.uint8)
+    image[4:8, 6:12] = 10
+    return Frame(seq, time.time(), 24, 16, "gray8", image.tobytes())
+
+
+def state(t: float) -> State:
+    q = (60.0, 10.0, 150.0)
+    return State(t, q, q, (128, 128, 128), "idle-task", 0, 0)
+
+
+async def test_a_recording_has_every_key_with_its_schema_and_count(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    path = tmp_path / "run.mcap"
+    world = blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID)
+    locus = Locus(7, (LocusMove((10.0, 20.0, 120.0)), LocusMove((30.0, 20.0, 120.0))), task_id=3)
+    sent: dict[str, list[bytes]] = {}
+    async with guarded_router(tcp_port) as config, AsyncExitStack() as stack:
+        sink = await stack.enter_async_context(recorder(config, path))
+        vision, controller, sim, planner = [
+            await stack.enter_async_context(open_bus(config, party))
+            for party in ("vision", "controller", "sim", "planner")
+        ]
+        await stack.enter_async_context(vision.announce())
+        await vision.wait_matched("planner", Code.ENVIRONMENT_CHANGED, TIMEOUT_S)
+
+        async def send(bus: Bus, recipient: str, *msgs: object) -> None:
+            for msg in msgs:
+                await bus.send(recipient, msg)  # type: ignore[arg-type]
+                k = f"workcell/{CELL}/{bus.party}/{recipient}/{msg.code.value}"  # type: ignore[attr-defined]
+                sent.setdefault(k, []).append(encode(msg))  # type: ignore[arg-type]
+
+        await send(vision, "planner", EnvironmentChanged(1, "appeared", time.time()))
+        await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, world))
+        await send(controller, "planner", state(time.time()), state(time.time() + 0.01))
+        await send(sim, "vision", frame(1), frame(2), frame(3))
+        detail = {"name": "can", "obstacle": {"type": "cylinder", "height_mm": float("inf")}}
+        await send(sim, "operator", SimEvent(time.time(), "obstacle-added", detail))
+        await planner.send_transfer("controller", CONTENT_TRAJECTORY, encode_locus(locus))
+        expected_wire = sum(map(len, sent.values())) + 3 + 3  # two transfers: SOF, chunk, EOF
+        await until(lambda: sink.stats.messages >= expected_wire, "the recorder")
+        await until(lambda: f"/{CELL}/alive" in sink.stats.per_view, "vision's token")
+
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        channels = {c.topic: c for c in summary.channels.values()}
+        counts = summary.statistics.channel_message_counts
+        for key, payloads in sent.items():
+            channel = channels[key]
+            assert channel.message_encoding == WIRE_ENCODING and channel.metadata[KIND] == WIRE
+            schema = summary.schemas[channel.schema_id]
+            assert schema.encoding == "jsonschema" and schema.name.startswith("workcell.")
+            assert json.loads(schema.data)["properties"]["c"]["const"] == key.rsplit("/", 1)[1]
+            assert counts[channel.id] == len(payloads), key
+        for code in ("start-of-file", "blocked", "end-of-file"):
+            assert counts[channels[f"workcell/{CELL}/vision/planner/{code}"].id] == 1
+        for code in ("start-of-file", "trajectory", "end-of-file"):
+            assert counts[channels[f"workcell/{CELL}/planner/controller/{code}"].id] == 1
+        # Byte-exact: the payloads as they travelled, in order; STATE keeps its own time.
+        for key, payloads in sent.items():
+            recorded = [m.data for _, _, m in reader.iter_messages(topics=[key])]
+            assert recorded == payloads, key
+        (_, _, first_state), *_ = reader.iter_messages(
+            topics=[f"workcell/{CELL}/controller/planner/state"]
+        )
+        assert first_state.publish_time != first_state.log_time
+        # The derived views, with the schemas a viewer knows.
+        derived = {
+            topic: summary.schemas[c.schema_id].name
+            for topic, c in channels.items()
+            if c.metadata[KIND] == DERIVED
+        }
+        assert derived == {
+            f"/{CELL}/camera/image": "foxglove.RawImage",
+            f"/{CELL}/arm/joint_state": "workcell.JointState",
+            f"/{CELL}/vision/world": "workcell.World",
+            f"/{CELL}/vision/events": "workcell.Event",
+            f"/{CELL}/sim/events": "workcell.Event",
+            f"/{CELL}/planner/path": "workcell.Path",
+            f"/{CELL}/alive": "workcell.Event",
+        }
+        views = {
+            channel.topic: json.loads(message.data)
+            for _, channel, message in reader.iter_messages(topics=list(derived))
+        }
+        assert views[f"/{CELL}/camera/image"]["width"] == 24
+        assert views[f"/{CELL}/camera/image"]["encoding"] == "mono8"
+        assert views[f"/{CELL}/arm/joint_state"]["position_deg"] == [60.0, 10.0, 150.0]
+        assert views[f"/{CELL}/vision/world"]["blocked_units"] == int(world.sum())
+        assert views[f"/{CELL}/planner/path"]["moves_deg"] == [[10, 20, 120], [30, 20, 120]]
+        assert views[f"/{CELL}/planner/path"]["vital"] == [True, True]
+        assert views[f"/{CELL}/sim/events"]["detail"]["obstacle"]["height_mm"] == "inf"
+
+
+async def test_workcell_record_finishes_the_file_on_sigterm_and_at_its_duration(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    async with guarded_router(tcp_port) as config:
+        bus_args = ["--connect", config.connect[0], "--cell", CELL]
+        for stop in ("sigterm", "duration"):
+            path = tmp_path / f"{stop}.mcap"
+            args = ["--out", str(path), *bus_args]
+            args += ["--duration", "1"] if stop == "duration" else []
+            async with workcell_process("record", args, tmp_path / f"{stop}.log") as proc:
+                assert proc.stdout is not None
+                async with asyncio.timeout(TIMEOUT_S):
+                    line = (await proc.stdout.readline()).decode()
+                    assert line.startswith(f"recording workcell/{CELL}/** to "), line
+                    if stop == "sigterm":
+                        proc.send_signal(signal.SIGTERM)
+                    assert await proc.wait() == 0, (tmp_path / f"{stop}.log").read_text()
+                    assert (await proc.stdout.read()).decode().startswith("recorded ")
+            recording_ = await asyncio.to_thread(Recording, path)  # finished: it has a summary
+            recording_.close()
+
+
+async def test_replayed_vision_gives_a_fresh_planner_the_same_world_models(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    path = tmp_path / "run.mcap"
+    static = blocked_units([HalfSpace()], GRID)
+    worlds = [
+        blocked_units([Sphere((0.0, 210.0, 50.0), 0.0)], GRID),
+        blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID),
+        None,  # all clear: SOF straight after EOF
+    ]
+    cfg = PlannerConfig()
+    async with guarded_router(tcp_port) as config:
+        # The live run: vision's transfers and ENVIRONMENT-CHANGED reach planner A, and the
+        # controller's STATE goes by, all recorded.
+        async with (
+            recorder(config, path) as sink,
+            open_bus(config, "planner") as planner_bus,
+            open_bus(config, "vision") as vision,
+            open_bus(config, "controller") as controller,
+            asyncio.TaskGroup() as tg,
+        ):
+            live = Overseer(cfg, planner_bus, WorldModel.static_only(GRID, static))
+            listening = tg.create_task(live.run_vision(), name="test.planner-a")
+            await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
+            for n, units in enumerate(worlds, 1):
+                if n > 1:
+                    await vision.send("planner", EnvironmentChanged(n, "moved", time.time()))
+                body = b"" if units is None else encode_blocked(GRID.step_deg, units)
+                await vision.send_transfer("planner", CONTENT_BLOCKED, body)
+                await controller.send("planner", state(time.time()))
+                await until(lambda n=n: live.stats.worlds == n, f"planner A's world {n}")
+            vision_messages = 2 + 3 + 3 + 2  # two ENVIRONMENT-CHANGED, two transfers, an empty one
+            await until(lambda: sink.stats.messages >= vision_messages + 3, "the recorder")
+            listening.cancel()
+        assert live.stats.worlds == len(worlds) and not live.stats.rejected
+
+        # The replay: only vision's messages, into a fresh planner B.
+        async with (
+            open_bus(config, "planner") as planner_bus,
+            asyncio.TaskGroup() as tg,
+        ):
+            fresh = Overseer(cfg, planner_bus, WorldModel.static_only(GRID, static))
+            listening = tg.create_task(fresh.run_vision(), name="test.planner-b")
+            stats = await replay(config, path, speed=4.0, only=frozenset({"vision"}))
+            assert stats.sent == {"vision": vision_messages} and not stats.unmatched
+            await until(lambda: fresh.stats.worlds == live.stats.worlds, "planner B's worlds")
+            listening.cancel()
+        assert not fresh.stats.rejected
+        assert fresh.world.version == live.world.version
+        assert np.array_equal(fresh.world.dynamic_blocked, live.world.dynamic_blocked)
+
+
+def test_a_truncated_or_garbage_recording_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = tmp_path / "good.mcap"
+    asyncio.run(_record_nothing(good))
+    truncated = tmp_path / "truncated.mcap"
+    truncated.write_bytes(good.read_bytes()[:-40])
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 4)
+    for bad in (truncated, garbage, tmp_path / "missing.mcap"):
+        with pytest.raises((BadRecording, OSError)):
+            Recording(bad)
+        assert workcell(["replay", str(bad), "--connect", "tcp/127.0.0.1:9"]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith("workcell replay: ") and str(bad) in err, err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+    for speed in ("0", "-1", "nan"):
+        with pytest.raises(SystemExit) as exit_:
+            workcell(["replay", str(good), "--speed", speed])
+        assert exit_.value.code == 2
+        assert "--speed: must be > 0" in capsys.readouterr().err
+    assert workcell(["replay", str(good), "--only", "vision,nobody"]) == 1
+    assert "nobody unknown" in capsys.readouterr().err
+
+
+async def _record_nothing(path: Path) -> None:
+    async with recording(path, CELL):
+        pass
