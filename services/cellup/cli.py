@@ -2,7 +2,7 @@
 
     workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
                 [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--g64-serial]
-                [--monitor [PORT]] [-v]
+                [--monitor [PORT]] [--record RUN.mcap] [-v]
 
 An embedded router on a free loopback port, then the sim, vision, planner and
 controller as separate processes in client mode; the scenario's [[task]] entries go to
@@ -12,7 +12,8 @@ DACs), then the rest, then the router.
 
 Exit status: 0 a clean run; 1 the cell did not come up; 2 bad input (no such scenario);
 3 the sim recorded a collision (its ground truth, SIM-EVENTs and its own contact file).
---monitor also serves the live web page (`workcell monitor`) on http://127.0.0.1:PORT/.
+--monitor also serves the live web page (`workcell monitor`) on http://127.0.0.1:PORT/;
+--record also records every message of the cell to an MCAP file (`workcell record`).
 """
 
 from __future__ import annotations
@@ -93,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"serve the live web page on 127.0.0.1:PORT (default PORT {MONITOR_PORT})",
     )
     parser.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="RUN.mcap",
+        help="record every message of the cell to this MCAP file (see `workcell replay`)",
+    )
+    parser.add_argument(
         "--ready-timeout", type=float, default=60.0, metavar="S", help="daemon start-up deadline"
     )
     parser.add_argument(
@@ -118,6 +126,7 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
         extra={"controller": ["--no-calibrate"]} if args.no_calibrate else {},
         contacts_file=args.contacts,
         monitor_port=args.monitor,
+        record_file=args.record,
     )
     cell = Cell(options, Console(markers=args.verbose > 0))
     try:

@@ -100,6 +100,7 @@ class CellOptions:
         contacts_file: where the sim keeps its own contact list (emptied at the start);
             None: a temporary file, gone with the cell.
         monitor_port: also run `workcell monitor` (the live web page) on this loopback port.
+        record_file: also run `workcell record` into this MCAP file (replaced if it exists).
     """
 
     scenario: Path
@@ -115,6 +116,7 @@ class CellOptions:
     guest_cells: tuple[str, ...] = ()
     contacts_file: Path | None = None
     monitor_port: int | None = None
+    record_file: Path | None = None
 
 
 def _free_port() -> int:
@@ -220,6 +222,12 @@ class Cell:
             argv = ["monitor", "--port", str(self.options.monitor_port)]
             await self.supervisor.start(
                 "monitor", workcell_argv(argv + bus_argv(self.command, "operator"))
+            )
+        if self.options.record_file is not None:  # a listener too: records the park
+            self._stack.push_async_callback(self.supervisor.stop, "recorder")
+            argv = ["record", "--out", str(self.options.record_file.absolute())]
+            await self.supervisor.start(
+                "recorder", workcell_argv(argv + bus_argv(self.command, "operator"))
             )
         self.bus = await self._stack.enter_async_context(
             open_bus(operator_config(self.command), "operator")

@@ -24,13 +24,16 @@ from protocol.bus import Bus
 from protocol.codec import encode
 from protocol.codes import Code
 from protocol.credentials import ensure_users, users_file
+from protocol.keys import key as wire_key
 from protocol.messages import (
     CONTENT_BLOCKED,
     CONTENT_TRAJECTORY,
     EnvironmentChanged,
     Frame,
+    Message,
     SimEvent,
     State,
+    Task,
 )
 from protocol.runtime import BusConfig, open_bus
 from protocol.transfer import Locus, LocusMove, encode_blocked, encode_locus
@@ -117,17 +120,20 @@ async def test_a_recording_has_every_key_with_its_schema_and_count(
         await stack.enter_async_context(vision.announce())
         await vision.wait_matched("planner", Code.ENVIRONMENT_CHANGED, TIMEOUT_S)
 
-        async def send(bus: Bus, recipient: str, *msgs: object) -> None:
+        async def send(bus: Bus, recipient: str, *msgs: Message) -> None:
             for msg in msgs:
-                await bus.send(recipient, msg)  # type: ignore[arg-type]
-                k = f"workcell/{CELL}/{bus.party}/{recipient}/{msg.code.value}"  # type: ignore[attr-defined]
-                sent.setdefault(k, []).append(encode(msg))  # type: ignore[arg-type]
+                await bus.send(recipient, msg)
+                k = wire_key(CELL, bus.party, recipient, msg.code)
+                sent.setdefault(k, []).append(encode(msg))
 
         await send(vision, "planner", EnvironmentChanged(1, "appeared", time.time()))
         await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, world))
         await send(controller, "planner", state(time.time()), state(time.time() + 0.01))
         await send(sim, "vision", frame(1), frame(2), frame(3))
-        detail = {"name": "can", "obstacle": {"type": "cylinder", "height_mm": float("inf")}}
+        detail: dict[str, object] = {
+            "name": "can",
+            "obstacle": {"type": "cylinder", "height_mm": float("inf")},
+        }
         await send(sim, "operator", SimEvent(time.time(), "obstacle-added", detail))
         await planner.send_transfer("controller", CONTENT_TRAJECTORY, encode_locus(locus))
         expected_wire = sum(map(len, sent.values())) + 3 + 3  # two transfers: SOF, chunk, EOF
@@ -213,7 +219,6 @@ async def test_replayed_vision_gives_a_fresh_planner_the_same_world_models(
     tcp_port: int, tmp_path: Path
 ) -> None:
     path = tmp_path / "run.mcap"
-    static = blocked_units([HalfSpace()], GRID)
     worlds = [
         blocked_units([Sphere((0.0, 210.0, 50.0), 0.0)], GRID),
         blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID),
@@ -230,19 +235,19 @@ async def test_replayed_vision_gives_a_fresh_planner_the_same_world_models(
             open_bus(config, "controller") as controller,
             asyncio.TaskGroup() as tg,
         ):
-            live = Overseer(cfg, planner_bus, WorldModel.static_only(GRID, static))
-            listening = tg.create_task(live.run_vision(), name="test.planner-a")
-            await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
+            live, loops = start_planner(cfg, planner_bus, tg)
+            await planner_up(config)
             for n, units in enumerate(worlds, 1):
                 if n > 1:
                     await vision.send("planner", EnvironmentChanged(n, "moved", time.time()))
                 body = b"" if units is None else encode_blocked(GRID.step_deg, units)
                 await vision.send_transfer("planner", CONTENT_BLOCKED, body)
                 await controller.send("planner", state(time.time()))
-                await until(lambda n=n: live.stats.worlds == n, f"planner A's world {n}")
+                await until(lambda: live.stats.worlds == n, f"planner A's world {n}")  # noqa: B023
             vision_messages = 2 + 3 + 3 + 2  # two ENVIRONMENT-CHANGED, two transfers, an empty one
             await until(lambda: sink.stats.messages >= vision_messages + 3, "the recorder")
-            listening.cancel()
+            for loop in loops:
+                loop.cancel()
         assert live.stats.worlds == len(worlds) and not live.stats.rejected
 
         # The replay: only vision's messages, into a fresh planner B.
@@ -250,15 +255,105 @@ async def test_replayed_vision_gives_a_fresh_planner_the_same_world_models(
             open_bus(config, "planner") as planner_bus,
             asyncio.TaskGroup() as tg,
         ):
-            fresh = Overseer(cfg, planner_bus, WorldModel.static_only(GRID, static))
-            listening = tg.create_task(fresh.run_vision(), name="test.planner-b")
+            fresh, loops = start_planner(cfg, planner_bus, tg)
+            await planner_up(config)
             stats = await replay(config, path, speed=4.0, only=frozenset({"vision"}))
             assert stats.sent == {"vision": vision_messages} and not stats.unmatched
             await until(lambda: fresh.stats.worlds == live.stats.worlds, "planner B's worlds")
-            listening.cancel()
+            for loop in loops:
+                loop.cancel()
         assert not fresh.stats.rejected
         assert fresh.world.version == live.world.version
         assert np.array_equal(fresh.world.dynamic_blocked, live.world.dynamic_blocked)
+
+
+def start_planner(
+    cfg: PlannerConfig, bus: Bus, tg: asyncio.TaskGroup
+) -> tuple[Overseer, list[asyncio.Task[None]]]:
+    """The planner daemon's inbox loops and re-planning on `bus`, as tasks of `tg` (no
+    liveliness loops: the test's vision announces none)."""
+    overseer = Overseer(cfg, bus, WorldModel.static_only(GRID, blocked_units([HalfSpace()], GRID)))
+    loops = {
+        "vision": overseer.run_vision(),
+        "tasks": overseer.run_tasks(),
+        "controller": overseer.run_controller(),
+        "replan": overseer.run_replan(),
+    }
+    tasks = [tg.create_task(loop, name=f"test.planner.{name}") for name, loop in loops.items()]
+    announce = bus.announce_when_subscribed(len(loops) - 1)  # as the daemon: once it hears
+    tasks.append(tg.create_task(announce, name="test.planner.announce"))
+    return overseer, tasks
+
+
+async def planner_up(config: BusConfig) -> None:
+    """Return once the planner's token is there: it has subscribed (`start_planner`).  A
+    subscriber's matching status would not do: the recorder matches every key."""
+    async with (
+        open_bus(config.as_observer(), "operator") as observer,
+        observer.watch_alive("planner") as changes,
+        asyncio.timeout(TIMEOUT_S),
+    ):
+        async for up in changes:
+            if up:
+                return
+
+
+async def test_a_replayed_run_gives_a_fresh_planner_the_same_plans_and_replans(
+    tcp_port: int, tmp_path: Path
+) -> None:
+    """Vision's worlds, the controller's STATE and the operator's TASK, recorded, replayed
+    (at half speed: the fresh planner gets at least the time the first one took) into a
+    fresh planner: the same worlds, plans and re-plans (loci)."""
+    path = tmp_path / "run.mcap"
+    first = blocked_units([Sphere((0.0, 210.0, 50.0), 0.0)], GRID)
+    second = blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID)
+    start = (30.0, 5.0, 100.0)
+    cfg = PlannerConfig()
+    parties = ("vision", "controller", "operator")
+    async with guarded_router(tcp_port) as config:
+        async with (
+            recorder(config, path) as sink,
+            open_bus(config, "planner") as planner_bus,
+            AsyncExitStack() as stack,
+            asyncio.TaskGroup() as tg,
+        ):
+            vision, controller, operator = [
+                await stack.enter_async_context(open_bus(config, p)) for p in parties
+            ]
+            live, loops = start_planner(cfg, planner_bus, tg)
+            await planner_up(config)
+            await controller.send("planner", State(0.0, start, start, (0, 0, 0), "idle-task", 0, 0))
+            await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, first))
+            await until(
+                lambda: live.stats.worlds == 1 and live.current_deg is not None, "A's world"
+            )
+            await operator.send("planner", Task(41, (140.0, 5.0, 105.0)))
+            await until(lambda: live.stats.loci == 1, "A's plan")
+            await vision.send("planner", EnvironmentChanged(1, "moved", time.time()))
+            await vision.send_transfer("planner", CONTENT_BLOCKED, encode_blocked(5.0, second))
+            await until(lambda: live.stats.loci == 2, "A's re-plan")
+            await vision.send_transfer("planner", CONTENT_BLOCKED, b"")  # all clear
+            await until(lambda: live.stats.loci == 3, "A's second re-plan")
+            wanted = 1 + 1 + 3 + 1 + 3 + 2  # STATE, TASK, ENVIRONMENT-CHANGED, three transfers
+            await until(lambda: sink.stats.messages >= wanted, "the recorder")
+            for loop in loops:
+                loop.cancel()
+        assert (live.stats.worlds, live.stats.plans, live.stats.loci) == (3, 3, 3)
+
+        async with (
+            open_bus(config, "planner") as planner_bus,
+            asyncio.TaskGroup() as tg,
+        ):
+            fresh, loops = start_planner(cfg, planner_bus, tg)
+            await planner_up(config)
+            stats = await replay(config, path, speed=0.5, only=frozenset(parties))
+            assert stats.sent == {"vision": 9, "controller": 1, "operator": 1}
+            await until(lambda: fresh.stats.loci >= live.stats.loci, "B's plans")
+            for loop in loops:
+                loop.cancel()
+        assert fresh.stats == live.stats
+        assert fresh.active is not None and live.active is not None
+        assert fresh.active.path_id == live.active.path_id
 
 
 def test_a_truncated_or_garbage_recording_is_one_line(
