@@ -180,17 +180,18 @@ def _next_batch(messages: Iterator[WireMessage], size: int = BATCH) -> list[Wire
 async def _wait_for_subscribers(
     buses: dict[str, Bus], keys: Sequence[Key], timeout_s: float
 ) -> list[str]:
-    """Wait (`timeout_s` in all) until each key has a subscriber; the keys that had none."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    unmatched: list[str] = []
-    for k in keys:
+    """Wait (`timeout_s`, for all keys at once) until each key has a subscriber; the keys
+    that had none by then."""
+
+    async def matched(k: Key) -> str | None:
         try:
-            left = max(deadline - loop.time(), 0.01)
-            await buses[k.sender].wait_matched(k.recipient, k.code, left)
+            await buses[k.sender].wait_matched(k.recipient, k.code, timeout_s)
         except LinkTimeout:
-            unmatched.append(key(buses[k.sender].cell, k.sender, k.recipient, k.code))
-    return unmatched
+            return str(k)
+        return None
+
+    found = await asyncio.gather(*(matched(k) for k in keys))
+    return [k for k in found if k is not None]
 
 
 async def replay(

@@ -8,8 +8,7 @@ import asyncio
 import json
 import signal
 import time
-from collections.abc import AsyncIterator, Callable
-from contextlib import AsyncExitStack, asynccontextmanager
+from contextlib import AsyncExitStack
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +16,10 @@ import pytest
 from mcap.reader import make_reader
 
 from cell.cspace import blocked_units
-from cell.grid import JointGrid
-from cell.obstacles import HalfSpace, Sphere
-from protocol.acl import ROLES, router_options
+from cell.obstacles import Sphere
 from protocol.bus import Bus
 from protocol.codec import encode
 from protocol.codes import Code
-from protocol.credentials import ensure_users, users_file
 from protocol.keys import key as wire_key
 from protocol.messages import (
     CONTENT_BLOCKED,
@@ -35,62 +31,27 @@ from protocol.messages import (
     State,
     Task,
 )
-from protocol.runtime import BusConfig, open_bus
+from protocol.runtime import open_bus
 from protocol.transfer import Locus, LocusMove, encode_blocked, encode_locus
-from protocol.transport.zenoh import ZenohTransport
 from services.cli import main as workcell
 from services.planner.config import PlannerConfig
-from services.planner.overseer import Overseer
-from services.planner.world import WorldModel
 from services.recorder.record import (
-    RecordingSink,
-    record_liveliness,
-    record_traffic,
     recording,
 )
 from services.recorder.replay import BadRecording, Recording, replay
 from services.recorder.schemas import DERIVED, KIND, WIRE, WIRE_ENCODING
 from tests.processes import workcell_process
+from tests.recorder.helpers import (
+    GRID,
+    TIMEOUT_S,
+    guarded_router,
+    planner_up,
+    recorder,
+    start_planner,
+    until,
+)
 
 CELL = "rec"
-GRID = JointGrid(5.0)
-TIMEOUT_S = 30.0
-
-
-@asynccontextmanager
-async def guarded_router(port: int) -> AsyncIterator[BusConfig]:
-    """The cell's router with access control on; yields the bus config its parties use."""
-    ensure_users(users_file(CELL), CELL, ROLES)
-    options = router_options([CELL], str(users_file(CELL)))
-    async with ZenohTransport("router", listen=[f"tcp/127.0.0.1:{port}"], options=options):
-        yield BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",), cell=CELL)
-
-
-async def until(condition: Callable[[], bool], what: str) -> None:
-    """Wait for `condition` (a counter another task or thread updates), or fail."""
-    try:
-        async with asyncio.timeout(TIMEOUT_S):
-            while not condition():  # noqa: ASYNC110 - a counter another thread updates
-                await asyncio.sleep(0.02)
-    except TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
-
-
-@asynccontextmanager
-async def recorder(config: BusConfig, path: Path) -> AsyncIterator[RecordingSink]:
-    """`workcell record`'s tasks in this process, as the observer; finished on exit."""
-    async with (
-        open_bus(config.as_observer(), "operator") as bus,
-        recording(path, CELL) as sink,
-        asyncio.TaskGroup() as tg,
-    ):
-        traffic = tg.create_task(record_traffic(bus, sink), name="test.record")
-        alive = tg.create_task(record_liveliness(bus, sink), name="test.alive")
-        try:
-            yield sink
-        finally:
-            traffic.cancel()
-            alive.cancel()
 
 
 def frame(seq: int) -> Frame:
@@ -111,7 +72,7 @@ async def test_a_recording_has_every_key_with_its_schema_and_count(
     world = blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID)
     locus = Locus(7, (LocusMove((10.0, 20.0, 120.0)), LocusMove((30.0, 20.0, 120.0))), task_id=3)
     sent: dict[str, list[bytes]] = {}
-    async with guarded_router(tcp_port) as config, AsyncExitStack() as stack:
+    async with guarded_router(tcp_port, CELL) as config, AsyncExitStack() as stack:
         sink = await stack.enter_async_context(recorder(config, path))
         vision, controller, sim, planner = [
             await stack.enter_async_context(open_bus(config, party))
@@ -196,7 +157,7 @@ async def test_a_recording_has_every_key_with_its_schema_and_count(
 async def test_workcell_record_finishes_the_file_on_sigterm_and_at_its_duration(
     tcp_port: int, tmp_path: Path
 ) -> None:
-    async with guarded_router(tcp_port) as config:
+    async with guarded_router(tcp_port, CELL) as config:
         bus_args = ["--connect", config.connect[0], "--cell", CELL]
         for stop in ("sigterm", "duration"):
             path = tmp_path / f"{stop}.mcap"
@@ -225,7 +186,7 @@ async def test_replayed_vision_gives_a_fresh_planner_the_same_world_models(
         None,  # all clear: SOF straight after EOF
     ]
     cfg = PlannerConfig()
-    async with guarded_router(tcp_port) as config:
+    async with guarded_router(tcp_port, CELL) as config:
         # The live run: vision's transfers and ENVIRONMENT-CHANGED reach planner A, and the
         # controller's STATE goes by, all recorded.
         async with (
@@ -267,37 +228,6 @@ async def test_replayed_vision_gives_a_fresh_planner_the_same_world_models(
         assert np.array_equal(fresh.world.dynamic_blocked, live.world.dynamic_blocked)
 
 
-def start_planner(
-    cfg: PlannerConfig, bus: Bus, tg: asyncio.TaskGroup
-) -> tuple[Overseer, list[asyncio.Task[None]]]:
-    """The planner daemon's inbox loops and re-planning on `bus`, as tasks of `tg` (no
-    liveliness loops: the test's vision announces none)."""
-    overseer = Overseer(cfg, bus, WorldModel.static_only(GRID, blocked_units([HalfSpace()], GRID)))
-    loops = {
-        "vision": overseer.run_vision(),
-        "tasks": overseer.run_tasks(),
-        "controller": overseer.run_controller(),
-        "replan": overseer.run_replan(),
-    }
-    tasks = [tg.create_task(loop, name=f"test.planner.{name}") for name, loop in loops.items()]
-    announce = bus.announce_when_subscribed(len(loops) - 1)  # as the daemon: once it hears
-    tasks.append(tg.create_task(announce, name="test.planner.announce"))
-    return overseer, tasks
-
-
-async def planner_up(config: BusConfig) -> None:
-    """Return once the planner's token is there: it has subscribed (`start_planner`).  A
-    subscriber's matching status would not do: the recorder matches every key."""
-    async with (
-        open_bus(config.as_observer(), "operator") as observer,
-        observer.watch_alive("planner") as changes,
-        asyncio.timeout(TIMEOUT_S),
-    ):
-        async for up in changes:
-            if up:
-                return
-
-
 async def test_a_replayed_run_gives_a_fresh_planner_the_same_plans_and_replans(
     tcp_port: int, tmp_path: Path
 ) -> None:
@@ -310,7 +240,7 @@ async def test_a_replayed_run_gives_a_fresh_planner_the_same_plans_and_replans(
     start = (30.0, 5.0, 100.0)
     cfg = PlannerConfig()
     parties = ("vision", "controller", "operator")
-    async with guarded_router(tcp_port) as config:
+    async with guarded_router(tcp_port, CELL) as config:
         async with (
             recorder(config, path) as sink,
             open_bus(config, "planner") as planner_bus,
