@@ -62,9 +62,10 @@ BUS_PARTY: Final = "operator"
 """Who the recorder is on the bus (it never sends); to the router it is the read-only
 `observer` (`BusConfig.as_observer`), as `workcell watch` and the monitor are."""
 
-QUEUE_SIZE: Final = 8192
-"""Samples waiting for the writer thread: ~3 s of the whole cell's traffic (mostly the 100 Hz
-G64 cycles and STATE); a disk that stalls longer loses samples, counted, not the loop."""
+QUEUE_SIZE: Final = 4096
+"""Samples waiting for the writer thread: ~8 s of the whole cell's traffic (~500 messages a
+second, most of them the 100 Hz G64 cycles each way); at most ~160 MB even if all were
+camera frames.  A disk that stalls longer loses samples, counted, not the loop."""
 
 SUBSCRIPTION_SIZE: Final = 4096
 """The bus subscription's own bound (the loop empties it into the queue at once)."""
@@ -355,9 +356,10 @@ async def _stop_after(duration_s: float) -> None:
 
 async def run(args: argparse.Namespace) -> RecordingStats:
     """`workcell record`: record until SIGINT/SIGTERM or `--duration`; the file's counts."""
-    async with (
-        open_bus(bus_config_from_args(args).as_observer(), BUS_PARTY) as bus,
-        recording(args.out, bus.cell) as sink,
+    config = bus_config_from_args(args).as_observer()
+    async with (  # the file first: a bad --out is said at once, not after joining the bus
+        recording(args.out, config.cell) as sink,
+        open_bus(config, BUS_PARTY) as bus,
     ):
         ready = f"recording {everything(bus.cell)} to {args.out}"
         try:

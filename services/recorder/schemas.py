@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -122,6 +123,7 @@ def wire_schema_name(code: Code) -> str:
     return f"workcell.{MESSAGE_TYPES[code].__name__}"
 
 
+@functools.cache
 def time_field(code: Code) -> str | None:
     """The field holding the message's own time (`TIME_FIELDS`), if its class has one."""
     names = {f.name for f in dataclasses.fields(MESSAGE_TYPES[code])}  # type: ignore[arg-type]

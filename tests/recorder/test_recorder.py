@@ -5,6 +5,7 @@ world replayed into a fresh planner, and bad input."""
 from __future__ import annotations
 
 import asyncio
+import io
 import json
 import signal
 import time
@@ -36,6 +37,7 @@ from protocol.transfer import Locus, LocusMove, encode_blocked, encode_locus
 from services.cli import main as workcell
 from services.planner.config import PlannerConfig
 from services.recorder.record import (
+    RecordingWriter,
     recording,
 )
 from services.recorder.replay import BadRecording, Recording, replay
@@ -314,3 +316,24 @@ def test_a_truncated_or_garbage_recording_is_one_line(
 async def _record_nothing(path: Path) -> None:
     async with recording(path, CELL):
         pass
+
+
+def test_a_payload_that_does_not_decode_is_recorded_as_it_came_and_counted() -> None:
+    stream = io.BytesIO()
+    writer = RecordingWriter(stream, CELL)
+    good = encode(state(time.time()))
+    key = wire_key(CELL, "controller", "planner", Code.STATE)
+    writer.write_wire(key, b"\xc1 not msgpack", 1_000)
+    writer.write_wire(key, good, 2_000)
+    writer.write_wire("workcell/other/thing", b"?", 3_000)  # not a workcell key: schemaless
+    writer.finish()
+    assert writer.stats.undecodable == 1 and writer.stats.messages == 3
+    assert writer.stats.per_view == {f"/{CELL}/arm/joint_state": 1}  # the good one's view only
+    stream.seek(0)
+    reader = make_reader(stream)
+    recorded = [(c.topic, m.data, s.name if s else None) for s, c, m in reader.iter_messages()]
+    assert recorded[:2] == [
+        (key, b"\xc1 not msgpack", "workcell.State"),
+        (key, good, "workcell.State"),
+    ]
+    assert ("workcell/other/thing", b"?", None) in recorded
