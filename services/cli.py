@@ -41,6 +41,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("services.monitor.cli", "serve a live web page of the cell on 127.0.0.1"),
     "record": ("services.recorder.cli", "record every message of the cell to an MCAP file"),
     "replay": ("services.recorder.cli", "put a recording's messages back onto the bus"),
+    "report": (
+        "services.recorder.offline",
+        "the report and trace plot of a recorded run",
+    ),
     "plot": ("services.cellup.plot", "draw joint-space slices, fore-tip clouds and planned paths"),
     "bench": ("services.cellup.bench", "print the dissertation's headline figures beside ours"),
     "soak": (

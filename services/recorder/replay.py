@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 
 NEVER_REPLAYED: Final = frozenset({Code.G64_REQUEST, Code.G64_REPLY})
 """Bus cycles with a live register map: meaningless replayed, and unsafe (DAC writes)."""
+REPLAYED: Final = frozenset(Code) - NEVER_REPLAYED
 
 BATCH: Final = 256
 """Messages read from the file per trip to the worker thread."""
@@ -148,8 +149,10 @@ class Recording:
             k.sender for k in self.wire_topics.values() if k.code not in NEVER_REPLAYED
         )
 
-    def messages(self, only: frozenset[str] | None = None) -> Iterator[WireMessage]:
-        """The replayable wire messages in receive-time order (of `only`'s senders).
+    def messages(
+        self, only: frozenset[str] | None = None, codes: frozenset[Code] = REPLAYED
+    ) -> Iterator[WireMessage]:
+        """The wire messages of `codes` in receive-time order (of `only`'s senders; None: all).
 
         Raises:
             BadRecording: a chunk does not read (corrupt inside).
@@ -157,7 +160,7 @@ class Recording:
         topics = [
             topic
             for topic, k in self.wire_topics.items()
-            if k.code not in NEVER_REPLAYED and (only is None or k.sender in only)
+            if k.code in codes and (only is None or k.sender in only)
         ]
         if not topics:
             return

@@ -36,6 +36,7 @@ from protocol.runtime import open_bus
 from protocol.transfer import Locus, LocusMove, encode_blocked, encode_locus
 from services.cli import main as workcell
 from services.planner.config import PlannerConfig
+from services.recorder.offline import report_from
 from services.recorder.record import (
     RecordingWriter,
     recording,
@@ -271,6 +272,11 @@ async def test_a_replayed_run_gives_a_fresh_planner_the_same_plans_and_replans(
             for loop in loops:
                 loop.cancel()
         assert (live.stats.worlds, live.stats.plans, live.stats.loci) == (3, 3, 3)
+        # `workcell report` from the recording: the re-plan the ENVIRONMENT-CHANGED opened is
+        # answered by locus 2, the first sent after vision's new world.
+        report, _ = report_from(path)
+        assert [(r["reason"], r["new_path_id"]) for r in report["replans"]] == [("moved", 2)]
+        assert [(r["task_id"], r["ok"]) for r in report["task_results"]] == [(41, True)]
 
         async with (
             open_bus(config, "planner") as planner_bus,
@@ -300,10 +306,11 @@ def test_a_truncated_or_garbage_recording_is_one_line(
     for bad in (truncated, garbage, tmp_path / "missing.mcap"):
         with pytest.raises((BadRecording, OSError)):
             Recording(bad)
-        assert workcell(["replay", str(bad), "--connect", "tcp/127.0.0.1:9"]) == 1
-        err = capsys.readouterr().err
-        assert err.startswith("workcell replay: ") and str(bad) in err, err
-        assert err.count("\n") == 1 and "Traceback" not in err, err
+        for command in (["replay", str(bad), "--connect", "tcp/127.0.0.1:9"], ["report", str(bad)]):
+            assert workcell(command) == 1
+            err = capsys.readouterr().err
+            assert err.startswith(f"workcell {command[0]}: ") and str(bad) in err, err
+            assert err.count("\n") == 1 and "Traceback" not in err, err
     for speed in ("0", "-1", "nan"):
         with pytest.raises(SystemExit) as exit_:
             workcell(["replay", str(good), "--speed", speed])

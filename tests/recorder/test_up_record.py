@@ -4,6 +4,7 @@ the recorded run replayed into a fresh planner gives the same world models and r
 from __future__ import annotations
 
 import asyncio
+import json
 import sys
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from protocol.codes import Code
 from protocol.keys import parse
 from protocol.runtime import open_bus
 from services.planner.config import PlannerConfig
+from services.recorder.offline import report_from
 from services.recorder.replay import replay
 from services.recorder.schemas import DERIVED, KIND, WIRE, wire_schema_name
 from tests.e2e.conftest import SHORT_DEMO
@@ -44,9 +46,9 @@ def read_channels(path: Path) -> tuple[dict[str, tuple[str, str, int]], dict[str
 
 
 async def test_up_record_then_replay_into_a_fresh_planner(tcp_port: int, tmp_path: Path) -> None:
-    path = tmp_path / "run.mcap"
+    path, live_report = tmp_path / "run.mcap", tmp_path / "live.json"
     args = ["--scenario", str(SHORT_DEMO), "--no-calibrate", "--duration", str(RUN_S)]
-    args += ["--cell", RECORDED_CELL, "--record", str(path)]
+    args += ["--cell", RECORDED_CELL, "--record", str(path), "--report", str(live_report)]
     up = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "services.cli", "up", *args, cwd=ROOT,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
@@ -81,6 +83,16 @@ async def test_up_record_then_replay_into_a_fresh_planner(tcp_port: int, tmp_pat
     loci = wire[f"workcell/{RECORDED_CELL}/planner/controller/end-of-file"][2]
     assert complete["worlds"] == wire[f"workcell/{RECORDED_CELL}/vision/planner/end-of-file"][2]
     assert complete["worlds"] >= 2 and loci >= 2  # the can came, and the cell re-planned
+
+    # `workcell report` from the recording tells the run as `--report` told it live.
+    live, recorded = json.loads(live_report.read_text()), report_from(path)[0]
+    for run in (live, recorded):
+        assert run["collisions"] == []
+    assert [r["new_path_id"] for r in recorded["replans"]] == [
+        r["new_path_id"] for r in live["replans"]
+    ]
+    assert [m["path_id"] for m in recorded["moves"]] == [m["path_id"] for m in live["moves"]]
+    assert recorded["task_results"] == live["task_results"]
 
     # What the live planner heard (vision, the controller, the operator), into a fresh one,
     # on another router and cell: the same worlds and the same loci.
