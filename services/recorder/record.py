@@ -29,7 +29,7 @@ from typing import IO, Final
 
 from mcap.writer import CompressionType, Writer
 
-from protocol.bus import Bus
+from protocol.bus import Bus, MessageGuard
 from protocol.codec import decode
 from protocol.codes import Code
 from protocol.errors import DecodeError
@@ -117,6 +117,8 @@ class RecordingWriter:
         self._sequences: dict[int, int] = {}
         self._worlds = TransferReceiver(CONTENT_BLOCKED)
         self._paths = TransferReceiver(CONTENT_TRAJECTORY)
+        self.guard = MessageGuard("recorder")
+        """Counts and logs (rate-limited) a derived view that raised; the wire record goes on."""
 
     def _schema_id(self, name: str, schema: object) -> int:
         if name not in self._schemas:
@@ -150,8 +152,9 @@ class RecordingWriter:
         self.stats.messages += 1
         self.stats.per_key[keyexpr] = self.stats.per_key.get(keyexpr, 0) + 1
         if k is not None and msg is not None:
-            for view in self._views(k, msg, own_time or log_time_ns):
-                self.write_view(view, log_time_ns)
+            with self.guard(k):  # a view that fails costs that view, never the recording
+                for view in self._views(k, msg, own_time or log_time_ns):
+                    self.write_view(view, log_time_ns)
 
     def write_view(self, view: View, log_time_ns: int) -> None:
         """One derived JSON message."""

@@ -127,7 +127,7 @@ class Recording:
             self._stream.close()
             raise BadRecording(path, "no summary: the recorder did not finish it")
         self.wire_topics: dict[str, Key] = {}
-        """Each replayable wire channel's topic and its parsed key."""
+        """Each wire channel's topic (a workcell key) and the key parsed."""
         for channel in summary.channels.values():
             if channel.metadata.get(KIND) != WIRE:
                 continue
@@ -135,9 +135,6 @@ class Recording:
                 self.wire_topics[channel.topic] = parse(channel.topic)
             except DecodeError:
                 log.warning("%s: channel %r is not a workcell key: skipped", path, channel.topic)
-        self.message_counts: dict[int, int] = (
-            dict(summary.statistics.channel_message_counts) if summary.statistics else {}
-        )
 
     def close(self) -> None:
         """Close the file."""
