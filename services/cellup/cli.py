@@ -114,6 +114,11 @@ async def run(args: argparse.Namespace) -> dict[str, object]:
     scenario = args.scenario or default_scenario()
     if not scenario.exists():
         raise FileNotFoundError(f"scenario {scenario} does not exist")
+    if args.record is not None and not args.record.absolute().parent.is_dir():
+        # said once here, rather than by a recorder the supervisor would restart forever
+        raise FileNotFoundError(
+            f"--record: directory {args.record.absolute().parent} does not exist"
+        )
     tasks = scenario_tasks(scenario)
     options = CellOptions(
         scenario=scenario,

@@ -318,6 +318,9 @@ def test_a_truncated_or_garbage_recording_is_one_line(
         assert "--speed: must be > 0" in capsys.readouterr().err
     assert workcell(["replay", str(good), "--only", "vision,nobody"]) == 1
     assert "nobody unknown" in capsys.readouterr().err
+    # `up --record` into a directory that is not there: said at once, nothing started.
+    assert workcell(["up", "--record", str(tmp_path / "no" / "run.mcap")]) == 2
+    assert not (tmp_path / "no").exists()
 
 
 async def _record_nothing(path: Path) -> None:
