@@ -11,9 +11,10 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import AsyncIterator
-from typing import Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
 
-from protocol.transport.base import TransportStats
+if TYPE_CHECKING:  # base imports this module: it builds every subscription's channel
+    from protocol.transport.base import TransportStats
 
 log = logging.getLogger(__name__)
 

@@ -16,9 +16,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
 from protocol.errors import LinkClosed
-from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
-from protocol.transport.channel import Channel
-from protocol.transport.keyexpr import matches
+from protocol.transport.base import LivelinessWatch, LocalRoutes, Sample, Subscription, Transport
 
 log = logging.getLogger(__name__)
 
@@ -27,14 +25,8 @@ log = logging.getLogger(__name__)
 class _Hub:
     """The shared medium of one `memory://NAME`."""
 
-    subscribers: list[tuple[str, Channel[Sample], KeyFilter | None]] = field(default_factory=list)
+    routes: LocalRoutes = field(default_factory=LocalRoutes)
     tokens: Counter[str] = field(default_factory=Counter)
-    watchers: list[tuple[str, Channel[tuple[str, bool]]]] = field(default_factory=list)
-
-    def notify(self, key: str, alive: bool) -> None:
-        for pattern, channel in self.watchers:
-            if matches(pattern, key):
-                channel.offer((key, alive))
 
 
 _HUBS: weakref.WeakValueDictionary[str, _Hub] = weakref.WeakValueDictionary()
@@ -48,6 +40,7 @@ class MemoryTransport(Transport):
     """
 
     def __init__(self, name: str = "default") -> None:
+        super().__init__()
         hub = _HUBS.get(name)
         if hub is None:
             hub = _Hub()
@@ -55,19 +48,16 @@ class MemoryTransport(Transport):
         self._hub = hub
         self.name = name
         self.url = f"memory://{name}"
-        self.stats = TransportStats()
         self._open = False
-        self._channels: set[Channel[Sample]] = set()
 
     async def open(self) -> None:
         """Nothing to connect; marks the transport usable."""
         self._open = True
 
     async def close(self) -> None:
-        """Marks the transport closed and ends its subscriptions' iterations."""
+        """Marks the transport closed and ends its subscriptions' and watches' iterations."""
         self._open = False
-        for channel in self._channels:
-            channel.close()
+        self._end_channels()
 
     def _check_open(self) -> None:
         if not self._open:
@@ -76,39 +66,19 @@ class MemoryTransport(Transport):
     async def publish(self, key: str, payload: bytes) -> None:
         """Deliver to every matching subscription on the hub, in order."""
         self._check_open()
-        sample = Sample(key, bytes(payload))
         self.stats.sent += 1
-        for pattern, channel, accept in list(self._hub.subscribers):
-            if matches(pattern, key) and (accept is None or accept(key)):
-                channel.offer(sample)
+        self._hub.routes.deliver(Sample(key, bytes(payload)))
 
     async def matched(self, key: str) -> bool:
         """True if a subscription on the hub matches `key`."""
-        return any(matches(p, key) and (a is None or a(key)) for p, _, a in self._hub.subscribers)
+        return self._hub.routes.matched(key)
 
     @asynccontextmanager
-    async def subscribe(
-        self,
-        keyexpr: str,
-        *,
-        maxsize: int = 1024,
-        latest_only: bool = False,
-        accept: KeyFilter | None = None,
-    ) -> AsyncIterator[AsyncIterator[Sample]]:
-        """Receive samples matching `keyexpr` until the context exits."""
+    async def _route(self, subscription: Subscription) -> AsyncIterator[None]:
+        """Join the hub's routes until the context exits."""
         self._check_open()
-        channel: Channel[Sample] = Channel(
-            maxsize, latest_only, self.stats, f"{self.url} {keyexpr}"
-        )
-        entry = (keyexpr, channel, accept)
-        self._hub.subscribers.append(entry)
-        self._channels.add(channel)
-        try:
-            yield channel
-        finally:
-            self._hub.subscribers.remove(entry)
-            self._channels.discard(channel)
-            channel.close()
+        with self._hub.routes.route(subscription):
+            yield
 
     @asynccontextmanager
     async def liveliness_token(self, keyexpr: str) -> AsyncIterator[None]:
@@ -116,31 +86,18 @@ class MemoryTransport(Transport):
         self._check_open()
         self._hub.tokens[keyexpr] += 1
         if self._hub.tokens[keyexpr] == 1:
-            self._hub.notify(keyexpr, True)
+            self._hub.routes.notify(keyexpr, True)
         try:
             yield
         finally:
             self._hub.tokens[keyexpr] -= 1
             if self._hub.tokens[keyexpr] == 0:
                 del self._hub.tokens[keyexpr]
-                self._hub.notify(keyexpr, False)
+                self._hub.routes.notify(keyexpr, False)
 
     @asynccontextmanager
-    async def watch_liveliness(
-        self, keyexpr: str
-    ) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
-        """Report tokens matching `keyexpr`: those alive now first, then changes."""
+    async def _route_liveliness(self, watch: LivelinessWatch) -> AsyncIterator[None]:
+        """Report the hub's tokens: those alive now first, then changes."""
         self._check_open()
-        channel: Channel[tuple[str, bool]] = Channel(
-            256, False, self.stats, f"{self.url} alive {keyexpr}"
-        )
-        for key in self._hub.tokens:
-            if matches(keyexpr, key):
-                channel.offer((key, True))
-        entry = (keyexpr, channel)
-        self._hub.watchers.append(entry)
-        try:
-            yield channel
-        finally:
-            self._hub.watchers.remove(entry)
-            channel.close()
+        with self._hub.routes.watch(watch, self._hub.tokens):
+            yield

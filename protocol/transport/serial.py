@@ -68,8 +68,13 @@ from protocol.transport.arq import (
     ArqSender,
     LinkStats,
 )
-from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
-from protocol.transport.channel import Channel
+from protocol.transport.base import (
+    LivelinessWatch,
+    LocalRoutes,
+    Sample,
+    Subscription,
+    Transport,
+)
 from protocol.transport.framing import (
     MESSAGE_TYPES,
     AckFrame,
@@ -88,7 +93,6 @@ from protocol.transport.framing import (
     parse_content,
     sync_content,
 )
-from protocol.transport.keyexpr import matches
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +190,7 @@ class SerialTransport(Transport):
     ) -> None:
         if baud <= 0 or heartbeat_s <= 0 or chunk_bytes < 1 or g64_deadline_s <= 0:
             raise ValueError("baud, heartbeat_s, chunk_bytes and g64_deadline_s must be positive")
+        super().__init__()
         self.port = port
         self.baud = baud
         self.heartbeat_s = heartbeat_s
@@ -196,7 +201,6 @@ class SerialTransport(Transport):
         self.piece_bytes = piece_bytes
         self.retransmit_s = retransmit_s
         self.url = f"serial://{port}?baud={baud}"
-        self.stats = TransportStats()
         self.decoder = FrameDecoder(MAX_FRAME_BYTES, self.stats)
         self.link = self._new_link()
         self._serial: serial.Serial | None = None
@@ -210,8 +214,7 @@ class SerialTransport(Transport):
         self._telemetry: dict[str, bytes] = {}
         self._plain: deque[bytes] = deque()  # arq=False: the reliable classes, unacknowledged
         self._line_free_s = -math.inf
-        self._subscribers: list[tuple[str, KeyFilter | None, Channel[Sample]]] = []
-        self._watchers: list[tuple[str, Channel[tuple[str, bool]]]] = []
+        self._routes = LocalRoutes()
         self._alive: dict[str, float] = {}  # token key → loop time of its last heartbeat
 
     def _new_link(self) -> _Link:
@@ -277,19 +280,13 @@ class SerialTransport(Transport):
         await loop.run_in_executor(executor, port.close)
         if executor is not None:
             await asyncio.to_thread(executor.shutdown)
-        self._end_all()
+        self._end_channels()
         log.info("serial %s closed", self.port)
 
     def _flushed(self) -> bool:
         if self._urgent or self._telemetry or self._plain:
             return False
         return all(s.idle for s in self.link.senders)  # unsynchronised: wait for the far end
-
-    def _end_all(self) -> None:
-        for _, _, samples in self._subscribers:
-            samples.close()
-        for _, changes in self._watchers:
-            changes.close()
 
     def _port(self) -> serial.Serial:
         if self._serial is None:
@@ -496,7 +493,7 @@ class SerialTransport(Transport):
                 log.error("serial %s lost: %s", self.port, err)
                 self._failure = LinkClosed(self.url)
                 self._progress.set()
-                self._end_all()
+                self._end_channels()
                 return
             if data:
                 for content in self.decoder.feed(data):
@@ -530,11 +527,7 @@ class SerialTransport(Transport):
             log.warning("serial %s: %s (%s, %d so far)", self.port, detail, reason, n)
 
     def _deliver(self, message: MessageFrame) -> None:
-        keyexpr = str(message.key)
-        sample = Sample(keyexpr, message.payload)
-        for pattern, accept, channel in self._subscribers:
-            if matches(pattern, keyexpr) and (accept is None or accept(keyexpr)):
-                channel.offer(sample)
+        self._routes.deliver(Sample(str(message.key), message.payload))
 
     def _on_data(self, data: DataFrame) -> None:
         link = self.link
@@ -595,41 +588,21 @@ class SerialTransport(Transport):
         else:
             self._alive.pop(beat.key, None)
         if was_alive != beat.alive:
-            self._notify(beat.key, beat.alive)
+            self._routes.notify(beat.key, beat.alive)
 
     def _expire(self, now: float) -> None:
         limit = now - MISSED_HEARTBEATS * self.heartbeat_s
         for k in [k for k, seen in self._alive.items() if seen < limit]:
             del self._alive[k]
             log.warning("serial %s: %s missed %d heartbeats", self.port, k, MISSED_HEARTBEATS)
-            self._notify(k, False)
-
-    def _notify(self, keyexpr: str, is_alive: bool) -> None:
-        for pattern, channel in self._watchers:
-            if matches(pattern, keyexpr):
-                channel.offer((keyexpr, is_alive))
+            self._routes.notify(k, False)
 
     @asynccontextmanager
-    async def subscribe(
-        self,
-        keyexpr: str,
-        *,
-        maxsize: int = 1024,
-        latest_only: bool = False,
-        accept: KeyFilter | None = None,
-    ) -> AsyncIterator[AsyncIterator[Sample]]:
-        """Receive messages whose key matches `keyexpr` until the context exits."""
+    async def _route(self, subscription: Subscription) -> AsyncIterator[None]:
+        """Deliver the messages received whose key `subscription` wants."""
         self._port()
-        channel: Channel[Sample] = Channel(
-            maxsize, latest_only, self.stats, f"{self.url} {keyexpr}"
-        )
-        entry = (keyexpr, accept, channel)
-        self._subscribers.append(entry)
-        try:
-            yield channel
-        finally:
-            self._subscribers.remove(entry)
-            channel.close()
+        with self._routes.route(subscription):
+            yield
 
     @asynccontextmanager
     async def liveliness_token(self, keyexpr: str) -> AsyncIterator[None]:
@@ -653,24 +626,11 @@ class SerialTransport(Transport):
                     await self._send_urgent(frame(liveliness_content(keyexpr, False)), wait=True)
 
     @asynccontextmanager
-    async def watch_liveliness(
-        self, keyexpr: str
-    ) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
-        """(key, alive) for heartbeating tokens matching `keyexpr`: those alive now first."""
+    async def _route_liveliness(self, watch: LivelinessWatch) -> AsyncIterator[None]:
+        """Report heartbeating tokens: those alive now first, then changes."""
         self._port()
-        channel: Channel[tuple[str, bool]] = Channel(
-            256, False, self.stats, f"{self.url} alive {keyexpr}"
-        )
-        for k in self._alive:
-            if matches(keyexpr, k):
-                channel.offer((k, True))
-        entry = (keyexpr, channel)
-        self._watchers.append(entry)
-        try:
-            yield channel
-        finally:
-            self._watchers.remove(entry)
-            channel.close()
+        with self._routes.watch(watch, self._alive):
+            yield
 
 
 class LineMonitor:

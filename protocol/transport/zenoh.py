@@ -30,19 +30,18 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-from collections.abc import AsyncIterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass
-from typing import cast
+from typing import Protocol, cast
 
 import zenoh
 
 from protocol.codes import Code
 from protocol.credentials import Credentials
 from protocol.errors import LinkClosed, LinkTimeout, TransportError
-from protocol.transport.base import KeyFilter, Sample, Transport, TransportStats
-from protocol.transport.channel import Channel
+from protocol.transport.base import LivelinessWatch, Sample, Subscription, Transport
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +61,12 @@ DROPPABLE: frozenset[Code] = frozenset(
     {Code.FRAME, Code.STATE, Code.MOTOR_CURRENTS, Code.G64_REQUEST, Code.G64_REPLY}
 )
 """Messages better lost than late: put with CongestionControl.DROP."""
+
+
+class _Undeclarable(Protocol):
+    """A zenoh subscriber or liveliness token (the stubs leave `undeclare` untyped)."""
+
+    def undeclare(self) -> None: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +119,7 @@ class ZenohTransport(Transport):
             raise ValueError(f"zenoh mode must be one of {MODES}, got {mode!r}")
         if mode == "client" and not connect:
             raise ValueError("a zenoh client needs at least one --connect endpoint")
+        super().__init__()
         self.mode = mode
         self.connect = tuple(connect)
         self.listen = tuple(listen) or DEFAULT_LISTEN[mode]
@@ -130,11 +136,9 @@ class ZenohTransport(Transport):
             ]
         )
         self.url = f"zenoh:?{query}"
-        self.stats = TransportStats()
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, tuple[zenoh.Publisher, SendPolicy]] = {}
         self._sender: ThreadPoolExecutor | None = None
-        self._channels: set[Channel[Sample] | Channel[tuple[str, bool]]] = set()
 
     def config(self) -> zenoh.Config:
         """The zenoh config for this transport (a fresh object: zenoh.open consumes it)."""
@@ -184,8 +188,7 @@ class ZenohTransport(Transport):
         for publisher, _ in publishers.values():
             publisher.undeclare()  # type: ignore[no-untyped-call]
         await asyncio.to_thread(session.close)
-        for channel in self._channels:  # end every iteration still waiting on this session
-            channel.close()
+        self._end_channels()  # every iteration still waiting on this session
         log.info("zenoh session closed (%s)", self.url)
 
     def _publisher(self, key: str) -> tuple[zenoh.Publisher, SendPolicy]:
@@ -235,73 +238,61 @@ class ZenohTransport(Transport):
         return bool(status.matching)
 
     @asynccontextmanager
-    async def subscribe(
-        self,
-        keyexpr: str,
-        *,
-        maxsize: int = 1024,
-        latest_only: bool = False,
-        accept: KeyFilter | None = None,
-    ) -> AsyncIterator[AsyncIterator[Sample]]:
-        """Receive samples matching `keyexpr` until the context exits."""
+    async def _route(self, subscription: Subscription) -> AsyncIterator[None]:
+        """A zenoh subscriber feeding `subscription`'s channel until the context exits."""
         loop = asyncio.get_running_loop()
-        channel: Channel[Sample] = Channel(maxsize, latest_only, self.stats, f"zenoh {keyexpr}")
+        channel = subscription.channel
 
         def on_sample(
             sample: zenoh.Sample,
         ) -> None:  # zenoh thread: filter, copy and hop, nothing else
             key = str(sample.key_expr)
-            if accept is None or accept(key):
+            if subscription.accepts(key):
                 channel.offer_threadsafe(loop, Sample(key, sample.payload.to_bytes()))
 
         def on_drop() -> None:  # zenoh thread: the subscriber is gone
             channel.close_threadsafe(loop)
 
-        subscriber = self.session.declare_subscriber(
-            keyexpr, zenoh.handlers.Callback(on_sample, on_drop)
-        )
-        self._channels.add(channel)
-        try:
-            yield channel
-        finally:
-            if self._session is not None:
-                subscriber.undeclare()  # type: ignore[no-untyped-call]
-            self._channels.discard(channel)
-            channel.close()
+        with self._held(
+            self.session.declare_subscriber(
+                subscription.keyexpr, zenoh.handlers.Callback(on_sample, on_drop)
+            )
+        ):
+            yield
 
     @asynccontextmanager
     async def liveliness_token(self, keyexpr: str) -> AsyncIterator[None]:
         """A zenoh liveliness token: peers see it go on close, crash or lease expiry."""
-        token = self.session.liveliness().declare_token(keyexpr)
-        try:
+        with self._held(self.session.liveliness().declare_token(keyexpr)):
             yield
-        finally:
-            if self._session is not None:
-                token.undeclare()  # type: ignore[no-untyped-call]
 
     @asynccontextmanager
-    async def watch_liveliness(
-        self, keyexpr: str
-    ) -> AsyncIterator[AsyncIterator[tuple[str, bool]]]:
-        """(key, alive) for tokens matching `keyexpr`; history=True reports those already alive."""
+    async def _route_liveliness(self, watch: LivelinessWatch) -> AsyncIterator[None]:
+        """A liveliness subscriber; history=True reports the tokens already alive."""
         loop = asyncio.get_running_loop()
-        channel: Channel[tuple[str, bool]] = Channel(
-            256, False, self.stats, f"zenoh alive {keyexpr}"
-        )
+        channel = watch.channel
 
         def on_change(sample: zenoh.Sample) -> None:  # zenoh thread
             channel.offer_threadsafe(
                 loop, (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
             )
 
-        subscriber = self.session.liveliness().declare_subscriber(
-            keyexpr, zenoh.handlers.Callback(on_change), history=True
-        )
-        self._channels.add(channel)
+        with self._held(
+            self.session.liveliness().declare_subscriber(
+                watch.keyexpr, zenoh.handlers.Callback(on_change), history=True
+            )
+        ):
+            yield
+
+    @contextmanager
+    def _held(self, declared: _Undeclarable) -> Iterator[None]:
+        """Keep a subscriber or token declared until the context exits.
+
+        Closing the session undeclares everything on it, so after `close` there is
+        nothing left to undeclare (and zenoh would refuse).
+        """
         try:
-            yield channel
+            yield
         finally:
             if self._session is not None:
-                subscriber.undeclare()  # type: ignore[no-untyped-call]
-            self._channels.discard(channel)
-            channel.close()
+                declared.undeclare()

@@ -201,6 +201,14 @@ async def test_announcing_gives_up_waiting_for_subscriptions_with_a_warning(
     assert "0 of 3 subscriptions" in caplog.text
 
 
+async def test_closing_the_link_ends_a_liveliness_watch_too() -> None:
+    """As on zenoh and serial: the base class ends every iteration waiting on a closed link."""
+    async with MemoryTransport("alive-close") as t, t.watch_liveliness("workcell/**") as changes:
+        await t.close()
+        async with asyncio.timeout(TIMEOUT_S):
+            assert [change async for change in changes] == []
+
+
 def test_bus_rejects_unknown_parties() -> None:
     with pytest.raises(ValueError, match="unknown party 'toaster'"):
         Bus(MemoryTransport("x"), party="toaster")
