@@ -79,10 +79,6 @@ class JointGrid:
         idx = np.asarray(index, dtype=np.int64).reshape(-1, 3)
         return np.asarray(np.ravel_multi_index(tuple(idx.T), self.shape), dtype=np.int64)
 
-    def unflat(self, flat: npt.ArrayLike) -> IntArray:
-        """Flat indices (n,) → node indices (n, 3)."""
-        return np.stack(np.unravel_index(np.asarray(flat, dtype=np.int64), self.shape), axis=1)
-
     def unit_bounds(
         self, index: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -103,14 +99,6 @@ class JointGrid:
         if b.shape != self.shape:
             raise ValueError(f"blocked array has shape {b.shape}, grid is {self.shape}")
         return np.packbits(b.ravel()).tobytes()
-
-    def unpack(self, data: bytes) -> BoolArray:
-        """Inverse of `pack`; raises ValueError when the length does not fit the grid."""
-        expected = (self.size + 7) // 8
-        if len(data) != expected:
-            raise ValueError(f"bitmap has {len(data)} bytes, grid needs {expected}")
-        bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), count=self.size)
-        return bits.astype(np.bool_).reshape(self.shape)
 
 
 _T_EPS = 5e-10

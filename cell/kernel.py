@@ -571,29 +571,6 @@ def classify_box(
     return clear, touching and not clear, math.inf if clear else least, g[2], proven
 
 
-@_jit
-def classify_boxes(
-    geom: FloatArray,
-    bounding: FloatArray,
-    radii: FloatArray,
-    lo_deg: FloatArray,
-    hi_deg: FloatArray,
-) -> tuple[BoolArray, FloatArray]:
-    """`classify_box` for each row of the boxes [lo, hi] (degrees, (n, 3)), nothing known
-    clear: (clear (n,), least attained clearance (n,))."""
-    n = lo_deg.shape[0]
-    clear, least = np.zeros(n, dtype=np.bool_), np.empty(n)
-    sphere = (bounding[0], bounding[1], bounding[2], bounding[3])
-    r3 = (radii[0], radii[1], radii[2])
-    for r in range(n):
-        lo = (math.radians(lo_deg[r, 0]), math.radians(lo_deg[r, 1]), math.radians(lo_deg[r, 2]))
-        hi = (math.radians(hi_deg[r, 0]), math.radians(hi_deg[r, 1]), math.radians(hi_deg[r, 2]))
-        clear[r], _, least[r], _, _ = classify_box(
-            geom, sphere, r3, lo, hi, lo, hi, (False, False, False)
-        )
-    return clear, least
-
-
 # ------------------------------------------------------------------ the search
 
 

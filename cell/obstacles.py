@@ -470,6 +470,3 @@ class HalfSpace:
 
 Obstacle = Sphere | Cylinder | Box | Polyhedron | Slice | HalfSpace
 """Any obstacle model."""
-
-CONVEX_TYPES = (Sphere, Cylinder, Box, Polyhedron, HalfSpace)
-"""The shapes whose signed distance is convex (a link's distance is minimised exactly)."""

@@ -5,6 +5,7 @@ signed distances are the obstacle models', and a box it certifies CLEAR is clear
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from cell import kernel
@@ -60,6 +61,13 @@ def test_slice_and_polyhedron_transform_conservatively() -> None:
         assert (ours & ~ref).sum() / ours.sum() < 0.25
 
 
+def _vec3(values: npt.ArrayLike) -> kernel.Vec3:
+    """Three Python floats, as `kernel.transform` passes them: numba compiles (and caches)
+    `classify_box` once per argument signature, so every call here uses the same types."""
+    x, y, z = np.asarray(values, dtype=np.float64).tolist()
+    return x, y, z
+
+
 @pytest.mark.parametrize("obstacle", SHAPES[:4], ids=lambda o: type(o).__name__)
 def test_boxes_proven_clear_are_clear_everywhere(obstacle: Obstacle) -> None:
     """classify_box's CLEAR (half-space + first-order + Taylor remainder) holds at every
@@ -79,10 +87,14 @@ def test_boxes_proven_clear_are_clear_everywhere(obstacle: Obstacle) -> None:
     lo, hi = np.maximum(centre - half, lim_lo), np.minimum(centre + half, lim_hi)
     model = RobotModel()
     sphere = enclosing_sphere(obstacle)
-    bounding = np.array([*sphere.centre_mm, sphere.radius_mm])
-    clear, attained = kernel.classify_boxes(
-        kernel.encode(obstacle), bounding, radii_mm(model), lo, hi
-    )
+    geom, (x, y, z) = kernel.encode(obstacle), _vec3(sphere.centre_mm)
+    bounding, radii = (x, y, z, float(sphere.radius_mm)), _vec3(radii_mm(model))
+    clear, attained = np.zeros(n, dtype=np.bool_), np.empty(n)
+    for r, (box_lo, box_hi) in enumerate(zip(np.radians(lo), np.radians(hi), strict=True)):
+        lo_rad, hi_rad = _vec3(box_lo), _vec3(box_hi)
+        clear[r], _, attained[r], _, _ = kernel.classify_box(
+            geom, bounding, radii, lo_rad, hi_rad, lo_rad, hi_rad, (False, False, False)
+        )
     s = np.linspace(0.0, 1.0, 4)
     frac = np.stack(np.meshgrid(s, s, s, indexing="ij"), axis=-1).reshape(-1, 3)
     q = lo[:, None, :] + frac[None] * (hi - lo)[:, None, :]
