@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 
 UPPER_ARM_MM = 220.0
 FOREARM_MM = 160.0
@@ -29,6 +30,24 @@ PARK_DEG: tuple[float, float, float] = (0.0, 0.0, 180.0)
 
 BENCH_Z_MM = -225.0
 COUNTS_PER_DEG: tuple[int, int, int] = (80, 83, 80)
+"""Encoder counts per degree, base / shoulder / elbow (dissertation §3.7).  The one
+definition: convert positions with `deg_to_counts` and `counts_to_deg`."""
+_COUNTS_PER_DEG = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
+_COUNTS_PER_DEG.setflags(write=False)
+
+
+def deg_to_counts(q_deg: npt.ArrayLike) -> IntArray:
+    """Joint angles in degrees (..., 3) → the nearest calibrated encoder counts."""
+    return np.rint(np.asarray(q_deg, dtype=np.float64) * _COUNTS_PER_DEG).astype(np.int64)
+
+
+def counts_to_deg(counts: npt.ArrayLike) -> FloatArray:
+    """Calibrated encoder counts (..., 3) → joint angles in degrees.
+
+    The map is linear, so it also turns a change or a rate in counts (per period, per
+    second) into the same in degrees.
+    """
+    return np.asarray(counts, dtype=np.float64) / _COUNTS_PER_DEG
 
 
 @dataclass(frozen=True, slots=True)

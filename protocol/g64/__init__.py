@@ -14,9 +14,7 @@ from protocol.g64.arm import (
     ArmReading,
     EncoderUnwrapper,
     G64Arm,
-    counts_to_deg,
     counts_to_raw,
-    deg_to_counts,
 )
 from protocol.g64.memory import MemoryRegisterMap
 from protocol.g64.registers import RegisterMap
@@ -31,9 +29,7 @@ __all__ = [
     "MemoryRegisterMap",
     "RegisterMap",
     "RemoteRegisterMap",
-    "counts_to_deg",
     "counts_to_raw",
-    "deg_to_counts",
     "open_register_map",
     "serve_register_map",
 ]

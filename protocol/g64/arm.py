@@ -19,7 +19,6 @@ import numpy.typing as npt
 from protocol.errors import RegisterError
 from protocol.g64.registers import (
     COUNTER_MODULUS,
-    COUNTS_PER_DEG,
     DAC_ADDRESSES,
     ENCODER_ADDRESSES,
     LIMIT_SWITCH_ADDRESS,
@@ -34,8 +33,6 @@ READ_CYCLE: tuple[int, ...] = (
     STATUS_ADDRESS,
 )
 """Addresses one cycle reads: base hi, lo, shoulder hi, lo, elbow hi, lo, limits, status."""
-
-_CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,16 +121,6 @@ class EncoderUnwrapper:
     def reset(self, counts: tuple[int, int, int]) -> None:
         """Declare the current position to be `counts` (after calibrating on the limit switches)."""
         self._total = np.asarray(counts, dtype=np.int64)
-
-
-def counts_to_deg(counts: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """Continuous counts (..., 3) → degrees, 80 / 83 / 80 counts per degree."""
-    return np.asarray(counts, dtype=np.float64) / _CPD
-
-
-def deg_to_counts(q_deg: npt.ArrayLike) -> npt.NDArray[np.int64]:
-    """Degrees (..., 3) → nearest continuous counts."""
-    return np.rint(np.asarray(q_deg, dtype=np.float64) * _CPD).astype(np.int64)
 
 
 def counts_to_raw(counts: npt.ArrayLike) -> npt.NDArray[np.int64]:

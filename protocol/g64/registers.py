@@ -32,7 +32,6 @@ import abc
 from collections.abc import Mapping, Sequence
 from typing import Self
 
-from cell.robot import COUNTS_PER_DEG as COUNTS_PER_DEG
 from protocol.bounds import ADDRESS_MAX as ADDRESS_MAX
 from protocol.errors import RegisterError
 

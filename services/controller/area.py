@@ -32,8 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from cell.robot import counts_to_deg
 from protocol.messages import Message, RobotEntering, RobotLeaving
-from services.controller.moves import CPD, IntArray, to_q
+from services.controller.moves import IntArray, to_q
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -87,8 +88,8 @@ class AreaWatch:
         self._via_tol = via_tol_counts
         self.dwell_s = min_interval_s
         top = np.asarray(full_speed_cpp, dtype=np.float64)
-        longest_stop_deg = self._stop_counts(top) / CPD
-        top_deg_s = top / CPD / period_s
+        longest_stop_deg = counts_to_deg(self._stop_counts(top))
+        top_deg_s = counts_to_deg(top) / period_s
         self.exit_margin_deg: FloatArray = top_deg_s * min_interval_s + longest_stop_deg
         self._min_interval_s = min_interval_s
         self.inside = False
@@ -104,7 +105,7 @@ class AreaWatch:
 
     def reset(self, counts: IntArray) -> None:
         """Start from the arm at `counts` (after calibration): inside or not, no event."""
-        q = counts / CPD
+        q = counts_to_deg(counts)
         self.inside = bool(self._work_area(q[np.newaxis, :])[0])
         self._out_since_s = None
 
@@ -115,9 +116,9 @@ class AreaWatch:
             counts: calibrated counts. Shape (3,).
             rate_cpp: the measured change of position per period. Shape (3,).
         """
-        q = counts / CPD
+        q = counts_to_deg(counts)
         f = np.linspace(0.0, 1.0, LOOKAHEAD_SAMPLES)[:, np.newaxis]
-        touched = self._work_area(q + f * (self._stop_counts(rate_cpp) / CPD))
+        touched = self._work_area(q + f * counts_to_deg(self._stop_counts(rate_cpp)))
         return bool(touched[0]), bool(np.any(touched))
 
     def update(self, t_s: float, counts: IntArray, entering: bool) -> None:
@@ -129,7 +130,7 @@ class AreaWatch:
             entering: the arm's predicted stop touches the area (`predict`); for an arm
                 braking onto a hold point outside, only a real entry (the arm itself).
         """
-        q = counts / CPD
+        q = counts_to_deg(counts)
         if entering:
             self._out_since_s = None
             if not self.inside:

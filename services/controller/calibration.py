@@ -26,7 +26,7 @@ from collections.abc import Generator
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import COUNTS_PER_DEG, JOINT_NAMES
+from cell.robot import COUNTS_PER_DEG, JOINT_NAMES, deg_to_counts
 from protocol.errors import WorkcellError
 from services.controller.config import CalibrationConfig
 from services.controller.luts import TableStack
@@ -38,7 +38,6 @@ log = logging.getLogger(__name__)
 IntArray = npt.NDArray[np.int64]
 Switches = tuple[bool, bool, bool]
 
-CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 _RELEASE_DEG = 10.0
 _BACKOFF_TOL_COUNTS = 4
 _BACKOFF_WAIT_S = 3.0
@@ -140,7 +139,7 @@ class Calibrator:
             until_made=True,
             travel_deg=cfg.backoff_deg + _RELEASE_DEG,
         )
-        offset = int(round(cfg.switch_deg[joint] * CPD[joint])) - int(self.counts[joint])
+        offset = int(deg_to_counts(cfg.switch_deg)[joint]) - int(self.counts[joint])
         log.info("%s switch at relative count %d", JOINT_NAMES[joint], self.counts[joint])
         return offset
 
@@ -163,7 +162,7 @@ class Calibrator:
             if travelled > travel_deg:
                 state = "make" if until_made else "release"
                 raise CalibrationError(joint, f"switch did not {state} within {travel_deg:g}°")
-            self._target[joint] += sign * step * CPD[joint]
+            self._target[joint] += sign * step * COUNTS_PER_DEG[joint]
             yield from self._drive()
         self._target[joint] = float(self.counts[joint])
 
@@ -171,9 +170,9 @@ class Calibrator:
         self, joint: int, sign: int, speed_deg_s: float, distance_deg: float
     ) -> Generator[tuple[int, int, int], object, None]:
         """Move the joint's target `distance_deg` and wait until the joint is there."""
-        goal = self._target[joint] + sign * distance_deg * CPD[joint]
+        goal = self._target[joint] + sign * distance_deg * COUNTS_PER_DEG[joint]
         while sign * (goal - self._target[joint]) > 0:
-            step = speed_deg_s * self._dt_s * CPD[joint]
+            step = speed_deg_s * self._dt_s * COUNTS_PER_DEG[joint]
             self._target[joint] += sign * min(step, abs(goal - self._target[joint]))
             yield from self._drive()
         waited_s = 0.0

@@ -1,4 +1,4 @@
-"""One destination of the arm (`Move`) and the unit conversions every level shares."""
+"""One destination of the arm (`Move`); degrees ↔ counts is `cell.robot`'s."""
 
 from __future__ import annotations
 
@@ -8,14 +8,16 @@ from enum import StrEnum
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import COUNTS_PER_DEG
+from cell.robot import COUNTS_PER_DEG, counts_to_deg, deg_to_counts
 from protocol.messages import MoveFlags, Q
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
+# services/controller/supervisor.py (being rewritten on another branch) still imports these
+# two names; everything else converts with cell.robot's deg_to_counts and counts_to_deg.
 CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
-"""Counts per degree, base / shoulder / elbow."""
+to_counts = deg_to_counts
 
 
 class Purpose(StrEnum):
@@ -54,18 +56,12 @@ class Move:
     @property
     def target_deg(self) -> Q:
         """The destination in degrees."""
-        return to_q(self.target_counts / CPD)
+        return to_q(counts_to_deg(self.target_counts))
 
 
 def hold_at(counts: IntArray, path_id: int = 0) -> Move:
     """The move that holds the arm at `counts` (the optimum tables, full drive available)."""
     return Move(counts.copy(), MoveFlags.VITAL, 1.0, 0, path_id, True, Purpose.HOLD)
-
-
-def to_counts(q_deg: Q | FloatArray) -> IntArray:
-    """Degrees → calibrated counts (rounded)."""
-    counts: IntArray = np.rint(np.asarray(q_deg, dtype=np.float64) * CPD).astype(np.int64)
-    return counts
 
 
 def to_q(values: FloatArray) -> Q:

@@ -20,13 +20,13 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.robot import (
-    COUNTS_PER_DEG,
     FOREARM_MM,
     JOINT_NAMES,
     LOWER_DEG,
     REACH_MM,
     UPPER_ARM_MM,
     UPPER_DEG,
+    counts_to_deg,
 )
 from services.controller.config import SafetyConfig
 
@@ -34,7 +34,6 @@ log = logging.getLogger(__name__)
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
-_CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
 
 
 class CollisionDetector:
@@ -145,7 +144,7 @@ class EncoderPlausibility:
 
     def implausible(self, counts: IntArray) -> str | None:
         """Why the reading cannot be the arm's configuration, or None."""
-        q = counts / _CPD
+        q = counts_to_deg(counts)
         bad = np.flatnonzero((q < self._lo) | (q > self._hi))
         if not bad.size:
             return None
@@ -210,7 +209,7 @@ class FollowingGuard:
 
     def command(self, start: IntArray, target: IntArray) -> None:
         """A new move (or hold) from `start` to `target` (calibrated counts)."""
-        segment = (start / _CPD, target / _CPD)
+        segment = (counts_to_deg(start), counts_to_deg(target))
         self._segments = [*self._segments[-1:], segment]
 
     def release(self) -> None:
@@ -223,7 +222,7 @@ class FollowingGuard:
         if not self._segments or not on_time:
             self._off_since_s = None
             return None
-        q = counts / _CPD
+        q = counts_to_deg(counts)
         nearest = [nearest_on_segment(q, a, b) for a, b in self._segments]
         moved_mm = min(displacement_bound_mm(q, q - p) for p in nearest)
         if moved_mm <= self.margin_mm:

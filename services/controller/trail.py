@@ -17,10 +17,10 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import PARK_DEG
+from cell.robot import PARK_DEG, counts_to_deg, deg_to_counts
 from protocol.messages import MoveFlags
 from services.controller.config import IdleConfig
-from services.controller.moves import CPD, IntArray, Move, Purpose, to_counts
+from services.controller.moves import IntArray, Move, Purpose
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -72,13 +72,13 @@ class Trail:
     def in_idle_range(self, counts: IntArray) -> bool:
         """Inside the idle task's waist range by `IDLE_ENTRY_MARGIN_DEG`."""
         waist, margin = self._idle.waist_deg, IDLE_ENTRY_MARGIN_DEG
-        return bool(waist[0] + margin <= counts[0] / CPD[0] <= waist[1] - margin)
+        return bool(waist[0] + margin <= counts_to_deg(counts)[0] <= waist[1] - margin)
 
     def straight_is_safe(self, start: IntArray, target: IntArray) -> bool:
         """Whether the straight joint-space move `start` → `target` keeps out of the camera's
         area (where obstacles are) outside the idle task's waist range (free by design, §6.5)."""
         f = np.linspace(0.0, 1.0, _STRAIGHT_SAMPLES)[:, np.newaxis]
-        q = (start + f * (target - start)) / CPD
+        q = counts_to_deg(start + f * (target - start))
         waist = self._idle.waist_deg
         risky = self._work_area(q) & ((q[:, 0] < waist[0]) | (q[:, 0] > waist[1]))
         return not bool(np.any(risky))
@@ -106,7 +106,7 @@ class Trail:
             moves.append(Move(trail[j], MoveFlags.VITAL, 1.0, j, 0, False, Purpose.RETRACE))
         if j == 0 and self._from_park and not self.in_idle_range(trail[0]):
             # back where the locus found it on its straight way to park: finish that move
-            park = to_counts(PARK_DEG)
+            park = deg_to_counts(PARK_DEG)
             moves.append(Move(park, MoveFlags.VITAL, 0.5, -1, 0, False, Purpose.RETRACE))
         return moves
 
@@ -116,7 +116,7 @@ class Trail:
         if not idle.enabled:
             return None
         waist = idle.waist_deg[1] if self._idle_side < 0 else idle.waist_deg[0]
-        target = to_counts((waist, *idle.pose_deg))
+        target = deg_to_counts((waist, *idle.pose_deg))
         if not self.straight_is_safe(counts, target):
             return None
         self._idle_side = -self._idle_side

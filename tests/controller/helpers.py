@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cell.camera import CameraCalibration
+from cell.robot import COUNTS_PER_DEG
 from protocol.bus import Bus, Envelope
 from protocol.g64 import EncoderUnwrapper
 from protocol.messages import CONTENT_TRAJECTORY, Message, Q
@@ -34,7 +35,7 @@ from sim.params import CurrentSensorParams, JointRangeParams, PlantParams
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
 
-CPD = np.array([80, 83, 80])
+CPD = np.asarray(COUNTS_PER_DEG)
 FIG_7_6: tuple[Q, ...] = ((100.0, 0.0, 140.0), (50.0, 45.0, 100.0), (0.0, 90.0, 180.0))
 """The example path of fig 7.6 (θ1, θ2, θ3 per row; the OCR's "a" is 0)."""
 

@@ -14,9 +14,10 @@ import signal
 import numpy as np
 import pytest
 
+from cell.robot import counts_to_deg
 from protocol.codes import Code
 from protocol.g64 import G64Arm, RemoteRegisterMap
-from protocol.g64.registers import COUNTS_PER_DEG, DAC_ZERO
+from protocol.g64.registers import DAC_ZERO
 from protocol.messages import Message, SimEvent, State
 from protocol.runtime import open_bus
 from services.cellup.runner import Cell, CellOptions, operator_config
@@ -90,8 +91,8 @@ async def test_controller_killed_mid_motion_the_drive_watchdog_stops_the_arm() -
     assert report["collisions"] == [], f"the arm hit something: {report['collisions']}"
     assert {"t": trip.t, **trip.detail} in report["watchdog_trips"]
     # Signed 16-bit counts are degrees × counts/degree here (the short demo's zero is 0°).
-    q_deg = np.where(np.array(counts) >= 1 << 15, np.array(counts) - (1 << 16), counts) / np.array(
-        COUNTS_PER_DEG
+    q_deg = counts_to_deg(
+        np.where(np.array(counts) >= 1 << 15, np.array(counts) - (1 << 16), counts)
     )
     rate_deg_s = np.abs(np.diff(q_deg, axis=0)) / 0.05
     # Soon at rest: base and elbow held by their static friction; the shoulder only creeps

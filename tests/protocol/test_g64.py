@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cell.robot import counts_to_deg, deg_to_counts
 from protocol.bus import Bus
 from protocol.codec import decode, encode
 from protocol.errors import LinkTimeout, RegisterError
@@ -17,9 +18,7 @@ from protocol.g64 import (
     G64Arm,
     MemoryRegisterMap,
     RemoteRegisterMap,
-    counts_to_deg,
     counts_to_raw,
-    deg_to_counts,
     open_register_map,
     serve_register_map,
 )
