@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -16,6 +18,27 @@ def compiled_kernel() -> None:
     before any test starts a daemon: the subprocesses then load it from numba's cache
     instead of each compiling it against its own start-up timeout."""
     warm_up()
+
+
+@pytest.fixture(autouse=True)
+def restored_logging() -> Iterator[None]:
+    """Put the root logger's handlers and level back after each test.
+
+    An in-process CLI test runs a `main()` that configures root logging
+    (`logging.basicConfig(force=True)`) onto the stderr of the moment: pytest's capture
+    stream, closed after the test.  Left bound to it, every later log line of the run would
+    print "--- Logging error ---" instead.
+    """
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for handler in list(root.handlers):
+        if handler not in handlers:
+            root.removeHandler(handler)
+            handler.close()
+    for handler in handlers:
+        root.addHandler(handler)  # those `force=True` removed; a no-op for the others
+    root.setLevel(level)
 
 
 @pytest.fixture(autouse=True)

@@ -14,6 +14,7 @@ from protocol.messages import G64Reply, MoveFlags, Stop, ViaPoint
 from protocol.transport.base import Sample, Transport
 from protocol.transport.memory import MemoryTransport
 from services.cellup.bridge import Bridge
+from tests.waiting import wait_until
 
 CELL = "rm501"
 
@@ -51,7 +52,13 @@ async def test_both_directions_and_refusals(
     async with asyncio.TaskGroup() as tg:
         down = tg.create_task(bridge.run_down())
         up = tg.create_task(bridge.run_up())
-        await asyncio.sleep(0.05)
+
+        async def bridge_subscribed() -> bool:
+            down_key = key(CELL, "controller", "planner", Code.VIA_POINT)
+            up_key = key(CELL, "planner", "controller", Code.STOP)
+            return await peer.matched(down_key) and await far.matched(up_key)
+
+        await wait_until(bridge_subscribed)
         async with (
             far.subscribe("workcell/rm501/*/planner/*") as at_far,
             peer.subscribe("workcell/*/*/controller/*") as at_peer,
@@ -74,8 +81,10 @@ async def test_both_directions_and_refusals(
             await far.publish(
                 key(CELL, "planner", "controller", Code.STATE), stop
             )  # payload is not a STATE
-            await asyncio.sleep(0.1)
-            assert bridge.up.sent == 1
+            # a good message last: once it is through, the bridge has judged all before it
+            await far.publish(key(CELL, "planner", "controller", Code.STOP), stop)
+            assert (await first(at_peer)).payload == stop
+            assert bridge.up.sent == 2
             # (the memory hub echoes the bridge's own down-going via-point: one more "wrong sender")
             assert (
                 bridge.up.reasons["undecodable"] == 2
@@ -83,9 +92,6 @@ async def test_both_directions_and_refusals(
             assert bridge.up.reasons["wrong cell"] == 1 and bridge.up.reasons["loop"] == 1
             assert bridge.up.reasons["wrong sender"] >= 1
             assert at_peer.qsize() == 0  # type: ignore[attr-defined]
-            # still running after the garbage
-            await far.publish(key(CELL, "planner", "controller", Code.STOP), stop)
-            assert (await first(at_peer)).payload == stop
         down.cancel()
         up.cancel()
 
@@ -97,7 +103,7 @@ async def test_message_filter_sends_only_the_chosen_codes_down(
     bridge = Bridge(net, line, cell=CELL, party="controller", down_codes=[Code.G64_REPLY])
     async with asyncio.TaskGroup() as tg:
         down = tg.create_task(bridge.run_down())
-        await asyncio.sleep(0.05)
+        await wait_until(lambda: peer.matched(key(CELL, "planner", "controller", Code.STOP)))
         async with far.subscribe("workcell/**") as at_far:
             await peer.publish(key(CELL, "planner", "controller", Code.STOP), encode(Stop("x")))
             reply = encode(G64Reply(7, b"\x01\x02"))

@@ -45,17 +45,17 @@ async def _through(cable: PtyPair, payload: bytes) -> bytes:
     def readable() -> None:
         with contextlib.suppress(BlockingIOError):
             got.extend(os.read(b, 65536))
-        if len(got) >= len(payload):
-            arrived.set()
+        arrived.set()
 
     loop = asyncio.get_running_loop()
     loop.add_reader(b, readable)
     try:
-        for i in range(0, len(payload), 256):  # in pieces a pty buffer takes
-            os.write(a, payload[i : i + 256])
-            await asyncio.sleep(0)
-        async with asyncio.timeout(5):
-            await arrived.wait()
+        for i in range(0, len(payload), 256):  # in pieces a pty buffer takes, each relayed
+            os.write(a, payload[i : i + 256])  # before the next is written
+            async with asyncio.timeout(5):
+                while len(got) < min(i + 256, len(payload)):
+                    arrived.clear()
+                    await arrived.wait()
     finally:
         loop.remove_reader(b)
         os.close(a)

@@ -11,6 +11,7 @@ import sys
 import pytest
 
 from services.cellup.supervisor import RestartPolicy, Supervisor
+from tests.waiting import wait_until
 
 GRANDPARENT = """
 import subprocess, sys, time
@@ -88,8 +89,7 @@ async def test_no_orphans_the_whole_process_group_goes() -> None:
         await sup.start("parent", [sys.executable, "-c", GRANDPARENT])
         grandchild = int((await lines.wait_for("grandchild")).split()[1])
         assert _alive(grandchild)
-    await asyncio.sleep(0.2)
-    assert not _alive(grandchild)
+    await wait_until(lambda: not _alive(grandchild), what="the grandchild gone")
 
 
 async def test_restart_after_a_kill() -> None:
@@ -117,7 +117,7 @@ CHILD = "import os, time; print('pid', os.getpid(), flush=True); time.sleep(60)"
 async def main():
     sup = Supervisor(lambda name, line: print(name, line, flush=True))
     await sup.start("child", [sys.executable, "-c", CHILD])
-    await asyncio.sleep(60)
+    await asyncio.Event().wait()  # hang until killed
 
 asyncio.run(main())
 """

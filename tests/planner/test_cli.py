@@ -23,8 +23,10 @@ from protocol.transport.zenoh import ZenohTransport
 from services.cli import main
 from services.planner import app
 from services.planner.config import PlannerConfig, load_config, parse_config
+from services.planner.overseer import Overseer
 from services.planner.search import Metric
 from services.planner.world import WorldModel
+from tests.waiting import wait_until
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
@@ -112,7 +114,7 @@ def test_config_parsing(tmp_path: Path) -> None:
 
 
 async def test_task_command_against_the_daemon(
-    tcp_port: int, capsys: pytest.CaptureFixture[str]
+    tcp_port: int, capsys: pytest.CaptureFixture[str], overseers: list[Overseer]
 ) -> None:
     grid = JointGrid(5.0)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
@@ -131,7 +133,11 @@ async def test_task_command_against_the_daemon(
                     "planner",
                     State(0.0, (0.0, 0.0, 180.0), (0.0, 0.0, 180.0), (0, 0, 0), "idle-task", 0, 0),
                 )
-                await asyncio.sleep(0.3)
+                (overseer,) = overseers
+                await wait_until(
+                    lambda: overseer.stats.worlds == 1 and overseer.current_deg is not None,
+                    what="the planner has its world and the arm's state",
+                )
                 rc = await asyncio.to_thread(
                     main,
                     [

@@ -29,12 +29,12 @@ from protocol.transfer import Locus, TransferReceiver, decode_locus, encode_bloc
 from protocol.transport.zenoh import ZenohTransport
 from services.planner import app
 from services.planner.config import PlannerConfig
+from services.planner.overseer import Overseer
 from services.planner.world import WorldModel
+from tests.waiting import wait_until
 
 GRID = JointGrid(5.0)
 TIMEOUT_S = 10.0
-SETTLE_S = 0.5
-"""Transfers and the TASK travel on different sessions: time for the router to deliver both."""
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def locus_path(locus: Locus, start: tuple[float, float, float]) -> np.ndarray:
 
 
 async def test_daemon_plans_tasks_and_replans_on_a_new_world(
-    tcp_port: int, static_units: np.ndarray
+    tcp_port: int, static_units: np.ndarray, overseers: list[Overseer]
 ) -> None:
     first = blocked_units([Sphere((0.0, 210.0, 50.0), 0.0)], GRID)  # the §6.6 point object
     second = blocked_units([Sphere((0.0, 300.0, 0.0), 60.0)], GRID)
@@ -98,7 +98,18 @@ async def test_daemon_plans_tasks_and_replans_on_a_new_world(
                 await vision.send_transfer(
                     "planner", CONTENT_BLOCKED, encode_blocked(10.0, np.zeros((31, 15, 10), bool))
                 )
-                await asyncio.sleep(SETTLE_S)
+                # Transfers, STATE and TASK travel on different sessions: the TASK goes once
+                # the planner has taken in the world, the bad transfer and the arm's place.
+                (overseer,) = overseers
+                await wait_until(
+                    lambda: (
+                        overseer.stats.worlds == 1
+                        and overseer.stats.rejected["grid mismatch"] == 1
+                        and overseer.current_deg == start
+                    ),
+                    TIMEOUT_S,
+                    what="the planner has its world and the arm's state",
+                )
 
                 await operator.send("planner", Task(41, (140.0, 5.0, 105.0)))
                 async with asyncio.timeout(TIMEOUT_S):

@@ -21,6 +21,7 @@ from protocol.messages import LutChange, MoveFlags, Stop
 from protocol.transport.zenoh import ZenohTransport
 from protocol.zenoh_cli_decoder import decode as plugin_decode
 from tests.protocol.conftest import PtyCable
+from tests.waiting import wait_until
 
 BIN = Path(sys.executable).parent
 WORKCELL = str(BIN / "workcell")
@@ -124,11 +125,11 @@ async def test_router_send_and_both_subscribers_show_the_decoded_message(
             ZenohTransport("client", connect=[endpoint], credentials=sim_login) as sim,
             process(*zenoh_cli, "--decoder", "workcell", "--line", "{key} {value}") as zsub,
         ):
-            async with asyncio.timeout(TIMEOUT_S):  # is zenoh-cli subscribed yet?
-                while not await probe.matched(  # noqa: ASYNC110 - polled status
-                    "workcell/rm501/vision/planner/blocked"
-                ):
-                    await asyncio.sleep(0.02)
+            await wait_until(
+                lambda: probe.matched("workcell/rm501/vision/planner/blocked"),
+                TIMEOUT_S,
+                what="zenoh-cli subscribed",
+            )
             watch_argv = ("watch", "--connect", endpoint, "--mode", "client", "--count", "2")
             async with process(WORKCELL, *watch_argv, "--alive") as watch:
                 await line_with(watch, "watching workcell/rm501/**")

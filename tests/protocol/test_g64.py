@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from cell.robot import counts_to_deg, deg_to_counts
 from protocol.bus import Bus
 from protocol.codec import decode, encode
+from protocol.codes import Code
 from protocol.errors import LinkTimeout, RegisterError
 from protocol.g64 import (
     EncoderUnwrapper,
@@ -108,7 +109,7 @@ async def test_remote_map_over_a_bus_with_errors_and_concurrency() -> None:
         server = asyncio.create_task(
             serve_register_map(Bus(t, party="sim"), backend), name="test.g64.server"
         )
-        await asyncio.sleep(0)
+        await Bus(t, party="controller").wait_matched("sim", Code.G64_REQUEST, 5.0)
         try:
             async with RemoteRegisterMap(t, server_party="sim") as remote:
                 arm = G64Arm(remote)
@@ -143,7 +144,7 @@ async def test_open_register_map_urls() -> None:
         server = asyncio.create_task(
             serve_register_map(Bus(t, party="bridge"), backend), name="test.g64.bridge"
         )
-        await asyncio.sleep(0)
+        await Bus(t, party="controller").wait_matched("bridge", Code.G64_REQUEST, 5.0)
         try:
             async with remote:
                 assert await remote.read([0xAF406]) == bytes([DAC_ZERO])

@@ -58,12 +58,16 @@ async def test_cancellation_passes_through_the_guard() -> None:
     guard = MessageGuard("test")
     key = Key("rm501", "planner", "controller", Code.STOP)
 
+    inside = asyncio.Event()
+
     async def handler() -> None:
         with guard(key):
+            inside.set()
             await asyncio.Event().wait()
 
     task = asyncio.create_task(handler(), name="guard.cancel")
-    await asyncio.sleep(0)
+    async with asyncio.timeout(5.0):
+        await inside.wait()
     task.cancel()
     with pytest.raises(asyncio.CancelledError):
         await task

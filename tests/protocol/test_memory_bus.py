@@ -16,6 +16,7 @@ from protocol.transfer import TransferReceiver, decode_blocked, encode_blocked
 from protocol.transport import open_transport
 from protocol.transport.keyexpr import matches
 from protocol.transport.memory import MemoryTransport
+from tests.waiting import wait_until
 
 TIMEOUT_S = 2.0
 
@@ -61,8 +62,12 @@ async def test_send_reaches_only_the_addressed_party() -> None:
             assert got.message == EnvironmentChanged(1, "appeared", 10.0)
             assert (got.key.sender, got.key.recipient) == ("vision", "planner")
             assert (await _next(c_in)).message == AllClear(11.0)
-            await asyncio.sleep(0)
-            assert planner.stats.received == 1 and controller.stats.received == 1
+            # sent last: when they are in, anything misrouted before them would be in too
+            await vision.send("planner", EnvironmentChanged(2, "last", 12.0))
+            await vision.send("controller", AllClear(12.0))
+            assert (await _next(p_in)).message == EnvironmentChanged(2, "last", 12.0)
+            assert (await _next(c_in)).message == AllClear(12.0)
+            assert planner.stats.received == 2 and controller.stats.received == 2
 
 
 async def test_transfer_over_the_bus() -> None:
@@ -138,7 +143,6 @@ async def test_latest_only_keeps_the_newest_and_fifo_counts_drops() -> None:
         ):
             for i in range(5):
                 await sim.send("vision", AllClear(float(i)))
-            await asyncio.sleep(0.01)
             assert [(await _next(latest)).message.frame_t for _ in range(2)] == [3.0, 4.0]  # type: ignore[attr-defined]
             assert [(await _next(fifo)).message.frame_t for _ in range(2)] == [0.0, 1.0]  # type: ignore[attr-defined]
         assert t.stats.dropped + vision.stats.dropped == 6  # 3 per subscription, wherever queued
@@ -175,7 +179,9 @@ async def test_a_party_is_up_only_once_it_is_subscribed() -> None:
             watcher = tg.create_task(watch())
             announcing = tg.create_task(vision.announce_when_subscribed(2))
             async with vision.subscribe(Code.ROBOT_ENTERING, sender="controller"):
-                await asyncio.sleep(0.2)
+                # the announcer has seen the first subscription (it clears the event it waits
+                # on) and gone back to waiting
+                await wait_until(lambda: not vision._subscribed.is_set(), TIMEOUT_S)
                 assert seen.empty()  # one of two subscriptions: not UP yet
                 async with vision.subscribe(Code.ALL_CLEAR, sender="controller") as inbox:
                     async with asyncio.timeout(TIMEOUT_S):

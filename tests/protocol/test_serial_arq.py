@@ -39,6 +39,7 @@ from protocol.transport.framing import (
 )
 from protocol.transport.serial import SerialTransport
 from services.cellup.ptypair import PtyPair
+from tests.waiting import wait_until
 
 TIMEOUT_S = 20.0
 STOP_KEY = key("rm501", "planner", "controller", Code.STOP)
@@ -300,8 +301,7 @@ async def test_a_repeated_data_frame_after_a_lost_ack_is_delivered_once() -> Non
                 await asyncio.to_thread(raw.write, frame(piece) + frame(piece))  # ACK "lost"
                 async with asyncio.timeout(TIMEOUT_S):
                     first = await anext(inbox)
-                    while b.link.stats.duplicates == 0:  # noqa: ASYNC110 - a counter, no event
-                        await asyncio.sleep(0.01)
+                await wait_until(lambda: b.link.stats.duplicates > 0, TIMEOUT_S)
                 assert first.payload == encode(Stop("once")) and inbox.qsize() == 0
         finally:
             await asyncio.to_thread(raw.close)
@@ -358,10 +358,9 @@ async def test_an_end_that_restarts_resynchronises() -> None:
                 async with asyncio.timeout(TIMEOUT_S):
                     assert (await anext(at_a)).payload == encode(Stop("1"))
                     assert (await anext(at_b)).payload == encode(Stop("x"))
-                    # "1" acknowledged before the far end goes (a loaded host may close it
-                    # first: then "1" is rightly re-sent to the new end, unacknowledged)
-                    while not all(s.idle for s in b.link.senders):  # noqa: ASYNC110 - no event for an ACK
-                        await asyncio.sleep(0.005)
+                # "1" acknowledged before the far end goes (a loaded host may close it
+                # first: then "1" is rightly re-sent to the new end, unacknowledged)
+                await wait_until(lambda: all(s.idle for s in b.link.senders), TIMEOUT_S)
             await b.publish(to_controller, encode(Stop("2")))  # while the far end is down
             a_again = SerialTransport(cable.a_path)  # a new process: a new epoch, numbering from 0
             async with a_again, a_again.subscribe(to_controller) as at_a:

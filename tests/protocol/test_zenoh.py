@@ -29,6 +29,7 @@ from protocol.transfer import TransferReceiver, decode_blocked, encode_blocked
 from protocol.transport import open_transport
 from protocol.transport.base import open_retrying
 from protocol.transport.zenoh import ZenohTransport, send_policy
+from tests.waiting import wait_until
 
 TIMEOUT_S = 5.0
 
@@ -41,6 +42,18 @@ async def router(port: int) -> AsyncIterator[ZenohTransport]:
 
 def client(port: int) -> ZenohTransport:
     return ZenohTransport("client", connect=[f"tcp/127.0.0.1:{port}"])
+
+
+class CountedClient(ZenohTransport):
+    """A client session that counts its attempts to open."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__("client", connect=[f"tcp/127.0.0.1:{port}"])
+        self.attempts = 0
+
+    async def open(self) -> None:
+        self.attempts += 1
+        await super().open()
 
 
 async def test_open_transport_builds_the_zenoh_config(tcp_port: int) -> None:
@@ -126,11 +139,11 @@ async def test_open_retrying_waits_for_the_router_and_gives_up_at_the_deadline(
     with pytest.raises(LinkClosed, match="gave up"):
         await open_retrying(client(tcp_port), timeout_s=0.5, retry_s=0.1)
 
-    late = client(tcp_port)
+    late = CountedClient(tcp_port)
     opening = asyncio.create_task(
         open_retrying(late, timeout_s=TIMEOUT_S, retry_s=0.1), name="test.open"
     )
-    await asyncio.sleep(0.3)  # let the first attempts fail
+    await wait_until(lambda: late.attempts >= 2, TIMEOUT_S, what="a retry after a failure")
     assert not opening.done()
     async with router(tcp_port):
         await opening
@@ -164,8 +177,9 @@ async def test_open_bus_from_arguments(tcp_port: int) -> None:
 
 
 async def test_wait_for_signals_raises_shutdown() -> None:
+    default = signal.getsignal(signal.SIGTERM)
     waiter = asyncio.create_task(wait_for_signals(), name="test.signals")
-    await asyncio.sleep(0)
+    await wait_until(lambda: signal.getsignal(signal.SIGTERM) != default, what="a handler")
     os.kill(os.getpid(), signal.SIGTERM)
     with pytest.raises(Shutdown, match="SIGTERM"):
         async with asyncio.timeout(TIMEOUT_S):
@@ -230,7 +244,7 @@ async def test_a_stalled_command_put_times_out_without_stalling_the_loop(tcp_por
             async def ticker() -> None:
                 nonlocal ticks
                 while True:
-                    await asyncio.sleep(0.01)
+                    await asyncio.sleep(0.01)  # time is what is tested: the loop keeps ticking
                     ticks += 1
 
             async with asyncio.TaskGroup() as tg:
