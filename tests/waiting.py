@@ -24,13 +24,15 @@ async def wait_until(
     timeout_s: float = DEFAULT_TIMEOUT_S,
     *,
     what: str = "",
+    poll_s: float = POLL_S,
 ) -> None:
     """Return as soon as `condition()` is true; fail if it is not within `timeout_s`.
 
     Args:
-        condition: a plain or async predicate, called on the loop every `POLL_S`.
+        condition: a plain or async predicate, called on the loop every `poll_s`.
         timeout_s: the deadline.
         what: what is awaited, for the failure message (default: the predicate's name).
+        poll_s: how often to look (longer where a look is costly: a file, a browser).
 
     Raises:
         AssertionError: still false at the deadline (a test failure, not an error).
@@ -43,7 +45,7 @@ async def wait_until(
                     result = await result
                 if result:
                     return
-                await asyncio.sleep(POLL_S)  # the one poll of the test suite
+                await asyncio.sleep(poll_s)  # the one poll of the test suite
     except TimeoutError:
         raise AssertionError(
             f"not true within {timeout_s:g} s: {what or getattr(condition, '__name__', condition)}"

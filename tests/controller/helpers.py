@@ -24,6 +24,7 @@ import numpy as np
 from cell.camera import CameraCalibration
 from cell.robot import COUNTS_PER_DEG
 from protocol.bus import Bus, Envelope
+from protocol.codes import Code
 from protocol.g64 import EncoderUnwrapper
 from protocol.messages import CONTENT_TRAJECTORY, Message, Q
 from protocol.transfer import Locus, LocusMove, encode_locus
@@ -207,7 +208,8 @@ async def open_rig(
             asyncio.create_task(collect(b), name=f"test.collect.{b.party}")
             for b in (planner, vision)
         ]
-        await asyncio.sleep(0)
+        await bus.wait_matched("planner", Code.STATE, 10.0)
+        await bus.wait_matched("vision", Code.ROBOT_ENTERING, 10.0)
         rig_box: list[Rig] = []
         app = ControllerApp(
             cfg, bus, regmap, throttled=False, on_cycle=lambda s: rig_box[0].record(s)

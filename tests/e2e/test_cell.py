@@ -22,8 +22,9 @@ from protocol.errors import TransportError
 from protocol.messages import Message, State, TaskResult
 from protocol.transport.zenoh import ZenohTransport
 from services.cellup.commands import DAEMONS, daemon_argv
-from services.cellup.runner import WORLD_KEY, Cell, CellOptions
+from services.cellup.runner import STATE_KEY, WORLD_KEY, Cell, CellOptions
 from services.cellup.supervisor import workcell_argv
+from services.controller.config import IdleConfig
 from sim.scenario import load_scenario
 from tests.e2e.conftest import (
     FAST_START,
@@ -234,7 +235,15 @@ async def test_two_cells_on_one_router_do_not_hear_each_other() -> None:
                 await a.request_task(a_task)
                 # b's planner answers too (it refuses: cell b has no arm, so no STATE)
                 await b.request_task(b_task)
-                await asyncio.sleep(3.0)  # time for a stray answer to cross between cells
+                # A window for a stray answer (or anything else) to cross between the cells,
+                # counted in cell a's own traffic, which cell b would hear if anything crossed.
+                states = a.recorder.counts.get(STATE_KEY, 0)
+                await until(
+                    a,
+                    lambda: a.recorder.counts.get(STATE_KEY, 0) >= states + 40,
+                    30,
+                    "40 more STATEs in cell a",
+                )
                 a_seen, b_seen = task_results(a_results), task_results(b_results)
         b_counts = b.report()["message_counts"]
     a_counts = a.report()["message_counts"]
@@ -271,7 +280,18 @@ async def test_a_repeated_task_between_two_obstacles_returns_to_the_idle_task() 
                 30,
                 "the arm back in the idle task",
             )
-            await asyncio.sleep(2.0)  # the swing itself
+            back = len(cell.recorder.trace.q_deg)
+            # the swing itself: the waist at one of its ends (a via point is passed within 1°)
+            ends = IdleConfig().waist_deg
+            await until(
+                cell,
+                lambda: any(
+                    min(abs(q[0] - end) for end in ends) < 2.0
+                    for q in cell.recorder.trace.q_deg[back:]
+                ),
+                30,
+                "the idle swing at one of its ends",
+            )
         report = cell.report()
     assert report["collisions"] == [], report["collisions"]
     assert [r["ok"] for r in report["task_results"]] == [True]

@@ -18,6 +18,7 @@ from services.cellup.commands import DAEMONS
 from services.cellup.runner import STATE_KEY, WORLD_KEY, Cell, CellOptions
 from sim.contacts import read_contacts
 from tests.e2e.conftest import FAST_START, HERE, path_clearance_mm, until
+from tests.waiting import wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
@@ -93,9 +94,11 @@ async def test_a_contact_during_a_router_outage_is_kept_in_the_report(tmp_path: 
         written = len(await asyncio.to_thread(read_contacts, cell.contacts_file))
         cell.kill("router", signal.SIGKILL, restart=False)  # the test restarts it itself
         await cell.wait_alive(DAEMONS, 10, up=False)
-        async with asyncio.timeout(45):  # the sim's own record of a contact in the outage
-            while len(await asyncio.to_thread(read_contacts, cell.contacts_file)) <= written:  # noqa: ASYNC110 - a file, no event to wait on
-                await asyncio.sleep(0.1)
+
+        async def contact_recorded() -> bool:  # the sim's own record of a contact in the outage
+            return len(await asyncio.to_thread(read_contacts, contacts)) > written
+
+        await wait_until(contact_recorded, 45, poll_s=0.1)  # a file: no event to wait on
         await cell.start_router()
         await cell.wait_alive(DAEMONS, 45)
     collisions = cell.report()["collisions"]

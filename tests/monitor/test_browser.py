@@ -30,6 +30,7 @@ from services.cellup.runner import Cell, CellOptions, wait_for_port
 from sim.scenario import load_scenario
 from tests.conftest import free_tcp_port
 from tests.e2e.conftest import FAST_START, SHORT_DEMO
+from tests.waiting import wait_until
 
 CHROMIUM = shutil.which("chromium")
 pytestmark = [
@@ -144,26 +145,29 @@ async def watch_page(page: DevTools, port: int, screenshot: Path, timeout_s: flo
     first: dict[str, str] | None = None
     moved = can_shown = False
     data: dict[str, str] = {}
+
+    async def shown() -> bool:
+        nonlocal data, first, moved, can_shown
+        data = await page.dataset()
+        if data.get("connected") != "true" or not data.get("theta1"):
+            return False
+        first = first or data
+        moved = moved or abs(float(data["theta1"]) - float(first["theta1"])) > 5.0
+        if not can_shown and (
+            int(data["obstacles"]) >= 1
+            and int(data["blocked"]) > 0
+            and int(data["pathMoves"]) > 0
+            and int(data["frames"]) > 0
+        ):
+            can_shown = True
+            shot = await page.call("Page.captureScreenshot", format="png")
+            png = base64.b64decode(shot["data"])
+            await asyncio.to_thread(screenshot.write_bytes, png)
+        return moved and can_shown
+
     try:
-        async with asyncio.timeout(timeout_s):
-            while not (moved and can_shown):  # noqa: ASYNC110 - the page is polled
-                await asyncio.sleep(0.2)
-                data = await page.dataset()
-                if data.get("connected") != "true" or not data.get("theta1"):
-                    continue
-                first = first or data
-                moved = moved or abs(float(data["theta1"]) - float(first["theta1"])) > 5.0
-                if not can_shown and (
-                    int(data["obstacles"]) >= 1
-                    and int(data["blocked"]) > 0
-                    and int(data["pathMoves"]) > 0
-                    and int(data["frames"]) > 0
-                ):
-                    can_shown = True
-                    shot = await page.call("Page.captureScreenshot", format="png")
-                    png = base64.b64decode(shot["data"])
-                    await asyncio.to_thread(screenshot.write_bytes, png)
-    except TimeoutError:
+        await wait_until(shown, timeout_s, poll_s=0.2)  # the page is read over the DevTools link
+    except AssertionError:
         raise AssertionError(
             f"within {timeout_s:g} s: the arm's drawn angles changed {moved}, the can shown with"
             f" BLOCKED units and a path {can_shown}; the page says {data}"

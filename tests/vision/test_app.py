@@ -30,10 +30,12 @@ from protocol.transfer import TransferReceiver, decode_blocked
 from protocol.transport.memory import MemoryTransport
 from services.vision.app import VisionApp, build_core, run
 from services.vision.config import BusConfig, DataConfig, VisionConfig
+from services.vision.core import FrameResult
 from services.vision.dataproc import DataProcessor
 from services.vision.sources import BusSource, CameraImage
 from sim.camera import Camera
 from tests.vision.helpers import save_png
+from tests.waiting import wait_until
 
 TIMEOUT_S = 10.0
 CAN = Cylinder(centre_mm=(60.0, 330.0), diameter_mm=60.0, height_mm=140.0, name="beer can upright")
@@ -55,12 +57,25 @@ async def expect(inbox: AsyncIterator[Envelope], code: Code) -> Envelope:
                 return env
 
 
+class CountingApp(VisionApp):
+    """Counts the frames it has handled: a test sends the next one only then (the bus
+    source keeps only the latest frames, so a frame sent sooner could be dropped)."""
+
+    handled = 0
+
+    async def handle(self, shot: CameraImage) -> FrameResult | None:
+        try:
+            return await super().handle(shot)
+        finally:
+            self.handled += 1
+
+
 async def test_arm_reported_by_the_controller_is_never_an_obstacle() -> None:
     hub = MemoryTransport("vision-app-test")
     async with hub:
         vision, sim = Bus(hub, party="vision"), Bus(hub, party="sim")
         controller, planner = Bus(hub, party="controller"), Bus(hub, party="planner")
-        app = VisionApp(
+        app = CountingApp(
             FAST, vision, BusSource(FAST.camera, vision), build_core(FAST), DataProcessor(FAST.data)
         )
         camera = Camera(seed=2)
@@ -68,12 +83,16 @@ async def test_arm_reported_by_the_controller_is_never_an_obstacle() -> None:
 
         async def frames(n: int, obstacles: tuple = (), q_deg: tuple | None = None) -> None:
             nonlocal seq
+
+            def caught_up() -> bool:
+                return app.handled == seq
+
             for _ in range(n):
                 seq += 1
                 img = camera.render(obstacles, q_deg)
                 msg = Frame(seq, float(seq), img.shape[1], img.shape[0], "gray8", img.tobytes())
                 await sim.send("vision", msg)
-                await asyncio.sleep(0.03)
+                await wait_until(caught_up, TIMEOUT_S, what=f"frame {seq} handled")
 
         async with (
             planner.subscribe(sender="vision", maxsize=4096) as to_planner,
@@ -85,7 +104,9 @@ async def test_arm_reported_by_the_controller_is_never_an_obstacle() -> None:
                 tg.create_task(app.robot_loop(), name="t.robot"),
                 tg.create_task(app.state_loop(), name="t.state"),
             ]
-            await asyncio.sleep(0.05)
+            await sim.wait_matched("vision", Code.FRAME, TIMEOUT_S)
+            await controller.wait_matched("vision", Code.ROBOT_ENTERING, TIMEOUT_S)
+            await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
             await frames(5)
             await expect(to_controller, Code.ALL_CLEAR)
             # The arm comes under the camera: ROBOT-ENTERING, then State telemetry with q.

@@ -27,6 +27,7 @@ from protocol.transfer import TransferReceiver, decode_blocked
 from protocol.transport.zenoh import ZenohTransport
 from services.vision.templates import load_templates
 from sim.camera import Camera
+from tests.waiting import wait_until
 
 TIMEOUT_S = 20.0
 PERIOD_S = 0.04
@@ -65,7 +66,26 @@ class Publisher:
         while True:
             if not self.paused.is_set():
                 await self.frame()
-            await asyncio.sleep(PERIOD_S)
+            await asyncio.sleep(PERIOD_S)  # time is what is simulated: the camera's frame rate
+
+
+class Output:
+    """A daemon's output as it comes, to wait for what it reports and read it all at the end."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    async def read(self, stream: asyncio.StreamReader) -> None:
+        """Collect lines until the process closes its output."""
+        async for line in stream:
+            self.lines.append(line.decode(errors="replace"))
+
+    def has(self, text: str) -> bool:
+        """Has the daemon printed `text` yet?"""
+        return any(text in line for line in self.lines)
+
+    def text(self) -> str:
+        return "".join(self.lines)
 
 
 @contextlib.asynccontextmanager
@@ -111,7 +131,10 @@ async def test_scenario_events_on_a_real_router(tcp_port: int, tmp_path: Path) -
         ):
             await sim.wait_matched("vision", Code.FRAME, TIMEOUT_S)
             publisher = Publisher(sim)
+            output = Output()
+            assert proc.stdout is not None
             async with asyncio.TaskGroup() as tg:
+                reader = tg.create_task(output.read(proc.stdout), name="test.vision-output")
                 task = tg.create_task(publisher.run(), name="test.publisher")
                 rx = TransferReceiver(CONTENT_BLOCKED)
 
@@ -149,15 +172,16 @@ async def test_scenario_events_on_a_real_router(tcp_port: int, tmp_path: Path) -
                 assert step == 5.0 and blocked.shape == truth.shape
                 assert abs(int(blocked.sum()) - int(truth.sum())) < 0.05 * truth.sum()
 
-                # The camera stops for a while, sends bad input, then comes back.
+                # The camera stops for a while, sends bad input, then comes back; each is
+                # taken in (the daemon says so) before the next.
                 publisher.paused.set()
-                await asyncio.sleep(0.4)
+                await wait_until(lambda: output.has("camera: camera-stalled"), TIMEOUT_S)
                 await publisher.frame(width=100)
-                await asyncio.sleep(0.1)
+                await wait_until(lambda: output.has("camera: wrong-size (1 so far)"), TIMEOUT_S)
                 await publisher.frame(data=b"\x00" * 17)
-                await asyncio.sleep(0.1)
+                await wait_until(lambda: output.has("camera: wrong-size (2 so far)"), TIMEOUT_S)
                 await link.publish(key("rm501", "sim", "vision", Code.FRAME), b"not msgpack")
-                await asyncio.sleep(0.4)
+                await wait_until(lambda: output.has("rejected workcell/rm501/sim/vision/frame"))
                 publisher.paused.clear()
 
                 # The bench is emptied: ENVIRONMENT-CHANGED (removed), SOF+EOF, ALL-CLEAR.
@@ -174,11 +198,11 @@ async def test_scenario_events_on_a_real_router(tcp_port: int, tmp_path: Path) -
                     (await next_message(to_controller, Code.ALL_CLEAR)).message, AllClear
                 )
                 task.cancel()
-
-            proc.send_signal(signal.SIGTERM)
-            async with asyncio.timeout(TIMEOUT_S):
-                out, _ = await proc.communicate()
-            log = out.decode()
+                proc.send_signal(signal.SIGTERM)
+                async with asyncio.timeout(TIMEOUT_S):
+                    await proc.wait()
+                    await reader
+            log = output.text()
             assert proc.returncode == 0, log[-3000:]
     for reason in ("wrong-size", "camera-stalled", "undecodable"):
         assert reason in log, f"{reason} not logged:\n{log[-3000:]}"
