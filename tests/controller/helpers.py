@@ -22,7 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cell.camera import CameraCalibration
+from cell.robot import COUNTS_PER_DEG
 from protocol.bus import Bus, Envelope
+from protocol.codes import Code
 from protocol.g64 import EncoderUnwrapper
 from protocol.messages import CONTENT_TRAJECTORY, Message, Q
 from protocol.transfer import Locus, LocusMove, encode_locus
@@ -34,7 +36,7 @@ from sim.params import CurrentSensorParams, JointRangeParams, PlantParams
 from sim.plant import Plant
 from sim.registers import PlantRegisterMap
 
-CPD = np.array([80, 83, 80])
+CPD = np.asarray(COUNTS_PER_DEG)
 FIG_7_6: tuple[Q, ...] = ((100.0, 0.0, 140.0), (50.0, 45.0, 100.0), (0.0, 90.0, 180.0))
 """The example path of fig 7.6 (θ1, θ2, θ3 per row; the OCR's "a" is 0)."""
 
@@ -206,7 +208,8 @@ async def open_rig(
             asyncio.create_task(collect(b), name=f"test.collect.{b.party}")
             for b in (planner, vision)
         ]
-        await asyncio.sleep(0)
+        await bus.wait_matched("planner", Code.STATE, 10.0)
+        await bus.wait_matched("vision", Code.ROBOT_ENTERING, 10.0)
         rig_box: list[Rig] = []
         app = ControllerApp(
             cfg, bus, regmap, throttled=False, on_cycle=lambda s: rig_box[0].record(s)
