@@ -19,6 +19,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -246,7 +247,7 @@ def main(argv: list[str]) -> int:
         scene = load_scene(args.scene)
         grid = JointGrid(step_deg=args.step)
     except (OSError, ValueError) as err:
-        log.error("workcell plot: %s", err)
+        print(f"workcell plot: {err}", file=sys.stderr)  # one line, whatever logging does
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     dynamic = blocked_units(scene.obstacles, grid, method=args.method)

@@ -8,16 +8,11 @@ from enum import StrEnum
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import COUNTS_PER_DEG, counts_to_deg, deg_to_counts
+from cell.robot import counts_to_deg
 from protocol.messages import MoveFlags, Q
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
-
-# services/controller/supervisor.py (being rewritten on another branch) still imports these
-# two names; everything else converts with cell.robot's deg_to_counts and counts_to_deg.
-CPD = np.asarray(COUNTS_PER_DEG, dtype=np.float64)
-to_counts = deg_to_counts
 
 
 class Purpose(StrEnum):

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import COUNTS_PER_DEG, PARK_DEG, in_limits
+from cell.robot import COUNTS_PER_DEG, PARK_DEG, counts_to_deg, deg_to_counts, in_limits
 from protocol.errors import WorkcellError
 from protocol.messages import (
     ArmMode,
@@ -45,7 +45,7 @@ from services.controller.config import ControllerConfig
 from services.controller.coordination import SegmentTracker
 from services.controller.locus_check import LocusCheck
 from services.controller.luts import Selection, StrategicLevel, TableKind
-from services.controller.moves import CPD, Move, Purpose, hold_at, to_counts, to_q
+from services.controller.moves import Move, Purpose, hold_at, to_q
 from services.controller.safety import (
     CollisionDetector,
     EncoderPlausibility,
@@ -187,7 +187,7 @@ class Supervisor:
         )
         # brake first when the motion across a new move would use half the guard's allowance;
         # the leader waits for a follower that falls behind by 0.3 to 0.6 of it
-        half = 0.5 * self.guard.allowance_deg * float(CPD.min())
+        half = 0.5 * self.guard.allowance_deg * float(min(COUNTS_PER_DEG))
         self.tracker = SegmentTracker(self._laws, half, 1.2 * half) if servo.coordinated else None
         self._rate = np.zeros(3)
         self._coordinated = False
@@ -235,7 +235,7 @@ class Supervisor:
     @property
     def q_deg(self) -> Q:
         """The arm's configuration at the last cycle."""
-        return to_q(self.counts / CPD)
+        return to_q(counts_to_deg(self.counts))
 
     @property
     def move_number(self) -> int:
@@ -283,7 +283,7 @@ class Supervisor:
         """Calibration done (or skipped): park (if configured), then the idle task."""
         self.area.reset(self.counts)
         if self._cfg.calibration.park:
-            park = Move(to_counts(PARK_DEG), MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
+            park = Move(deg_to_counts(PARK_DEG), MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
             self._plan.append(park)
         self._begin_next(self.counts, "calibrated")
 
@@ -304,7 +304,7 @@ class Supervisor:
         if self.mode in (M.CALIBRATING, M.FAULT, M.SHUTTING_DOWN):
             return self._refuse_locus(locus, f"no locus while {self.mode.value}")
         if q.size:
-            why = self.world.refusal(self.counts / CPD, q)
+            why = self.world.refusal(counts_to_deg(self.counts), q)
             if why is not None:
                 self.stats.loci_refused_by_world += 1
                 self._refuse_locus(locus, f"{why}")
@@ -327,7 +327,7 @@ class Supervisor:
         n = len(locus.moves)
         self._plan = deque(
             Move(
-                to_counts(m.q_deg),
+                deg_to_counts(m.q_deg),
                 MoveFlags(m.flags),
                 m.speed,
                 i,
@@ -429,7 +429,7 @@ class Supervisor:
         """
         if self.mode in (M.STOPPED, M.CALIBRATING, M.FAULT):
             return False
-        park = to_counts(PARK_DEG)
+        park = deg_to_counts(PARK_DEG)
         if not self.trail.straight_is_safe(self.counts, park):
             self._hold(self.counts, M.HOLDING, "shutdown: the way to park crosses the camera area")
             return False
@@ -606,7 +606,7 @@ class Supervisor:
                     log.warning("no clear way into the idle task from %s: holding", self.q_deg)
         if not self._plan:
             tol = self._cfg.servo.via_tol_counts
-            at_park = bool(np.all(np.abs(self.counts - to_counts(PARK_DEG)) <= tol))
+            at_park = bool(np.all(np.abs(self.counts - deg_to_counts(PARK_DEG)) <= tol))
             self._hold(self.counts, M.PARKED if at_park else M.HOLDING, why)
             return
         move = self._plan.popleft()
@@ -676,7 +676,7 @@ class Supervisor:
 
     def _hold(self, counts: IntArray, mode: ArmMode, why: str) -> None:
         """Servo on `counts` from now on (`mode` HOLDING or PARKED)."""
-        log.info("holding at %s: %s", to_q(counts / CPD), why)
+        log.info("holding at %s: %s", to_q(counts_to_deg(counts)), why)
         self._go(mode, why)
         self._move = hold_at(counts, self.path_id)
         self._move_adapted = False
@@ -703,11 +703,11 @@ class Supervisor:
         obstacles, and none is near (measured: the remote servo strays 15 mm on time under
         load, in the open).  A jammed joint stalls the coordinated move, so it is held."""
         safety = self._cfg.safety
-        speed_deg_s = float(np.abs(rate_cpp / CPD).max()) / self._cfg.servo.period_s
+        speed_deg_s = float(np.abs(counts_to_deg(rate_cpp)).max()) / self._cfg.servo.period_s
         if off.moved_mm > safety.stray_cap_mm or speed_deg_s <= safety.low_speed_deg_s:
             return False
         ahead = counts + STRAY_LOOKAHEAD_CYCLES * rate_cpp
-        if not self.world.free(np.stack([counts / CPD, ahead / CPD])):
+        if not self.world.free(counts_to_deg(np.stack([counts, ahead]))):
             return False
         self.stats.strays += 1
         if not self._strayed_this_move:  # the guard asks again every persist_s

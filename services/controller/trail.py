@@ -122,7 +122,7 @@ class Trail:
         Its number is the trail index it returns to (as for the retrace).
         """
         for j in range(len(self._points) - 1, -1, -1):
-            far = np.abs((self._points[j] - counts) / CPD).max() >= min_deg
+            far = np.abs(counts_to_deg(self._points[j] - counts)).max() >= min_deg
             if far or j == 0:
                 return Move(self._points[j], MoveFlags.VITAL, speed, j, 0, True, Purpose.BACK_OFF)
         return None

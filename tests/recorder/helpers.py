@@ -78,7 +78,7 @@ def start_planner(
         "vision": overseer.run_vision(),
         "tasks": overseer.run_tasks(),
         "controller": overseer.run_controller(),
-        "replan": overseer.run_replan(),
+        "planning": overseer.run_planning(),
     }
     tasks = [tg.create_task(loop, name=f"test.planner.{name}") for name, loop in loops.items()]
     announce = bus.announce_when_subscribed(len(loops) - 1)  # as the daemon: once it hears
