@@ -42,6 +42,10 @@ PHYSICAL_MODEL = RobotModel(
 BENCH_NAME = "bench"
 
 
+CONTACT_TOL_MM = 0.05
+"""In contact, a depth is re-checked exactly once the arm may have moved it by more than this."""
+
+
 def motion_bound_mm(dq_deg: np.ndarray) -> float:
     """Upper bound on how far any point of the arm's axes moves for a joint change `dq_deg`.
 
@@ -171,17 +175,20 @@ class CollisionTruth:
     def _lower_bounds_mm(self, q: np.ndarray) -> dict[str, float]:
         """Per obstacle: the cached clearance minus the motion since, or an exact one if <= 0.
 
-        An arm that has not moved since (jammed against an obstacle: in contact, every step)
-        keeps its cached clearance: the sim must keep real time while the arm is in contact.
+        In contact (an exact clearance <= 0), the cached depth stands while the motion since
+        could have changed it by at most `CONTACT_TOL_MM`: the plant holds the joints that
+        pushed in, so the arm creeps, and an exact check every 1 ms step (~2 ms each) took
+        the sim to half real time, and its G64 replies late (drive watchdog trips).
         """
         gaps = {}
         for name, ob in self._parts():
             cached = self._cache.get(name)
-            if cached is not None and cached[2] and np.array_equal(cached[0], q[0]):
-                gaps[name] = cached[1]
-                continue
             if cached is not None:
-                bound = cached[1] - motion_bound_mm(q[0] - cached[0])
+                moved = motion_bound_mm(q[0] - cached[0])
+                if cached[2] and cached[1] <= 0.0 and moved <= CONTACT_TOL_MM:
+                    gaps[name] = cached[1]
+                    continue
+                bound = cached[1] - moved
                 if bound > 0.0:
                     gaps[name] = bound
                     continue
