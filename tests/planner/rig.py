@@ -29,6 +29,7 @@ class PlannerRig:
     controller: Bus
     operator: Bus
     vision: Bus
+    sim: Bus
     loci: AsyncIterator[Envelope]
     results: AsyncIterator[Envelope]
     receiver: TransferReceiver
@@ -58,36 +59,33 @@ class PlannerRig:
 
 
 @contextlib.asynccontextmanager
-async def planner_rig(name: str, cfg: PlannerConfig) -> AsyncIterator[PlannerRig]:
+async def planner_rig(
+    name: str, cfg: PlannerConfig, controller_alive: bool = True
+) -> AsyncIterator[PlannerRig]:
     """The planner daemon (`cfg.bus` must name memory transport `name`) over the bench's world,
-    vision's all-clear world already sent, the controller announced."""
+    vision's all-clear world already sent, the controller announced (unless not
+    `controller_alive`: the test holds its token itself)."""
     grid = JointGrid(cfg.step_deg)
     world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
     daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
     hub = MemoryTransport(name)
     try:
         async with hub:
-            controller, operator, vision = (
-                Bus(hub, party=p) for p in ("controller", "operator", "vision")
+            controller, operator, vision, sim = (
+                Bus(hub, party=p) for p in ("controller", "operator", "vision", "sim")
             )
             async with (
                 controller.subscribe(
                     Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
                 ) as loci,
                 operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
-                controller.announce(),
+                controller.announce() if controller_alive else contextlib.nullcontext(),
             ):
                 await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
                 await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
                 await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
-                yield PlannerRig(
-                    controller,
-                    operator,
-                    vision,
-                    loci,
-                    results,
-                    TransferReceiver(CONTENT_TRAJECTORY),
-                )
+                receiver = TransferReceiver(CONTENT_TRAJECTORY)
+                yield PlannerRig(controller, operator, vision, sim, loci, results, receiver)
     finally:
         daemon.cancel()
         with contextlib.suppress(asyncio.CancelledError):

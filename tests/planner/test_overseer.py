@@ -16,7 +16,6 @@ from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.messages import (
     CONTENT_BLOCKED,
-    CONTENT_TRAJECTORY,
     LutChange,
     MotorCurrents,
     MoveFlags,
@@ -28,12 +27,13 @@ from protocol.messages import (
     WorldRequest,
 )
 from protocol.runtime import BusConfig
-from protocol.transfer import Locus, TransferReceiver, decode_locus
 from protocol.transport.memory import MemoryTransport
 from services.planner import app
 from services.planner.config import PlannerConfig
-from services.planner.overseer import HOME_TASK_ID, NO_WORLD_YET, VISION_LOST
+from services.planner.overseer import HOME_TASK_ID, NO_WORLD_YET, VISION_LOST, Overseer
 from services.planner.world import WorldModel
+from tests.planner.rig import planner_rig
+from tests.waiting import wait_until
 
 TIMEOUT_S = 10.0
 RATE_HZ = 200.0
@@ -47,110 +47,68 @@ def currents_with_transient(t0: float, joint: int, delta_a: float) -> MotorCurre
     return MotorCurrents(t0, RATE_HZ, tuple(tuple(float(v) for v in row) for row in x))
 
 
-async def test_repeated_task_learns_lut_changes() -> None:
-    grid = JointGrid(5.0)
-    world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
+async def test_repeated_task_learns_lut_changes(overseers: list[Overseer]) -> None:
     cfg = PlannerConfig(bus=BusConfig(transport="memory://overseer-test"))
-    daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
-    hub = MemoryTransport("overseer-test")
-    try:
-        async with hub:
-            controller, operator, sim, vision = (
-                Bus(hub, party=p) for p in ("controller", "operator", "sim", "vision")
+    async with (
+        planner_rig("overseer-test", cfg) as rig,
+        rig.controller.subscribe(Code.LUT_CHANGE, sender="planner") as luts,
+    ):
+        (overseer,) = overseers
+        park = (0.0, 0.0, 180.0)
+        await rig.controller.send("planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0))
+        await wait_until(lambda: overseer.current_deg == park, what="the planner has the STATE")
+        goal, via = (90.0, 20.0, 150.0), (45.0, 10.0, 160.0)
+        result = await rig.answer(Task(9, goal, park, (via,), (False, True), repeat=2))
+        assert result.ok, result
+        first = await rig.next_locus()
+        via_move = next(i for i, m in enumerate(first.moves) if np.allclose(m.q_deg, via))
+        assert first.moves[via_move].flags == MoveFlags.NONE  # non-vital, optimum table so far
+        last = len(first.moves) - 1
+
+        # Repetition 1: the elbow starts positive in both task moves → an irrelevant stop.
+        for move, t in ((0, 1.0), (via_move + 1, 2.0)):
+            demand = NewDemand(
+                first.path_id, move, first.moves[move].flags, first.moves[move].q_deg, t
             )
-            async with (
-                controller.subscribe(
-                    Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
-                ) as loci,
-                controller.subscribe(Code.LUT_CHANGE, sender="planner") as luts,
-                operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
-            ):
-                receiver = TransferReceiver(CONTENT_TRAJECTORY)
+            await rig.controller.send("planner", demand)
+            # the currents come on another session: send them once the demand is in
+            await wait_until(lambda m=move: overseer._demand == (first.path_id, m), what="demand")
+            await rig.sim.send("planner", currents_with_transient(t, 2, 1.6))
+            await wait_until(
+                lambda n=overseer.detector.counts["transient"]: (
+                    overseer.detector.counts["transient"] > n
+                ),
+                what="the transient",
+            )
+        await rig.controller.send(
+            "planner", ViaPoint(first.path_id, last, MoveFlags.VITAL, goal, 3.0)
+        )
 
-                async def next_locus() -> Locus:
-                    async with asyncio.timeout(TIMEOUT_S):
-                        async for env in loci:
-                            body = receiver.offer(env.message)
-                            if body is not None:
-                                return decode_locus(body)
-                    raise AssertionError("no locus")
+        second = await rig.next_locus()
+        assert second.path_id > first.path_id and second.task_id == 9
+        async with asyncio.timeout(TIMEOUT_S):
+            change = (await anext(luts)).message
+        assert isinstance(change, LutChange)
+        assert change.joint == 2 and change.flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
+        assert change.creep > 0
+        via_move_2 = next(i for i, m in enumerate(second.moves) if np.allclose(m.q_deg, via))
+        assert change.move == via_move_2
+        assert second.moves[via_move_2].flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
+        assert np.allclose(second.moves[-1].q_deg, goal)
 
-                await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
-                await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
-                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")  # all clear
-                park = (0.0, 0.0, 180.0)
-                await controller.send(
-                    "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
-                )
-                await asyncio.sleep(0.2)
-                goal, via = (90.0, 20.0, 150.0), (45.0, 10.0, 160.0)
-                await operator.send("planner", Task(9, goal, park, (via,), (False, True), repeat=2))
-                async with asyncio.timeout(TIMEOUT_S):
-                    result = (await anext(results)).message
-                assert isinstance(result, TaskResult) and result.ok, result
-                first = await next_locus()
-                via_move = next(i for i, m in enumerate(first.moves) if np.allclose(m.q_deg, via))
-                assert (
-                    first.moves[via_move].flags == MoveFlags.NONE
-                )  # non-vital, optimum table so far
-                last = len(first.moves) - 1
-
-                # Repetition 1: the elbow starts positive in both task moves → an irrelevant stop.
-                for move, t in ((0, 1.0), (via_move + 1, 2.0)):
-                    await controller.send(
-                        "planner",
-                        NewDemand(
-                            first.path_id, move, first.moves[move].flags, first.moves[move].q_deg, t
-                        ),
-                    )
-                    await asyncio.sleep(0.05)
-                    await sim.send("planner", currents_with_transient(t, 2, 1.6))
-                    await asyncio.sleep(0.05)
-                await controller.send(
-                    "planner", ViaPoint(first.path_id, last, MoveFlags.VITAL, goal, 3.0)
-                )
-
-                second = await next_locus()
-                assert second.path_id > first.path_id and second.task_id == 9
-                async with asyncio.timeout(TIMEOUT_S):
-                    change = (await anext(luts)).message
-                assert isinstance(change, LutChange)
-                assert (
-                    change.joint == 2
-                    and change.flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
-                )
-                assert change.creep > 0
-                via_move_2 = next(
-                    i for i, m in enumerate(second.moves) if np.allclose(m.q_deg, via)
-                )
-                assert change.move == via_move_2
-                assert second.moves[via_move_2].flags == MoveFlags.CHANGE_LUT | MoveFlags.IRRELEVANT
-                assert np.allclose(second.moves[-1].q_deg, goal)
-
-                # Repetition 2 ends: the task is done; the planner sends the way home (task 0)
-                await controller.send(
-                    "planner",
-                    ViaPoint(second.path_id, len(second.moves) - 1, MoveFlags.VITAL, goal, 9.0),
-                )
-                home = await next_locus()
-                assert home.task_id == HOME_TASK_ID and home.path_id > second.path_id
-                assert np.allclose(home.moves[0].q_deg, goal, atol=5.0)
-                assert np.allclose(home.moves[-1].q_deg, PlannerConfig().home_deg)
-                # ... and once the arm is home, nothing more
-                await controller.send(
-                    "planner",
-                    ViaPoint(home.path_id, len(home.moves) - 1, MoveFlags.VITAL, PARK_DEG, 12.0),
-                )
-                await asyncio.sleep(0.3)
-                assert receiver.in_progress is None
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(0.3):
-                        extra = await next_locus()
-                        raise AssertionError(f"unexpected locus {extra.path_id}")
-    finally:
-        daemon.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await daemon
+        # Repetition 2 ends: the task is done; the planner sends the way home (task 0)
+        done = ViaPoint(second.path_id, len(second.moves) - 1, MoveFlags.VITAL, goal, 9.0)
+        await rig.controller.send("planner", done)
+        home = await rig.next_locus()
+        assert home.task_id == HOME_TASK_ID and home.path_id > second.path_id
+        assert np.allclose(home.moves[0].q_deg, goal, atol=5.0)
+        assert np.allclose(home.moves[-1].q_deg, PlannerConfig().home_deg)
+        # ... and once the arm is home, nothing more
+        at_home = ViaPoint(home.path_id, len(home.moves) - 1, MoveFlags.VITAL, PARK_DEG, 12.0)
+        await rig.controller.send("planner", at_home)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(0.5):  # the time is what is tested: no locus comes
+                raise AssertionError(f"unexpected locus {(await rig.next_locus()).path_id}")
 
 
 async def test_no_task_without_a_world_from_vision_and_the_world_is_asked_for() -> None:
@@ -217,63 +175,25 @@ async def test_the_active_task_is_re_planned_when_the_controller_comes_back() ->
     """The controller's token goes (a crash, a router outage): it holds or stops and waits
     for a new locus, and nobody knows where the arm is.  Tasks are refused meanwhile; at
     its first STATE back (not calibrating) the active task is re-planned from there."""
-    grid = JointGrid(5.0)
-    world = WorldModel.static_only(grid, blocked_units([HalfSpace()], grid))
     cfg = PlannerConfig(bus=BusConfig(transport="memory://resync-test"), go_home=False)
-    daemon = asyncio.create_task(app.run(cfg, world), name="test.planner")
-    hub = MemoryTransport("resync-test")
-    try:
-        async with hub:
-            controller, operator, vision = (
-                Bus(hub, party=p) for p in ("controller", "operator", "vision")
+    async with planner_rig("resync-test", cfg, controller_alive=False) as rig:
+        park, goal = (0.0, 0.0, 180.0), (90.0, 20.0, 150.0)
+        async with rig.controller.announce():
+            await rig.controller.send(
+                "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
             )
-            async with (
-                controller.subscribe(
-                    Code.START_OF_FILE, Code.TRAJECTORY, Code.END_OF_FILE, sender="planner"
-                ) as loci,
-                operator.subscribe(Code.TASK_RESULT, sender="planner") as results,
-            ):
-                receiver = TransferReceiver(CONTENT_TRAJECTORY)
-
-                async def next_locus() -> Locus:
-                    async with asyncio.timeout(TIMEOUT_S):
-                        async for env in loci:
-                            body = receiver.offer(env.message)
-                            if body is not None:
-                                return decode_locus(body)
-                    raise AssertionError("no locus")
-
-                async def answer(task: Task) -> TaskResult:
-                    await operator.send("planner", task)
-                    async with asyncio.timeout(TIMEOUT_S):
-                        result = (await anext(results)).message
-                    assert isinstance(result, TaskResult) and result.task_id == task.task_id
-                    return result
-
-                await controller.wait_matched("planner", Code.STATE, TIMEOUT_S)
-                await vision.wait_matched("planner", Code.START_OF_FILE, TIMEOUT_S)
-                await vision.send_transfer("planner", CONTENT_BLOCKED, b"")
-                park, goal = (0.0, 0.0, 180.0), (90.0, 20.0, 150.0)
-                async with controller.announce():
-                    await controller.send(
-                        "planner", State(0.0, park, park, (0, 0, 0), "idle-task", 0, 0)
-                    )
-                    assert (await answer(Task(7, goal))).ok
-                    first = await next_locus()
-                # the controller is gone: where the arm is, nobody knows
-                refused = await answer(Task(8, goal))
-                assert not refused.ok and "configuration is unknown" in refused.reason
-                here = (40.0, 10.0, 165.0)
-                async with controller.announce():
-                    calibrating = State(1.0, here, here, (0, 0, 0), "calibrating", 0, 0)
-                    await controller.send("planner", calibrating)
-                    held = State(2.0, here, here, (128, 128, 128), "holding", first.path_id, 3)
-                    await controller.send("planner", held)
-                    again = await next_locus()
-                assert again.task_id == 7 and again.path_id > first.path_id
-                assert np.allclose(again.moves[-1].q_deg, goal)
-                assert np.abs(np.subtract(again.moves[0].q_deg, here)).max() <= 5.0 + 1e-9
-    finally:
-        daemon.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await daemon
+            assert (await rig.answer(Task(7, goal))).ok
+            first = await rig.next_locus()
+        # the controller is gone: where the arm is, nobody knows
+        refused = await rig.answer(Task(8, goal))
+        assert not refused.ok and "configuration is unknown" in refused.reason
+        here = (40.0, 10.0, 165.0)
+        async with rig.controller.announce():
+            calibrating = State(1.0, here, here, (0, 0, 0), "calibrating", 0, 0)
+            await rig.controller.send("planner", calibrating)
+            held = State(2.0, here, here, (128, 128, 128), "holding", first.path_id, 3)
+            await rig.controller.send("planner", held)
+            again = await rig.next_locus()
+        assert again.task_id == 7 and again.path_id > first.path_id
+        assert np.allclose(again.moves[-1].q_deg, goal)
+        assert np.abs(np.subtract(again.moves[0].q_deg, here)).max() <= 5.0 + 1e-9
