@@ -27,10 +27,15 @@ Definitions (the issue was silent on these; they are ours):
 - **collisions**: the sim's SIM-EVENT `collision`s, each with `obstacle_moving` (the
   obstacle was gliding or had just jumped: the sim pushed it into the arm) and the last
   fault before it.
-- **phantoms**: vision's obstacles with no sim obstacle within `PHANTOM_MM` (centre to
-  centre).  Vision publishes no positions on the bus (only BLOCKED units), so they come
-  from its log line "environment changed (reason): name@(x,y), …" (the whole picture it
-  reports, positions to the mm), read from its output pipe.  The sim's obstacles are
+- **phantoms**: vision's obstacles with no sim obstacle within `PHANTOM_MM`: from the
+  object's centre to the sim obstacle's footprint on the bench (its top-view silhouette,
+  `Obstacle.footprint_xy`, taken from the run's scenario and moved with it; centre to centre
+  for an obstacle the scenario does not name).  Not centre to centre throughout: a lying can
+  is 140 mm long, and the part of it the arm does not cover is a real object whose centre
+  lies 60 mm from the can's.  Vision publishes no positions on the bus (only BLOCKED
+  units), so they come from its log line "environment changed (reason): name@(x,y), …"
+  (the whole picture it reports, positions to the mm), read from its output pipe.  The
+  sim's obstacles are
   replayed from its SIM-EVENTs (added, moved with glides interpolated, removed; a killed
   sim takes its bench with it) at times over the `VISION_LOOKBACK_S` before the line, the
   nearest position counting (the picture is confirmed over frames taken before it).  A
@@ -62,9 +67,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
+import numpy as np
+import numpy.typing as npt
+
 from cell.obstacles import Obstacle
 from protocol.messages import Collision, Message, SimEvent, State, Stop, Task, TaskResult
 from sim.scenario import Scenario, centre_xy
+
+FloatArray = npt.NDArray[np.float64]
 
 SAFE_MODES = frozenset({"stopped", "holding", "fault"})
 MOVING_MODES = frozenset({"following", "idle-task"})
@@ -229,6 +240,7 @@ class SoakObserver:
         self.stop_lines: list[tuple[float, str]] = []
         self.probes: list[tuple[float, float, tuple[int, ...]]] = []
         self.faults: list[FaultRecord] = []
+        self._shapes: dict[str, FloatArray] | None = None
 
     # -- feeding ------------------------------------------------------------------------
     def offer(self, msg: Message, rx_t: float) -> None:
@@ -401,10 +413,10 @@ class SoakObserver:
         steps = 10
         for rx_t, reason, objects in self.pictures:
             samples = [rx_t - VISION_LOOKBACK_S * k / steps for k in range(steps + 1)]
-            truth = [xy for t in samples for xy in bench.at(t).values()]
+            truth = [item for t in samples for item in bench.at(t).items()]
             now: list[tuple[str, float, float]] = []
             for name, x, y in objects:
-                nearest = min((math.hypot(x - tx, y - ty) for tx, ty in truth), default=math.inf)
+                nearest = min((self._gap_mm(sim, xy, x, y) for sim, xy in truth), default=math.inf)
                 if nearest <= PHANTOM_MM:
                     continue
                 now.append((name, x, y))
@@ -421,6 +433,26 @@ class SoakObserver:
                 )
             previous = now
         return phantoms
+
+    def _gap_mm(self, name: str, centre: tuple[float, float], x: float, y: float) -> float:
+        """From (x, y) to the footprint of sim obstacle `name` standing at `centre` (0 inside)."""
+        shape = self._footprints().get(name)
+        if shape is None:
+            return math.hypot(x - centre[0], y - centre[1])
+        outline = (shape + np.asarray(centre)).astype(np.float32).reshape(-1, 1, 2)
+        inside = cv2.pointPolygonTest(outline, (float(x), float(y)), True)
+        return max(0.0, -float(inside))
+
+    def _footprints(self) -> dict[str, FloatArray]:
+        """Every scenario obstacle's top-view silhouette, relative to its centre."""
+        if self._shapes is None:
+            self._shapes = {}
+            if self.scenario is not None:
+                named = [*self.scenario.initial, *(ev.obstacle for ev in self.scenario.events)]
+                for ob in named:
+                    if ob.name:
+                        self._shapes[ob.name] = ob.footprint_xy()[:, :2] - np.asarray(centre_xy(ob))
+        return self._shapes
 
     def judge_tasks(self, sent: Sequence[tuple[float, Task]]) -> dict[str, int]:
         """Counts of tasks sent, done, refused and unanswered."""

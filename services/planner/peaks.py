@@ -27,7 +27,9 @@ Collisions (§7.4):
   cannot be judged: it is counted ("unjudged") and never stops the arm.
 
 Samples arrive in batches (MOTOR-CURRENTS); the last three samples and the counters are
-carried across batches so that a transient or a level run split between batches is found.
+carried across batches so that a transient or a level run split between batches is found —
+only across batches that follow each other: after a gap (batches lost with a router outage,
+a restarted sim) the old samples and the new ones would make a jump that never happened.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ import numpy.typing as npt
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
+
+GAP_PERIODS = 1.5
+"""A batch that does not follow the last one within this many sample periods starts afresh."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,7 +132,7 @@ class PeakDetector:
         self._move = -1
         self._drive = np.zeros((0, joints))  # the drive of the last drive_window_s of samples
         self._drive_t = np.zeros(0)
-        self.counts = {"transient": 0, "driven": 0, "unjudged": 0, "collision": 0}
+        self.counts = {"transient": 0, "driven": 0, "unjudged": 0, "collision": 0, "gaps": 0}
 
     def new_demand(self, move: int, t: float) -> None:
         """The controller generated a new destination (NEW-DEMAND marker)."""
@@ -157,6 +162,8 @@ class PeakDetector:
         if len(drive) not in (0, len(s)):
             raise ValueError(f"{len(drive)} rows of drive for {len(s)} samples of current")
         t_new = t0 + np.arange(len(s)) / rate_hz
+        if len(self._tail_t) and not 0.0 < t0 - self._tail_t[-1] <= GAP_PERIODS / rate_hz:
+            self._restart()  # samples lost, or a restarted sender: nothing to stitch to
         self._remember_drive(t_new, drive)
         count = max(1, int(round(self.cfg.level_s * rate_hz)))
         events = self._levels(t_new, s, count) + self._transients(t_new, s, judged=len(drive) > 0)
@@ -184,6 +191,14 @@ class PeakDetector:
             if len(runs):
                 self._level_run[j] = int(runs[-1])
         return events
+
+    def _restart(self) -> None:
+        """Forget the samples before: a transient or a level run never spans a gap."""
+        self._tail, self._tail_t = self._tail[:0], self._tail_t[:0]
+        self._in_run[:] = 0
+        self._level_run[:] = 0
+        self._drive, self._drive_t = self._drive[:0], self._drive_t[:0]
+        self.counts["gaps"] += 1
 
     def _remember_drive(self, t_new: FloatArray, drive: FloatArray) -> None:
         """Add the batch's drive to the last `drive_window_s` of the ones before (a batch

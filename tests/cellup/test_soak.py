@@ -451,3 +451,43 @@ def test_the_drive_watchdog_tripping_is_safe_evidence() -> None:
     (fault,) = obs.judge_faults(T0, T0 + 5.0)
     assert (fault["safe_via"], fault["safe_ms"]) == ("sim:watchdog-tripped", pytest.approx(40.0))
     assert obs.truth.events == []  # not a bench event
+
+
+def test_a_part_of_a_long_obstacle_is_no_phantom_though_far_from_its_centre() -> None:
+    """A lying can (140 × 60 mm): the part the arm leaves in view is a real object 60 mm from
+    the can's centre, on its footprint; the same distance from an upright can is a phantom."""
+    scenario = parse_scenario(
+        {
+            "name": "footprints",
+            "obstacle": [
+                {
+                    "shape": "cylinder",
+                    "name": "lying",
+                    "centre": [-100.0, 250.0],
+                    "diameter": 60.0,
+                    "height": 140.0,
+                    "axis": "x",
+                },
+                {
+                    "shape": "cylinder",
+                    "name": "upright",
+                    "centre": [100.0, 250.0],
+                    "diameter": 60.0,
+                    "height": 140.0,
+                },
+            ],
+        },
+        Path("footprints.toml"),
+    )
+    obs = SoakObserver(scenario)
+    feed(
+        obs,
+        [
+            sim_event(T0 + 1.0, "obstacle-added", "lying", (-100.0, 250.0)),
+            sim_event(T0 + 1.0, "obstacle-added", "upright", (100.0, 250.0)),
+        ],
+    )
+    line = "2026 INFO    services.vision.app: environment changed (appeared): {}"
+    obs.line("vision", line.format("unknown@(-160,255), unknown@(160,255)"), T0 + 2.0)
+    phantoms = obs.judge_phantoms(T0)
+    assert [p["centre_mm"] for p in phantoms] == [[160.0, 255.0]]

@@ -143,3 +143,24 @@ def test_bad_samples_are_refused() -> None:
         det.feed(0.0, RATE_HZ, [[0.0, np.nan, 0.0]])
     with pytest.raises(ValueError, match="rate_hz"):
         det.feed(0.0, 0.0, [[0.0, 0.0, 0.0]])
+
+
+def test_no_transient_across_a_gap_in_the_samples() -> None:
+    """Batches lost (a router outage) or a restarted sim: the samples before the gap and those
+    after it would make a jump that never happened — a false §7.4c stop in the fault campaign."""
+    det = PeakDetector(CFG)
+    before = np.full((40, 3), 0.3)
+    before[-3:, 0] = (0.30, 0.32, 0.34)  # creeping up as the batch ends
+    drive = np.full((40, 3), 200)
+    assert det.feed(0.0, RATE_HZ, before, drive) == []
+    later = np.full((40, 3), 0.3) + np.array([1.0, 0.0, 0.0])  # 2 s later, at another level
+    assert det.feed(2.2, RATE_HZ, later, drive) == []
+    assert det.counts["gaps"] == 1
+    # contiguous batches are still stitched: a ramp split between two is found once
+    x = np.full((80, 3), 0.3)
+    ramp(x, 0, 0.19, 0.8, length_s=0.03)
+    det = PeakDetector(CFG)
+    events = det.feed(0.0, RATE_HZ, x[:39], drive[:39]) + det.feed(
+        39 / RATE_HZ, RATE_HZ, x[39:], np.full((41, 3), 200)
+    )
+    assert [e.reason for e in events] == ["unexpected transient"]
