@@ -15,9 +15,11 @@ the board says it has tripped (it zeroed the DACs because no write came for ~3 p
 the controller or its link was late) the controller counts the trip and re-arms at once;
 the board ignores the re-arming cycle's DACs, so drive resumes only from the next cycle,
 decided on a fresh reading — never on a stale command.  Trips that keep coming
-(`TRIPS_TO_STOP` within `TRIP_WINDOW_S`) stop the arm (zero drive until a new locus,
-`Supervisor.stop`), and so do bus cycles failing for `LINK_OUTAGE_TO_STOP_S`; a shorter
-hiccup only costs its cycles (the watchdog cut the drive meanwhile).  Why not stop at
+(`TRIPS_TO_STOP` within `TRIP_WINDOW_S`) stop the arm (zero drive, `Supervisor.stop`), and
+so do bus cycles failing for `LINK_OUTAGE_TO_STOP_S`; a shorter hiccup only costs its cycles
+(the watchdog cut the drive meanwhile).  Such a stop is the link's, not the arm's: once the
+link has been healthy for `RESUME_S` the arm holds where it is (`Supervisor.resume`) and the
+planner re-plans its task from there; a new locus lifts it earlier.  Why not stop at
 every trip: on a loaded 2-core machine a live controller misses three periods now and then,
 and a stop strands the task until the planner sends a new locus.  Trips while calibrating
 are treated alike (the switch edges are caught by position, at a slow approach; repeated
@@ -34,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import math
 from collections.abc import Callable
 from contextlib import AsyncExitStack
 from dataclasses import dataclass, field
@@ -95,6 +98,9 @@ LINK_OUTAGE_TO_STOP_S = 0.5
 hiccup (a loaded machine misses a few 50 ms deadlines) only costs those cycles: the drive
 watchdog has cut the drive meanwhile, and the next good reading carries on from where the
 arm is."""
+RESUME_S = 1.0
+"""After a stop for the link (repeated trips, an outage): healthy cycles this long, and the
+arm holds where it is again (the planner re-plans its task from there: no person needed)."""
 TRIPS_TO_STOP = 3
 TRIP_WINDOW_S = 2.0
 """This many drive watchdog trips within the window stop the arm: the link is not healthy.
@@ -167,6 +173,7 @@ class ControllerApp:
         self._dacs: tuple[int, int, int] = ZERO_DACS
         self._tripped = False
         self._trip_times: list[float] = []
+        self._link_trouble_s = -math.inf  # the last watchdog trip or failed G64 cycle
         """The last reading's watchdog latch (a trip is acted on once, when it appears)."""
 
     # ------------------------------------------------------------------ run
@@ -255,9 +262,11 @@ class ControllerApp:
     def _on_trip(self, now_s: float) -> None:
         """A new drive watchdog trip: go on (re-armed), unless trips keep coming."""
         self._trip_times = [t for t in self._trip_times if now_s - t < TRIP_WINDOW_S] + [now_s]
+        self._link_trouble_s = now_s
         if len(self._trip_times) >= TRIPS_TO_STOP:
             self.supervisor.stop(
-                f"drive watchdog tripped {len(self._trip_times)} times in {TRIP_WINDOW_S:g} s"
+                f"drive watchdog tripped {len(self._trip_times)} times in {TRIP_WINDOW_S:g} s",
+                resumable=True,
             )
         else:
             log.warning("drive watchdog trip: re-armed, going on from the fresh reading")
@@ -312,17 +321,21 @@ class ControllerApp:
                 now_s = self.clock.now()  # real time, or simulated time against a lock-step arm
                 if failures == 1:
                     outage_since_s = now_s
+                self._link_trouble_s = now_s
                 log.warning("G64 cycle failed (%d in a row): %s", failures, err)
                 if not outage_stopped and now_s - outage_since_s >= LINK_OUTAGE_TO_STOP_S:
                     outage_stopped = True
                     self.supervisor.stop(
-                        f"G64 link failing for {now_s - outage_since_s:.2f} s: {err}"
+                        f"G64 link failing for {now_s - outage_since_s:.2f} s: {err}",
+                        resumable=True,
                     )
                 self._dacs = ZERO_DACS
                 continue
             failures, outage_stopped = 0, False
             self.stats.cycles += 1
             self._dacs = dacs
+            if self.supervisor.resumable and self.clock.now() - self._link_trouble_s >= RESUME_S:
+                self.supervisor.resume(f"the G64 link has been healthy for {RESUME_S:g} s")
             if self.supervisor.mode is ArmMode.PARKED:
                 self.parked.set()
             if self._on_cycle is not None:

@@ -208,6 +208,8 @@ class Supervisor:
         """STOPPED after a collision: when to back off (None: stay stopped)."""
         self._back_off_until = 0.0
         """BACKING_OFF: stopped if not back by then (the way back is blocked too)."""
+        self.resumable = False
+        """STOPPED for a failing link (`stop(resumable=True)`): `resume` may hold again."""
         self._collisions_this_task = 0
         self._calibrator: Calibrator | None = None
         self._offsets = np.zeros(3, dtype=np.int64)
@@ -384,8 +386,9 @@ class Supervisor:
         else:
             log.info("environment changed (%s: nothing to keep out)", self.mode.value)
 
-    def stop(self, reason: str) -> None:
-        """A failing link: zero drive until a new locus.
+    def stop(self, reason: str, *, resumable: bool = False) -> None:
+        """A failing link: zero drive until a new locus — or, if `resumable`, until `resume`
+        (the app calls it once the link has been healthy for a while).
 
         While calibrating the encoder zero is not known yet, so a stop then is a fault.
         """
@@ -394,6 +397,17 @@ class Supervisor:
             self.fault(f"stop while calibrating: {reason}")
         elif self.mode is not M.FAULT:
             self._stop(f"stop: {reason}")
+            self.resumable = resumable
+
+    def resume(self, why: str) -> None:
+        """After a resumable stop: servo on where the arm is now (holding); the planner
+        re-plans its task from there."""
+        if self.mode is M.STOPPED and self.resumable:
+            self.resumable = False
+            self.servo.reset()
+            self.detector.reset()
+            self._hold(self.counts, M.HOLDING, why)
+            self.send_state()
 
     def collision_stop(self, reason: str) -> None:
         """STOP from the planner (its Peak Detector saw a collision, §7.4a): zero drive, then
@@ -687,6 +701,7 @@ class Supervisor:
         log.warning("arm stopped: %s", why)
         self._go(M.STOPPED, why)
         self._back_off_at = None
+        self.resumable = False
         self._move = None
         self._move_adapted = False
         self._plan.clear()

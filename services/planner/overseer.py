@@ -141,9 +141,10 @@ class CollisionSeen:
 
 @dataclass(frozen=True, slots=True)
 class ModeSeen:
-    """The controller's STATE changed mode."""
+    """The controller's STATE changed mode (from `before`, None: unknown)."""
 
     mode: str
+    before: str | None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -380,8 +381,8 @@ class Overseer:
     def _on_state(self, msg: State) -> None:
         self.current_deg = msg.q_deg
         if msg.mode != self._mode:
+            self._post(ModeSeen(msg.mode, self._mode))
             self._mode = msg.mode
-            self._post(ModeSeen(msg.mode))
         if self._arm_resync and msg.mode != ArmMode.CALIBRATING:
             self._arm_resync = False
             log.info("controller back at %s: re-planning from there", msg.q_deg)
@@ -443,8 +444,8 @@ class Overseer:
                     await self._on_via_point(msg)
                 case CollisionSeen(reason):
                     self._on_collision(reason)
-                case ModeSeen(mode):
-                    self._on_mode(mode)
+                case ModeSeen(mode, before):
+                    self._on_mode(mode, before)
                 case MarkerSeen():
                     self._on_marker(event)
                 case RecoveryTimedOut(active):
@@ -647,14 +648,20 @@ class Overseer:
             reason,
         )
 
-    def _on_mode(self, mode: str) -> None:
+    def _on_mode(self, mode: str, before: str | None) -> None:
+        """The controller holding and waiting for a locus: after a collision (it backed off,
+        or held on a following error), or after a stop for its link (it holds again once the
+        link is healthy): the active task is re-planned from there."""
         active = self.active
-        if mode != ArmMode.HOLDING or active is None or active.collision is None:
+        if mode != ArmMode.HOLDING or active is None:
             return
-        self._end_recovery()
-        active.collision = None
-        self.stats.recoveries += 1
-        self._want_replan("the controller backed off after the collision")
+        if active.collision is not None:
+            self._end_recovery()
+            active.collision = None
+            self.stats.recoveries += 1
+            self._want_replan("the controller backed off after the collision")
+        elif before == ArmMode.STOPPED:
+            self._want_replan("the controller holds again after a stop")
 
     async def _recovery_timed_out(self, active: ActiveTask) -> None:
         if self.active is not active or active.collision is None:

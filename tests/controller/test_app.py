@@ -23,7 +23,7 @@ from protocol.messages import (
     ViaPoint,
 )
 from protocol.transfer import TransferSender, encode_locus
-from services.controller.app import LINK_OUTAGE_TO_STOP_S, TRIPS_TO_STOP
+from services.controller.app import LINK_OUTAGE_TO_STOP_S, RESUME_S, TRIPS_TO_STOP
 from services.controller.calibration import CalibrationError
 from sim.registers import PlantRegisterMap
 from tests.controller.helpers import CPD, FIG_7_6, locus, make_config, open_rig
@@ -131,7 +131,7 @@ async def test_unhandled_fault_zeroes_the_dacs() -> None:
 async def test_a_bus_hiccup_costs_its_cycles_and_a_lasting_outage_stops_the_arm() -> None:
     """Five failed cycles (50 ms: a loaded machine's late replies) are counted and the arm
     goes on to its goal; cycles failing for longer than LINK_OUTAGE_TO_STOP_S stop it (zero
-    drive) until a new locus, and the daemon keeps running."""
+    drive) until a new locus (or RESUME_S of healthy cycles), and the daemon keeps running."""
 
     class Refusing(FailingMap):
         async def exchange(self, values: dict[int, int], addresses: list[int]) -> bytes:
@@ -187,7 +187,8 @@ async def test_a_watchdog_trip_is_re_armed_and_repeated_trips_stop_the_arm() -> 
     the drive, then the new drive is written): the plant's watchdog cuts the drive 30 ms
     after the last write that arrived; the controller sees the latch in that reading, counts
     the trip, re-arms at once and goes on from the fresh reading to its goal.  Trips that
-    keep coming (TRIPS_TO_STOP within TRIP_WINDOW_S) stop the arm until a new locus."""
+    keep coming (TRIPS_TO_STOP within TRIP_WINDOW_S) stop the arm; once the link has been
+    healthy for RESUME_S it holds again (or a new locus moves it)."""
     async with open_rig() as rig:
         await rig.send_locus(locus(1, ((120.0, 60.0, 120.0),)))
         await rig.sim_sleep(0.3)
@@ -210,8 +211,14 @@ async def test_a_watchdog_trip_is_re_armed_and_repeated_trips_stop_the_arm() -> 
             losing.lose = 5
             await rig.until(lambda n=n: rig.app.stats.watchdog_trips == n, wall_s=10)  # type: ignore[misc]
         await rig.until(lambda: rig.app.supervisor.mode.value == "stopped")
+        stopped_t = rig.plant.t_s
         await rig.sim_sleep(0.2)
         assert rig.plant.dacs == ZERO and not watchdog.tripped
+        # The link is healthy again: after RESUME_S the arm holds where it is, for the
+        # planner to re-plan from (no person needed), not before.
+        await rig.until(lambda: rig.app.supervisor.mode.value == "holding", wall_s=20)
+        assert rig.plant.t_s - stopped_t >= RESUME_S - 0.05
+        assert any(isinstance(s, State) and s.mode == "holding" for s in rig.received(State))
         # A new locus moves the arm again.
         await rig.send_locus(locus(3, ((30.0, 0.0, 180.0),)))
         await rig.until(lambda: any(v.path_id == 3 for v in rig.received(ViaPoint)), wall_s=20)

@@ -55,6 +55,24 @@ async def test_after_a_collision_the_task_is_re_planned_from_where_the_arm_backe
                 raise AssertionError(f"unexpected {await rig.next_result()}")
 
 
+async def test_after_a_stop_for_its_link_the_controller_holds_and_the_task_is_re_planned() -> None:
+    """Repeated drive-watchdog trips or a G64 outage stop the arm; once the link is healthy
+    the controller holds where the arm is, and the planner goes on with the task from there."""
+    cfg = PlannerConfig(bus=BusConfig(transport="memory://link-stop-test"), go_home=False)
+    async with planner_rig("link-stop-test", cfg) as rig:
+        await rig.controller.send("planner", state("idle-task", PARK))
+        assert (await rig.answer(Task(4, GOAL))).ok
+        first = await rig.next_locus()
+        here = (70.0, 12.0, 160.0)
+        await rig.controller.send("planner", state("following", here, first.path_id))
+        await rig.controller.send("planner", state("stopped", here, first.path_id))
+        await rig.controller.send("planner", state("holding", here, first.path_id))
+        again = await rig.next_locus()
+        assert again.task_id == 4 and again.path_id > first.path_id
+        assert np.abs(np.subtract(again.moves[0].q_deg, here)).max() <= 5.0 + 1e-9
+        assert np.allclose(again.moves[-1].q_deg, GOAL)
+
+
 async def test_a_collision_the_controller_does_not_recover_from_fails_the_task() -> None:
     cfg = PlannerConfig(
         bus=BusConfig(transport="memory://no-recover-test"), go_home=False, recovery_timeout_s=0.3
