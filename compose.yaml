@@ -74,6 +74,19 @@ services:
     #   devices: ["/dev/ttyUSB0:/dev/ttyUSB0"]
     #   --g64 serial:///dev/ttyUSB0?baud=115200
 
+  operator:
+    <<: *daemon
+    # Plays the scenario's [[task]]s once the controller has calibrated (the code of
+    # `workcell up`'s operator), then exits: 0, or 1 if the planner refused a task.
+    restart: "no"
+    depends_on:
+      - router
+      - planner
+      - controller
+    command: ["operator", "--scenario", "/workcell/scenarios/${WORKCELL_SCENARIO:-demo_beer_can.toml}", "--mode", "client", "--connect", "tcp/router:7447", "--cell", "${WORKCELL_CELL:-rm501}", "--credentials", "/run/secrets/workcell-operator"]
+    secrets:
+      - workcell-operator
+
 # `workcell acl --out deploy` writes these (mode 0600; deploy/credentials/ is git-ignored).
 # Each daemon gets only its own user's line; the router gets them all.
 secrets:
@@ -87,3 +100,5 @@ secrets:
     file: ./deploy/credentials/planner@${WORKCELL_CELL:-rm501}
   workcell-controller:
     file: ./deploy/credentials/controller@${WORKCELL_CELL:-rm501}
+  workcell-operator:
+    file: ./deploy/credentials/operator@${WORKCELL_CELL:-rm501}

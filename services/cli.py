@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "planner": ("services.planner.cli", "run the planner daemon"),
     "plan": ("services.planner.cli", "plan a path offline for a scene"),
     "task": ("services.planner.cli", "send a task to a running planner"),
+    "operator": ("services.cellup.operator", "play a scenario's tasks to a running cell"),
     "controller": ("services.controller.cli", "run the controller daemon"),
     "monitor": ("services.monitor.cli", "serve a live web page of the cell on 127.0.0.1"),
     "record": ("services.recorder.cli", "record every message of the cell to an MCAP file"),

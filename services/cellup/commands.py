@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 
 DAEMONS: tuple[str, ...] = ("sim", "vision", "planner", "controller")
 """Start order.  Stop order is the reverse, so the controller parks while the sim still answers."""
+COMPOSE_SERVICES: tuple[str, ...] = (*DAEMONS, "operator")
+"""compose.yaml's services besides the router: the daemons and the operator that plays the
+scenario's tasks (inside `workcell up` the operator is the launcher itself)."""
 
 ROUTER_PORT = 7447
 COMPOSE_ROUTER = f"tcp/router:{ROUTER_PORT}"
@@ -81,8 +84,12 @@ def daemon_argv(cmd: CellCommand, daemon: str) -> list[str]:
         own = ["controller", "--g64", cmd.g64 or f"zenoh:?mode=client&connect={cmd.connect}"]
     elif daemon in ("vision", "planner"):
         own = [daemon]
+    elif daemon == "operator":
+        own = ["operator", "--scenario", cmd.scenario]
     else:
-        raise ValueError(f"unknown daemon {daemon!r}; expected one of {', '.join(DAEMONS)}")
+        raise ValueError(
+            f"unknown daemon {daemon!r}; expected one of {', '.join(COMPOSE_SERVICES)}"
+        )
     return [*own, *bus_argv(cmd, daemon), *cmd.extra.get(daemon, ())]
 
 

@@ -42,6 +42,7 @@ from services.cellup.commands import (
     router_argv,
 )
 from services.cellup.console import Console
+from services.cellup.operator import Operator
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
 from services.cellup.supervisor import Supervisor, workcell_argv
@@ -480,60 +481,33 @@ class Cell:
                 await queue.get()
 
     # -- tasks --------------------------------------------------------------------------
+    @property
+    def controller_mode(self) -> str:
+        """The mode of the controller's last STATE ("" before the first): `Feed`'s."""
+        return self.recorder.controller_mode
+
+    @property
+    def operator(self) -> Operator:
+        """The operator of this cell (services/cellup/operator.py), on the cell's session."""
+        assert self.bus is not None, "the cell is not running"
+        return Operator(self.bus, self, lambda text: self.console.line("cell", text))
+
     async def send_task(self, task: Task) -> None:
         """Send one TASK to the planner."""
-        assert self.bus is not None
-        self.console.line(
-            "cell", f"task {task.task_id} → planner: goal {task.goal_deg} via {task.via_deg}"
-        )
-        await self.bus.send("planner", task)
+        await self.operator.send_task(task)
 
     async def request_task(
         self, task: Task, reply_timeout_s: float = 2.0, attempts: int = 5
     ) -> TaskResult:
-        """Send TASK until the planner answers with its TASK-RESULT.
-
-        Why retry: a daemon declares its token only after its subscriptions, but a TASK can
-        still be lost (a planner restarting, a link dropping).  A repeat the planner did
-        hear is planned again; its locus supersedes the first one.
-        """
-        async with self.messages(Code.TASK_RESULT) as results:
-            for attempt in range(1, attempts + 1):
-                await self.send_task(task)
-                try:
-                    async with asyncio.timeout(reply_timeout_s):
-                        while True:
-                            result = await results.get()
-                            if isinstance(result, TaskResult) and result.task_id == task.task_id:
-                                return result
-                except TimeoutError:
-                    log.warning(
-                        "task %d: no TASK-RESULT (attempt %d of %d)",
-                        task.task_id,
-                        attempt,
-                        attempts,
-                    )
-        raise TimeoutError(f"the planner did not answer task {task.task_id}")
+        """Send TASK until the planner answers with its TASK-RESULT (`Operator.request_task`)."""
+        return await self.operator.request_task(task, reply_timeout_s, attempts)
 
     async def run_tasks(
         self, tasks: Sequence[tuple[float, Task]], ready_timeout_s: float = 120.0
     ) -> None:
         """Send each (at_s, task) at `at_s` seconds of the scenario (from the sim's start),
-        but not before the controller has calibrated: the planner plans from the arm's
-        position, which is unknown until then."""
-        for at_s, task in sorted(tasks, key=lambda item: item[0]):
-            await asyncio.sleep(max(0.0, self.sim_up_t + at_s - time.time()))
-            if self.recorder.controller_mode in ("", "calibrating"):
-                self.console.line(
-                    "cell", f"task {task.task_id} waits for the controller's calibration"
-                )
-                await self.wait_until(
-                    lambda: self.recorder.controller_mode not in ("", "calibrating"),
-                    ready_timeout_s,
-                )
-            result = await self.request_task(task)
-            verdict = "accepted" if result.ok else f"refused: {result.reason}"
-            self.console.line("cell", f"task {task.task_id} {verdict} ({result.plan_ms:.1f} ms)")
+        but not before the controller has calibrated (`Operator.run_tasks`)."""
+        await self.operator.run_tasks(tasks, self.sim_up_t, ready_timeout_s)
 
     def kill(self, name: str, sig: int = signal.SIGKILL, *, restart: bool = True) -> None:
         """Signal one daemon's process group (the kill tests).

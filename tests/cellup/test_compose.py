@@ -18,7 +18,7 @@ from protocol.cli import COMPOSE_DICTIONARY
 from protocol.runtime import DEFAULT_LEASE_S
 from services.cellup.commands import (
     COMPOSE_ROUTER,
-    DAEMONS,
+    COMPOSE_SERVICES,
     CellCommand,
     compose_argv,
     compose_secret,
@@ -69,10 +69,10 @@ def resolved_commands(text: str) -> dict[str, list[str]]:
 
 def test_compose_commands_are_the_builders() -> None:
     commands = raw_commands(COMPOSE.read_text())
-    assert set(DAEMONS) <= set(commands), (
-        f"compose.yaml lacks a one-line command for {set(DAEMONS) - set(commands)}"
+    assert set(COMPOSE_SERVICES) <= set(commands), (
+        f"compose.yaml lacks a one-line command for {set(COMPOSE_SERVICES) - set(commands)}"
     )
-    for daemon in DAEMONS:
+    for daemon in COMPOSE_SERVICES:
         assert commands[daemon] == compose_argv(daemon), (
             f"compose.yaml's {daemon} command drifted from commands.py"
         )
@@ -112,7 +112,7 @@ def test_docker_compose_interpolates_cell_and_scenario_like_the_builder() -> Non
     )
     assert result.returncode == 0, result.stderr
     resolved = resolved_commands(result.stdout)
-    for daemon in DAEMONS:
+    for daemon in COMPOSE_SERVICES:
         expected = CellCommand(
             connect=COMPOSE_ROUTER,
             cell="b",
@@ -191,7 +191,7 @@ def test_docker_compose_guards_the_cell() -> None:
     router_secret = COMPOSE_DICTIONARY.removeprefix("/run/secrets/")
     assert services["router"]["secrets"] == [f"source: {router_secret}"]
     assert any(v.endswith(":/etc/zenohd/zenohd.json5:ro") for v in services["router"]["volumes"])
-    for daemon in DAEMONS:
+    for daemon in COMPOSE_SERVICES:
         secret = compose_secret(daemon)
         assert services[daemon]["secrets"] == [f"source: {secret.removeprefix('/run/secrets/')}"]
         command = services[daemon]["command"]
