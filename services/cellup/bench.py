@@ -1,6 +1,6 @@
 """`workcell bench`: the dissertation's headline figures beside ours, measured in the same run.
 
-    workcell bench [--quick] [--repeat N] [--out bench/results/cell_up.md]
+    workcell bench [--quick] [--repeat N] [--out bench/results/cell_up.md] [--json FILE]
 
 Each row calls the package that owns the figure (vision's core, the cell model's
 transform, the planner's global and local planners and its adapter) on the §6.6 scene —
@@ -8,15 +8,19 @@ the beer can upright at X = 0, Y = 310 mm, task (30, 5, 100) → (150, 5, 100) �
 re-plan row runs the whole cell (router + four daemons on loopback) on the short
 demonstration, camera frame → new trajectory at the controller.  `--quick` skips that.
 Times are medians over `--repeat` runs; ratio = dissertation ÷ ours (how many times faster),
-or, for the adaption savings, ours ÷ dissertation.
+or, for the adaption savings, ours ÷ dissertation.  `--json FILE` ("-": stdout) writes every
+row machine-readable: `id`, `dissertation` (the number the ratio uses, null where the
+dissertation has none), `ours` (null: not measured, `how` says why), `unit`, `ratio`, `how`.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import functools
 import importlib.util
+import json
 import logging
 import os
 import statistics
@@ -49,19 +53,21 @@ class Row:
     """One line of the table.
 
     Args:
+        id: a stable machine-readable name (`--json`).
         figure: what is measured.
         section: where the dissertation gives it.
         theirs: the dissertation's figure as printed.
-        theirs_value: the number the ratio uses (the upper end of a range).
-        ours: our figure (seconds, or percent for savings), None if it could not be measured.
-        unit: "s" or "%".
+        theirs_value: the number the ratio uses (the upper end of a range); None: none given.
+        ours: our figure in `unit`, None if it could not be measured.
+        unit: "s", "ms", "%" (savings) or "B" (bytes).
         note: how ours was measured, or why it is missing.
     """
 
+    id: str
     figure: str
     section: str
     theirs: str
-    theirs_value: float
+    theirs_value: float | None
     ours: float | None
     unit: str
     note: str
@@ -69,9 +75,23 @@ class Row:
     @property
     def ratio(self) -> float | None:
         """Dissertation ÷ ours for times; ours ÷ dissertation for savings."""
-        if self.ours is None or self.ours <= 0:
+        if self.ours is None or self.ours <= 0 or self.theirs_value is None:
             return None
         return self.ours / self.theirs_value if self.unit == "%" else self.theirs_value / self.ours
+
+    def as_json(self) -> dict[str, Any]:
+        """The row for `--json`."""
+        return {
+            "id": self.id,
+            "figure": self.figure,
+            "where": self.section,
+            "dissertation": self.theirs_value,
+            "dissertation_text": self.theirs,
+            "ours": self.ours,
+            "unit": self.unit,
+            "ratio": self.ratio,
+            "how": self.note,
+        }
 
     def cells(self) -> list[str]:
         """Markdown table cells."""
@@ -79,6 +99,10 @@ class Row:
             ours = "—"
         elif self.unit == "%":
             ours = f"{self.ours:.1f} %"
+        elif self.unit == "ms":
+            ours = f"{self.ours:.1f} ms"
+        elif self.unit == "B":
+            ours = f"{self.ours:,.0f} B"
         else:
             ours = f"{self.ours * 1e3:.2f} ms" if self.ours < 1 else f"{self.ours:.2f} s"
         ratio = (
@@ -126,6 +150,7 @@ def bench_vision(repeat: int) -> list[Row]:
     transfer_s, body = median_s(lambda: DataProcessor(cfg.data).body(models), repeat)
     return [
         Row(
+            "vision_frame_to_obstacles_s",
             "vision: frame → obstacle list",
             "§5.6 fig 5.15",
             "0.45–0.95 s",
@@ -135,6 +160,7 @@ def bench_vision(repeat: int) -> list[Row]:
             f"256×160 sim frame; found {names}",
         ),
         Row(
+            "vision_frame_to_transfer_s",
             "vision: frame → BLOCKED transfer",
             "§5.6 fig 5.17",
             "3.4–5.7 s",
@@ -157,6 +183,7 @@ def bench_transform(repeat: int) -> list[Row]:
         took_s, units = median_s(transform, repeat)
         rows.append(
             Row(
+                f"transform_{method}_5deg_s",
                 f"transform, one obstacle ({method})",
                 "§4.10 fig 4.41",
                 "5.9 s",
@@ -189,6 +216,7 @@ def bench_planners(repeat: int) -> list[Row]:
     local_s, local = median_s(lambda: LocalPlanner([CAN]).plan(list(TASK_DEG)), repeat)
     return [
         Row(
+            "global_plan_5deg_s",
             "global plan (grid search + smoothing)",
             "§6.6",
             "1.4 s",
@@ -198,6 +226,7 @@ def bench_planners(repeat: int) -> list[Row]:
             f"5° grid; {len(plan.path_deg)} via points, L1 {plan.l1_deg:.0f}°",
         ),
         Row(
+            "local_plan_s",
             "local heuristic plan (spheres)",
             "§6.6",
             "3 s",
@@ -231,6 +260,7 @@ def bench_rules() -> list[Row]:
         savings.append(100.0 * adaption.saving_s / adaption.time_before_s)
     return [
         Row(
+            "rules_saving_pct",
             "adaption by the §8.6 rules",
             "§8.7, §9",
             "2.8 %",
@@ -259,6 +289,7 @@ def bench_lut_adaption() -> list[Row]:
     saving = 100.0 * (optimum_s - adapted_s) / optimum_s
     return [
         Row(
+            "lut_adaption_saving_pct",
             "adaption by LUT changes (fig 7.6 path)",
             "§7.5",
             "15 % (7.2 → 6.2 s)",
@@ -270,10 +301,12 @@ def bench_lut_adaption() -> list[Row]:
     ]
 
 
-def bench_replan(scenario: Path) -> list[Row]:
-    """The whole cell on loopback: camera frame of the change → new trajectory at the controller."""
+def _replans(scenario: Path, loaded: bool) -> dict[str, Any]:
+    """One whole-cell run (router + four daemons on loopback) until two re-plans completed
+    (60 s at most); its report.  `loaded`: with a busy process on every core meanwhile."""
     from services.cellup.console import Console
     from services.cellup.runner import Cell, CellOptions
+    from services.cellup.supervisor import busy_cores
     from sim.scenario import load_scenario
 
     async def run(console: Console) -> dict[str, Any]:
@@ -281,54 +314,129 @@ def bench_replan(scenario: Path) -> list[Row]:
             scenario=scenario, cell="bench", extra={"controller": ["--no-calibrate"]}
         )
         async with Cell(options, console) as cell:
-            tasks = asyncio.create_task(
-                cell.run_tasks(load_scenario(scenario).task_messages), name="bench.tasks"
-            )
-            try:
-                await cell.wait_until(
-                    lambda: sum(r.latency_ms is not None for r in cell.recorder.replans) >= 2, 60
+            load = busy_cores() if loaded else contextlib.nullcontext()
+            async with load:
+                tasks = asyncio.create_task(
+                    cell.run_tasks(load_scenario(scenario).task_messages), name="bench.tasks"
                 )
-            except TimeoutError:
-                log.warning("bench: the cell did not re-plan twice within 60 s")
-            tasks.cancel()
+                try:
+                    await cell.wait_until(
+                        lambda: sum(r.latency_ms is not None for r in cell.recorder.replans) >= 2,
+                        60,
+                    )
+                except TimeoutError:
+                    log.warning("bench: the cell did not re-plan twice within 60 s")
+                tasks.cancel()
             return cell.report()
 
     with open(os.devnull, "w") as quiet:
-        report = asyncio.run(run(Console(quiet)))
+        return asyncio.run(run(Console(quiet)))
+
+
+def replan_rows(report: dict[str, Any], loaded: bool) -> list[Row]:
+    """The re-plan latency rows of one run's report (frame of the change → new trajectory
+    at the controller): the worst against the dissertation, p50 and p99 against our target."""
+    tag, how = ("_loaded", "with a busy process on each core, ") if loaded else ("", "")
     done = [r for r in report["replans"] if r["latency_ms"] is not None]
-    latencies = [r["latency_ms"] for r in done]
+    latencies = [float(r["latency_ms"]) for r in done]
+    n = len(latencies)
     if not latencies:
+        why = f"{how}no re-plan completed"
         return [
             Row(
+                f"replan{tag}_worst_s",
                 "re-plan after a new obstacle",
                 "§6.6",
                 "< 9 s",
                 9.0,
                 None,
                 "s",
-                "no re-plan completed",
-            )
+                why,
+            ),
+            Row(f"replan{tag}_p50_ms", "re-plan latency p50", "", "", None, None, "ms", why),
+            Row(f"replan{tag}_p99_ms", "re-plan latency p99", "", "", None, None, "ms", why),
         ]
     worst = max(done, key=lambda r: r["latency_ms"])
-    worst_ms = worst["latency_ms"]
+    worst_ms = float(worst["latency_ms"])
     stages = (
         f"frame → ENVIRONMENT-CHANGED {1e3 * (worst['changed_t'] - worst['frame_t']):.0f} ms,"
         f" → BLOCKED transfer {1e3 * (worst['world_t'] - worst['frame_t']):.0f} ms,"
         f" → locus {worst['eof_latency_ms']:.0f} ms"
     )
     verdict = "meets" if worst_ms < REPLAN_TARGET_MS else "misses"
+    few = f"{how}{n} re-plan(s) of one run ({', '.join(f'{v:.0f}' for v in latencies)} ms)"
     return [
         Row(
-            "re-plan after a new obstacle (frame → controller)",
+            f"replan{tag}_worst_s",
+            f"re-plan after a new obstacle (frame → controller){' under load' if loaded else ''}",
             "§6.6",
             "< 9 s",
             9.0,
             worst_ms / 1e3,
             "s",
-            f"whole cell, worst of {len(latencies)} ({', '.join(f'{v:.0f}' for v in latencies)} ms)"
+            f"whole cell, worst of {few}"
             f" {verdict} the {REPLAN_TARGET_MS:.0f} ms target; worst: {stages};"
             f" collisions {len(report['collisions'])}",
-        )
+        ),
+        Row(
+            f"replan{tag}_p50_ms",
+            "re-plan latency p50",
+            "",
+            "",
+            None,
+            float(np.percentile(latencies, 50)),
+            "ms",
+            few,
+        ),
+        Row(
+            f"replan{tag}_p99_ms",
+            "re-plan latency p99",
+            "",
+            "",
+            None,
+            float(np.percentile(latencies, 99)),
+            "ms",
+            f"{few}; with so few events p99 is their maximum (issue #16 asks 50)",
+        ),
+    ]
+
+
+def bench_replan(scenario: Path) -> list[Row]:
+    """The whole cell on loopback, quiet and with every core busy."""
+    return replan_rows(_replans(scenario, loaded=False), False) + replan_rows(
+        _replans(scenario, loaded=True), True
+    )
+
+
+def bench_one_degree() -> list[Row]:
+    """The BLOCKED transfer at 1° (the can), and the live cell at 1° (not built)."""
+    from cell.cspace import blocked_units
+    from protocol.transfer import encode_blocked
+
+    grid = JointGrid(1.0)
+    units = blocked_units([CAN], grid)
+    body = encode_blocked(grid.step_deg, units)
+    return [
+        Row(
+            "transfer_1deg_bytes",
+            "BLOCKED transfer body at 1°, the can",
+            "§4.10",
+            "—",
+            None,
+            float(len(body)),
+            "B",
+            f"{int(units.sum()):,} of {units.size:,} units BLOCKED, protocol.transfer coding",
+        ),
+        Row(
+            "replan_1deg_p50_ms",
+            "re-plan latency p50 at 1°",
+            "",
+            "",
+            None,
+            None,
+            "ms",
+            "not measured: the live cell runs at 5° only (issue #16)",
+        ),
     ]
 
 
@@ -349,6 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--out", type=Path, default=None, help="also write the table to this markdown file"
     )
+    parser.add_argument(
+        "--json", default=None, metavar="FILE", help='also write every row as JSON ("-": stdout)'
+    )
     return parser
 
 
@@ -363,6 +474,7 @@ def main(argv: list[str]) -> int:
         ("planners", lambda: bench_planners(args.repeat)),
         ("rules", bench_rules),
         ("LUT adaption", bench_lut_adaption),
+        ("1° transfer", bench_one_degree),
     ]
     if not args.quick:
         sections.append(("re-plan", lambda: bench_replan(scenario)))
@@ -373,9 +485,15 @@ def main(argv: list[str]) -> int:
             rows += measure()
         except ImportError as err:  # a package not installed or not built yet: say so in the table
             log.warning("%s not measured: %s", name, err)
-            rows.append(Row(name, "", "", 1.0, None, "s", f"not measured: {err}"))
+            rows.append(Row(name, name, "", "", None, None, "s", f"not measured: {err}"))
     text = table(rows)
-    print(text)
+    document = json.dumps([row.as_json() for row in rows], indent=2)
+    if args.json == "-":
+        print(document)
+    else:
+        print(text)
+        if args.json:
+            Path(args.json).write_text(document + "\n")
     if args.out:
         args.out.write_text(text + "\n")
     return 0

@@ -44,9 +44,7 @@ import argparse
 import asyncio
 import json
 import logging
-import os
 import signal
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -70,7 +68,7 @@ from services.cellup.soakreport import (
     format_table,
     totals,
 )
-from services.cellup.supervisor import Supervisor
+from services.cellup.supervisor import busy_cores
 from sim.scenario import load_scenario
 
 log = logging.getLogger(__name__)
@@ -194,10 +192,8 @@ async def _pause_sim(cell: Cell, pause_s: float) -> None:
 
 
 async def _cpu_load(window_s: float) -> None:
-    """One busy process per core for `window_s` (children of their own supervisor)."""
-    async with Supervisor(lambda name, text: None, stop_timeout_s=2.0) as loads:
-        for i in range(os.cpu_count() or 1):
-            await loads.start(f"load-{i}", [sys.executable, "-c", "while True: pass"])
+    """One busy process per core for `window_s`."""
+    async with busy_cores():
         await asyncio.sleep(window_s)
 
 

@@ -28,7 +28,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 
 log = logging.getLogger(__name__)
@@ -291,3 +291,14 @@ class Supervisor:
         """Stop children one by one, `order` first (default: reverse start order)."""
         names = list(order or ()) + [n for n in reversed(self.children) if n not in (order or ())]
         return {name: await self.stop(name) for name in names}
+
+
+@contextlib.asynccontextmanager
+async def busy_cores() -> AsyncIterator[None]:
+    """One busy process per core while the context is open (the `cpu-load` of the fault
+    campaign and of `workcell bench`): what else runs on a loaded machine."""
+    async with Supervisor(lambda name, text: None, stop_timeout_s=2.0) as loads:
+        for i in range(os.cpu_count() or 1):
+            await loads.start(f"load-{i}", [sys.executable, "-c", "while True: pass"])
+        yield
+
