@@ -15,6 +15,7 @@ from cell.robot import as_configurations, in_limits
 from cell.scene import load_scene
 from protocol.errors import TransportError
 from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging
+from protocol.tomlconfig import add_print_config_argument
 from sim.camera import Camera, CameraNoise
 
 log = logging.getLogger(__name__)
@@ -90,14 +91,18 @@ def render_main(argv: list[str]) -> int:
 
 def sim_main(argv: list[str]) -> int:
     """`workcell sim --scenario FILE [--rate-hz HZ] [--speed X | --lockstep] [--serial-g64]
-    [--contacts FILE] [--watchdog-ms MS]`."""
+    [--contacts FILE] [--watchdog-ms MS]`; `workcell sim [--scenario FILE] --print-config`
+    prints the scenario's settings (`sim.scenario.settings_toml`) and exits."""
     from protocol.g64.watchdog import DEFAULT_WATCHDOG_S
     from sim.daemon import SimConfig, run  # the daemon pulls in the bus; render does not need it
-    from sim.scenario import load_scenario
+    from sim.scenario import load_scenario, parse_scenario, settings_toml
 
     parser = argparse.ArgumentParser(prog="workcell sim", description="Run the simulator daemon.")
     parser.add_argument(
-        "--scenario", type=Path, required=True, help="scenario TOML (see sim/README.md)"
+        "--scenario",
+        type=Path,
+        default=None,
+        help="scenario TOML (see sim/README.md; required but for --print-config)",
     )
     parser.add_argument(
         "--rate-hz", type=_positive, default=1000.0, help="physics rate (default: %(default)s)"
@@ -151,11 +156,17 @@ def sim_main(argv: list[str]) -> int:
         help="append every contact to FILE (JSON Lines) as it begins, flushed at once",
     )
     parser.add_argument("-v", "--verbose", action="count", default=0)
+    add_print_config_argument(parser, read_back="--scenario")
     add_bus_arguments(parser)
     args = parser.parse_args(argv[1:])
+    if args.scenario is None and not args.print_config:
+        parser.error("the following arguments are required: --scenario")
     configure_logging(args.verbose)
     try:
-        scenario = load_scenario(args.scenario)
+        scenario = parse_scenario({}) if args.scenario is None else load_scenario(args.scenario)
+        if args.print_config:
+            print(settings_toml(scenario), end="")
+            return 0
         cfg = SimConfig(
             rate_hz=args.rate_hz,
             speed=args.speed,

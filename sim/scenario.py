@@ -7,6 +7,8 @@ and plant settings, the noise `seed`, and `[[task]]` tables that `workcell up` s
 the planner as TASK messages.  Times are simulated seconds from the start.
 
 Every query is a pure function of the parsed file, so a scenario replays identically.
+`settings_toml` writes a scenario's settings back as a scenario file (`workcell sim
+--print-config`; examples/config/sim.toml is the defaults).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from cell.obstacles import HalfSpace, Obstacle, Polyhedron, Slice
 from cell.robot import LOWER_DEG, UPPER_DEG
 from cell.scene import load_scene, parse_scene
 from protocol.messages import Q, Task
+from protocol.tomlconfig import as_table, dump_toml, print_config_header
 from sim.camera import CameraNoise
 from sim.params import PlantParams
 
@@ -454,6 +457,36 @@ def parse_scenario(data: Mapping[str, Any], base_dir: Path | None = None) -> Sce
             minimum=0.0,
         ),
     )
+
+
+SETTINGS_HEADER = (
+    "The scenario's settings, not its bench: scene, [[obstacle]], [[event]] and [[task]]",
+    "are not printed, so this is a scenario with an empty bench and no tasks.  The sim's",
+    "command-line options (--rate-hz, --speed, --watchdog-ms …) are not part of a scenario.",
+)
+
+
+def settings_toml(scenario: Scenario) -> str:
+    """The scenario's settings (all but its bench and tasks) as a scenario file.
+
+    `parse_scenario` reads it back to `scenario` with no obstacles, events or tasks.  The
+    camera is written as its resolution (the calibration `[camera]` makes of it), as
+    `_parse_camera` reads it; a scenario built in code with another calibration is
+    written as the one of its resolution.
+    """
+    camera = scenario.camera
+    document = {
+        **as_table(scenario, exclude={"initial", "events", "tasks", "camera", "plant"}),
+        "camera": {
+            "width_px": camera.calibration.width_px,
+            "height_px": camera.calibration.height_px,
+            "fps": camera.fps,
+            "noise": as_table(camera.noise),
+        },
+        "plant": as_table(scenario.plant),
+    }
+    header = [*print_config_header("sim", "--scenario FILE"), *SETTINGS_HEADER]
+    return dump_toml(document, header)
 
 
 def load_scenario(path: str | Path) -> Scenario:

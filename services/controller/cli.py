@@ -1,4 +1,8 @@
-"""`workcell controller --g64 URL [--config PATH] [bus options]`: run the controller daemon."""
+"""`workcell controller --g64 URL [--config PATH] [bus options]`: run the controller daemon.
+
+`workcell controller [--config PATH] [--no-calibrate] [--no-idle] --print-config` prints
+the configuration it would run with (no --g64 needed) and exits.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +13,9 @@ import logging
 from pathlib import Path
 
 from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging
+from protocol.tomlconfig import add_print_config_argument
 from services.controller.app import RunOptions, run
-from services.controller.config import load_config
+from services.controller.config import config_toml, load_config
 
 log = logging.getLogger(__name__)
 
@@ -24,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--g64",
-        required=True,
         metavar="URL",
-        help="the arm's register map: zenoh[:?connect=…] (the sim daemon), "
+        help="the arm's register map (required but for --print-config): "
+        "zenoh[:?connect=…] (the sim daemon), "
         "serial:///dev/ttyX?baud=… "
         "(the serial bridge), memory:// (an inert in-process map)",
     )
@@ -48,13 +53,17 @@ def build_parser() -> argparse.ArgumentParser:
         "-v", "--verbose", action="count", default=0, help="more logging (-vv debug)"
     )
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings only")
+    add_print_config_argument(parser)
     add_bus_arguments(parser)
     return parser
 
 
 def main(argv: list[str]) -> int:
     """Entry point; argv[0] is the command name."""
-    args = build_parser().parse_args(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv[1:])
+    if args.g64 is None and not args.print_config:
+        parser.error("the following arguments are required: --g64")
     configure_logging(-1 if args.quiet else args.verbose)
     try:
         cfg = load_config(args.config)
@@ -67,6 +76,9 @@ def main(argv: list[str]) -> int:
         )
     if args.no_idle:
         cfg = dataclasses.replace(cfg, idle=dataclasses.replace(cfg.idle, enabled=False))
+    if args.print_config:
+        print(config_toml(cfg), end="")
+        return 0
     failed = False
     try:
         asyncio.run(

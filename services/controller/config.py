@@ -8,6 +8,8 @@
     [telemetry]     STATE rate
 
 Every field has a default tuned against the sim plant, so an empty file is valid.
+`config_toml` writes a configuration back in these tables (`workcell controller
+--print-config`; examples/config/controller.toml is the defaults).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.robot import COUNTS_PER_DEG, LOWER_DEG, PARK_DEG, UPPER_DEG
-from protocol.tomlconfig import override
+from protocol.tomlconfig import as_table, dump_toml, override, print_config_header
 from services.controller.luts import LawParams
 
 SKIN_MM = 10.0
@@ -370,6 +372,11 @@ class ControllerConfig:
 def parse_config(data: dict[str, Any]) -> ControllerConfig:
     """Build the configuration from a parsed TOML document; ValueError names the bad field."""
     return override(ControllerConfig(), data, "controller")
+
+
+def config_toml(cfg: ControllerConfig) -> str:
+    """`cfg` as the TOML `parse_config` reads back to it."""
+    return dump_toml(as_table(cfg), print_config_header("controller"))
 
 
 def load_config(path: Path | None) -> ControllerConfig:

@@ -1,6 +1,6 @@
 """`workcell planner | plan | task`: the planner daemon, offline planning, and sending a task.
 
-workcell planner [--config F] [--step DEG] [--static FILE] [bus options]
+workcell planner [--config F] [--step DEG] [--static FILE] [--print-config] [bus options]
 workcell plan --scene FILE [--from t1,t2,t3 --to t1,t2,t3] [--step DEG]
               [--planner global|local] [--metric l1|time] [--no-adapt] [--json]
 workcell task --goal t1,t2,t3 [--start …] [--via …]… [--vital 1,0,…] [--repeat N]
@@ -29,7 +29,8 @@ from protocol.codes import Code
 from protocol.errors import WorkcellError
 from protocol.messages import Q, Task, TaskResult
 from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging, open_bus
-from services.planner.config import PLANNERS, PlannerConfig, load_config
+from protocol.tomlconfig import add_print_config_argument
+from services.planner.config import PLANNERS, PlannerConfig, config_toml, load_config
 from services.planner.search import Metric, NoPath
 from services.planner.tasks import TaskPlanner
 from services.planner.world import Infeasible, WorldModel
@@ -104,6 +105,7 @@ def planner_main(argv: list[str]) -> int:
         prog="workcell planner", description="The planner daemon (§3.3 main computer)."
     )
     _common(parser)
+    add_print_config_argument(parser)
     add_bus_arguments(parser)
     args = parser.parse_args(argv[1:])
     configure_logging(-1 if args.quiet else args.verbose)
@@ -112,6 +114,9 @@ def planner_main(argv: list[str]) -> int:
     except ValueError as err:
         log.error("bad configuration: %s", err)
         return 2
+    if args.print_config:
+        print(config_toml(cfg), end="")
+        return 0
     asyncio.run(run(cfg))
     return 0
 

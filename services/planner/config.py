@@ -8,7 +8,9 @@
     [adaption]   how far each repetition changes the look-up tables (§7.3)
 
 Every field has a default, so an empty file (or none) is valid.  Unknown sections or keys
-are errors naming the table and key, so a typo never passes silently.
+are errors naming the table and key, so a typo never passes silently.  `config_toml`
+writes a configuration back in these tables (`workcell planner --print-config`;
+examples/config/planner.toml is the defaults).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 
 from cell.robot import PARK_DEG, RobotModel, in_limits
 from protocol.runtime import BusConfig
-from protocol.tomlconfig import override
+from protocol.tomlconfig import as_table, dump_toml, override, print_config_header
 from services.planner.adapter import CurrentAdaptionConfig
 from services.planner.peaks import PeakConfig
 from services.planner.search import Metric
@@ -133,6 +135,14 @@ def parse_config(data: dict[str, Any]) -> PlannerConfig:
         raise ValueError(f"[planner] {', '.join(clash)}: give these as tables of their own")
     table = {**top, **{name: data[name] for name in _SECTIONS if name in data}}
     return override(PlannerConfig(), table, "planner")
+
+
+def config_toml(cfg: PlannerConfig) -> str:
+    """`cfg` as the TOML `parse_config` reads back to it (all but `bus`, the command line's)."""
+    table = as_table(cfg, exclude={"bus"})
+    top = {key: value for key, value in table.items() if key not in _SECTIONS}
+    document = {"planner": top, **{name: table[name] for name in _SECTIONS}}
+    return dump_toml(document, print_config_header("planner"))
 
 
 def load_config(path: str | Path | None) -> PlannerConfig:

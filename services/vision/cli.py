@@ -1,6 +1,7 @@
 """`workcell vision` (the daemon), `workcell vision learn NAME` and `workcell detect IMAGE`.
 
-    workcell vision [--config FILE] [--camera URL] [--reference EMPTY.png] [bus options]
+    workcell vision [--config FILE] [--camera URL] [--reference EMPTY.png] [--print-config]
+                    [bus options]
     workcell vision learn NAME [--image FILE | --camera URL] [--shape cylinder|lying-cylinder|box]
                                [--height-mm H] [--reference EMPTY.png] [--templates FILE]
                                [bus options, for --camera bus]
@@ -26,8 +27,9 @@ from typing import Any
 import cv2
 
 from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging, open_bus
+from protocol.tomlconfig import add_print_config_argument
 from services.vision.app import build_core, run
-from services.vision.config import BUS_SOURCE, VisionConfig, load_config
+from services.vision.config import BUS_SOURCE, VisionConfig, config_toml, load_config
 from services.vision.core import detect_image
 from services.vision.pipeline import FrameError, Image, as_gray
 from services.vision.sources import FOLDER_PREFIX, BusSource, FolderSource, read_image
@@ -190,7 +192,7 @@ def _learn_main(argv: list[str]) -> int:
         image = read_image(args.image) if args.image is not None else _grab(args.camera, cfg)
         reference = None if args.reference is None else read_image(args.reference)
         # A new template file starts with no templates.
-        known = None if cfg.recognition.templates_file.exists() else Recogniser([])
+        known = None if cfg.recognition.templates_path.exists() else Recogniser([])
         detections, _ = detect_image(image, cfg, reference, known)
         if len(detections) != 1:
             print(
@@ -199,11 +201,11 @@ def _learn_main(argv: list[str]) -> int:
             )
             return 1
         template = learned_template(args.name, detections[0], args.shape, args.height_mm)
-        append_template(cfg.recognition.templates_file, template)
+        append_template(cfg.recognition.templates_path, template)
     except (FrameError, ValueError, OSError) as err:
         print(f"workcell vision learn: {err}", file=sys.stderr)
         return 2
-    print(f"appended template {template.name!r} to {cfg.recognition.templates_file}:")
+    print(f"appended template {template.name!r} to {cfg.recognition.templates_path}:")
     print(template.to_toml(), end="")
     return 0
 
@@ -216,6 +218,7 @@ def _daemon_main(argv: list[str]) -> int:
     parser.add_argument("--width", type=int, help="frame width in pixels (default 256)")
     parser.add_argument("--height", type=int, help="frame height in pixels (default 160)")
     _common(parser)
+    add_print_config_argument(parser)
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
@@ -233,6 +236,9 @@ def _daemon_main(argv: list[str]) -> int:
         }
         camera_cfg = dataclasses.replace(cfg.camera, **camera)
         cfg = dataclasses.replace(cfg, camera=camera_cfg, bus=bus_config_from_args(args))
+        if args.print_config:
+            print(config_toml(cfg), end="")
+            return 0
         core = build_core(cfg)
     except (ValueError, OSError) as err:
         print(f"workcell vision: {err}", file=sys.stderr)

@@ -10,7 +10,8 @@ lives here, checked once in `__post_init__` and passed down explicitly (no globa
     [data]         §4.5 the joint grid the BLOCKED units are computed on
 
 The bus settings (`VisionConfig.bus`, a `protocol.runtime.BusConfig`) come from the
-command line only.
+command line only.  `config_toml` writes a configuration back in these tables
+(`workcell vision --print-config`; examples/config/vision.toml is the defaults).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol.runtime import BusConfig
-from protocol.tomlconfig import override
+from protocol.tomlconfig import as_table, dump_toml, override, print_config_header
 
 DEFAULT_TEMPLATES = Path(__file__).with_name("templates.toml")
 """The shipped templates of the dissertation's obstacles (§5.5b)."""
@@ -108,15 +109,22 @@ class RecognitionConfig:
     """Template matching by average error (§5.5b).
 
     Args:
-        templates_file: TOML of templates; `workcell vision learn` appends to it.
+        templates_file: TOML of templates; `workcell vision learn` appends to it (None:
+            the shipped ones, `DEFAULT_TEMPLATES`: a path of the installed package, so a
+            printed configuration leaves it out and means the shipped ones wherever it runs).
         unknown_error: above this average error from every template the object is unknown.
         axis_tolerance_deg: a lying cylinder within this of the X or Y axis is modelled as a
             Cylinder along that axis, otherwise as the Box that encloses it.
     """
 
-    templates_file: Path = DEFAULT_TEMPLATES
+    templates_file: Path | None = None
     unknown_error: float = 0.20
     axis_tolerance_deg: float = 10.0
+
+    @property
+    def templates_path(self) -> Path:
+        """The template file in use: `templates_file`, or the shipped one."""
+        return DEFAULT_TEMPLATES if self.templates_file is None else self.templates_file
 
     def __post_init__(self) -> None:
         if not 0.0 < self.unknown_error < 10.0:
@@ -207,6 +215,11 @@ def parse_config(data: dict[str, Any], base: Path = Path(".")) -> VisionConfig:
     if unknown:
         raise ValueError(f"unknown tables {unknown}; known: {sorted(_SECTIONS)}")
     return override(VisionConfig(), data, "vision", base)
+
+
+def config_toml(cfg: VisionConfig) -> str:
+    """`cfg` as the TOML `parse_config` reads back to it (all but `bus`, the command line's)."""
+    return dump_toml(as_table(cfg, exclude={"bus"}), print_config_header("vision"))
 
 
 def load_config(path: Path | None) -> VisionConfig:

@@ -77,7 +77,7 @@ def describe(mask: Mask, finder: RegionFinder, recogniser: Recogniser) -> tuple[
 def build_recogniser(cfg: VisionConfig) -> Recogniser:
     """The recogniser with the configured template file."""
     return Recogniser(
-        load_templates(cfg.recognition.templates_file),
+        load_templates(cfg.recognition.templates_path),
         unknown_error=cfg.recognition.unknown_error,
         axis_tolerance_deg=cfg.recognition.axis_tolerance_deg,
     )

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import enum
+import math
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from protocol.tomlconfig import override
+from protocol.tomlconfig import as_table, dump_toml, override
 
 
 class Colour(enum.StrEnum):
@@ -88,3 +90,46 @@ def test_nested_tables_override_the_nested_defaults() -> None:
 def test_bad_input_names_the_table_and_key(data: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         override(Config(), data, "t")
+
+
+def _round_trip(cfg: Config, tmp_path: Path) -> Config:
+    text = dump_toml(as_table(cfg), ["a test"])
+    return override(Config(), tomllib.loads(text), "t", base=tmp_path)
+
+
+def test_a_printed_table_reads_back_equal(tmp_path: Path) -> None:
+    cfg = Config(
+        rate_hz=math.inf,
+        count=7,
+        on=False,
+        name='a "quoted" \\ name\n',
+        file=tmp_path / "ref.png",
+        colour=Colour.BLUE,
+        angles=(1.0 / 3.0, -2.5e-7, 180.0),
+        names=("x", "y = 1"),
+        joints=(Joint(gain=0.1), Joint(sign=-1)),
+        inner=Joint(gain=5.0),
+        extra={"k": [1, 2], "nested": {"a": "b"}},
+    )
+    assert _round_trip(cfg, tmp_path) == cfg
+    assert _round_trip(Config(), tmp_path) == Config()
+
+
+def test_none_is_left_out_and_named_in_the_comment(tmp_path: Path) -> None:
+    text = dump_toml(as_table(Config()), ["Made by a test."])
+    assert text.startswith("# Made by a test.\n# Unset, so not written (TOML has no null): file.\n")
+    assert "file" not in tomllib.loads(text)
+
+
+def test_a_relative_path_is_written_absolute(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    table = as_table(Config(file=Path("ref.png")))
+    assert table["file"] == str(tmp_path / "ref.png")
+
+
+def test_excluded_fields_are_not_written() -> None:
+    assert "inner" not in as_table(Config(), exclude={"inner"})
+    with pytest.raises(TypeError, match="dataclass instance"):
+        as_table(Config)

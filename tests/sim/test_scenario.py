@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -11,7 +12,15 @@ import pytest
 
 from cell.obstacles import Box, Cylinder, Polyhedron
 from protocol.messages import Task
-from sim.scenario import Scenario, load_scenario, obstacle_detail, parse_scenario
+from sim.cli import main
+from sim.params import FrictionParams, PlantParams
+from sim.scenario import (
+    Scenario,
+    load_scenario,
+    obstacle_detail,
+    parse_scenario,
+    settings_toml,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
@@ -218,3 +227,40 @@ def test_bench_and_slices_cannot_move() -> None:
         translate_xy(Slice(60.0, 100.0, 200.0, 300.0, 100.0, name="s"), (1.0, 0.0))
     with pytest.raises(ValueError, match="cannot be moved"):
         translate_xy(HalfSpace(), (1.0, 0.0))
+
+
+def _settings_of(scenario: Scenario) -> Scenario:
+    """`scenario` without its bench and tasks: what `settings_toml` writes."""
+    return dataclasses.replace(scenario, initial=(), events=(), tasks=())
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_printed_settings_read_back_equal(path: Path, tmp_path: Path) -> None:
+    scenario = load_scenario(path)
+    printed = tmp_path / "printed.toml"
+    printed.write_text(settings_toml(scenario))
+    assert load_scenario(printed) == _settings_of(scenario)
+
+
+def test_every_setting_round_trips(tmp_path: Path) -> None:
+    friction = FrictionParams(static_nm=3.0, coulomb_nm=1.0, viscous_nm_s_per_rad=0.1)
+    plant = PlantParams(friction=(friction, friction, friction), start_deg=(10.0, 20.0, 170.0))
+    scenario = dataclasses.replace(
+        parse_scenario({"camera": {"width_px": 128, "height_px": 80, "noise": {"gradient": 0.0}}}),
+        plant=plant,
+        seed=9,
+        duration_s=12.5,
+        name="all",
+        description="every setting",
+        place_clearance_mm=0.0,
+    )
+    assert parse_scenario(tomllib.loads(settings_toml(scenario))) == scenario
+
+
+def test_sim_print_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "--print-config"]) == 0
+    assert parse_scenario(tomllib.loads(capsys.readouterr().out)) == parse_scenario({})
+    path = ROOT / "scenarios" / "two_obstacles.toml"
+    assert main(["sim", "--scenario", str(path), "--print-config"]) == 0
+    printed = parse_scenario(tomllib.loads(capsys.readouterr().out))
+    assert printed == _settings_of(load_scenario(path))

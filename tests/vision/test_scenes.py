@@ -62,7 +62,7 @@ def test_every_shipped_scene(
 
 def test_shipped_scenes_cover_every_template(cfg: VisionConfig) -> None:
     names = {o.name for p in SCENES for o in load_scene(p).obstacles}
-    assert {t.name for t in load_templates(cfg.recognition.templates_file)} <= names
+    assert {t.name for t in load_templates(cfg.recognition.templates_path)} <= names
 
 
 @pytest.mark.parametrize(
@@ -163,7 +163,7 @@ def test_seeded_random_placements_are_named_and_placed(cfg: VisionConfig) -> Non
     camera = Camera(seed=9)
     empty = empty_frames(camera, 1)[0]
     x_min, x_max, y_min, y_max = camera.calibration.bounds_mm
-    for t in load_templates(cfg.recognition.templates_file):
+    for t in load_templates(cfg.recognition.templates_path):
         for _ in range(4):
             x, y = rng.uniform(x_min + 90, x_max - 90), rng.uniform(y_min + 90, y_max - 90)
             if t.shape == "cylinder":
