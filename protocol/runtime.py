@@ -98,7 +98,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         "--transport",
         default="zenoh",
         metavar="URL",
-        help="zenoh[:?…], serial:///dev/ttyX?baud=115200 or memory://NAME (default: zenoh)",
+        help="zenoh[:?…]; a serial line: serial:///dev/ttyX?baud=115200, /dev/ttyX or a "
+        "pyserial URL (rfc2217://HOST:PORT, socket://HOST:PORT …); memory://NAME "
+        "(default: zenoh)",
     )
     group.add_argument(
         "--connect",
@@ -131,7 +133,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="PARTY=URL",
-        help="reach PARTY over its own transport, e.g. planner=serial:///dev/ttyUSB0 (repeatable)",
+        help="reach PARTY over its own transport, e.g. planner=/dev/ttyUSB0 (repeatable)",
     )
     group.add_argument(
         "--open-timeout",

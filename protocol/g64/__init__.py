@@ -8,7 +8,6 @@ async with open_register_map(args.g64) as regmap:
 from __future__ import annotations
 
 from collections.abc import Callable
-from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
 from protocol.g64.arm import (
     ArmReading,
@@ -20,7 +19,7 @@ from protocol.g64.memory import MemoryRegisterMap
 from protocol.g64.registers import RegisterMap
 from protocol.g64.remote import DEFAULT_TIMEOUT_S, RemoteRegisterMap, serve_register_map
 from protocol.keys import DEFAULT_CELL
-from protocol.transport import Transport, open_transport
+from protocol.transport import Transport, open_transport, split_query
 
 __all__ = [
     "ArmReading",
@@ -47,7 +46,8 @@ def open_register_map(
     """The register map a `--g64 URL` names (use as `async with open_register_map(url) as regmap`).
 
     URLs: `memory://` (an in-process MemoryRegisterMap); any transport URL
-    (`zenoh[:?…]`, `serial:///dev/ttyX?baud=…`, `memory://NAME`) for a remote map
+    (`zenoh[:?…]`, a serial line: `serial:///dev/ttyX?baud=…`, `/dev/ttyX`, a pyserial URL
+    such as `rfc2217://HOST:PORT`; `memory://NAME`) for a remote map
     served over that transport, with `server=PARTY` in the query naming who serves
     it (default "sim").  `timeout_s` and `retries` apply to each remote cycle.
     `open_link` builds the transport from its URL; a daemon passes its bus config's
@@ -55,10 +55,8 @@ def open_register_map(
     """
     if url in ("memory://", "memory:"):
         return MemoryRegisterMap()
-    parts = urlsplit(url)
-    query = parse_qs(parts.query)
-    server = query.pop("server", ["sim"])[-1]
-    transport_url = urlunsplit(parts._replace(query=urlencode(query, doseq=True, safe="/:,")))
+    transport_url, taken = split_query(url, {"server"})
+    server = taken.get("server", "sim")
     return RemoteRegisterMap(
         open_link(transport_url),
         cell,

@@ -48,6 +48,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import re
 import secrets
 from collections import deque
 from collections.abc import AsyncIterator, Callable
@@ -162,7 +163,10 @@ class SerialTransport(Transport):
     """One serial port.
 
     Args:
-        port: device path, e.g. /dev/ttyUSB0 or a pty's /dev/pts/N.
+        port: what `serial.serial_for_url` opens: a device path (/dev/ttyUSB0, a pty's
+            /dev/pts/N) or a pyserial URL (rfc2217://HOST:PORT, socket://HOST:PORT,
+            loop://, spy:///dev/ttyUSB0 …); `protocol.transport.serial_port` makes it of
+            a link URL.
         baud: line rate; a pty ignores it, the writer paces to it all the same.
         heartbeat_s: liveliness heartbeat period.
         chunk_bytes: default transfer chunk size (the link cuts it into pieces again).
@@ -200,10 +204,10 @@ class SerialTransport(Transport):
         self.g64_deadline_s = g64_deadline_s
         self.piece_bytes = piece_bytes
         self.retransmit_s = retransmit_s
-        self.url = f"serial://{port}?baud={baud}"
+        self.url = port if "://" in port else f"serial://{port}?baud={baud}"
         self.decoder = FrameDecoder(MAX_FRAME_BYTES, self.stats)
         self.link = self._new_link()
-        self._serial: serial.Serial | None = None
+        self._serial: serial.SerialBase | None = None
         self._executor: ThreadPoolExecutor | None = None
         self._reader: asyncio.Task[None] | None = None
         self._writer: asyncio.Task[None] | None = None
@@ -234,12 +238,12 @@ class SerialTransport(Transport):
             return
         loop = asyncio.get_running_loop()
         executor = ThreadPoolExecutor(
-            max_workers=2, thread_name_prefix=f"serial{self.port.replace('/', '-')}"
+            max_workers=2, thread_name_prefix=f"serial{re.sub(r'[^A-Za-z0-9]+', '-', self.port)}"
         )
         try:
             self._serial = await loop.run_in_executor(
                 executor,
-                lambda: serial.Serial(
+                lambda: serial.serial_for_url(
                     self.port, self.baud, timeout=READ_TIMEOUT_S, write_timeout=self.write_timeout_s
                 ),
             )
@@ -288,7 +292,7 @@ class SerialTransport(Transport):
             return False
         return all(s.idle for s in self.link.senders)  # unsynchronised: wait for the far end
 
-    def _port(self) -> serial.Serial:
+    def _port(self) -> serial.SerialBase:
         if self._serial is None:
             raise LinkClosed(self.url)
         if self._failure is not None:

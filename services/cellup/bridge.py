@@ -40,7 +40,7 @@ from protocol.runtime import (
     open_bus,
     wait_for_signals,
 )
-from protocol.transport import Transport, TransportStats, open_transport
+from protocol.transport import Transport, TransportStats, open_transport, serial_port
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
     """The `workcell bridge` options (plus the common bus arguments)."""
     parser = argparse.ArgumentParser(prog="workcell bridge", description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--serial", required=True, help="the line, e.g. serial:///dev/ttyUSB0?baud=115200"
+        "--serial",
+        required=True,
+        help="the line: serial:///dev/ttyUSB0?baud=115200, /dev/ttyUSB0, or a pyserial URL "
+        "(rfc2217://HOST:PORT, socket://HOST:PORT …)",
     )
     parser.add_argument(
         "--party", required=True, choices=PARTIES, help="who is at the far end of the line"
@@ -228,8 +231,17 @@ def main(argv: list[str]) -> int:
     """Entry point of `workcell bridge`."""
     args = build_parser().parse_args(argv[1:])
     configure_logging(args.verbose)
-    if not args.serial.startswith("serial://"):
-        log.error("--serial must be a serial:// URL, got %r", args.serial)
+    try:
+        line = serial_port(args.serial)
+    except ValueError as err:
+        log.error("--serial: %s", err)
+        return 2
+    if line is None:
+        log.error(
+            "--serial must be a serial line (serial://PATH, a device path or a pyserial URL), "
+            "got %r",
+            args.serial,
+        )
         return 2
     status = 0
     try:

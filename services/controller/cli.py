@@ -31,9 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--g64",
         metavar="URL",
         help="the arm's register map (required but for --print-config): "
-        "zenoh[:?connect=…] (the sim daemon), "
-        "serial:///dev/ttyX?baud=… "
-        "(the serial bridge), memory:// (an inert in-process map)",
+        "zenoh[:?connect=…] (the sim daemon); a serial line to the serial bridge: "
+        "serial:///dev/ttyX?baud=…, /dev/ttyX or a pyserial URL (rfc2217://HOST:PORT …); "
+        "memory:// (an inert in-process map)",
     )
     parser.add_argument(
         "--config", type=Path, default=None, help="controller TOML (default: built-in)"

@@ -17,9 +17,19 @@ def test_up_refuses_a_missing_scenario(tmp_path: Path, capsys: pytest.CaptureFix
     assert "does not exist" in capsys.readouterr().err
 
 
-def test_bridge_wants_a_serial_url(capsys: pytest.CaptureFixture[str]) -> None:
-    assert bridge.main(["bridge", "--serial", "/dev/ttyUSB0", "--party", "vision"]) == 2
-    assert "must be a serial:// URL" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("zenoh", "must be a serial line"),
+        ("memory://x", "must be a serial line"),
+        ("/dev/ttyUSB0?speed=9600", "unknown serial parameter"),
+    ],
+)
+def test_bridge_wants_a_serial_line(
+    line: str, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert bridge.main(["bridge", "--serial", line, "--party", "vision"]) == 2
+    assert message in capsys.readouterr().err
 
 
 def test_plot_refuses_a_missing_scene(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

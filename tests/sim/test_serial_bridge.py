@@ -44,6 +44,16 @@ async def test_bridge_serves_the_plant_over_a_pty_and_survives_bad_cycles() -> N
         _ = bridge.device_path
 
 
+async def test_a_plain_device_path_reaches_the_bridge() -> None:
+    """`--g64 /dev/pts/N?baud=…&server=sim`: the device path alone, the options beside it."""
+    plant = quiet_plant((10.0, 0.0, 180.0))
+    async with SerialBridge(PlantRegisterMap(plant)) as bridge:
+        url = f"{bridge.device_path}?baud=115200&server=sim"
+        async with open_register_map(url, timeout_s=1.0) as regmap:
+            reading = await G64Arm(regmap).cycle((0x80, 0x80, 0x80))
+            assert reading.counts == plant.encoder_counts
+
+
 async def test_closed_loop_through_the_bridge_moves_the_plant_to_a_target() -> None:
     """A proportional servo over the pty: the base reaches 20° in lock-step simulated time."""
     plant = quiet_plant((0.0, 0.0, 180.0))
