@@ -24,13 +24,19 @@ import serial as pyserial  # the package attribute `serial` is our submodule
 from protocol.credentials import Credentials
 from protocol.transport.base import Sample, Transport, TransportStats
 
-__all__ = ["Sample", "Transport", "TransportStats", "open_transport"]
+__all__ = [
+    "SERIAL_OPTIONS",
+    "Sample",
+    "Transport",
+    "TransportStats",
+    "open_transport",
+    "serial_port",
+    "split_query",
+]
 
 
 SERIAL_OPTIONS = {"baud": "115200", "arq": "1", "g64_deadline_ms": "40"}
 """The serial link's own URL options and their defaults (PROTOCOL.md §5)."""
-
-SERIAL_SCHEME = "serial"
 
 
 def _split_list(values: list[str]) -> list[str]:
@@ -80,7 +86,7 @@ def serial_port(url: str) -> str | None:
     """
     port, _ = split_query(url, SERIAL_OPTIONS)
     scheme, has_scheme, rest = port.partition("://")
-    device = has_scheme and scheme.lower() == SERIAL_SCHEME
+    device = has_scheme and scheme.lower() == "serial"
     if device or (not has_scheme and url.startswith("/")):
         path, _, extra = (rest if has_scheme else port).partition("?")
         if not path:
