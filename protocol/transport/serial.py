@@ -241,12 +241,7 @@ class SerialTransport(Transport):
             max_workers=2, thread_name_prefix=f"serial{re.sub(r'[^A-Za-z0-9]+', '-', self.port)}"
         )
         try:
-            self._serial = await loop.run_in_executor(
-                executor,
-                lambda: serial.serial_for_url(
-                    self.port, self.baud, timeout=READ_TIMEOUT_S, write_timeout=self.write_timeout_s
-                ),
-            )
+            self._serial = await loop.run_in_executor(executor, self._open_port)
         except (serial.SerialException, OSError, ValueError) as err:
             executor.shutdown(wait=False)
             raise TransportError(f"{self.url}: cannot open: {err}") from err
@@ -259,6 +254,29 @@ class SerialTransport(Transport):
         self._reader = asyncio.create_task(self._read_loop(), name=f"serial.read[{self.port}]")
         self._writer = asyncio.create_task(self._write_loop(), name=f"serial.write[{self.port}]")
         log.info("serial %s open at %d baud (arq %s)", self.port, self.baud, self.arq)
+
+    def _open_port(self) -> serial.SerialBase:
+        """The port `self.port` names, open (blocking: on this transport's executor).
+
+        pyserial's rfc2217 client has no write timeout (its `open` raises
+        NotImplementedError for one): such a port is opened without, so a port server that
+        stops reading stalls the writer thread, and a `publish` waiting for room or for its
+        urgent frame still gives up after `write_timeout_s`.
+        """
+        port = serial.serial_for_url(
+            self.port,
+            self.baud,
+            timeout=READ_TIMEOUT_S,
+            write_timeout=self.write_timeout_s,
+            do_not_open=True,
+        )
+        try:
+            port.open()
+        except NotImplementedError:
+            log.info("serial %s: no write timeout on this kind of port", self.port)
+            port.write_timeout = None
+            port.open()
+        return port
 
     async def close(self) -> None:
         """Flush briefly, stop the reader and writer, close the port (off the loop); idempotent."""

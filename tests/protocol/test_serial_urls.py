@@ -1,16 +1,22 @@
 """Every form of serial line: `serial://PATH`, a plain device path, and pyserial's URLs.
 
-Real ptys (the `pty_cable` fixture), pyserial's own `loop://` and `spy://` handlers, and
-`socket://` across a TCP relay on loopback: each opened by `serial.serial_for_url`.
+Real ptys (the `pty_cable` fixture), pyserial's own `loop://` and `spy://` handlers,
+`socket://` across a TCP relay on loopback, and `rfc2217://` to pyserial's own RFC 2217
+port manager on loopback: each opened by `serial.serial_for_url`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator
+import dataclasses
+import socket
+import threading
+from collections.abc import AsyncIterator, Iterator
 
 import pytest
+import serial
+import serial.rfc2217
 
 from protocol.bus import Bus
 from protocol.codes import Code
@@ -167,3 +173,73 @@ async def test_socket_urls_across_a_tcp_cable() -> None:
         url = f"socket://127.0.0.1:{port}"
         async with open_transport(url) as a, open_transport(f"{url}?baud=115200") as b:
             await _stop_and_all_clear(a, b)
+
+
+@dataclasses.dataclass
+class _Writer:
+    """The connection `PortManager` answers on: anything with a thread-safe `write`."""
+
+    conn: socket.socket
+
+    def write(self, data: bytes) -> None:
+        self.conn.sendall(data)
+
+
+@contextlib.contextmanager
+def _rfc2217_server() -> Iterator[int]:
+    """An RFC 2217 port server on loopback (pyserial's `PortManager`) whose port is a
+    `loop://`: what a client sends comes back to it.  Yields the TCP port."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(0.2)
+    port = serial.serial_for_url("loop://", timeout=0.05)
+    stop = threading.Event()
+
+    def serve() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = listener.accept()
+            except TimeoutError:
+                continue
+            conn.settimeout(0.05)
+            manager = serial.rfc2217.PortManager(port, _Writer(conn))
+            up = threading.Thread(target=port_to_net, args=(conn, manager), daemon=True)
+            up.start()
+            with conn:
+                while not stop.is_set():
+                    try:
+                        data = conn.recv(4096)
+                    except TimeoutError:
+                        continue
+                    if not data:
+                        break
+                    port.write(b"".join(manager.filter(data)))
+            up.join(timeout=2)
+
+    def port_to_net(conn: socket.socket, manager: serial.rfc2217.PortManager) -> None:
+        with contextlib.suppress(OSError):
+            while not stop.is_set():
+                if data := port.read(port.in_waiting or 1):
+                    conn.sendall(b"".join(manager.escape(data)))
+
+    thread = threading.Thread(target=serve, name="rfc2217-server", daemon=True)
+    thread.start()
+    try:
+        yield listener.getsockname()[1]
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        listener.close()
+        port.close()
+
+
+@pytest.mark.filterwarnings(  # pyserial 3.5's rfc2217 client, on Python 3.10 and later
+    "ignore:setDaemon:DeprecationWarning", "ignore:setName:DeprecationWarning"
+)
+async def test_an_rfc2217_url_reaches_a_port_server() -> None:
+    """pyserial's rfc2217 client takes no write timeout: the transport opens it without."""
+    with _rfc2217_server() as tcp_port:
+        async with open_transport(f"rfc2217://127.0.0.1:{tcp_port}?baud=9600") as line:
+            async with Bus(line, party="controller").subscribe(Code.STOP) as inbox:
+                await Bus(line, party="planner").send("controller", Stop("rfc2217"))
+                async with asyncio.timeout(TIMEOUT_S):
+                    assert (await anext(inbox)).message == Stop("rfc2217")
