@@ -1,12 +1,12 @@
 """Transports chosen by URL; see `protocol.transport.base` for the interface.
 
-zenoh                                        peer mode on loopback, no multicast scouting
+zenoh                                          peer mode on loopback, no multicast scouting
 zenoh:?mode=client&connect=tcp/127.0.0.1:7447  (connect/listen repeatable or comma-separated)
-serial:///dev/ttyUSB0?baud=115200             (&arq=0: plain frames; &g64_deadline_ms=40)
-/dev/ttyUSB0?baud=115200                     the same: a plain device path is a serial line
-rfc2217://HOST:PORT, socket://HOST:PORT,     any pyserial URL (loop://, spy://, hwgrep:// …),
-loop://, spy:///dev/ttyUSB0 …                 with the same three options beside pyserial's own
-memory://NAME                                an in-process hub
+serial:///dev/ttyUSB0?baud=115200              (&arq=0: plain frames; &g64_deadline_ms=40)
+/dev/ttyUSB0?baud=115200                       the same: a plain device path is a serial line
+rfc2217://HOST:PORT, socket://HOST:PORT        any pyserial URL (loop://, spy://, hwgrep:// …),
+                                               the same three options beside pyserial's own
+memory://NAME                                  an in-process hub
 
 Every serial form is opened by pyserial's `serial.serial_for_url`, so a URL handler pyserial
 has (or one added to `serial.protocol_handler_packages`) is a serial line here too.
