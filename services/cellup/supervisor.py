@@ -301,4 +301,3 @@ async def busy_cores() -> AsyncIterator[None]:
         for i in range(os.cpu_count() or 1):
             await loads.start(f"load-{i}", [sys.executable, "-c", "while True: pass"])
         yield
-
