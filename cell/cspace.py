@@ -44,6 +44,7 @@ transformed with the exact method.  Conservative, coarser still for long objects
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -52,17 +53,14 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 
 from cell import kernel
 from cell.collision import radii_mm
 from cell.grid import DEFAULT_GRID, JointGrid
 from cell.kernel import encode
 from cell.obstacles import Box, Cylinder, HalfSpace, Obstacle, Polyhedron, Slice, Sphere
-from cell.robot import (
-    BENCH_Z_MM,
-    DEFAULT_MODEL,
-    RobotModel,
-)
+from cell.robot import BENCH_Z_MM, DEFAULT_MODEL, REACH_MM, UPPER_ARM_MM, RobotModel
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +68,17 @@ BoolArray = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-Method = Literal["exact", "slices", "spheres"]
-METHODS: tuple[str, ...] = ("exact", "slices", "spheres")
+Method = Literal["exact", "slices", "spheres", "two_spheres", "four_spheres", "semi_solid"]
+METHODS: tuple[str, ...] = (
+    "exact",
+    "slices",
+    "spheres",
+    "two_spheres",
+    "four_spheres",
+    "semi_solid",
+)
+SPHERE_COUNTS: dict[str, int] = {"spheres": 1, "two_spheres": 2, "four_spheres": 4}
+"""The sphere models (§4.6, §4.9): how many spheres each obstacle becomes."""
 
 REFINE_STOP_MM = 2.0
 """Splitting inside a unit stops when one of the sub-box's configurations comes within
@@ -141,9 +148,23 @@ def _transform(
 ) -> tuple[BoolArray, dict[str, int]]:
     """The exact method for one convex obstacle on the units given by their edges."""
     shape = (edges[0].size - 1, edges[1].size - 1, edges[2].size - 1)
-    blocked = np.zeros(shape, dtype=np.bool_)
     step_deg = float(edges[1][2] - edges[1][1])  # an unclipped unit
     a, b = _root_boxes(shape, t1_units, max(1, round(ROOT_DEG / step_deg)))
+    return _transform_boxes(obstacle, edges, model, a, b, refine_stop_mm)
+
+
+def _transform_boxes(
+    obstacle: Obstacle,
+    edges: tuple[FloatArray, FloatArray, FloatArray],
+    model: RobotModel,
+    a: IntArray,
+    b: IntArray,
+    refine_stop_mm: float,
+) -> tuple[BoolArray, dict[str, int]]:
+    """The exact method for one convex obstacle on the boxes of units [a, b) (unit indices);
+    units outside every box stay CLEAR."""
+    shape = (edges[0].size - 1, edges[1].size - 1, edges[2].size - 1)
+    blocked = np.zeros(shape, dtype=np.bool_)
     if isinstance(obstacle, HalfSpace):
         bounding = np.array([0.0, 0.0, 0.0, -1.0])  # none: unbounded
     else:
@@ -188,28 +209,119 @@ def _exact(
 
 def enclosing_sphere(obstacle: Obstacle) -> Sphere:
     """A sphere containing the obstacle (§4.6): the smallest one for the symmetric shapes."""
+    return sphere_cover(obstacle, 1)[0]
+
+
+def sphere_cover(obstacle: Obstacle, count: int) -> tuple[Sphere, ...]:
+    """`count` spheres whose union contains the obstacle (§4.6; §4.9: "two smaller spheres
+    and then four spheres").
+
+    The obstacle is cut across its longest axis into `count` equal slabs and each slab
+    becomes its smallest enclosing sphere: a cylinder is cut along its own axis (the
+    can into two 70 mm or four 35 mm tall pieces), a box along its longest side, a
+    polyhedron or a slice along the longest side of its bounding box (each slab of that
+    box enclosed, the one sphere from the vertices).  A sphere stays itself.
+
+    Raises:
+        ValueError: a count < 1, or the bench half-space (unbounded).
+    """
+    if count < 1:
+        raise ValueError(f"a sphere cover needs count >= 1, got {count}")
     if isinstance(obstacle, Sphere):
-        return obstacle
+        return (obstacle,)
     if isinstance(obstacle, HalfSpace):
         raise ValueError("the sphere model needs a bounded obstacle, not the bench half-space")
     if isinstance(obstacle, Cylinder):
-        centre, _, r, half = obstacle._frame
-        return Sphere((centre[0], centre[1], centre[2]), math.hypot(r, half), name=obstacle.name)
+        centre, k, r, half = obstacle._frame
+        axis = np.eye(3)[k]
+        half3 = np.full(3, r)
+        half3[k] = half
+        return _slab_spheres(centre, axis, half3, k, count, math.hypot(r, half / count), obstacle)
     if isinstance(obstacle, Box):
-        centre, _, half3 = obstacle._frame
-        return Sphere(
-            (centre[0], centre[1], centre[2]), float(np.linalg.norm(half3)), name=obstacle.name
+        centre, rot, half3 = obstacle._frame
+        k = int(np.argmax(half3))
+        radius = float(np.linalg.norm(np.where(np.arange(3) == k, half3 / count, half3)))
+        return _slab_spheres(centre, rot[:, k], half3, k, count, radius, obstacle)
+    if count == 1:
+        verts = (
+            np.asarray(obstacle.vertices_mm)
+            if isinstance(obstacle, Polyhedron)
+            else np.concatenate([np.asarray(p.vertices_mm) for p in obstacle.convex_pieces()])
         )
-    verts = (
-        np.asarray(obstacle.vertices_mm)
-        if isinstance(obstacle, Polyhedron)
-        else np.concatenate([np.asarray(p.vertices_mm) for p in obstacle.convex_pieces()])
+        centre = (verts.min(axis=0) + verts.max(axis=0)) / 2.0
+        radius = float(np.linalg.norm(verts - centre, axis=1).max())
+        return (
+            Sphere((float(centre[0]), float(centre[1]), float(centre[2])), radius, obstacle.name),
+        )
+    lo, hi = obstacle.bounds()
+    half3 = (hi - lo) / 2.0
+    k = int(np.argmax(half3))
+    radius = float(np.linalg.norm(np.where(np.arange(3) == k, half3 / count, half3)))
+    return _slab_spheres((lo + hi) / 2.0, np.eye(3)[k], half3, k, count, radius, obstacle)
+
+
+def _slab_spheres(
+    centre: FloatArray,
+    axis: FloatArray,
+    half3: FloatArray,
+    k: int,
+    count: int,
+    radius: float,
+    obstacle: Obstacle,
+) -> tuple[Sphere, ...]:
+    """Spheres of `radius` at the middles of `count` equal slabs along `axis` (half-length
+    half3[k]) of a solid centred on `centre`."""
+    offsets = (2.0 * np.arange(count) + 1.0 - count) * half3[k] / count
+    return tuple(
+        Sphere((float(c[0]), float(c[1]), float(c[2])), radius, name=obstacle.name)
+        for c in (centre + t * axis for t in offsets)
     )
-    centre = (verts.min(axis=0) + verts.max(axis=0)) / 2.0
-    radius = float(np.linalg.norm(verts - centre, axis=1).max())
-    return Sphere(
-        (float(centre[0]), float(centre[1]), float(centre[2])), radius, name=obstacle.name
+
+
+def sphere_model(obstacle: Obstacle, count: int, model: RobotModel) -> tuple[Sphere, ...]:
+    """The spheres the sphere methods transform for one obstacle: `sphere_cover` of it,
+    with an obstacle of unknown height first cut at the arm's reach (`bounded_height`) and
+    then covered piece by piece, `count` spheres for each piece as tall as the obstacle is
+    wide: one sphere around a 564 mm column (the can of unknown height at Y = 310) meets
+    the upper arm at the shoulder whatever the angles and blocks every unit, a stack of
+    spheres r·√2 across only what the column blocks and a shell of about r·(√2 − 1)."""
+    bounded = bounded_height(obstacle, model)
+    if bounded is obstacle:
+        return sphere_cover(obstacle, count)
+    lo, hi = bounded.bounds()
+    width = float(np.min(hi[:2] - lo[:2]))
+    return sphere_cover(bounded, count * max(1, math.ceil((hi[2] - lo[2]) / width)))
+
+
+def reach_envelope_mm(model: RobotModel) -> float:
+    """No point of the robot model lies farther than this from the origin (the shoulder):
+    the elbow's cap or the fore-tip's, whichever is farther (440 mm by default)."""
+    return max(
+        UPPER_ARM_MM + model.upper_arm_radius_mm,
+        REACH_MM + max(model.forearm_radius_mm, model.gripper_radius_mm),
     )
+
+
+def bounded_height(obstacle: Obstacle, model: RobotModel) -> Obstacle:
+    """An obstacle of unknown height cut at the highest point the arm can reach above it.
+
+    The vision reports an unrecognised object as an upright cylinder of infinite height
+    (§4.7, §5.5; services/vision/templates.py).  Every point of the robot model lies within
+    `reach_envelope_mm` R of the origin, and every point of the obstacle lies at least d
+    (its footprint's nearest distance from the base axis) from that axis, so no point of
+    it above Z = √(R² − d²) can meet the arm: cut there, the obstacle blocks exactly the
+    units it blocked before (the exact and slice methods give the same units), but a model
+    that encloses it (the spheres) no longer grows with a height nobody can reach.  Any
+    other obstacle is returned as it is.
+    """
+    if isinstance(obstacle, Cylinder) and math.isinf(obstacle.height_mm):
+        d_min = max(0.0, math.hypot(*obstacle.centre_mm) - obstacle.diameter_mm / 2.0)
+    elif isinstance(obstacle, Slice) and math.isinf(obstacle.height_mm):
+        d_min = obstacle.d_min_mm
+    else:
+        return obstacle
+    top = math.sqrt(max(reach_envelope_mm(model) ** 2 - d_min**2, 0.0))
+    return dataclasses.replace(obstacle, height_mm=top - BENCH_Z_MM)
 
 
 def slice_model(obstacle: Obstacle) -> Slice:
@@ -236,9 +348,30 @@ def slice_model(obstacle: Obstacle) -> Slice:
     return Slice(t1_lo, t1_hi, d_min, max(d_max, d_min + pad), height, name=obstacle.name)
 
 
+def _angular_gap_deg(edges1: FloatArray, t1_min_deg: float, t1_max_deg: float) -> FloatArray:
+    """For each θ1 unit, how far (degrees, mod 360; <= 0: overlapping) it lies from the
+    base-angle range [t1_min, t1_max]."""
+    lo_e, hi_e = edges1[:-1], edges1[1:]
+    centre, half = (t1_min_deg + t1_max_deg) / 2.0, (t1_max_deg - t1_min_deg) / 2.0
+    mid_e, half_e = (lo_e + hi_e) / 2.0, (hi_e - lo_e) / 2.0
+    return np.asarray(np.abs(np.mod(mid_e - centre + 180.0, 360.0) - 180.0) - half - half_e)
+
+
 def _slices(
     obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
 ) -> BoolArray:
+    """§4.7: one (θ2, θ3) slice reaching forwards, copied over the base angles the obstacle
+    subtends, and one reaching backwards over the base, copied over the opposite angles.
+
+    In the plane of base angle θ1 the arm reaches forwards (towards θ1) or, with the
+    shoulder past 90° or the forearm folded back, backwards (towards θ1 + 180°).  An
+    obstacle in the base-angle range [t1_min, t1_max] can be met forwards only from θ1
+    within asin(r / Dmin) of that range (r: the robot's largest radius; every point of
+    the arm lies within r of its half-plane), and backwards only from the opposite θ1.
+    (Copying both slices to both ranges had blocked backward-reaching units in front of
+    the obstacle and forward-reaching ones behind the base: about twice the units.)
+    With Dmin <= r the base axis is within reach of the obstacle: every θ1, both slices.
+    """
     edges = _unit_edges(grid)
     reach = float(radii_mm(model).max())
     blocked = grid.empty()
@@ -248,28 +381,68 @@ def _slices(
         height = s.top_z_mm - BENCH_Z_MM
         mid = (s.d_min_mm + s.d_max_mm) / 2.0
         size = (s.d_max_mm - s.d_min_mm, 1.0, height)
-        rectangles = [Box((mid, 0.0), size), Box((-mid, 0.0), size)]  # in the plane θ1 = 0
-        plane = np.zeros((1, *grid.shape[1:]), dtype=np.bool_)
-        for rect in rectangles:
-            plane |= _transform(rect, plane_edges, model, np.ones(1, np.bool_), refine_stop_mm)[0]
-        if s.d_min_mm <= reach:
-            t1_units = np.ones(grid.shape[0], dtype=np.bool_)
-        else:
-            grow = math.degrees(math.asin(reach / s.d_min_mm))
-            lo_e, hi_e = edges[0][:-1], edges[0][1:]
-            # angular distance (mod 180°) of each θ1 unit from [t1_min, t1_max]
-            centre, half = (s.t1_min_deg + s.t1_max_deg) / 2.0, (s.t1_max_deg - s.t1_min_deg) / 2.0
-            mid_e, half_e = (lo_e + hi_e) / 2.0, (hi_e - lo_e) / 2.0
-            gap = np.abs(np.mod(mid_e - centre + 90.0, 180.0) - 90.0) - half - half_e
-            t1_units = gap <= grow
-        blocked[t1_units] |= plane[0]
+        for sign, turn in ((1.0, 0.0), (-1.0, 180.0)):  # forwards, backwards over the base
+            rect = Box((sign * mid, 0.0), size)  # in the plane θ1 = 0
+            plane = _transform(rect, plane_edges, model, np.ones(1, np.bool_), refine_stop_mm)[0]
+            if s.d_min_mm <= reach:
+                t1_units = np.ones(grid.shape[0], dtype=np.bool_)
+            else:
+                grow = math.degrees(math.asin(reach / s.d_min_mm))
+                gap = _angular_gap_deg(edges[0], s.t1_min_deg + turn, s.t1_max_deg + turn)
+                t1_units = gap <= grow
+            blocked[t1_units] |= plane[0]
     return blocked
 
 
 def _spheres(
+    obstacles: Sequence[Obstacle],
+    grid: JointGrid,
+    model: RobotModel,
+    refine_stop_mm: float,
+    count: int,
+) -> BoolArray:
+    spheres = [s for o in obstacles for s in sphere_model(o, count, model)]
+    return _exact(spheres, grid, model, refine_stop_mm)
+
+
+_SIX = ndimage.generate_binary_structure(3, 1)
+
+
+def _semi_solid(
     obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
 ) -> BoolArray:
-    return _exact([enclosing_sphere(o) for o in obstacles], grid, model, refine_stop_mm)
+    """§4.8(a) the semi-solid sphere: the one-sphere model expanded two units at a time,
+    its edge found one unit at a time.
+
+    The enclosing sphere is transformed first on units of two grid steps (2×2×2 units;
+    the last one along a joint may be a single unit).  A coarse unit CLEAR makes its
+    units CLEAR (proven); a coarse unit BLOCKED whose six neighbours are all BLOCKED
+    (or beyond a joint limit: the dissertation's "limit% + colis% = 6") is inside, and
+    its units are set BLOCKED untested, like the dissertation's fill-in; the other
+    BLOCKED coarse units are the edge, and only their units are transformed one by one
+    (its ExpandIn).  So every unit the one-sphere model blocks is BLOCKED; a unit the
+    fill-in set BLOCKED inside may be clear of the sphere (a hole in its joint-space shape).
+    """
+    edges = _unit_edges(grid)
+    e1, e2, e3 = (np.unique(np.append(e[::2], e[-1])) for e in edges)
+    coarse_edges = (e1, e2, e3)
+    shape = np.asarray(grid.shape)
+    reach = float(radii_mm(model).max())
+    blocked = grid.empty()
+    for sphere in (s for o in obstacles for s in sphere_model(o, 1, model)):
+        t1_units = _near_plane(
+            coarse_edges[0], np.asarray(sphere.centre_mm[:2]), sphere.radius_mm + reach
+        )
+        coarse, _ = _transform(sphere, coarse_edges, model, t1_units, refine_stop_mm)
+        inside = ndimage.binary_erosion(coarse, _SIX, border_value=1)
+        filled = inside.repeat(2, 0).repeat(2, 1).repeat(2, 2)[: shape[0], : shape[1], : shape[2]]
+        edge = np.argwhere(coarse & ~inside)
+        first = 2 * edge
+        fine, _ = _transform_boxes(
+            sphere, edges, model, first, np.minimum(first + 2, shape), refine_stop_mm
+        )
+        blocked |= filled | fine
+    return blocked
 
 
 def warm_up() -> float:
@@ -309,9 +482,11 @@ def blocked_units(
     if not refine_stop_mm > 0:
         raise ValueError(f"refine_stop_mm must be > 0, got {refine_stop_mm}")
     if method == "exact":
-        return _exact(obstacles, grid, model, refine_stop_mm)
+        return _exact([bounded_height(o, model) for o in obstacles], grid, model, refine_stop_mm)
     if method == "slices":
-        return _slices(obstacles, grid, model, refine_stop_mm)
-    if method == "spheres":
-        return _spheres(obstacles, grid, model, refine_stop_mm)
+        return _slices([bounded_height(o, model) for o in obstacles], grid, model, refine_stop_mm)
+    if method in SPHERE_COUNTS:
+        return _spheres(obstacles, grid, model, refine_stop_mm, SPHERE_COUNTS[method])
+    if method == "semi_solid":
+        return _semi_solid(obstacles, grid, model, refine_stop_mm)
     raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
