@@ -8,9 +8,10 @@ the beer can upright at X = 0, Y = 310 mm, task (30, 5, 100) → (150, 5, 100) �
 re-plan row runs the whole cell (router + four daemons on loopback) on the short
 demonstration, camera frame → new trajectory at the controller.  `--quick` skips that.
 Times are medians over `--repeat` runs; ratio = dissertation ÷ ours (how many times faster),
-or, for the adaption savings, ours ÷ dissertation.  `--json FILE` ("-": stdout) writes every
-row machine-readable: `id`, `dissertation` (the number the ratio uses, null where the
-dissertation has none), `ours` (null: not measured, `how` says why), `unit`, `ratio`, `how`.
+or, for the adaption savings and the BLOCKED counts (fig 4.5, one row pair per model),
+ours ÷ dissertation.  `--json FILE` ("-": stdout) writes every row machine-readable:
+`id`, `dissertation` (the number the ratio uses, null where the dissertation has none),
+`ours` (null: not measured, `how` says why), `unit`, `ratio`, `how`.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ class Row:
         theirs: the dissertation's figure as printed.
         theirs_value: the number the ratio uses (the upper end of a range); None: none given.
         ours: our figure in `unit`, None if it could not be measured.
-        unit: "s", "ms", "%" (savings) or "B" (bytes).
+        unit: "s", "ms", "%" (savings), "B" (bytes) or "units" (BLOCKED units).
         note: how ours was measured, or why it is missing.
     """
 
@@ -74,10 +75,12 @@ class Row:
 
     @property
     def ratio(self) -> float | None:
-        """Dissertation ÷ ours for times; ours ÷ dissertation for savings."""
+        """Dissertation ÷ ours for times; ours ÷ dissertation for savings and unit counts."""
         if self.ours is None or self.ours <= 0 or self.theirs_value is None:
             return None
-        return self.ours / self.theirs_value if self.unit == "%" else self.theirs_value / self.ours
+        if self.unit in ("%", "units"):
+            return self.ours / self.theirs_value
+        return self.theirs_value / self.ours
 
     def as_json(self) -> dict[str, Any]:
         """The row for `--json`."""
@@ -103,6 +106,8 @@ class Row:
             ours = f"{self.ours:.1f} ms"
         elif self.unit == "B":
             ours = f"{self.ours:,.0f} B"
+        elif self.unit == "units":
+            ours = f"{self.ours:,.0f} units"
         else:
             ours = f"{self.ours * 1e3:.2f} ms" if self.ours < 1 else f"{self.ours:.2f} s"
         ratio = (
@@ -191,6 +196,85 @@ def bench_transform(repeat: int) -> list[Row]:
                 took_s,
                 "s",
                 f"5° grid, {int(units.sum())} of {units.size} units BLOCKED",
+            )
+        )
+    return rows
+
+
+FIG45: tuple[tuple[str, str, float | None, float | None], ...] = (
+    ("slices", "2-D slices", 5.9, 2504.0),
+    ("spheres", "one sphere", 9.8, 2455.0),
+    ("two_spheres", "two spheres", 15.6, 2366.0),
+    ("four_spheres", "four spheres", None, None),
+    ("semi_solid", "semi-solid sphere", None, None),
+    ("hollow", "hollow sphere", 25.8, 2476.0),
+    ("exact", "simple polyhedron (ours: exact)", 29.2, 1995.0),
+)
+"""Fig 4.5 row by row: our method, the dissertation's model, its time (s) and BLOCKED
+nodes (None: §4.8/§4.9 describe the model, the table gives no figure)."""
+
+
+def bench_fig45(repeat: int) -> list[Row]:
+    """Fig 4.5: the upright can into BLOCKED units at 5°, one row pair per model."""
+    from cell.cspace import METHODS, blocked_units
+
+    grid = JointGrid(5.0)
+    rows = []
+    for method, model, their_s, their_units in FIG45:
+        where = "§4.9 fig 4.5" if their_s is not None else "§4.8, §4.9"
+        if method not in METHODS:
+            why = "not built (a hollow model is not conservative; cell/README.md)"
+            rows.append(
+                Row(
+                    f"fig45_{method}_units",
+                    f"fig 4.5 {model}: BLOCKED",
+                    where,
+                    f"{their_units:.0f} nodes" if their_units else "—",
+                    their_units,
+                    None,
+                    "units",
+                    why,
+                )
+            )
+            rows.append(
+                Row(
+                    f"fig45_{method}_s",
+                    f"fig 4.5 {model}: time",
+                    where,
+                    f"{their_s} s" if their_s else "—",
+                    their_s,
+                    None,
+                    "s",
+                    why,
+                )
+            )
+            continue
+        took_s, units = median_s(
+            functools.partial(blocked_units, [CAN], grid, method=method), repeat
+        )
+        how = f"blocked_units(method={method!r}), 5° grid, of {units.size} units"
+        rows.append(
+            Row(
+                f"fig45_{method}_units",
+                f"fig 4.5 {model}: BLOCKED",
+                where,
+                f"{their_units:.0f} nodes" if their_units else "—",
+                their_units,
+                float(units.sum()),
+                "units",
+                how,
+            )
+        )
+        rows.append(
+            Row(
+                f"fig45_{method}_s",
+                f"fig 4.5 {model}: time",
+                where,
+                f"{their_s} s" if their_s else "—",
+                their_s,
+                took_s,
+                "s",
+                how,
             )
         )
     return rows
@@ -471,6 +555,7 @@ def main(argv: list[str]) -> int:
     sections: list[tuple[str, Callable[[], list[Row]]]] = [
         ("vision", lambda: bench_vision(args.repeat)),
         ("transform", lambda: bench_transform(args.repeat)),
+        ("fig 4.5 models", lambda: bench_fig45(args.repeat)),
         ("planners", lambda: bench_planners(args.repeat)),
         ("rules", bench_rules),
         ("LUT adaption", bench_lut_adaption),

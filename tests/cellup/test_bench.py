@@ -57,3 +57,15 @@ def test_bench_json_has_every_row_machine_readable(capsys: pytest.CaptureFixture
     assert by_id["replan_1deg_p50_ms"]["ours"] is None  # not built: said, not faked
     plan = by_id["global_plan_5deg_s"]
     assert plan["ratio"] == pytest.approx(plan["dissertation"] / plan["ours"])
+
+
+def test_fig45_has_a_row_pair_per_model_with_the_dissertation_s_figures() -> None:
+    rows = {r.id: r for r in bench.bench_fig45(1)}
+    for method, _, their_s, their_units in bench.FIG45:
+        units, took = rows[f"fig45_{method}_units"], rows[f"fig45_{method}_s"]
+        assert (units.theirs_value, took.theirs_value) == (their_units, their_s)
+    assert rows["fig45_slices_units"].ours == 2002  # forwards and backwards, not both twice
+    assert rows["fig45_exact_units"].ours < rows["fig45_four_spheres_units"].ours  # type: ignore[operator]
+    spheres = rows["fig45_spheres_units"]
+    assert spheres.ratio == pytest.approx(spheres.ours / 2455)  # type: ignore[operator]
+    assert rows["fig45_hollow_units"].ours is None and "not built" in rows["fig45_hollow_s"].note
