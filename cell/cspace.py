@@ -68,7 +68,9 @@ BoolArray = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-Method = Literal["exact", "slices", "spheres", "two_spheres", "four_spheres", "semi_solid"]
+Method = Literal[
+    "exact", "slices", "spheres", "two_spheres", "four_spheres", "semi_solid", "hollow"
+]
 METHODS: tuple[str, ...] = (
     "exact",
     "slices",
@@ -76,6 +78,7 @@ METHODS: tuple[str, ...] = (
     "two_spheres",
     "four_spheres",
     "semi_solid",
+    "hollow",
 )
 SPHERE_COUNTS: dict[str, int] = {"spheres": 1, "two_spheres": 2, "four_spheres": 4}
 """The sphere models (§4.6, §4.9): how many spheres each obstacle becomes."""
@@ -408,40 +411,88 @@ def _spheres(
 _SIX = ndimage.generate_binary_structure(3, 1)
 
 
+def _coarse_pass(
+    sphere: Sphere,
+    edges: tuple[FloatArray, FloatArray, FloatArray],
+    model: RobotModel,
+    refine_stop_mm: float,
+) -> BoolArray:
+    """The sphere transformed exactly on units of two grid steps (2×2×2 units; the last
+    one along a joint may be a single unit), returned on the grid's own units: True for
+    every unit of a BLOCKED coarse unit.  A unit left False is proven CLEAR."""
+    e1, e2, e3 = (np.unique(np.append(e[::2], e[-1])) for e in edges)
+    reach = float(radii_mm(model).max())
+    t1_units = _near_plane(e1, np.asarray(sphere.centre_mm[:2]), sphere.radius_mm + reach)
+    coarse, _ = _transform(sphere, (e1, e2, e3), model, t1_units, refine_stop_mm)
+    n1, n2, n3 = (e.size - 1 for e in edges)
+    return np.asarray(coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2)[:n1, :n2, :n3])
+
+
 def _semi_solid(
     obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
 ) -> BoolArray:
     """§4.8(a) the semi-solid sphere: the one-sphere model expanded two units at a time,
     its edge found one unit at a time.
 
-    The enclosing sphere is transformed first on units of two grid steps (2×2×2 units;
-    the last one along a joint may be a single unit).  A coarse unit CLEAR makes its
-    units CLEAR (proven); a coarse unit BLOCKED whose six neighbours are all BLOCKED
-    (or beyond a joint limit: the dissertation's "limit% + colis% = 6") is inside, and
-    its units are set BLOCKED untested, like the dissertation's fill-in; the other
-    BLOCKED coarse units are the edge, and only their units are transformed one by one
-    (its ExpandIn).  So every unit the one-sphere model blocks is BLOCKED; a unit the
-    fill-in set BLOCKED inside may be clear of the sphere (a hole in its joint-space shape).
+    The enclosing sphere is transformed first on units of two grid steps (`_coarse_pass`).
+    A coarse unit CLEAR makes its units CLEAR (proven); a coarse unit BLOCKED whose six
+    neighbours are all BLOCKED (or beyond a joint limit: the dissertation's
+    "limit% + colis% = 6") is inside, and its units are set BLOCKED untested, like the
+    dissertation's fill-in; the other BLOCKED coarse units are the edge, and only their
+    units are transformed one by one (its ExpandIn).  So every unit the one-sphere model
+    blocks is BLOCKED; a unit the fill-in set BLOCKED inside may be clear of the sphere
+    (a hole in its joint-space shape).
     """
     edges = _unit_edges(grid)
-    e1, e2, e3 = (np.unique(np.append(e[::2], e[-1])) for e in edges)
-    coarse_edges = (e1, e2, e3)
     shape = np.asarray(grid.shape)
-    reach = float(radii_mm(model).max())
     blocked = grid.empty()
     for sphere in (s for o in obstacles for s in sphere_model(o, 1, model)):
-        t1_units = _near_plane(
-            coarse_edges[0], np.asarray(sphere.centre_mm[:2]), sphere.radius_mm + reach
-        )
-        coarse, _ = _transform(sphere, coarse_edges, model, t1_units, refine_stop_mm)
+        coarse = _coarse_pass(sphere, edges, model, refine_stop_mm)[::2, ::2, ::2]
         inside = ndimage.binary_erosion(coarse, _SIX, border_value=1)
         filled = inside.repeat(2, 0).repeat(2, 1).repeat(2, 2)[: shape[0], : shape[1], : shape[2]]
-        edge = np.argwhere(coarse & ~inside)
-        first = 2 * edge
+        first = 2 * np.argwhere(coarse & ~inside)
         fine, _ = _transform_boxes(
             sphere, edges, model, first, np.minimum(first + 2, shape), refine_stop_mm
         )
         blocked |= filled | fine
+    return blocked
+
+
+def _hollow(
+    obstacles: Sequence[Obstacle], grid: JointGrid, model: RobotModel, refine_stop_mm: float
+) -> BoolArray:
+    """§4.8(b) the hollow sphere: only the surface of the one sphere's shape in joint space
+    is tested; the inside is never tested, and is set BLOCKED so the model stays
+    conservative.
+
+    The dissertation's program followed that surface from one node at the top of the
+    sphere and handed over the surface alone ("so that the path planning program would
+    be unable to enter the sphere"); one seed can miss a second shape in joint space,
+    and an inside left CLEAR tells a configuration check that an arm in the obstacle is
+    clear.  Here the surface is followed from outside: `_coarse_pass` proves most of the
+    grid CLEAR; then, wave by wave, the untested units next to a CLEAR one are tested
+    (the kernel on each single unit) — CLEAR ones join the outside, BLOCKED ones are the
+    surface and stop the wave.  What no wave reached is enclosed by the surface (or by
+    the joint limits) and is BLOCKED untested.  A unit is CLEAR only if proven so.
+    """
+    edges = _unit_edges(grid)
+    blocked = grid.empty()
+    for sphere in (s for o in obstacles for s in sphere_model(o, 1, model)):
+        unknown = _coarse_pass(sphere, edges, model, refine_stop_mm)
+        clear = ~unknown
+        tested = 0
+        while True:
+            front = unknown & ndimage.binary_dilation(clear, _SIX)
+            if not front.any():
+                break
+            first = np.argwhere(front)
+            hit, _ = _transform_boxes(sphere, edges, model, first, first + 1, refine_stop_mm)
+            tested += len(first)
+            blocked |= hit & front
+            clear |= front & ~hit
+            unknown &= ~front
+        log.debug("hollow %s: %d units tested, %d inside untested", sphere, tested, unknown.sum())
+        blocked |= unknown
     return blocked
 
 
@@ -489,4 +540,6 @@ def blocked_units(
         return _spheres(obstacles, grid, model, refine_stop_mm, SPHERE_COUNTS[method])
     if method == "semi_solid":
         return _semi_solid(obstacles, grid, model, refine_stop_mm)
+    if method == "hollow":
+        return _hollow(obstacles, grid, model, refine_stop_mm)
     raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")

@@ -216,39 +216,12 @@ nodes (None: §4.8/§4.9 describe the model, the table gives no figure)."""
 
 def bench_fig45(repeat: int) -> list[Row]:
     """Fig 4.5: the upright can into BLOCKED units at 5°, one row pair per model."""
-    from cell.cspace import METHODS, blocked_units
+    from cell.cspace import blocked_units
 
     grid = JointGrid(5.0)
     rows = []
     for method, model, their_s, their_units in FIG45:
         where = "§4.9 fig 4.5" if their_s is not None else "§4.8, §4.9"
-        if method not in METHODS:
-            why = "not built (a hollow model is not conservative; cell/README.md)"
-            rows.append(
-                Row(
-                    f"fig45_{method}_units",
-                    f"fig 4.5 {model}: BLOCKED",
-                    where,
-                    f"{their_units:.0f} nodes" if their_units else "—",
-                    their_units,
-                    None,
-                    "units",
-                    why,
-                )
-            )
-            rows.append(
-                Row(
-                    f"fig45_{method}_s",
-                    f"fig 4.5 {model}: time",
-                    where,
-                    f"{their_s} s" if their_s else "—",
-                    their_s,
-                    None,
-                    "s",
-                    why,
-                )
-            )
-            continue
         took_s, units = median_s(
             functools.partial(blocked_units, [CAN], grid, method=method), repeat
         )

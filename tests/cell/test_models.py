@@ -1,5 +1,5 @@
-"""The §4.8 models (two and four spheres, the semi-solid sphere), the θ1-range slices and
-the bounded unknown height, each against the exact method: never CLEAR where the exact
+"""The §4.8 models (two and four spheres, the semi-solid and hollow spheres), the θ1-range
+slices and the bounded unknown height, each against the exact method: never CLEAR where the exact
 method blocks, and over-blocking no more than measured (README, fig 4.5 table)."""
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ MAX_OVER = {
     "two_spheres": 0.4,
     "four_spheres": 0.3,
     "semi_solid": 0.7,
+    "hollow": 0.7,
 }
 
 
@@ -122,3 +123,27 @@ def test_unknown_height_in_the_sphere_models_blocks_what_it_must_and_no_more() -
     assert not (exact & ~spheres).any()
     assert spheres.sum() < 1.35 * exact.sum() < GRID.size
     assert exact.sum() > blocked_units([CAN], GRID).sum()  # taller than the can: more
+
+
+@pytest.mark.parametrize("obstacle", [CAN, BOX, UNKNOWN], ids=["can", "box", "unknown"])
+def test_the_hollow_and_semi_solid_spheres_block_what_the_one_sphere_blocks(
+    obstacle: Obstacle,
+) -> None:
+    """Their inside is filled, not left CLEAR: both contain the one-sphere model, and differ
+    from it only by holes filled (none for these)."""
+    one = blocked_units([obstacle], GRID, method="spheres")
+    for method in ("semi_solid", "hollow"):
+        ours = blocked_units([obstacle], GRID, method=method)
+        assert not (one & ~ours).any()
+        assert (ours & ~one).sum() <= 5
+
+
+def test_the_hollow_sphere_finds_both_shapes_of_two_spheres() -> None:
+    """Two far-apart obstacles, each its own shape in joint space: both found."""
+    left, right = Cylinder((-200.0, 250.0), 60.0, 140.0), Cylinder((200.0, 250.0), 60.0, 140.0)
+    both = blocked_units([left, right], GRID, method="hollow")
+    np.testing.assert_array_equal(
+        both,
+        blocked_units([left], GRID, method="spheres")
+        | blocked_units([right], GRID, method="spheres"),
+    )

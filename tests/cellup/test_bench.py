@@ -68,4 +68,4 @@ def test_fig45_has_a_row_pair_per_model_with_the_dissertation_s_figures() -> Non
     assert rows["fig45_exact_units"].ours < rows["fig45_four_spheres_units"].ours  # type: ignore[operator]
     spheres = rows["fig45_spheres_units"]
     assert spheres.ratio == pytest.approx(spheres.ours / 2455)  # type: ignore[operator]
-    assert rows["fig45_hollow_units"].ours is None and "not built" in rows["fig45_hollow_s"].note
+    assert rows["fig45_hollow_units"].ours == rows["fig45_spheres_units"].ours  # filled inside
