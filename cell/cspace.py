@@ -1,7 +1,8 @@
 """The transform of obstacles into BLOCKED units of joint space (§4.5–4.8).
 
 A unit (node ± step/2, clipped to the limits; cell/grid.py) is BLOCKED if the robot
-model meets an obstacle at *any* configuration inside it (§4.5).  Three methods:
+model meets an obstacle at *any* configuration inside it (§4.5).  Every method is
+conservative: no unit is CLEAR in which the robot model touches the obstacle.  Methods:
 
 ``exact`` (default) — conservative and gap-free.  Joint space is cut into boxes of
 units, coarse first (`ROOT_DEG`), and each is searched depth first by the compiled
@@ -33,13 +34,20 @@ is transformed as the union of its convex pieces.
 
 ``slices`` — the dissertation's similar 2-D slices (§4.4, §4.7): the obstacle is
 replaced by the rectangle [Dmin, Dmax] × [bench, top] of its footprint's bounding
-box in the arm's plane (and its mirror image behind the base axis, for the arm
-reaching backwards); one (θ2, θ3) slice is computed (with the exact method) and
+box in the arm's plane; the (θ2, θ3) slice of the arm reaching forwards to it is
 copied to every θ1 unit whose plane comes within the robot's radius of the
-footprint's angular range.  Conservative, much coarser.
+footprint's angular range, the slice of the arm reaching backwards over the base to
+its mirror image to the opposite θ1 units.  Much coarser than exact.
 
-``spheres`` — the §4.6 model: each obstacle is replaced by its enclosing sphere,
-transformed with the exact method.  Conservative, coarser still for long objects.
+``spheres``, ``two_spheres``, ``four_spheres`` — the §4.6 / §4.9 models: each
+obstacle is replaced by 1, 2 or 4 spheres enclosing equal slabs of it
+(`sphere_cover`), transformed with the exact method.
+
+``semi_solid``, ``hollow`` — §4.8(a), (b): the one-sphere model found by other
+searches (expanded two units at a time and its edge refined; its surface followed,
+the inside filled untested).  They block what ``spheres`` blocks.
+
+An obstacle of unknown height is first cut at the arm's reach (`bounded_height`).
 """
 
 from __future__ import annotations
@@ -519,7 +527,9 @@ def blocked_units(
         obstacles: obstacle models (empty: nothing blocked).
         grid: the joint grid.
         model: the robot's radii (margin included).
-        method: "exact" (conservative, gap-free, default), "slices" (§4.7) or "spheres" (§4.6).
+        method: one of `METHODS`: "exact" (conservative, gap-free, default), "slices"
+            (§4.7), "spheres", "two_spheres", "four_spheres" (§4.6, §4.9), "semi_solid",
+            "hollow" (§4.8).
         refine_stop_mm: stop splitting a unit when a configuration in a sub-box comes
             within this of the obstacle, or no point can move more than this in it
             (larger: a thicker shell of over-blocked units, a little faster; > 0).
