@@ -244,15 +244,13 @@ def sphere_cover(obstacle: Obstacle, count: int) -> tuple[Sphere, ...]:
         raise ValueError("the sphere model needs a bounded obstacle, not the bench half-space")
     if isinstance(obstacle, Cylinder):
         centre, k, r, half = obstacle._frame
-        axis = np.eye(3)[k]
-        half3 = np.full(3, r)
-        half3[k] = half
-        return _slab_spheres(centre, axis, half3, k, count, math.hypot(r, half / count), obstacle)
+        radius = math.hypot(r, half / count)
+        return _slab_spheres(centre, np.eye(3)[k], half, count, radius, obstacle.name)
     if isinstance(obstacle, Box):
         centre, rot, half3 = obstacle._frame
         k = int(np.argmax(half3))
-        radius = float(np.linalg.norm(np.where(np.arange(3) == k, half3 / count, half3)))
-        return _slab_spheres(centre, rot[:, k], half3, k, count, radius, obstacle)
+        radius = _slab_radius(half3, k, count)
+        return _slab_spheres(centre, rot[:, k], half3[k], count, radius, obstacle.name)
     if count == 1:
         verts = (
             np.asarray(obstacle.vertices_mm)
@@ -267,24 +265,23 @@ def sphere_cover(obstacle: Obstacle, count: int) -> tuple[Sphere, ...]:
     lo, hi = obstacle.bounds()
     half3 = (hi - lo) / 2.0
     k = int(np.argmax(half3))
-    radius = float(np.linalg.norm(np.where(np.arange(3) == k, half3 / count, half3)))
-    return _slab_spheres((lo + hi) / 2.0, np.eye(3)[k], half3, k, count, radius, obstacle)
+    radius = _slab_radius(half3, k, count)
+    return _slab_spheres((lo + hi) / 2.0, np.eye(3)[k], half3[k], count, radius, obstacle.name)
+
+
+def _slab_radius(half3: FloatArray, k: int, count: int) -> float:
+    """Half the diagonal of one of `count` equal slabs across axis k of a box (half-sizes)."""
+    return float(np.linalg.norm(np.where(np.arange(3) == k, half3 / count, half3)))
 
 
 def _slab_spheres(
-    centre: FloatArray,
-    axis: FloatArray,
-    half3: FloatArray,
-    k: int,
-    count: int,
-    radius: float,
-    obstacle: Obstacle,
+    centre: FloatArray, axis: FloatArray, half_length: float, count: int, radius: float, name: str
 ) -> tuple[Sphere, ...]:
-    """Spheres of `radius` at the middles of `count` equal slabs along `axis` (half-length
-    half3[k]) of a solid centred on `centre`."""
-    offsets = (2.0 * np.arange(count) + 1.0 - count) * half3[k] / count
+    """Spheres of `radius` at the middles of `count` equal slabs along `axis` (a unit
+    vector) of a solid centred on `centre`, `2·half_length` long along it."""
+    offsets = (2.0 * np.arange(count) + 1.0 - count) * half_length / count
     return tuple(
-        Sphere((float(c[0]), float(c[1]), float(c[2])), radius, name=obstacle.name)
+        Sphere((float(c[0]), float(c[1]), float(c[2])), radius, name=name)
         for c in (centre + t * axis for t in offsets)
     )
 

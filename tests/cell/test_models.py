@@ -18,7 +18,7 @@ from cell.cspace import (
     sphere_model,
 )
 from cell.grid import JointGrid
-from cell.obstacles import Box, Cylinder, Obstacle
+from cell.obstacles import Box, Cylinder, Obstacle, Slice
 from cell.robot import BENCH_Z_MM, DEFAULT_MODEL
 
 GRID = JointGrid(5.0)
@@ -61,7 +61,16 @@ def test_more_spheres_block_fewer_units() -> None:
     assert counts[0] > counts[1] > counts[2] > exact
 
 
-@pytest.mark.parametrize("obstacle", [CAN, BOX, Cylinder((100.0, 250.0), 40.0, 160.0, axis="x")])
+@pytest.mark.parametrize(
+    "obstacle",
+    [
+        CAN,
+        BOX,
+        Box((50.0, 300.0), (120.0, 40.0, 60.0), yaw_deg=30.0),
+        Cylinder((100.0, 250.0), 40.0, 160.0, axis="x"),
+        Slice(60.0, 80.0, 250.0, 330.0, 100.0),
+    ],
+)
 @pytest.mark.parametrize("count", [1, 2, 4])
 def test_sphere_cover_contains_the_obstacle(obstacle: Obstacle, count: int) -> None:
     """Dense points of the solid (bounding box samples with sd <= 0) lie in some sphere."""
