@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.collision import clearance_mm
-from cell.cspace import enclosing_sphere
+from cell.cspace import sphere_model
 from cell.obstacles import HalfSpace, Obstacle, Sphere
 from cell.robot import LOWER_DEG, UPPER_DEG, RobotModel, in_limits
 from services.planner.plan import PlanResult
@@ -37,11 +37,17 @@ CHECK_STEP_DEG = 0.25
 MAX_DEPTH = 6
 
 
-def as_spheres(obstacles: Sequence[Obstacle]) -> tuple[Obstacle, ...]:
-    """Spheres and the bench stay; anything else becomes its enclosing sphere (§4.6)."""
-    return tuple(
-        o if isinstance(o, (Sphere, HalfSpace)) else enclosing_sphere(o) for o in obstacles
-    )
+def as_spheres(
+    obstacles: Sequence[Obstacle], model: RobotModel | None = None
+) -> tuple[Obstacle, ...]:
+    """Spheres and the bench stay; anything else becomes its sphere model (§4.6): one
+    enclosing sphere, or for an obstacle of unknown height a stack of them up to the arm's
+    reach (`cell.cspace.sphere_model`: one sphere round the whole column would block all)."""
+    robot = model or RobotModel()
+    out: list[Obstacle] = []
+    for o in obstacles:
+        out += [o] if isinstance(o, (Sphere, HalfSpace)) else list(sphere_model(o, 1, robot))
+    return tuple(out)
 
 
 class LocalPlanner:
@@ -59,8 +65,8 @@ class LocalPlanner:
         model: RobotModel | None = None,
         static: Sequence[Obstacle] = (HalfSpace(),),
     ) -> None:
-        self.obstacles = as_spheres(obstacles) + tuple(static)
         self.model = model or RobotModel()
+        self.obstacles = as_spheres(obstacles, self.model) + tuple(static)
         self.checks = 0
 
     def _samples(self, a: FloatArray, b: FloatArray) -> FloatArray:

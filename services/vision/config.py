@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cell.cspace import METHODS
 from protocol.runtime import BusConfig
 from protocol.tomlconfig import as_table, dump_toml, override, print_config_header
 
@@ -176,7 +177,8 @@ class DataConfig:
 
     Args:
         step_deg: the grid step (§6.4: 5°).
-        method: cell.cspace.blocked_units method: "exact", "slices" or "spheres".
+        method: cell.cspace.blocked_units method, one of `cell.cspace.METHODS` ("exact",
+            "slices", the §4.6–4.8 sphere models).
     """
 
     step_deg: float = 5.0
@@ -185,8 +187,8 @@ class DataConfig:
     def __post_init__(self) -> None:
         if not self.step_deg > 0:
             raise ValueError(f"step_deg must be > 0, got {self.step_deg}")
-        if self.method not in ("exact", "slices", "spheres"):
-            raise ValueError(f"method must be exact, slices or spheres, got {self.method!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
 
 
 @dataclass(frozen=True, slots=True)

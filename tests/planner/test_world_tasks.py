@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cell.collision import clearance_mm, in_collision
-from cell.cspace import blocked_units
+from cell.cspace import blocked_units, bounded_height
 from cell.grid import JointGrid, segments_clear
-from cell.obstacles import HalfSpace, Obstacle
-from cell.robot import elbow_and_foretip
+from cell.obstacles import Cylinder, HalfSpace, Obstacle
+from cell.robot import RobotModel, elbow_and_foretip
 from cell.scene import load_scene
 from protocol.messages import MoveFlags, Task
 from services.planner.config import PlannerConfig
@@ -162,6 +163,15 @@ def test_local_planner_goes_around_the_sphere() -> None:
     result = LocalPlanner(scene.obstacles).plan([(30, 5, 100), (140, 5, 105)])
     assert len(result.path_deg) > 2
     assert not in_collision(dense(result.path_deg), (*scene.obstacles, HalfSpace())).any()
+
+
+def test_local_planner_plans_round_an_obstacle_of_unknown_height() -> None:
+    """Vision's unknown object is an upright cylinder of infinite height: one sphere round it
+    would block the shoulder in every configuration; the stack up to the arm's reach does not."""
+    column = Cylinder((0.0, 310.0), 60.0, math.inf)
+    result = LocalPlanner([column]).plan([(30, 40, 140), (150, 40, 140)])  # the arm folded
+    bounded = bounded_height(column, RobotModel())
+    assert not in_collision(dense(result.path_deg), (bounded, HalfSpace())).any()
 
 
 def test_inverse_kinematics_round_trip() -> None:
