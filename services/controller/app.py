@@ -49,7 +49,14 @@ from cell.camera import CameraCalibration
 from protocol.bus import Bus
 from protocol.codes import Code
 from protocol.errors import DecodeError, RegisterError, TransportError
-from protocol.g64 import ArmReading, EncoderUnwrapper, G64Arm, RegisterMap, open_register_map
+from protocol.g64 import (
+    ArmReading,
+    EncoderUnwrapper,
+    G64Arm,
+    RegisterMap,
+    RemoteRegisterMap,
+    open_register_map,
+)
 from protocol.messages import (
     CONTENT_BLOCKED,
     CONTENT_TRAJECTORY,
@@ -196,6 +203,7 @@ class ControllerApp:
                     tg.create_task(self._inbox_loop(inbox), name="controller.inbox")
                     tg.create_task(self._world_loop(world), name="controller.world")
                     tg.create_task(self._watchdog(), name="controller.watchdog")
+                    tg.create_task(self._board_watch(), name="controller.board")
                     tg.create_task(self._servo_loop(), name="controller.servo")
                     if signals:
                         tg.create_task(self._signals(), name="controller.signals")
@@ -447,6 +455,25 @@ class ControllerApp:
             async for alive in changes:
                 log.info("planner %s", "alive" if alive else "gone")
                 self.supervisor.planner_alive(alive)
+
+    async def _board_watch(self) -> None:
+        """The G64 board's party on the network (the sim, or a bridge to hardware): when its
+        token goes after it was there (killed, its link lost), no cycle will be answered —
+        stop at once, not after `LINK_OUTAGE_TO_STOP_S` of failed cycles; its return and
+        `RESUME_S` of healthy cycles let the arm hold again.  A register map on a serial
+        line has no token: the board's own drive watchdog covers it."""
+        regmap = self.arm.regmap
+        if not isinstance(regmap, RemoteRegisterMap):
+            return
+        party = regmap.server_party
+        seen = False
+        async with regmap.bus.watch_alive(party) as changes:
+            async for alive in changes:
+                if alive:
+                    seen = True
+                elif seen and self.supervisor.mode not in (ArmMode.STOPPED, ArmMode.FAULT):
+                    self._link_trouble_s = self.clock.now()
+                    self.supervisor.stop(f"the G64 board's {party} is gone", resumable=True)
 
 
 def _is_shutdown(err: BaseException) -> bool:

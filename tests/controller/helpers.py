@@ -25,7 +25,7 @@ from cell.camera import CameraCalibration
 from cell.robot import COUNTS_PER_DEG
 from protocol.bus import Bus, Envelope
 from protocol.codes import Code
-from protocol.g64 import EncoderUnwrapper
+from protocol.g64 import EncoderUnwrapper, RegisterMap, RemoteRegisterMap, serve_register_map
 from protocol.messages import CONTENT_TRAJECTORY, Message, Q
 from protocol.transfer import Locus, LocusMove, encode_locus
 from protocol.transport.memory import MemoryTransport
@@ -133,6 +133,9 @@ class Rig:
     planner: Bus
     vision: Bus
     inbox: list[Envelope]
+    board_token: AsyncExitStack | None = None
+    """With `open_rig(remote_board=True)`: the sim's liveliness token (close it: the board's
+    party is gone from the network while its register map still answers)."""
     q_trace: list[Q] = field(default_factory=list)
     modes: list[str] = field(default_factory=list)
     _waiters: list[tuple[Callable[[], bool], asyncio.Event]] = field(default_factory=list)
@@ -179,24 +182,39 @@ async def open_rig(
     random_zero: bool = False,
     setup: Callable[[Plant], None] | None = None,
     wait_ready: bool = True,
+    remote_board: bool = False,
 ) -> AsyncIterator[Rig]:
     """Run ControllerApp as task "test.controller"; on exit cancel it (the app zeroes the DACs).
 
     Args:
         setup: called with the plant before the controller starts (e.g. to jam a joint).
         wait_ready: wait until the controller has calibrated (if asked) and started.
+        remote_board: the plant's register map served by party "sim" on the bus (with its
+            liveliness token, `Rig.board_token`), the controller reaching it through a
+            `RemoteRegisterMap`, as against the sim daemon.
     """
     cfg = cfg or make_config()
     hub = f"controller-test-{next(_hubs)}"
     plant = Plant(plant_params(start_deg, random_zero), seed=3)
     if setup is not None:
         setup(plant)
-    regmap = PlantRegisterMap(plant, lockstep_dt_s=cfg.servo.period_s)
+    plant_map = PlantRegisterMap(plant, lockstep_dt_s=cfg.servo.period_s)
+    regmap: RegisterMap = plant_map
     async with AsyncExitStack() as stack:
-        transports = [await stack.enter_async_context(MemoryTransport(hub)) for _ in range(3)]
+        transports = [await stack.enter_async_context(MemoryTransport(hub)) for _ in range(4)]
         bus = Bus(transports[0], party="controller")
         planner = Bus(transports[1], party="planner")
         vision = Bus(transports[2], party="vision")
+        board_token = None
+        if remote_board:
+            board = Bus(transports[3], party="sim")
+            server = asyncio.create_task(serve_register_map(board, plant_map), name="test.board")
+            stack.callback(server.cancel)
+            board_token = AsyncExitStack()
+            await board_token.enter_async_context(board.announce())
+            stack.push_async_callback(board_token.aclose)
+            await bus.wait_matched("sim", Code.G64_REQUEST, 10.0)
+            regmap = await stack.enter_async_context(RemoteRegisterMap(bus, server_party="sim"))
         inbox: list[Envelope] = []
 
         async def collect(party_bus: Bus) -> None:
@@ -214,7 +232,7 @@ async def open_rig(
         app = ControllerApp(
             cfg, bus, regmap, throttled=False, on_cycle=lambda s: rig_box[0].record(s)
         )
-        rig = Rig(plant, app, planner, vision, inbox)
+        rig = Rig(plant, app, planner, vision, inbox, board_token)
         rig_box.append(rig)
         task = asyncio.create_task(app.run(), name="test.controller")
         try:

@@ -430,3 +430,20 @@ async def test_telemetry_rate_and_a_full_outbox_drops_telemetry_first() -> None:
     assert app.stats.outbox_dropped == dropped + 2
     items = [app.outbox.get_nowait() for _ in range(app.outbox.qsize())]
     assert len(items) == cfg.telemetry.outbox_size and items[-1] is via
+
+
+async def test_the_boards_party_gone_stops_the_arm_at_once_and_its_return_holds_it() -> None:
+    """The G64 board served over the network (the sim daemon): its liveliness token goes (the
+    sim killed, its link lost) — the arm stops then, not after LINK_OUTAGE_TO_STOP_S of
+    failed cycles.  Here the map still answers (only the token went), so the link is healthy
+    and after RESUME_S the arm holds again, for the planner to re-plan from."""
+    async with open_rig(remote_board=True) as rig:
+        await rig.send_locus(locus(1, ((120.0, 0.0, 180.0),)))
+        await rig.until(lambda: rig.plant.q_deg[0] > 10.0)
+        assert rig.board_token is not None
+        cycles = rig.app.stats.cycles
+        await rig.board_token.aclose()
+        await rig.until(lambda: rig.app.supervisor.mode.value == "stopped")
+        assert rig.app.stats.link_failures == 0  # stopped on the token, not on failed cycles
+        assert rig.app.stats.cycles - cycles < LINK_OUTAGE_TO_STOP_S * rig.app.cfg.servo.rate_hz
+        await rig.until(lambda: rig.app.supervisor.mode.value == "holding", wall_s=20)
