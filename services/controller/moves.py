@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import KW_ONLY, dataclass
 from enum import StrEnum
 
 import numpy as np
@@ -30,25 +30,26 @@ class Purpose(StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class Move:
-    """One destination for the three joints.
+    """One destination for the three joints (everything but the target by keyword).
 
     Args:
         target_counts: calibrated counts. Shape (3,).
-        flags: the §7.3 flag byte.
-        speed: cap on the drive (fraction of full).
+        purpose: why.
         number: move number within its locus (or a running count for the idle task).
+        flags: the §7.3 flag byte (the controller's own moves: vital).
+        speed: cap on the drive (fraction of full).
         path_id: the locus (0 for park, retrace and idle moves).
         final: the goal: reached within the goal tolerance, settled.
-        purpose: why.
     """
 
     target_counts: IntArray
-    flags: MoveFlags
-    speed: float
-    number: int
-    path_id: int
-    final: bool
+    _: KW_ONLY
     purpose: Purpose
+    number: int = 0
+    flags: MoveFlags = MoveFlags.VITAL
+    speed: float = 1.0
+    path_id: int = 0
+    final: bool = False
 
     @property
     def target_deg(self) -> Q:
@@ -58,7 +59,7 @@ class Move:
 
 def hold_at(counts: IntArray, path_id: int = 0) -> Move:
     """The move that holds the arm at `counts` (the optimum tables, full drive available)."""
-    return Move(counts.copy(), MoveFlags.VITAL, 1.0, 0, path_id, True, Purpose.HOLD)
+    return Move(counts.copy(), purpose=Purpose.HOLD, path_id=path_id, final=True)
 
 
 def to_q(values: FloatArray) -> Q:

@@ -285,7 +285,7 @@ class Supervisor:
         """Calibration done (or skipped): park (if configured), then the idle task."""
         self.area.reset(self.counts)
         if self._cfg.calibration.park:
-            park = Move(deg_to_counts(PARK_DEG), MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
+            park = Move(deg_to_counts(PARK_DEG), purpose=Purpose.PARK, speed=0.5, final=True)
             self._plan.append(park)
         self._begin_next(self.counts, "calibrated")
 
@@ -330,12 +330,12 @@ class Supervisor:
         self._plan = deque(
             Move(
                 deg_to_counts(m.q_deg),
-                MoveFlags(m.flags),
-                m.speed,
-                i,
-                locus.path_id,
-                i == n - 1,
-                Purpose.PATH,
+                purpose=Purpose.PATH,
+                number=i,
+                flags=MoveFlags(m.flags),
+                speed=m.speed,
+                path_id=locus.path_id,
+                final=i == n - 1,
             )
             for i, m in enumerate(locus.moves)
         )
@@ -448,7 +448,7 @@ class Supervisor:
             self._hold(self.counts, M.HOLDING, "shutdown: the way to park crosses the camera area")
             return False
         self._plan.clear()
-        move = Move(park, MoveFlags.VITAL, 0.5, 0, 0, True, Purpose.PARK)
+        move = Move(park, purpose=Purpose.PARK, speed=0.5, final=True)
         self._start_move(move, self.counts, M.SHUTTING_DOWN)
         return True
 

@@ -18,7 +18,6 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.robot import PARK_DEG, counts_to_deg, deg_to_counts
-from protocol.messages import MoveFlags
 from services.controller.config import IdleConfig
 from services.controller.moves import IntArray, Move, Purpose
 
@@ -103,11 +102,11 @@ class Trail:
             if j == 0 or self.in_idle_range(trail[j]):
                 break
             j -= 1
-            moves.append(Move(trail[j], MoveFlags.VITAL, 1.0, j, 0, False, Purpose.RETRACE))
+            moves.append(Move(trail[j], purpose=Purpose.RETRACE, number=j))
         if j == 0 and self._from_park and not self.in_idle_range(trail[0]):
             # back where the locus found it on its straight way to park: finish that move
             park = deg_to_counts(PARK_DEG)
-            moves.append(Move(park, MoveFlags.VITAL, 0.5, -1, 0, False, Purpose.RETRACE))
+            moves.append(Move(park, purpose=Purpose.RETRACE, number=-1, speed=0.5))
         return moves
 
     def back_off(self, counts: IntArray, min_deg: float, speed: float) -> Move | None:
@@ -124,7 +123,9 @@ class Trail:
         for j in range(len(self._points) - 1, -1, -1):
             far = np.abs(counts_to_deg(self._points[j] - counts)).max() >= min_deg
             if far or j == 0:
-                return Move(self._points[j], MoveFlags.VITAL, speed, j, 0, True, Purpose.BACK_OFF)
+                return Move(
+                    self._points[j], purpose=Purpose.BACK_OFF, number=j, speed=speed, final=True
+                )
         return None
 
     def idle_move(self, counts: IntArray) -> Move | None:
@@ -139,4 +140,4 @@ class Trail:
         self._idle_side = -self._idle_side
         self._idle_number += 1
         self._points = []
-        return Move(target, MoveFlags.VITAL, 1.0, self._idle_number, 0, False, Purpose.IDLE)
+        return Move(target, purpose=Purpose.IDLE, number=self._idle_number)

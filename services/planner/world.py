@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -65,7 +65,7 @@ class Anchor:
     joined: bool
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WorldModel:
     """One consistent snapshot of the cell.
 
@@ -115,30 +115,25 @@ class WorldModel:
     ) -> WorldModel:
         """The world before any transfer from vision: the static environment alone."""
         return cls(
-            grid, static_blocked, grid.empty(), tuple(exact), (), None, model or RobotModel(), 0
+            grid=grid,
+            static_blocked=static_blocked,
+            dynamic_blocked=grid.empty(),
+            static_exact=tuple(exact),
+            model=model or RobotModel(),
         )
 
     def with_vision(self, dynamic_blocked: BoolArray, version: int) -> WorldModel:
         """A new snapshot with vision's BLOCKED units in place of the previous dynamic part."""
         d = np.asarray(dynamic_blocked, dtype=np.bool_)
-        return WorldModel(
-            self.grid, self.static_blocked, d, self.static_exact, (), d, self.model, version
-        )
+        return replace(self, dynamic_blocked=d, dynamic_exact=(), unknown=d, version=version)
 
     def with_obstacles(
         self, obstacles: Sequence[Obstacle], dynamic_blocked: BoolArray, version: int = 0
     ) -> WorldModel:
         """A new snapshot whose dynamic obstacles are known exactly (offline scenes, tests)."""
         d = np.asarray(dynamic_blocked, dtype=np.bool_)
-        return WorldModel(
-            self.grid,
-            self.static_blocked,
-            d,
-            self.static_exact,
-            tuple(obstacles),
-            None,
-            self.model,
-            version,
+        return replace(
+            self, dynamic_blocked=d, dynamic_exact=tuple(obstacles), unknown=None, version=version
         )
 
     @property
