@@ -11,6 +11,7 @@ boundary; arrays have configurations in rows and the joints (θ1 base, θ2 shoul
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,6 +106,27 @@ def elbow_and_foretip(q_deg: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
     r_fore = FOREARM_MM * np.cos(fore)
     foretip = elbow + np.stack([r_fore * c1, r_fore * s1, FOREARM_MM * np.sin(fore)], axis=1)
     return elbow, foretip
+
+
+def inverse_kinematics_deg(
+    foretip_mm: npt.ArrayLike, t1_hint_deg: float | None = None
+) -> FloatArray:
+    """Joint angles (3,) that put the fore-tip at a point (elbow above the line shoulder → tip).
+
+    Raises:
+        ValueError: the point is out of the arm's reach.
+    """
+    x, y, z = (float(v) for v in np.asarray(foretip_mm, dtype=np.float64).reshape(3))
+    r = math.hypot(x, y)
+    t1 = math.degrees(math.atan2(y, x)) if r > 1e-9 or t1_hint_deg is None else t1_hint_deg
+    d = math.hypot(r, z)
+    cos3 = (UPPER_ARM_MM**2 + FOREARM_MM**2 - d * d) / (2 * UPPER_ARM_MM * FOREARM_MM)
+    if not -1.0 <= cos3 <= 1.0:
+        raise ValueError(f"point {(x, y, z)} mm is out of the arm's reach")
+    t3 = math.acos(cos3)
+    alpha = math.atan2(FOREARM_MM * math.sin(t3), UPPER_ARM_MM - FOREARM_MM * math.cos(t3))
+    t2 = math.atan2(z, r) + alpha
+    return np.array([t1, math.degrees(t2), math.degrees(t3)])
 
 
 def link_points(q_deg: npt.ArrayLike, per_link: int = 8) -> FloatArray:

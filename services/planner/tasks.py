@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from cell.robot import FOREARM_MM, LOWER_DEG, UPPER_ARM_MM, UPPER_DEG, elbow_and_foretip
+from cell.robot import LOWER_DEG, UPPER_DEG, elbow_and_foretip, inverse_kinematics_deg
 from protocol.messages import MoveFlags, Q, Task
 from protocol.transfer import Locus, LocusMove
 from services.planner.adapter import Adaption, apply_rules
@@ -40,27 +40,6 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 APPROACH_STEP_MM = 1.0
-
-
-def inverse_kinematics_deg(
-    foretip_mm: npt.ArrayLike, t1_hint_deg: float | None = None
-) -> FloatArray:
-    """Joint angles (3,) that put the fore-tip at a point (elbow above the line shoulder → tip).
-
-    Raises:
-        Infeasible: the point is out of the arm's reach.
-    """
-    x, y, z = (float(v) for v in np.asarray(foretip_mm, dtype=np.float64).reshape(3))
-    r = math.hypot(x, y)
-    t1 = math.degrees(math.atan2(y, x)) if r > 1e-9 or t1_hint_deg is None else t1_hint_deg
-    d = math.hypot(r, z)
-    cos3 = (UPPER_ARM_MM**2 + FOREARM_MM**2 - d * d) / (2 * UPPER_ARM_MM * FOREARM_MM)
-    if not -1.0 <= cos3 <= 1.0:
-        raise Infeasible(f"point {(x, y, z)} mm is out of the arm's reach")
-    t3 = math.acos(cos3)
-    alpha = math.atan2(FOREARM_MM * math.sin(t3), UPPER_ARM_MM - FOREARM_MM * math.cos(t3))
-    t2 = math.atan2(z, r) + alpha
-    return np.array([t1, math.degrees(t2), math.degrees(t3)])
 
 
 @dataclass(frozen=True)
@@ -137,9 +116,13 @@ class TaskPlanner:
         _, tip = elbow_and_foretip(goal_deg)
         n = max(1, int(math.ceil(approach_mm / APPROACH_STEP_MM)))
         heights = np.linspace(approach_mm, 0.0, n + 1)
-        pts = [
-            inverse_kinematics_deg(tip[0] + (0.0, 0.0, h), float(goal_deg[0])) for h in heights[:-1]
-        ]
+        try:
+            pts = [
+                inverse_kinematics_deg(tip[0] + (0.0, 0.0, h), float(goal_deg[0]))
+                for h in heights[:-1]
+            ]
+        except ValueError as err:  # out of reach: the task cannot have this approach
+            raise Infeasible(str(err)) from err
         return np.vstack([*pts, goal_deg])
 
     def plan(self, task: Task, current_deg: Q | None) -> TaskPlan:

@@ -12,14 +12,14 @@ from cell.collision import clearance_mm, in_collision
 from cell.cspace import blocked_units, bounded_height
 from cell.grid import JointGrid, segments_clear
 from cell.obstacles import Cylinder, HalfSpace, Obstacle
-from cell.robot import RobotModel, elbow_and_foretip
+from cell.robot import RobotModel, elbow_and_foretip, inverse_kinematics_deg
 from cell.scene import load_scene
 from protocol.messages import MoveFlags, Task
 from services.planner.config import PlannerConfig
 from services.planner.global_planner import GlobalPlanner
 from services.planner.local import LocalPlanner
 from services.planner.search import NoPath
-from services.planner.tasks import TaskPlanner, inverse_kinematics_deg
+from services.planner.tasks import TaskPlanner
 from services.planner.world import Infeasible, WorldModel
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
@@ -181,7 +181,7 @@ def test_inverse_kinematics_round_trip() -> None:
     back = np.vstack([inverse_kinematics_deg(t, float(a[0])) for t, a in zip(tip, q, strict=True)])
     _, tip2 = elbow_and_foretip(back)
     assert np.allclose(tip, tip2, atol=1e-6)
-    with pytest.raises(Infeasible, match="reach"):
+    with pytest.raises(ValueError, match="reach"):
         inverse_kinematics_deg((500.0, 0.0, 0.0))
 
 
