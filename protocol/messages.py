@@ -11,9 +11,13 @@ within its bounds (finite, inside the joint limits, bytes 0–255, bounded lengt
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntFlag, StrEnum
 from typing import ClassVar
+
+import numpy as np
+import numpy.typing as npt
 
 from protocol.bounds import (
     APPROACH_MM,
@@ -56,6 +60,11 @@ SCHEMA_VERSION = 1
 
 Q = tuple[float, float, float]
 """A configuration (θ1, θ2, θ3) in degrees."""
+
+
+def as_q(values: Sequence[float] | npt.NDArray[np.float64]) -> Q:
+    """Three angles (a list, an array of shape (3,)) as a configuration tuple of floats."""
+    return (float(values[0]), float(values[1]), float(values[2]))
 
 
 class MoveFlags(IntFlag):

@@ -83,6 +83,18 @@ async def wait_for_signals(signals: Sequence[int] = (signal.SIGINT, signal.SIGTE
     raise Shutdown(signum)
 
 
+def joint_angles(text: str) -> tuple[float, float, float]:
+    """An argparse type: "t1,t2,t3" in degrees → a configuration (`--goal`, `--from` …)."""
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"a configuration is three angles t1,t2,t3, got {text!r}")
+    try:
+        a, b, c = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"angles must be numbers, got {text!r}") from None
+    return (a, b, c)
+
+
 def tcp_port(text: str) -> int:
     """An argparse type: a TCP port number, 0 (pick a free one) to 65535."""
     port = int(text)

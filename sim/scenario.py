@@ -239,7 +239,7 @@ def _xy(where: str, value: Any) -> tuple[float, float]:
     return (_number(where, value[0]), _number(where, value[1]))
 
 
-def _q(where: str, value: Any) -> Q:
+def _joint_config(where: str, value: Any) -> Q:
     if not isinstance(value, list) or len(value) != 3:
         raise _fail(where, f"must be [θ1, θ2, θ3] in degrees, got {value!r}")
     q = tuple(_number(where, v) for v in value)
@@ -333,7 +333,7 @@ def _parse_task(where: str, table: Any) -> ScenarioTask:
     via_raw = table.get("via_deg", [])
     if not isinstance(via_raw, list):
         raise _fail(f"{where}.via_deg", "must be a list of [θ1, θ2, θ3]")
-    via = tuple(_q(f"{where}.via_deg[{i}]", v) for i, v in enumerate(via_raw))
+    via = tuple(_joint_config(f"{where}.via_deg[{i}]", v) for i, v in enumerate(via_raw))
     moves = len(via) + 1
     vital_raw = table.get("vital", True)
     if isinstance(vital_raw, bool):
@@ -353,9 +353,13 @@ def _parse_task(where: str, table: Any) -> ScenarioTask:
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
         raise _fail(f"{where}.repeat", f"must be an integer >= 1, got {repeat!r}")
     return ScenarioTask(
-        goal_deg=_q(f"{where}.goal_deg", table["goal_deg"]),
+        goal_deg=_joint_config(f"{where}.goal_deg", table["goal_deg"]),
         via_deg=via,
-        start_deg=_q(f"{where}.start_deg", table["start_deg"]) if "start_deg" in table else None,
+        start_deg=(
+            _joint_config(f"{where}.start_deg", table["start_deg"])
+            if "start_deg" in table
+            else None
+        ),
         vital=vital,
         repeat=repeat,
         at_s=_number(f"{where}.at_s", table.get("at_s", 0.0), minimum=0.0),

@@ -29,6 +29,7 @@ import numpy.typing as npt
 
 from cell.grid import JointGrid
 from cell.robot import BENCH_Z_MM, REACH_MM, elbow_and_foretip
+from protocol.runtime import joint_angles
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -200,13 +201,6 @@ def plot_trace(trace: Trace, out: Path) -> Path:
     return out
 
 
-def _q(text: str) -> tuple[float, float, float]:
-    parts = [float(v) for v in text.split(",")]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected t1,t2,t3 in degrees, got {text!r}")
-    return (parts[0], parts[1], parts[2])
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The `workcell plot` options."""
     parser = argparse.ArgumentParser(prog="workcell plot", description=__doc__.split("\n\n")[0])
@@ -216,14 +210,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--from",
         dest="start",
-        type=_q,
+        type=joint_angles,
         default=None,
         help="start t1,t2,t3 (°; default: the scene's task)",
     )
     parser.add_argument(
         "--to",
         dest="goal",
-        type=_q,
+        type=joint_angles,
         default=None,
         help="goal t1,t2,t3 (°; default: the scene's task)",
     )

@@ -1,6 +1,6 @@
 """`workcell up` as a library: router, daemons, console, scenario tasks and the report.
 
-`Cell` owns the processes (a `Supervisor`), the operator's own bus session (the console
+`Cell` owns the processes (a `ProcessSupervisor`), the operator's own bus session (the console
 and the recorder listen on `workcell/<cell>/**`; TASK messages go out from it) and, when
 asked, the pty "cables" of fig 3.12.  The e2e tests and `workcell bench` drive a `Cell`
 directly so they can kill and restart one daemon while the rest run on.
@@ -45,7 +45,7 @@ from services.cellup.console import Console
 from services.cellup.operator import Operator
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
-from services.cellup.supervisor import Supervisor, workcell_argv
+from services.cellup.supervisor import ProcessSupervisor, workcell_argv
 from sim.contacts import read_contacts
 
 log = logging.getLogger(__name__)
@@ -165,7 +165,7 @@ class Cell:
         self.options = options
         self.console = console or Console()
         self.recorder = Recorder()
-        self.supervisor = Supervisor(self.console.line)
+        self.supervisor = ProcessSupervisor(self.console.line)
         self.alive: set[str] = set()
         self.port = options.port or _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"

@@ -137,8 +137,8 @@ class Child:
         return self.process is not None and self.process.returncode is None
 
 
-class Supervisor:
-    """Starts, watches and stops named children; use as `async with Supervisor(sink) as sup:`.
+class ProcessSupervisor:
+    """Starts, watches and stops named children: `async with ProcessSupervisor(sink) as sup:`.
 
     Args:
         sink: gets every output line of every child (the console prints them).
@@ -161,7 +161,7 @@ class Supervisor:
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.children: dict[str, Child] = {}
 
-    async def __aenter__(self) -> Supervisor:
+    async def __aenter__(self) -> ProcessSupervisor:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -297,7 +297,7 @@ class Supervisor:
 async def busy_cores() -> AsyncIterator[None]:
     """One busy process per core while the context is open (the `cpu-load` of the fault
     campaign and of `workcell bench`): what else runs on a loaded machine."""
-    async with Supervisor(lambda name, text: None, stop_timeout_s=2.0) as loads:
+    async with ProcessSupervisor(lambda name, text: None, stop_timeout_s=2.0) as loads:
         for i in range(os.cpu_count() or 1):
             await loads.start(f"load-{i}", [sys.executable, "-c", "while True: pass"])
         yield

@@ -33,8 +33,8 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.robot import counts_to_deg
-from protocol.messages import Message, RobotEntering, RobotLeaving
-from services.controller.moves import IntArray, to_q
+from protocol.messages import Message, RobotEntering, RobotLeaving, as_q
+from services.controller.moves import IntArray
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -149,11 +149,11 @@ class AreaWatch:
             self.stats.quick_reentries += 1
         self.inside = True
         self.stats.entering += 1
-        self._emit(RobotEntering(q_deg=to_q(q)))
+        self._emit(RobotEntering(q_deg=as_q(q)))
 
     def _leave(self, t_s: float, q: FloatArray) -> None:
         self.inside = False
         self._out_since_s = None
         self._last_leaving_s = t_s
         self.stats.leaving += 1
-        self._emit(RobotLeaving(q_deg=to_q(q)))
+        self._emit(RobotLeaving(q_deg=as_q(q)))

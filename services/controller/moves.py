@@ -9,7 +9,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.robot import counts_to_deg
-from protocol.messages import MoveFlags, Q
+from protocol.messages import MoveFlags, Q, as_q
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -54,14 +54,9 @@ class Move:
     @property
     def target_deg(self) -> Q:
         """The destination in degrees."""
-        return to_q(counts_to_deg(self.target_counts))
+        return as_q(counts_to_deg(self.target_counts))
 
 
 def hold_at(counts: IntArray, path_id: int = 0) -> Move:
     """The move that holds the arm at `counts` (the optimum tables, full drive available)."""
     return Move(counts.copy(), purpose=Purpose.HOLD, path_id=path_id, final=True)
-
-
-def to_q(values: FloatArray) -> Q:
-    """A (3,) array → a configuration tuple."""
-    return (float(values[0]), float(values[1]), float(values[2]))

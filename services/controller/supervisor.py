@@ -37,6 +37,7 @@ from protocol.messages import (
     Q,
     State,
     ViaPoint,
+    as_q,
 )
 from protocol.transfer import Locus
 from services.controller.area import AreaWatch
@@ -45,7 +46,7 @@ from services.controller.config import ControllerConfig
 from services.controller.coordination import SegmentTracker
 from services.controller.locus_check import LocusCheck
 from services.controller.luts import Selection, StrategicLevel, TableKind
-from services.controller.moves import Move, Purpose, hold_at, to_q
+from services.controller.moves import Move, Purpose, hold_at
 from services.controller.safety import (
     CollisionDetector,
     EncoderPlausibility,
@@ -237,7 +238,7 @@ class Supervisor:
     @property
     def q_deg(self) -> Q:
         """The arm's configuration at the last cycle."""
-        return to_q(counts_to_deg(self.counts))
+        return as_q(counts_to_deg(self.counts))
 
     @property
     def move_number(self) -> int:
@@ -690,7 +691,7 @@ class Supervisor:
 
     def _hold(self, counts: IntArray, mode: ArmMode, why: str) -> None:
         """Servo on `counts` from now on (`mode` HOLDING or PARKED)."""
-        log.info("holding at %s: %s", to_q(counts_to_deg(counts)), why)
+        log.info("holding at %s: %s", as_q(counts_to_deg(counts)), why)
         self._go(mode, why)
         self._move = hold_at(counts, self.path_id)
         self._move_adapted = False

@@ -28,7 +28,13 @@ from cell.static_env import static_blocked, static_obstacles
 from protocol.codes import Code
 from protocol.errors import WorkcellError
 from protocol.messages import Q, Task, TaskResult
-from protocol.runtime import add_bus_arguments, bus_config_from_args, configure_logging, open_bus
+from protocol.runtime import (
+    add_bus_arguments,
+    bus_config_from_args,
+    configure_logging,
+    joint_angles,
+    open_bus,
+)
 from protocol.tomlconfig import add_print_config_argument
 from services.planner.config import PLANNERS, PlannerConfig, config_toml, load_config
 from services.planner.search import Metric, NoPath
@@ -36,18 +42,6 @@ from services.planner.tasks import TaskPlanner
 from services.planner.world import Infeasible, WorldModel
 
 log = logging.getLogger(__name__)
-
-
-def parse_q(text: str) -> Q:
-    """ "t1,t2,t3" in degrees → a configuration; argparse reports the ValueError."""
-    parts = [p for p in text.replace(" ", "").split(",") if p]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"a configuration is three angles t1,t2,t3, got {text!r}")
-    try:
-        a, b, c = (float(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"angles must be numbers, got {text!r}") from None
-    return (a, b, c)
 
 
 def parse_vital(text: str) -> tuple[bool, ...]:
@@ -177,8 +171,8 @@ def plan_main(argv: list[str]) -> int:
         prog="workcell plan", description="Plan a path offline for a scene."
     )
     parser.add_argument("--scene", type=Path, required=True, help="scene TOML (cell.scene format)")
-    parser.add_argument("--from", dest="start", type=parse_q, default=None, metavar="t1,t2,t3")
-    parser.add_argument("--to", dest="goal", type=parse_q, default=None, metavar="t1,t2,t3")
+    parser.add_argument("--from", dest="start", type=joint_angles, default=None, metavar="t1,t2,t3")
+    parser.add_argument("--to", dest="goal", type=joint_angles, default=None, metavar="t1,t2,t3")
     parser.add_argument("--planner", choices=PLANNERS, default=None)
     parser.add_argument("--metric", choices=[m.value for m in Metric], default=None)
     parser.add_argument("--no-adapt", action="store_true", help="skip the §8.6 rules")
@@ -248,11 +242,15 @@ def task_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="workcell task", description="Send a task to a running planner."
     )
-    parser.add_argument("--goal", type=parse_q, required=True, metavar="t1,t2,t3")
+    parser.add_argument("--goal", type=joint_angles, required=True, metavar="t1,t2,t3")
     parser.add_argument(
-        "--start", type=parse_q, default=None, metavar="t1,t2,t3", help="default: where the arm is"
+        "--start",
+        type=joint_angles,
+        default=None,
+        metavar="t1,t2,t3",
+        help="default: where the arm is",
     )
-    parser.add_argument("--via", type=parse_q, action="append", default=[], metavar="t1,t2,t3")
+    parser.add_argument("--via", type=joint_angles, action="append", default=[], metavar="t1,t2,t3")
     parser.add_argument(
         "--vital", type=parse_vital, default=(), metavar="1,0,…", help="one flag per move"
     )

@@ -71,6 +71,7 @@ from protocol.messages import (
     TaskResult,
     ViaPoint,
     WorldRequest,
+    as_q,
 )
 from protocol.transfer import TransferReceiver, decode_blocked, encode_locus
 from services.planner.adapter import CurrentAdapter
@@ -483,7 +484,7 @@ class Overseer:
         self._end_recovery()
         # A repetition starts where this plan started: the arm's configuration as planned,
         # i.e. clipped into the joint limits (a servo overshoot past a limit reads 180.01°).
-        start = _q(plan.path_deg[0]) if task.start_deg is None else task.start_deg
+        start = as_q(plan.path_deg[0]) if task.start_deg is None else task.start_deg
         vital = tuple(task.vital) if task.vital else (True,) * (len(task.via_deg) + 1)
         self.active = ActiveTask(
             task=task,
@@ -499,7 +500,7 @@ class Overseer:
                 task.task_id,
                 True,
                 "",
-                tuple(_q(p) for p in plan.path_deg),
+                tuple(as_q(p) for p in plan.path_deg),
                 plan.motion_time_s,
                 plan.plan_ms,
             ),
@@ -690,10 +691,6 @@ class Overseer:
                 await self.bus.send(recipient, msg)
         except (TimeoutError, WorkcellError) as err:
             log.error("could not send %s to %s: %s", msg.code.value, recipient, err)
-
-
-def _q(p: np.ndarray) -> Q:
-    return (float(p[0]), float(p[1]), float(p[2]))
 
 
 def _task_move(active: ActiveTask, locus_move: int) -> int:

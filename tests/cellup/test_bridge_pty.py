@@ -18,14 +18,16 @@ from protocol.transport.zenoh import ZenohTransport
 from services.cellup.commands import router_argv
 from services.cellup.ptypair import PtyPair
 from services.cellup.runner import wait_for_port
-from services.cellup.supervisor import Supervisor, workcell_argv
+from services.cellup.supervisor import ProcessSupervisor, workcell_argv
 
 CELL = "bridge-test"
 
 
 @pytest.fixture
-async def router(tcp_port: int) -> AsyncIterator[tuple[Supervisor, str]]:
-    async with Supervisor(lambda name, line: print(f"[{name}] {line}", file=sys.stderr)) as sup:
+async def router(tcp_port: int) -> AsyncIterator[tuple[ProcessSupervisor, str]]:
+    async with ProcessSupervisor(
+        lambda name, line: print(f"[{name}] {line}", file=sys.stderr)
+    ) as sup:
         endpoint = f"tcp/127.0.0.1:{tcp_port}"
         await sup.start("router", workcell_argv(router_argv(endpoint, [CELL])))
         await wait_for_port(tcp_port, 20)
@@ -33,7 +35,7 @@ async def router(tcp_port: int) -> AsyncIterator[tuple[Supervisor, str]]:
 
 
 async def test_bridge_joins_a_pty_line_to_zenoh_as_the_planner(
-    router: tuple[Supervisor, str],
+    router: tuple[ProcessSupervisor, str],
 ) -> None:
     sup, endpoint = router
     async with PtyPair("test") as cable:

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from services.cellup.supervisor import RestartPolicy, Supervisor
+from services.cellup.supervisor import ProcessSupervisor, RestartPolicy
 from tests.waiting import wait_until
 
 GRANDPARENT = """
@@ -68,7 +68,7 @@ class Lines:
 
 async def test_sigterm_then_exit_status_and_output() -> None:
     lines = Lines()
-    async with Supervisor(lines, stop_timeout_s=5) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=5) as sup:
         await sup.start("polite", [sys.executable, "-c", POLITE])
         await lines.wait_for("ready")
         assert await sup.stop("polite") == 0
@@ -78,7 +78,7 @@ async def test_sigterm_then_exit_status_and_output() -> None:
 
 async def test_a_child_that_ignores_sigterm_is_killed_after_the_grace() -> None:
     lines = Lines()
-    async with Supervisor(lines, stop_timeout_s=0.5) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=0.5) as sup:
         await sup.start("stubborn", [sys.executable, "-c", STUBBORN])
         await lines.wait_for("ready")
         assert await sup.stop("stubborn") == -signal.SIGKILL
@@ -86,7 +86,7 @@ async def test_a_child_that_ignores_sigterm_is_killed_after_the_grace() -> None:
 
 async def test_no_orphans_the_whole_process_group_goes() -> None:
     lines = Lines()
-    async with Supervisor(lines, stop_timeout_s=2) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=2) as sup:
         await sup.start("parent", [sys.executable, "-c", GRANDPARENT])
         grandchild = int((await lines.wait_for("grandchild")).split()[1])
         assert _alive(grandchild)
@@ -95,7 +95,7 @@ async def test_no_orphans_the_whole_process_group_goes() -> None:
 
 async def test_restart_after_a_kill() -> None:
     lines = Lines()
-    async with Supervisor(lines, stop_timeout_s=2) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=2) as sup:
         await sup.start("p", [sys.executable, "-c", POLITE])
         await lines.wait_for("ready")
         sup.signal("p", signal.SIGKILL, restart=False)  # the test restarts it itself
@@ -111,12 +111,12 @@ SUPERVISOR_THEN_HANG = """
 import asyncio, sys
 import pytest
 
-from services.cellup.supervisor import RestartPolicy, Supervisor
+from services.cellup.supervisor import RestartPolicy, ProcessSupervisor
 
 CHILD = "import os, time; print('pid', os.getpid(), flush=True); time.sleep(60)"
 
 async def main():
-    sup = Supervisor(lambda name, line: print(name, line, flush=True))
+    sup = ProcessSupervisor(lambda name, line: print(name, line, flush=True))
     await sup.start("child", [sys.executable, "-c", CHILD])
     await asyncio.Event().wait()  # hang until killed
 
@@ -156,7 +156,7 @@ sys.exit(3)
 async def test_a_child_that_keeps_dying_is_restarted_with_back_off() -> None:
     lines = Lines()
     policy = RestartPolicy(first_delay_s=0.05, max_delay_s=0.2, reset_after_s=30.0)
-    async with Supervisor(lines, stop_timeout_s=2, policy=policy) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=2, policy=policy) as sup:
         await sup.start("crasher", [sys.executable, "-c", CRASHING])
         await lines.wait_for("restart 5 in")
         child = sup.children["crasher"]
@@ -172,7 +172,7 @@ async def test_a_child_that_keeps_dying_is_restarted_with_back_off() -> None:
 
 async def test_a_killed_daemon_is_restarted_unless_the_kill_says_otherwise() -> None:
     lines = Lines()
-    async with Supervisor(lines, stop_timeout_s=2, policy=RestartPolicy(0.1)) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=2, policy=RestartPolicy(0.1)) as sup:
         await sup.start("p", [sys.executable, "-c", POLITE.replace("ready", "ready 1")])
         await lines.wait_for("ready 1")
         first = sup.children["p"].process
@@ -211,7 +211,7 @@ async def test_a_child_runs_at_the_niceness_it_is_given_where_allowed(niceness: 
     elsewhere the child runs as it is, with a note, and does not fail."""
     lines = Lines()
     mine = os.nice(0)
-    async with Supervisor(lines, stop_timeout_s=5) as sup:
+    async with ProcessSupervisor(lines, stop_timeout_s=5) as sup:
         await sup.start(
             "nice", [sys.executable, "-c", "import os; print('at', os.nice(0))"], niceness=niceness
         )
