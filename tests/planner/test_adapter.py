@@ -97,8 +97,12 @@ def test_rules_are_applied_only_where_the_grid_stays_clear() -> None:
 
 
 def test_current_adaption_over_repetitions() -> None:
-    """§7.3: opposite markers at a non-vital via → irrelevant stop (creep grows each repetition);
-    equal markers → irregular stop (gain falls); vital moves are never changed."""
+    """§7.3 at a non-vital via point: the start markers of the move into it and the move out
+    of it equal (the joint restarts the way it went) → an irrelevant stop (creep grows each
+    repetition); opposite (it turns back) → an irregular stop (gain falls); vital moves are
+    never changed.  The dissertation reads the stop's transient and the restart's instead —
+    opposite for an irrelevant stop (fig 7.1), equal for an irregular one (fig 7.2) — the
+    same two cases; the adapter has the transients that follow each NEW-DEMAND, the starts."""
     adapter = CurrentAdapter(vital=(False, False, True))
     changes_by_rep = []
     for _ in range(3):
