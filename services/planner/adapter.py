@@ -21,6 +21,7 @@ Two kinds of improvement:
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -134,6 +135,20 @@ def apply_rules(
     return Adaption(path, tuple(out_stops), before, after, tuple(applied))
 
 
+def joints_moving(
+    path_deg: npt.ArrayLike, task_points: Sequence[int], tol_deg: float = 0.5
+) -> tuple[tuple[bool, bool, bool], ...]:
+    """Per task move (from one task point of `path_deg` to the next), which joints move
+    anywhere along it by more than `tol_deg`."""
+    p = np.asarray(path_deg, dtype=np.float64).reshape(-1, 3)
+    out = []
+    for a, b in itertools.pairwise(task_points):
+        span = p[a : b + 1]
+        swing = span.max(axis=0) - span.min(axis=0)
+        out.append((bool(swing[0] > tol_deg), bool(swing[1] > tol_deg), bool(swing[2] > tol_deg)))
+    return tuple(out)
+
+
 @dataclass
 class _MoveState:
     """What the current adaption has learned about one (move, joint)."""
@@ -165,13 +180,26 @@ class CurrentAdapter:
 
     Feed it the transient markers of each move (from the Peak Detector, keyed by the move
     of the NEW-DEMAND they followed); at the end of a repetition `changes` gives the
-    LUT-CHANGE messages for the next one.  Vital moves are never changed.
+    LUT-CHANGE messages for the next one.  Vital moves are never changed, and neither is a
+    joint that does not move in one of the two moves around a via point (`moving`): its
+    transients there are the other joints' load on it, not a stop of its own.
+
+    Args:
+        vital: per task move, whether its via point must be reached.
+        cfg: how strongly each repetition changes the tables.
+        moving: per task move, which joints move in it (`joints_moving`; empty or of another
+            length than `vital`: all, as if unknown).
     """
 
     vital: tuple[bool, ...]
     cfg: CurrentAdaptionConfig = field(default_factory=CurrentAdaptionConfig)
+    moving: tuple[tuple[bool, bool, bool], ...] = ()
     _markers: dict[tuple[int, int], int] = field(default_factory=dict)
     _state: dict[tuple[int, int], _MoveState] = field(default_factory=dict)
+
+    def restored(self) -> CurrentAdapter:
+        """The same task with everything learned forgotten (the LUT selection restored)."""
+        return CurrentAdapter(self.vital, self.cfg, self.moving)
 
     def marker(self, move: int, joint: int, sign: int) -> None:
         """Record the transient marker Tm of a move's start for one joint (first one wins)."""
@@ -203,6 +231,10 @@ class CurrentAdapter:
             if m == 0 or m >= len(self.vital) or self.vital[m - 1]:
                 continue  # the via point that starts move m is move m−1's destination
             for j in range(3):
+                if len(self.moving) == len(self.vital) and not (
+                    self.moving[m - 1][j] and self.moving[m][j]
+                ):
+                    continue  # the joint stands still in one of the two moves
                 before, after = self._markers.get((m - 1, j)), self._markers.get((m, j))
                 if before is None or after is None:
                     continue

@@ -74,7 +74,7 @@ from protocol.messages import (
     as_q,
 )
 from protocol.transfer import TransferReceiver, decode_blocked, encode_locus
-from services.planner.adapter import CurrentAdapter
+from services.planner.adapter import CurrentAdapter, joints_moving
 from services.planner.config import PlannerConfig
 from services.planner.peaks import PeakDetector
 from services.planner.search import NoPath
@@ -486,11 +486,12 @@ class Overseer:
         # i.e. clipped into the joint limits (a servo overshoot past a limit reads 180.01°).
         start = as_q(plan.path_deg[0]) if task.start_deg is None else task.start_deg
         vital = tuple(task.vital) if task.vital else (True,) * (len(task.via_deg) + 1)
+        moving = joints_moving(plan.path_deg, plan.task_points[plan.lead :])
         self.active = ActiveTask(
             task=task,
             sender=sender,
             plan=plan,
-            adapter=CurrentAdapter(vital, self.cfg.adaption),
+            adapter=CurrentAdapter(vital, self.cfg.adaption, moving),
             start_deg=start,
         )
         await self._send_plan(self.active, plan, world)
@@ -639,7 +640,7 @@ class Overseer:
         if active is None or active.collision is not None:
             return  # nothing in hand, or already recovering (both detectors saw it)
         active.collision = reason
-        active.adapter = CurrentAdapter(active.adapter.vital, self.cfg.adaption)
+        active.adapter = active.adapter.restored()
         self._recovery_timer = asyncio.get_running_loop().call_later(
             self.cfg.recovery_timeout_s, self._post, RecoveryTimedOut(active)
         )

@@ -7,7 +7,7 @@ import pytest
 
 from cell.grid import JointGrid
 from protocol.messages import MoveFlags
-from services.planner.adapter import CurrentAdapter, apply_rules, rule_via
+from services.planner.adapter import CurrentAdapter, apply_rules, joints_moving, rule_via
 from services.planner.timing import TimingConfig, motion_time_s, speed_limits
 
 GRID = JointGrid(5.0)
@@ -128,3 +128,18 @@ def test_current_adaption_over_repetitions() -> None:
     vital.marker(0, 1, 1)
     vital.marker(1, 1, 1)
     assert vital.end_repetition() == []
+
+
+def test_a_joint_that_stands_still_in_a_move_gets_no_change() -> None:
+    """The shoulder does not move from the via point on: its transients there are the other
+    joints' load on it, not a stop of its own, so its table is not changed (issue #15)."""
+    path = np.array([(0.0, 0.0, 180.0), (40.0, 20.0, 160.0), (90.0, 20.0, 120.0)])
+    moving = joints_moving(path, (0, 1, 2))
+    assert moving == ((True, True, True), (True, False, True))
+    adapter = CurrentAdapter(vital=(False, True), moving=moving)
+    for joint in range(3):
+        adapter.marker(0, joint, +1)
+        adapter.marker(1, joint, +1)
+    changed = {c.joint for c in adapter.end_repetition()}
+    assert changed == {0, 2}
+    assert adapter.restored().end_repetition() == []  # forgotten: nothing learned
