@@ -47,8 +47,10 @@ class PlannerConfig:
         stop_on_unexpected_transient: also STOP on a transient that neither a NEW-DEMAND nor
             a change of the drive explains (§7.4c; needs the DACs with the motor currents,
             services/planner/peaks.py): a change of load with a steady drive, the arm meeting
-            something.  On by default: 0 of 170–180 such transients in 40 s of a contact-free
-            run on the sim's plant stay unexplained once the drive is known.
+            something.  Off by default: 0 of 170 such transients stayed unexplained in 40 s
+            contact-free on the plant in lock-step, but the 100-run fault campaign had 24
+            stops from it with no contact (mostly the shoulder near rest; a joint that
+            sticks looks like one that meets something), against 0 collisions without it.
         go_home: after a task's last repetition, plan the way back to `home_deg` and send
             it as one more locus (the controller's idle task starts there, §6.5); off: the
             controller finds its own way back, retracing what it followed.
@@ -76,7 +78,7 @@ class PlannerConfig:
     intermediate_step_deg: float = 5.0
     approach_speed: float = 1.0 / 3.0
     adapt_rules: bool = True
-    stop_on_unexpected_transient: bool = True
+    stop_on_unexpected_transient: bool = False
     go_home: bool = True
     home_deg: tuple[float, float, float] = PARK_DEG
     reply_timeout_s: float = 5.0
