@@ -24,6 +24,7 @@ from services.recorder.record import (
     record_traffic,
     recording,
 )
+from tests.waiting import wait_until
 
 GRID = JointGrid(5.0)
 TIMEOUT_S = 30.0
@@ -43,12 +44,7 @@ async def guarded_router(port: int, cell: str) -> AsyncIterator[BusConfig]:
 
 async def until(condition: Callable[[], bool], what: str) -> None:
     """Wait for `condition` (a counter another task or thread updates), or fail."""
-    try:
-        async with asyncio.timeout(TIMEOUT_S):
-            while not condition():  # noqa: ASYNC110 - a counter another thread updates
-                await asyncio.sleep(0.02)
-    except TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
+    await wait_until(condition, TIMEOUT_S, what=what)
 
 
 @asynccontextmanager
