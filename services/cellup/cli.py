@@ -1,7 +1,7 @@
 """`workcell up`: the whole cell on this machine, with one live console.
 
     workcell up [--scenario FILE] [--duration S] [--report REPORT.json] [--plot PNG]
-                [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--g64-serial]
+                [--contacts FILE] [--cell NAME] [--port P] [--serial-links] [--serial-g64]
                 [--monitor [PORT]] [--record RUN.mcap] [-v]
 
 An embedded router on a free loopback port, then the sim, vision, planner and
@@ -54,7 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="scenario TOML (default: the §6.6 demonstration)",
     )
     parser.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="stop after S seconds"
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of wall-clock time (the sim's --duration counts simulated time)",
     )
     parser.add_argument(
         "--report", type=Path, default=None, help="write the JSON report here at the end"
@@ -79,7 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--serial-links", action="store_true", help="inter-daemon links on pty cables (fig 3.12)"
     )
     parser.add_argument(
-        "--g64-serial", action="store_true", help="controller G64 over a pty cable and the bridge"
+        "--serial-g64",
+        "--g64-serial",
+        dest="g64_serial",
+        action="store_true",
+        help="controller G64 over a pty cable and the bridge (the sim's name for it; "
+        "--g64-serial is the old spelling)",
     )
     parser.add_argument(
         "--no-calibrate", action="store_true", help="controller skips the limit-switch calibration"
