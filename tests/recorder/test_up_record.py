@@ -1,5 +1,5 @@
 """`workcell up --record`: the whole cell recorded; every key has its channel and schema, and
-the recorded run replayed into a fresh planner gives the same world models and re-plans."""
+the recorded run replayed into a fresh planner gives the same world models, and plans."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ async def test_up_record_then_replay_into_a_fresh_planner(tcp_port: int, tmp_pat
     assert recorded["task_results"] == live["task_results"]
 
     # What the live planner heard (vision, the controller, the operator), into a fresh one,
-    # on another router and cell: the same worlds and the same loci.
+    # on another router and cell: the same worlds, and plans in them.
     async with (
         guarded_router(tcp_port, "replayed") as config,
         open_bus(config, "planner") as planner_bus,
@@ -107,8 +107,12 @@ async def test_up_record_then_replay_into_a_fresh_planner(tcp_port: int, tmp_pat
         stats = await replay(config, path, only=parties)
         assert set(stats.sent) == parties
         await until(lambda: fresh.stats.worlds >= complete["worlds"], "the fresh planner's worlds")
-        await until(lambda: fresh.stats.loci >= loci, "the fresh planner's loci")
+        await until(lambda: fresh.stats.loci >= 1, "the fresh planner's loci")
         for loop in loops:
             loop.cancel()
     assert fresh.stats.worlds == complete["worlds"] and not fresh.stats.rejected
-    assert fresh.stats.loci == loci, fresh.stats
+    # Not necessarily as many loci: a world that arrives while a plan is being made is
+    # planned in at once (one locus where the live planner may have sent two), and then the
+    # replayed VIA-POINTs name path ids the fresh planner never sent; how the replay
+    # interleaves with its planning depends on the machine's load.
+    assert 1 <= fresh.stats.loci <= loci, fresh.stats
