@@ -250,7 +250,7 @@ class VisionApp:
         if msg.mode in POSE_UNKNOWN:
             self.core.arm_pose_unknown(time.monotonic())
         else:
-            self.core.arm_state(msg.q_deg, time.monotonic())
+            self.core.arm_state(msg.q_deg, time.monotonic(), msg.t)
 
     async def serve(self) -> None:
         """Run every loop until one fails or Shutdown is raised (by wait_for_signals)."""

@@ -119,9 +119,10 @@ class VisionCore:
         self._scan: list[Image] = []
         self._memory: Mask = np.zeros((calibration.height_px, calibration.width_px), dtype=np.bool_)
         self.all_clear = False
-        # The last two (time, configuration) reports, newest first, replaced in one
-        # assignment: the loop writes them while a worker thread reads them.
-        self._arm_reports: tuple[tuple[float, npt.NDArray[np.float64]], ...] = ()
+        # The last two (receive time, configuration, the controller's reading time) reports,
+        # newest first, replaced in one assignment: the loop writes them while a worker
+        # thread reads them.
+        self._arm_reports: tuple[tuple[float, npt.NDArray[np.float64], float | None], ...] = ()
         self._arm_entering = False
         # the last configuration ever reported (None: no arm reported yet), and when the
         # controller last said it cannot tell where the arm is
@@ -152,10 +153,12 @@ class VisionCore:
         self._arm_entering = False
         self._arm_last_q = None
 
-    def arm_state(self, q_deg: Sequence[float], now_s: float) -> None:
-        """The arm's configuration from the controller's State message (time.monotonic())."""
+    def arm_state(self, q_deg: Sequence[float], now_s: float, read_t: float | None = None) -> None:
+        """The arm's configuration from the controller's State message, received at `now_s`
+        (time.monotonic()); `read_t`: the State's own time (the controller's reading), which
+        gives the arm's speed even when reports arrive bunched (a late serial line)."""
         q = np.asarray(q_deg, dtype=np.float64).reshape(3)
-        self._arm_reports = ((now_s, q), *self._arm_reports[:1])
+        self._arm_reports = ((now_s, q, read_t), *self._arm_reports[:1])
         self._arm_last_q = q
 
     def arm_pose_unknown(self, now_s: float) -> None:
@@ -168,26 +171,37 @@ class VisionCore:
         """Pixels to hold from memory now: the arm's silhouette, everything, or None.
 
         The arm moves between State messages and frames, so the silhouette covers the last
-        two reported configurations and the next one extrapolated from them.  Without a
-        fresh configuration the picture cannot tell the arm from an obstacle, so all of it
-        is held (a change is seen late, never invented) while: the controller said the arm
-        is entering, or that it cannot tell where the arm is, or the last configuration it
-        reported put the arm over the camera's field (its telemetry stopped with the arm
-        in view).  Only an arm never reported, or last reported clear of the field, leaves
-        the picture live.
+        two reported configurations and the motion since at the speed between them
+        (`_sweep`).  Without a fresh configuration the picture cannot tell the arm from an
+        obstacle, so all of it is held (a change is seen late, never invented) while: the
+        controller said the arm is entering, or that it cannot tell where the arm is, or
+        the arm could be over the camera's field — its last configuration, or where its
+        last speed could have taken it since (for at most `state_stale_s` more: its
+        telemetry stopped with the arm in view, or heading into it; seen in the fault
+        campaign as the arm's own silhouette reported as an obstacle where the idle swing
+        enters the field, with its STATE late on a noisy serial line).  Only an arm never
+        reported, or last reported clear of the field and not heading into it, leaves the
+        picture live.
         """
         stale_s = self.cfg.events.state_stale_s
-        fresh = [q for t, q in self._arm_reports if now_s - t <= stale_s]
+        reports = self._arm_reports
+        fresh = [r for r in reports if now_s - r[0] <= stale_s]
         if fresh:
-            q = fresh[0]
-            configs = np.stack([q, fresh[1], 2.0 * q - fresh[1]]) if len(fresh) == 2 else q
+            q = fresh[0][1]
+            configs = q[np.newaxis] if len(fresh) == 1 else _sweep(fresh[0], fresh[1], now_s)
             hidden = self.masker.mask(configs)
             return hidden if hidden.any() else None
         unknown = now_s - self._pose_unknown_s <= stale_s
-        last_in_view = self._arm_last_q is not None and bool(
-            self.masker.mask(self._arm_last_q).any()
-        )
-        if self._arm_entering or unknown or last_in_view:
+        if self._arm_last_q is None:
+            could_be_in_view = False
+        elif len(reports) == 2:
+            horizon_s = min(now_s, reports[0][0] + 2.0 * stale_s)  # its last speed, not forever
+            could_be_in_view = bool(
+                self.masker.mask(_sweep(reports[0], reports[1], horizon_s)).any()
+            )
+        else:
+            could_be_in_view = bool(self.masker.mask(self._arm_last_q).any())
+        if self._arm_entering or unknown or could_be_in_view:
             return np.ones_like(self._memory)
         return None
 
@@ -239,6 +253,35 @@ class VisionCore:
             arm_hidden_px=0 if hidden is None else int(np.count_nonzero(hidden)),
             process_s=time.perf_counter() - start,
         )
+
+
+SWEEP_STEP_DEG = 3.0
+"""The arm's predicted motion is masked at configurations at most this far apart."""
+MAX_SPEED_DEG_S = 120.0
+"""No joint of the RM-501 turns faster (sim/PLANT.md: 72 / 67 / 82 °/s at full drive); a speed read
+off two reports is clipped to it."""
+
+
+def _sweep(
+    newest: tuple[float, npt.NDArray[np.float64], float | None],
+    previous: tuple[float, npt.NDArray[np.float64], float | None],
+    now_s: float,
+) -> npt.NDArray[np.float64]:
+    """Where the arm may be seen now (n, 3): the last two reported configurations and the
+    motion from the newest on, at the speed between them, for as long as the newest report
+    is old (at least one report interval, as a frame may show the arm that much ahead).
+    The speed comes from the reports' own reading times when they have them: reports that
+    a late link delivers bunched together would otherwise give no speed, or a wild one."""
+    (rx1, q1, t1), (rx0, q0, t0) = newest, previous
+    interval = t1 - t0 if t1 is not None and t0 is not None else rx1 - rx0
+    if interval <= 0.0:
+        return np.stack([q1, q0, 2.0 * q1 - q0])
+    rate = np.clip((q1 - q0) / interval, -MAX_SPEED_DEG_S, MAX_SPEED_DEG_S)
+    horizon = max(interval, now_s - rx1 + interval)
+    ahead = q1 + rate * horizon
+    n = max(1, int(np.ceil(np.abs(ahead - q1).max() / SWEEP_STEP_DEG)))
+    f = np.linspace(0.0, 1.0, n + 1)[:, np.newaxis]
+    return np.vstack([q0[np.newaxis], q1 + f * (ahead - q1)])
 
 
 def detect_image(

@@ -284,3 +284,32 @@ def test_without_the_stale_memory_rule_the_glide_leaves_a_phantom(
     monkeypatch.setattr(core_module, "stale_memory", lambda memory, live, held: np.zeros_like(held))
     results = _can_glides_away_under_the_arm(calibrated_core(cfg, camera), camera)
     assert len(results[-1].detections) == 2, results[-1].detections
+
+
+def test_an_arm_whose_reports_stop_while_it_heads_into_the_field_is_not_an_obstacle(
+    cfg: VisionConfig, camera: Camera
+) -> None:
+    """Two reports 67 ms apart (the controller's reading times) show the base turning at
+    60 °/s, still clear of the camera's field; then none for 0.7 s (a noisy serial line
+    re-sending), and a frame shows the arm 38° further on, over the field: the picture is
+    held (where its speed could have taken it), not the arm reported as an obstacle."""
+    q0, q1 = (0.0, 15.0, 150.0), (4.0, 15.0, 150.0)
+    now = (4.0 + 60.0 * 0.633, 15.0, 150.0)
+    assert not core_mask(cfg, camera, q1).any() and core_mask(cfg, camera, now).any()
+    n = cfg.events.debounce_frames
+    core = calibrated_core(cfg, camera)
+    core.arm_state(q0, now_s=0.0, read_t=100.0)
+    core.arm_state(q1, now_s=0.067, read_t=100.067)
+    late = [core.process(camera.render([], now), frame_t=1.0 + i, now_s=0.7) for i in range(n)]
+    assert all(r is not None and r.change is None and not r.detections for r in late)
+    # the same arm that stood still out of the field: the picture is live, the arm is seen
+    still = calibrated_core(cfg, camera)
+    still.arm_state(q1, now_s=0.0, read_t=100.0)
+    still.arm_state(q1, now_s=0.067, read_t=100.067)
+    seen = [still.process(camera.render([], now), frame_t=1.0 + i, now_s=0.7) for i in range(n)]
+    assert seen[-1] is not None and seen[-1].detections
+
+
+def core_mask(cfg: VisionConfig, camera: Camera, q: tuple[float, float, float]) -> np.ndarray:
+    """The arm's silhouette at `q` in this camera's picture."""
+    return calibrated_core(cfg, camera).masker.mask(q)
