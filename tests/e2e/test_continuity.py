@@ -7,6 +7,7 @@ router outage still reaches the report (the sim's own contact file).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 from pathlib import Path
 
@@ -63,21 +64,21 @@ async def test_after_a_router_outage_the_world_is_re_sent_and_tasks_go_on() -> N
     extra = {"controller": [*FAST_START["controller"], "--no-idle"]}
     options = CellOptions(scenario=CAN_ON_THE_BENCH, extra=extra, cell="e2e-router")
     async with Cell(options) as cell:
-        worlds = cell.recorder.counts[WORLD_KEY]
         cell.kill("router", signal.SIGKILL, restart=False)  # the test restarts it itself
         await cell.wait_alive(DAEMONS, 10, up=False)
         await cell.start_router()
         await cell.wait_alive(DAEMONS, 45)
-        await until(
-            cell,
-            lambda: cell.recorder.counts.get(WORLD_KEY, 0) > worlds,
-            15,
-            "vision's world re-sent after the outage",
-        )
         states = cell.recorder.counts[STATE_KEY]
         await until(cell, lambda: cell.recorder.counts[STATE_KEY] >= states + 2, 10, "two STATEs")
-        result = await cell.request_task(TASK)
-        assert result.ok, result.reason
+        # The planner lost vision in the outage: it plans only once vision has re-sent its
+        # world (asked for by WORLD-REQUEST).  The cell's own session may come back after
+        # that exchange, so the proof is the planner's answer, not a transfer seen here.
+        async with asyncio.timeout(20):
+            while not (result := await cell.request_task(TASK)).ok:
+                assert "vision" in result.reason, result.reason  # refused only for the world
+                seen = cell.recorder.counts.get(WORLD_KEY, 0)
+                with contextlib.suppress(TimeoutError):  # a re-sent world, or ask again in 1 s
+                    await cell.wait_until(lambda n=seen: cell.recorder.counts[WORLD_KEY] > n, 1.0)
         assert path_clearance_mm(result.path_deg, [CAN]) > 0.0, result.path_deg
         for name in DAEMONS:
             assert cell.supervisor.children[name].exits == [], f"{name} died in the outage"
