@@ -130,24 +130,17 @@ class Operator:
         return results
 
 
-class BusFeed:
-    """`Feed` from the operator's own session (`workcell operator`): it hears every message
-    of its cell (the access table's operator role)."""
+class MessageTaps:
+    """Queues of the messages a party hears, each open while someone waits on it: `Feed`'s
+    `messages` and `wait_until`, for `workcell up`'s Cell and for `BusFeed`."""
 
-    def __init__(self, bus: Bus) -> None:
-        self.bus = bus
-        self.controller_mode = ""
+    def __init__(self) -> None:
         self._waiters: list[Callable[[Code, Message], None]] = []
 
-    async def run(self) -> None:
-        """Hear the cell until cancelled."""
-        async with self.bus.subscribe(sender="*", recipient="*", maxsize=4096) as inbox:
-            async for env in inbox:
-                with self.bus.guard(env):
-                    if isinstance(env.message, State) and env.key.sender == "controller":
-                        self.controller_mode = env.message.mode
-                    for waiter in list(self._waiters):
-                        waiter(env.key.code, env.message)
+    def offer(self, code: Code, msg: Message) -> None:
+        """One message heard: into every open queue that wants its code (never blocks)."""
+        for waiter in list(self._waiters):
+            waiter(code, msg)
 
     @contextlib.asynccontextmanager
     async def messages(
@@ -171,6 +164,25 @@ class BusFeed:
         async with asyncio.timeout(timeout_s), self.messages(*Code) as queue:
             while not check():
                 await queue.get()
+
+
+class BusFeed(MessageTaps):
+    """`Feed` from the operator's own session (`workcell operator`): it hears every message
+    of its cell (the access table's operator role)."""
+
+    def __init__(self, bus: Bus) -> None:
+        super().__init__()
+        self.bus = bus
+        self.controller_mode = ""
+
+    async def run(self) -> None:
+        """Hear the cell until cancelled."""
+        async with self.bus.subscribe(sender="*", recipient="*", maxsize=4096) as inbox:
+            async for env in inbox:
+                with self.bus.guard(env):
+                    if isinstance(env.message, State) and env.key.sender == "controller":
+                        self.controller_mode = env.message.mode
+                    self.offer(env.key.code, env.message)
 
 
 def build_parser() -> argparse.ArgumentParser:

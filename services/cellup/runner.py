@@ -16,8 +16,8 @@ import signal
 import socket
 import tempfile
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
-from contextlib import AsyncExitStack
+from collections.abc import Callable, Coroutine, Sequence
+from contextlib import AbstractAsyncContextManager, AsyncExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,7 @@ from services.cellup.commands import (
     router_argv,
 )
 from services.cellup.console import Console
-from services.cellup.operator import Operator
+from services.cellup.operator import MessageTaps, Operator
 from services.cellup.ptypair import PtyPair
 from services.cellup.report import Recorder
 from services.cellup.supervisor import ProcessSupervisor, workcell_argv
@@ -186,7 +186,8 @@ class Cell:
         self._tg: asyncio.TaskGroup | None = None
         self._alive_changed = asyncio.Condition()
         self._bridge_url = ""
-        self._waiters: list[Callable[[Code, Message], None]] = []
+        self.taps = MessageTaps()
+        """Every observed message, for `messages` and `wait_until`."""
         self._tasks: list[asyncio.Task[None]] = []
         self._trajectories = TransferReceiver(CONTENT_TRAJECTORY)
         self._blocked = TransferReceiver(CONTENT_BLOCKED)
@@ -403,9 +404,8 @@ class Cell:
                     body = self._blocked.offer(msg, key.sender)
                     if body is not None:
                         self._on_blocked(body)
-        for waiter in list(self._waiters):
-            with self.guard(key):
-                waiter(key.code, msg)
+        with self.guard(key):
+            self.taps.offer(key.code, msg)
 
     def _tap(self, cable: str) -> Callable[[str, bytes], None]:
         """A line monitor for one cable: decode the frames going each way, as `_observe` does."""
@@ -457,28 +457,15 @@ class Cell:
                 f" | re-plans {len(rec.replans)} | collisions {len(rec.collisions)}",
             )
 
-    @contextlib.asynccontextmanager
-    async def messages(
+    def messages(
         self, *codes: Code, maxsize: int = 1024
-    ) -> AsyncIterator[asyncio.Queue[Message]]:
+    ) -> AbstractAsyncContextManager[asyncio.Queue[Message]]:
         """A queue of every observed message with one of `codes` while the context is open."""
-        queue: asyncio.Queue[Message] = asyncio.Queue(maxsize)
-
-        def offer(code: Code, msg: Message) -> None:
-            if code in codes and not queue.full():
-                queue.put_nowait(msg)
-
-        self._waiters = [*self._waiters, offer]
-        try:
-            yield queue
-        finally:
-            self._waiters = [w for w in self._waiters if w is not offer]
+        return self.taps.messages(*codes, maxsize=maxsize)
 
     async def wait_until(self, check: Callable[[], bool], timeout_s: float) -> None:
         """Wait until `check()` holds, re-checked on every message; TimeoutError at `timeout_s`."""
-        async with asyncio.timeout(timeout_s), self.messages(*Code) as queue:
-            while not check():
-                await queue.get()
+        await self.taps.wait_until(check, timeout_s)
 
     # -- tasks --------------------------------------------------------------------------
     @property
